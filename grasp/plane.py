@@ -1,0 +1,96 @@
+"""Table planes in the object frame (design.md section 3).
+
+A plane is `[a, b, c, d]`: `(a, b, c)` the unit normal pointing from the table into the
+half-space that holds the object, and `a*x + b*y + c*z + d = 0` on the table's surface.
+The simulator's table top is world z = 0 with the object above it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from grasp import quaternion as quat
+
+FloatArray = NDArray[np.float64]
+
+NORMAL_TOLERANCE = 1e-3
+"""A normal whose norm differs from 1 by more than this is rescaled (with d) to unit."""
+
+
+class PlaneError(ValueError):
+    """A table plane that cannot be used: wrong shape, non-finite, or a zero normal."""
+
+
+def normalize_plane(plane: ArrayLike) -> FloatArray:
+    """Validate `[a, b, c, d]` and return it with a unit normal.
+
+    A normal that is unit within `NORMAL_TOLERANCE` is still rescaled exactly; the whole
+    4-vector is divided by the normal's norm so that the plane itself does not move.
+    """
+    arr = np.asarray(plane, dtype=np.float64)
+    if arr.shape != (4,):
+        raise PlaneError(f"table plane must have 4 numbers [a, b, c, d], got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PlaneError("table plane has a NaN or infinite value")
+    norm = float(np.linalg.norm(arr[:3]))
+    if norm < 1e-9:
+        raise PlaneError("table plane normal (a, b, c) is zero")
+    return arr / norm
+
+
+def normalize_planes(planes: ArrayLike) -> FloatArray:
+    """Batch version of `normalize_plane` for `(N, 4)`."""
+    arr = np.asarray(planes, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 4:
+        raise PlaneError(f"table planes must be (N, 4), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise PlaneError("table plane has a NaN or infinite value")
+    norm = np.linalg.norm(arr[:, :3], axis=1, keepdims=True)
+    if np.any(norm < 1e-9):
+        raise PlaneError("table plane normal (a, b, c) is zero")
+    return arr / norm
+
+
+def signed_distance(plane: ArrayLike, points: ArrayLike) -> FloatArray:
+    """Height of point(s) above the table (positive on the object's side), metres."""
+    p = np.asarray(plane, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    return pts @ p[:3] + p[3]
+
+
+def plane_from_pose(world_from_obj: ArrayLike) -> FloatArray:
+    """The table plane (world z = 0) expressed in `F_obj`, for an object at this pose.
+
+    With `p_world = R p_obj + t`, the table `e_z . p_world = 0` reads
+    `(R^T e_z) . p_obj + t_z = 0`.
+    """
+    t = np.asarray(world_from_obj, dtype=np.float64)
+    rotation, translation = t[:3, :3], t[:3, 3]
+    normal = rotation.T @ np.array([0.0, 0.0, 1.0])
+    return normalize_plane(np.concatenate([normal, [translation[2]]]))
+
+
+def pose_from_plane(plane: ArrayLike, yaw_rad: float = 0.0) -> FloatArray:
+    """A world-from-object transform that rests the object frame on the table `plane`.
+
+    The plane fixes the object's tilt and height; rotation about the vertical (`yaw_rad`)
+    and the x-y position are free (the origin is put above the world origin).
+    """
+    p = normalize_plane(plane)
+    tilt = quat.from_two_vectors(p[:3], [0.0, 0.0, 1.0])
+    spin = quat.from_axis_angle([0.0, 0.0, 1.0], yaw_rad)
+    q = quat.multiply(spin, tilt)
+    out = np.eye(4)
+    out[:3, :3] = quat.to_matrix(q)
+    out[2, 3] = p[3]
+    return out
+
+
+def planes_close(
+    a: ArrayLike, b: ArrayLike, normal_tol_rad: float = 0.02, d_tol_m: float = 0.002
+) -> bool:
+    """Whether two planes describe the same table within an angle and an offset tolerance."""
+    pa, pb = normalize_plane(a), normalize_plane(b)
+    angle = float(np.arccos(np.clip(np.dot(pa[:3], pb[:3]), -1.0, 1.0)))
+    return angle <= normal_tol_rad and abs(pa[3] - pb[3]) <= d_tol_m
