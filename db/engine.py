@@ -1,0 +1,158 @@
+"""Engines and sessions for SQLite (the default, one file) and PostgreSQL (design.md 10).
+
+SQLite is tuned for several processes sharing one file: WAL (readers never block the
+writer), a 30 s busy timeout (a writer waits for the lock instead of failing), foreign keys
+on, and `BEGIN IMMEDIATE` for every transaction of a normal session: the write lock is taken
+up front, so a transaction never has to upgrade a read lock to a write lock half-way (the
+upgrade is what fails with "database is locked" regardless of the timeout). Sessions that
+only read use `session_factory(engine, read_only=True)` (or `read_only_engine(engine)`): a
+plain deferred `BEGIN`, which takes no write lock and runs alongside a writer.
+
+PostgreSQL URLs are normalised to the psycopg 3 driver and pooled with pre-ping.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy import event
+from sqlalchemy.engine import URL, Connection, Engine, make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+log = logging.getLogger(__name__)
+
+DEFAULT_DATABASE_URL = "sqlite:///data/hgg.db"
+"""Relative to the working directory (`make run` runs from the repository root)."""
+
+SQLITE_BUSY_TIMEOUT_S = 30.0
+"""How long a SQLite writer waits for the lock before giving up."""
+
+READ_ONLY_OPTION = "hgg_read_only"
+"""Execution option: on SQLite, begin with a deferred `BEGIN` (no write lock)."""
+
+
+class DatabaseURLError(ValueError):
+    """A database URL that is malformed or names an unsupported backend."""
+
+
+def normalize_url(url: str | URL | None) -> URL:
+    """Parse `url` (default `DEFAULT_DATABASE_URL`) and pin the Postgres driver to psycopg 3.
+
+    `postgres://`, `postgresql://` and `postgresql+psycopg2://` all become
+    `postgresql+psycopg://` (the only Postgres driver installed). Only SQLite and
+    PostgreSQL are accepted.
+    """
+    text = DEFAULT_DATABASE_URL if url is None else url
+    if isinstance(text, str):
+        text = text.strip()
+        if text.startswith("postgres://"):
+            text = "postgresql://" + text[len("postgres://") :]
+        try:
+            parsed = make_url(text)
+        except sa.exc.ArgumentError as exc:
+            raise DatabaseURLError(f"not a database URL: {text!r}") from exc
+    else:
+        parsed = text
+    backend = parsed.get_backend_name()
+    if backend == "postgresql":
+        return parsed.set(drivername="postgresql+psycopg")
+    if backend == "sqlite":
+        if parsed.get_driver_name() not in ("pysqlite", ""):
+            raise DatabaseURLError(f"unsupported SQLite driver in {parsed.drivername!r}")
+        return parsed
+    raise DatabaseURLError(
+        f"unsupported database {backend!r}: use sqlite:///PATH or postgresql+psycopg://..."
+    )
+
+
+def redact(url: str | URL) -> str:
+    """The URL with its password hidden, for logs and error messages."""
+    return normalize_url(url).render_as_string(hide_password=True)
+
+
+def make_engine(
+    url: str | URL | None = None,
+    *,
+    echo: bool = False,
+    sqlite_busy_timeout_s: float = SQLITE_BUSY_TIMEOUT_S,
+    **kwargs: Any,
+) -> Engine:
+    """An engine for `url` set up as the module docstring describes.
+
+    For a file SQLite database the parent directory is created. Extra keyword arguments go
+    to `sqlalchemy.create_engine`.
+    """
+    parsed = normalize_url(url)
+    if parsed.get_backend_name() == "sqlite":
+        return _sqlite_engine(parsed, echo=echo, busy_timeout_s=sqlite_busy_timeout_s, **kwargs)
+    kwargs.setdefault("pool_pre_ping", True)
+    return sa.create_engine(parsed, echo=echo, **kwargs)
+
+
+def is_sqlite(engine: Engine | Connection) -> bool:
+    return engine.dialect.name == "sqlite"
+
+
+def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any) -> Engine:
+    database = url.database or ""
+    in_memory = database in ("", ":memory:") or database.startswith("file::memory:")
+    if not in_memory:
+        Path(database).expanduser().resolve().parent.mkdir(parents=True, exist_ok=True)
+    connect_args = dict(kwargs.pop("connect_args", {}))
+    connect_args["timeout"] = busy_timeout_s
+    # Connections may be handed between threads by the pool (FastAPI runs sync routes in a
+    # thread pool); each is still used by one thread at a time.
+    connect_args.setdefault("check_same_thread", False)
+    engine = sa.create_engine(url, echo=echo, connect_args=connect_args, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        # Take transaction control away from the sqlite3 module: it would otherwise emit a
+        # deferred BEGIN only before DML, and none before SELECT or DDL.
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        try:
+            cursor.execute(f"PRAGMA busy_timeout = {int(busy_timeout_s * 1000)}")
+            cursor.execute("PRAGMA foreign_keys = ON")
+            if not in_memory:
+                cursor.execute("PRAGMA journal_mode = WAL")
+                # Safe with WAL: a power cut can lose the last commits, never corrupt.
+                cursor.execute("PRAGMA synchronous = NORMAL")
+        finally:
+            cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Connection) -> None:
+        if conn.get_execution_options().get(READ_ONLY_OPTION, False):
+            conn.exec_driver_sql("BEGIN")
+        else:
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+
+    return engine
+
+
+def read_only_engine(engine: Engine) -> Engine:
+    """A view of `engine` (same pool) whose transactions do not take the SQLite write lock.
+
+    On PostgreSQL it is the same engine: reads never block there.
+    """
+    return engine.execution_options(**{READ_ONLY_OPTION: True})
+
+
+def session_factory(engine: Engine, *, read_only: bool = False) -> sessionmaker[Session]:
+    """Sessions bound to `engine`. Objects stay readable after commit (`expire_on_commit`
+    off), so a queue claim's rows can be used once its transaction is committed.
+
+    Use as `with factory.begin() as session: ...` (commits, or rolls back on error).
+    """
+    bind = read_only_engine(engine) if read_only else engine
+    return sessionmaker(bind=bind, expire_on_commit=False)
+
+
+def ping(engine: Engine) -> None:
+    """Run `SELECT 1`; raises `sqlalchemy.exc.OperationalError` when the database is down."""
+    with engine.connect().execution_options(**{READ_ONLY_OPTION: True}) as conn:
+        conn.execute(sa.text("SELECT 1"))

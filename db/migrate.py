@@ -1,0 +1,132 @@
+"""Schema migrations, driven from code (no ini file, any working directory).
+
+    python -m db.migrate upgrade [--url URL]     # to the newest revision (the default)
+    python -m db.migrate current [--url URL]     # the revision a database is at
+    python -m db.migrate check   [--url URL]     # exit 1 if the schema differs from the models
+
+The URL defaults to `HGG_DATABASE_URL`, then to `db.engine.DEFAULT_DATABASE_URL`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import sqlalchemy as sa
+from alembic import command
+from alembic.autogenerate import compare_metadata
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from sqlalchemy.engine import URL, Connection
+
+from db.engine import DatabaseURLError, make_engine, redact
+from db.models import Base
+
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+
+
+def database_url(url: str | URL | None = None) -> str | URL | None:
+    """`url`, else `HGG_DATABASE_URL`, else None (the engine's default)."""
+    return url if url is not None else os.environ.get("HGG_DATABASE_URL") or None
+
+
+def alembic_config(connection: Connection | None = None) -> Config:
+    """An Alembic config pointing at `db/migrations`; with `connection`, env.py uses it."""
+    config = Config()
+    config.set_main_option("script_location", str(MIGRATIONS_DIR))
+    if connection is not None:
+        config.attributes["connection"] = connection
+    return config
+
+
+def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
+    """Migrate the database at `url` to `revision` (creating a SQLite file if needed)."""
+    engine = make_engine(database_url(url))
+    try:
+        with engine.connect() as conn:
+            command.upgrade(alembic_config(conn), revision)
+            conn.commit()
+    finally:
+        engine.dispose()
+
+
+def head_revision() -> str:
+    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+    if head is None:
+        raise RuntimeError(f"no migrations found in {MIGRATIONS_DIR}")
+    return head
+
+
+def current_revision(url: str | URL | None = None) -> str | None:
+    engine = make_engine(database_url(url))
+    try:
+        with engine.connect() as conn:
+            return MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
+
+
+def schema_differences(connection: Connection) -> list[Any]:
+    """What Alembic's autogenerate sees between the live schema and `db.models` (empty when
+    the migrations and the models agree)."""
+    context = MigrationContext.configure(connection, opts={"compare_type": True})
+    return list(compare_metadata(context, Base.metadata))
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = _Parser(
+        prog="python -m db.migrate",
+        description="Create or migrate the grasp service database (Alembic migrations).",
+    )
+    parser.add_argument(
+        "action",
+        nargs="?",
+        default="upgrade",
+        choices=("upgrade", "current", "check"),
+        help="upgrade: migrate to the newest revision (default); current: print the "
+        "database's revision; check: exit 1 when the schema differs from the models",
+    )
+    parser.add_argument(
+        "--url", help="database URL (default: $HGG_DATABASE_URL, else sqlite:///data/hgg.db)"
+    )
+    args = parser.parse_args(argv)
+    url = database_url(args.url)
+    try:
+        shown = redact(url) if url is not None else redact("sqlite:///data/hgg.db")
+        if args.action == "upgrade":
+            upgrade(url)
+            print(f"{shown}: at revision {head_revision()}")
+        elif args.action == "current":
+            print(f"{shown}: at revision {current_revision(url) or 'none (empty database)'}")
+        else:
+            engine = make_engine(url)
+            try:
+                with engine.connect() as conn:
+                    diffs = schema_differences(conn)
+            finally:
+                engine.dispose()
+            if diffs:
+                print(f"{shown}: schema differs from the models: {diffs}")
+                return 1
+            print(f"{shown}: schema matches the models")
+    except DatabaseURLError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
+    except sa.exc.SQLAlchemyError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"{parser.prog}: error: database: {first}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,312 @@
+"""Migrations, engine settings and the models' constraints, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from datetime import UTC, datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Session
+
+from db.engine import DatabaseURLError, make_engine, normalize_url, session_factory
+from db.migrate import current_revision, head_revision, schema_differences, upgrade
+from db.model_versions import (
+    UnknownModelVersionError,
+    activate,
+    active_version,
+    add_model_version,
+    list_versions,
+)
+from db.models import (
+    Candidate,
+    Job,
+    ModelVersion,
+    ObjectRecord,
+    Primitive,
+    make_object_id,
+    validate_object_id,
+)
+from db.queue import enqueue_job
+from db.tokens import create_token, has_tokens, lookup_token, revoke_token
+from tests.db.factories import add_box, box_model
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_migrated_schema_matches_models(engine: Engine) -> None:
+    with engine.connect() as conn:
+        assert schema_differences(conn) == []
+    assert current_revision(engine.url) == head_revision()
+
+
+def test_upgrade_is_idempotent_and_works_from_any_directory(
+    tmp_path: Path, database_url: str
+) -> None:
+    upgrade(database_url)  # already at head: a no-op, not an error
+    assert current_revision(database_url) == head_revision()
+    # A new SQLite file from another working directory: the CLI creates and migrates it.
+    target = tmp_path / "sub" / "new.db"
+    run = subprocess.run(
+        [sys.executable, "-m", "db.migrate", "upgrade", "--url", f"sqlite:///{target}"],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 0, run.stderr
+    assert target.is_file()
+    assert current_revision(f"sqlite:///{target}") == head_revision()
+
+
+def test_migrate_cli_bad_arguments_give_one_line_and_exit_2() -> None:
+    for argv in (["sideways"], ["upgrade", "--url", "mysql://x/y"]):
+        run = subprocess.run(
+            [sys.executable, "-m", "db.migrate", *argv],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert run.returncode == 2
+        assert len(run.stderr.strip().splitlines()) == 1, run.stderr
+        assert "Traceback" not in run.stderr
+
+
+def test_url_normalisation() -> None:
+    for raw in ("postgres://u:p@h:5433/d", "postgresql://u:p@h:5433/d"):
+        url = normalize_url(raw)
+        assert url.drivername == "postgresql+psycopg"
+        assert (url.host, url.port, url.database, url.password) == ("h", 5433, "d", "p")
+    assert normalize_url(None).render_as_string() == "sqlite:///data/hgg.db"
+    with pytest.raises(DatabaseURLError):
+        normalize_url("mysql://h/d")
+    with pytest.raises(DatabaseURLError):
+        normalize_url("not a url")
+
+
+def test_sqlite_engine_settings(sqlite_database_url: str, tmp_path: Path) -> None:
+    engine = make_engine(sqlite_database_url)
+    try:
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+            assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+            assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+    finally:
+        engine.dispose()
+    nested = tmp_path / "a" / "b" / "hgg.db"
+    engine = make_engine(f"sqlite:///{nested}")
+    try:
+        with engine.connect() as conn:
+            conn.exec_driver_sql("SELECT 1")
+        assert nested.parent.is_dir()
+    finally:
+        engine.dispose()
+
+
+def test_sqlite_writes_take_the_lock_up_front_and_reads_do_not(sqlite_database_url: str) -> None:
+    """A write session holds the write lock from BEGIN (IMMEDIATE): a second writer waits
+    its busy timeout and fails even before writing anything, while a read-only session reads
+    the last committed state alongside."""
+    holder = make_engine(sqlite_database_url)
+    impatient = make_engine(sqlite_database_url, sqlite_busy_timeout_s=0.2)
+    try:
+        with session_factory(holder)() as writer:
+            add_box(writer, "held")  # uncommitted
+            with session_factory(impatient)() as other, pytest.raises(OperationalError) as exc:
+                other.scalar(sa.select(sa.func.count()).select_from(ObjectRecord))
+            assert "locked" in str(exc.value)
+            with session_factory(impatient, read_only=True)() as reader:
+                count = reader.scalar(sa.select(sa.func.count()).select_from(ObjectRecord))
+                assert count == 0
+            writer.commit()
+        with session_factory(impatient)() as other:
+            assert other.scalar(sa.select(sa.func.count()).select_from(ObjectRecord)) == 1
+    finally:
+        holder.dispose()
+        impatient.dispose()
+
+
+def test_sqlite_writer_waits_for_the_lock_within_busy_timeout(sqlite_database_url: str) -> None:
+    engine = make_engine(sqlite_database_url)
+    released = threading.Event()
+    try:
+        with session_factory(engine)() as writer:
+            add_box(writer, "first")
+
+            def commit_soon() -> None:
+                released.wait(5)
+                time.sleep(0.3)
+                writer.commit()
+
+            thread = threading.Thread(target=commit_soon)
+            thread.start()
+            with session_factory(engine)() as second:
+                released.set()
+                start = time.monotonic()
+                add_box(second, "second")  # blocks until the first commits, then succeeds
+                waited_s = time.monotonic() - start
+                second.commit()
+            thread.join()
+        with session_factory(engine)() as check:
+            assert sorted(check.scalars(sa.select(ObjectRecord.id))) == ["first", "second"]
+        assert waited_s >= 0.2
+    finally:
+        engine.dispose()
+
+
+def test_object_round_trip(session: Session) -> None:
+    model = box_model("box-a")
+    session.add(ObjectRecord.from_model(model, name="Box A", source="upload",
+                                        mesh_bytes=b"solid original", mesh_format="stl"))
+    session.commit()
+    session.expunge_all()
+    row = session.get(ObjectRecord, "box-a")
+    assert row is not None
+    assert row.name == "Box A" and row.mesh_bytes == b"solid original"
+    back = row.to_model()
+    assert back.name == "box-a"
+    assert back.sha256 == row.sha256
+    assert back.mass_kg == pytest.approx(model.mass_kg)
+    assert back.stable_poses == model.stable_poses
+    assert len(back.hulls) == 1 and np.allclose(back.hulls[0], model.hulls[0])
+    # The geometry is the same surface (STL keeps float32 vertices as a triangle soup).
+    original = model.vertices[model.faces]
+    assert np.allclose(back.vertices[back.faces], original, atol=1e-6)
+    assert row.created_at.tzinfo is not None and row.created_at.utcoffset() == timedelta(0)
+
+
+def test_object_id_must_be_a_slug(session: Session) -> None:
+    for bad in ("Upper", "-lead", "has space", "x" * 65, "a/b"):
+        with pytest.raises(ValueError, match="object id"):
+            ObjectRecord.from_model(box_model(), object_id=bad)
+    with pytest.raises(ValueError, match="object id"):
+        validate_object_id("")
+    generated = make_object_id("My Pulley (v2)")
+    assert generated.startswith("my-pulley-v2-")
+    ObjectRecord.from_model(box_model(), object_id=generated)
+
+
+def test_timestamps_are_aware_utc_and_naive_ones_are_refused(session: Session) -> None:
+    add_box(session)
+    paris = timezone(timedelta(hours=2))
+    local = datetime(2030, 5, 1, 14, 0, tzinfo=paris)
+    job = enqueue_job(session, "seed", "test-box", run_after=local)
+    session.commit()
+    session.expunge_all()
+    stored = session.get(Job, job.id)
+    assert stored is not None
+    assert stored.run_after == datetime(2030, 5, 1, 12, 0, tzinfo=UTC)
+    assert stored.run_after.utcoffset() == timedelta(0)
+    stored.run_after = datetime(2030, 5, 1, 12, 0)  # naive
+    with pytest.raises(sa.exc.StatementError, match="naive"):
+        session.flush()
+
+
+def test_deleting_an_object_cascades(session: Session) -> None:
+    add_box(session)
+    session.add(Primitive.from_vector("test-box", np.r_[np.zeros(6), 1.0, 0.0, 0, 0, 1, 0],
+                                      source="expert", stable_pose=0))
+    job = enqueue_job(session, "train", "test-box")
+    add_model_version(session, "test-box", b"onnx", training_job_id=job.id)
+    session.commit()
+    session.execute(sa.delete(ObjectRecord).where(ObjectRecord.id == "test-box"))
+    session.commit()
+    for table in (Primitive, Job, ModelVersion, Candidate):
+        assert session.scalar(sa.select(sa.func.count()).select_from(table)) == 0
+
+
+def test_at_most_one_active_model_version(session: Session) -> None:
+    add_box(session)
+    v1 = add_model_version(session, "test-box", b"one", metrics={"pos_err_m": 0.01},
+                           activate_it=True)
+    v2 = add_model_version(session, "test-box", b"two", notes="held back: coverage gate")
+    evaluator = add_model_version(session, "test-box", b"ev", kind="evaluator", activate_it=True)
+    session.commit()
+    assert (v1.version, v2.version, evaluator.version) == (1, 2, 1)
+    assert v2.sha256 != v1.sha256 and len(v2.sha256) == 64
+
+    # The database itself refuses a second active decoder, whoever writes it.
+    with pytest.raises(IntegrityError):
+        session.execute(
+            sa.update(ModelVersion).where(ModelVersion.id == v2.id).values(active=True)
+        )
+    session.rollback()
+
+    activate(session, "test-box", "decoder", 2)
+    session.commit()
+    current = active_version(session, "test-box")
+    assert current is not None and current.version == 2
+    assert [(m.version, m.active) for m in list_versions(session, "test-box")] == [
+        (2, True),
+        (1, False),
+    ]
+    # Rollback to version 1; the evaluator is untouched.
+    activate(session, "test-box", "decoder", 1)
+    session.commit()
+    assert active_version(session, "test-box").version == 1  # type: ignore[union-attr]
+    assert active_version(session, "test-box", "evaluator").version == 1  # type: ignore[union-attr]
+    with pytest.raises(UnknownModelVersionError, match="has no decoder version 7"):
+        activate(session, "test-box", "decoder", 7)
+
+
+def test_concurrent_activations_leave_exactly_one_active(database_url: str) -> None:
+    engine = make_engine(database_url)
+    try:
+        factory = session_factory(engine)
+        with factory.begin() as s:
+            add_box(s)
+            for i in range(4):
+                add_model_version(s, "test-box", f"m{i}".encode())
+        errors: list[BaseException] = []
+        barrier = threading.Barrier(4)
+
+        def flip(version: int) -> None:
+            try:
+                barrier.wait(5)
+                for _ in range(5):
+                    with factory.begin() as s:
+                        activate(s, "test-box", "decoder", version)
+            except BaseException as exc:  # noqa: BLE001 - collected and asserted on below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=flip, args=(v,)) for v in (1, 2, 3, 4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert errors == []
+        with factory() as s:
+            actives = s.scalars(sa.select(ModelVersion.version).where(ModelVersion.active)).all()
+        assert len(actives) == 1
+    finally:
+        engine.dispose()
+
+
+def test_tokens_are_stored_hashed(session: Session) -> None:
+    assert not has_tokens(session)
+    raw = create_token(session, "operator", "line 3 controller")
+    session.commit()
+    assert len(raw) >= 40
+    stored = session.scalars(sa.select(sa.text("token_sha256")).select_from(sa.table("tokens")))
+    assert raw not in list(stored)
+    token = lookup_token(session, raw)
+    assert token is not None and token.role == "operator" and token.name == "line 3 controller"
+    assert token.last_used_at is not None
+    assert lookup_token(session, raw + "x") is None
+    assert lookup_token(session, "") is None
+    with pytest.raises(ValueError):
+        create_token(session, "superuser", "nope")
+    assert revoke_token(session, token.id)
+    session.commit()
+    assert lookup_token(session, raw) is None
+    assert not has_tokens(session)
+    assert not revoke_token(session, token.id)
