@@ -1,0 +1,121 @@
+"""`python -m training ...` as an operator runs it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from training.cli import main
+from training.export import read_metadata
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "training", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+
+
+def test_train_end_to_end(tmp_path: Path, primitives_csv: Path) -> None:
+    out = tmp_path / "models" / "widget.onnx"
+    proc = _run(
+        "train",
+        "--object",
+        "widget",
+        "--primitives",
+        str(primitives_csv),
+        "--out",
+        str(out),
+        "--epochs",
+        "20",
+        "--params",
+        "3000",
+        "--latent",
+        "2",
+        "--beta",
+        "1e-3",
+        "--seed",
+        "4",
+    )
+    assert proc.returncode == 0, proc.stderr
+    line = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name in ("pos_err_m", "ori_err_deg", "used_latents", "kl", "param_count"):
+        assert name in line
+    assert line["latent_size"] == 2 and line["seed"] == 4 and line["epochs"] <= 20
+    assert "training HGG" in proc.stderr  # progress goes to stderr
+    meta = read_metadata(out)
+    assert meta["object_id"] == "widget" and meta["latent_size"] == "2"
+    assert meta["beta"] == "0.001" and meta["seed"] == "4"
+    assert (
+        json.loads(out.with_suffix(".json").read_text())["model_version"] == line["model_version"]
+    )
+
+
+def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) -> None:
+    lines = primitives_csv.read_text().splitlines()
+    fields = lines[5].split(",")  # CSV line 6
+    fields[1] = "nan"
+    lines[5] = ",".join(fields)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    proc = _run(
+        "train", "--object", "widget", "--primitives", str(bad), "--out", str(tmp_path / "w.onnx")
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "line 6: y not finite" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "w.onnx").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["train", "--object", "no_such_object"], "no primitives for object 'no_such_object'"),
+        (["train", "--object", "Bad Name"], "is not an object id"),
+        (["train", "--object", "x", "--latent", "0"], "--latent: must be >= 1"),
+        (["train", "--object", "x", "--beta", "-1"], "--beta: must be a finite number >= 0"),
+        (["kpca", "--object", "x", "--primitives", "/nonexistent.csv"], "does not exist"),
+        (["frobnicate"], "invalid choice"),
+        ([], "required"),
+    ],
+)
+def test_usage_errors_exit_2_with_one_line(
+    argv: list[str], words: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        raise SystemExit(main(argv))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and words in err
+
+
+def test_help_for_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    for argv in (["--help"], ["train", "--help"], ["kpca", "--help"]):
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 0
+        assert "usage:" in capsys.readouterr().out
+
+
+def test_kpca_prints_and_writes_json(
+    tmp_path: Path, primitives_csv: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "k.json"
+    argv = ["kpca", "--object", "pulley", "--primitives", str(primitives_csv), "--out", str(out)]
+    assert main([*argv, "--json"]) == 0
+    line = json.loads(capsys.readouterr().out)
+    assert line["paper_dimension"] == 3 and 1 <= line["dimension"] <= 8
+    assert json.loads(out.read_text())["dimension"] == line["dimension"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert f"grasp-space dimension {line['dimension']}" in text and "paper: 3" in text

@@ -1,0 +1,310 @@
+"""Training the HGG on one object's primitives: one flat loop, in the manner of nanoGPT.
+
+`train(primitives, config)` fits the normaliser on the training split, trains with Adam
+under a warm-up + cosine learning rate, evaluates the held-out split every
+`eval_interval` epochs, keeps the best checkpoint and stops early after `patience` epochs
+without improvement. Same data and seed -> same weights (one thread, deterministic
+algorithms, seeded generators).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from grasp import quaternion as quat
+from training.dataset import Normalizer, PrimitiveSet, split_indices
+from training.model import (
+    DEFAULT_BETA,
+    DEFAULT_LATENT_SIZE,
+    DEFAULT_PARAM_COUNT,
+    HGG,
+    HGGArgs,
+    args_for_param_count,
+    hgg_loss,
+    kl_per_latent,
+    param_count,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class TrainingError(RuntimeError):
+    """Training could not produce a usable model (a diverged loss)."""
+
+
+USED_LATENT_KL_NATS = 0.1
+"""A latent is "used" when its mean KL over the training set exceeds this (design.md 8)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    latent_size: int = DEFAULT_LATENT_SIZE
+    beta: float = DEFAULT_BETA
+    target_params: int = DEFAULT_PARAM_COUNT
+    seed: int = 0
+    max_epochs: int = 3000
+    batch_size: int = 32
+    learning_rate: float = 3e-3
+    min_learning_rate: float = 1e-4
+    warmup_epochs: int = 30
+    grad_clip: float = 1.0
+    val_fraction: float = 0.15
+    """Share of each (stable pose, grasp type) group held out for early stopping."""
+    eval_interval: int = 10
+    patience: int = 600
+    """Epochs without a better held-out loss before training stops."""
+    log_interval: int = 250
+    threads: int = 1
+
+
+def default_train_config() -> TrainConfig:
+    return TrainConfig()
+
+
+def learning_rate(epoch: int, config: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to `min_learning_rate` at `max_epochs`."""
+    if epoch < config.warmup_epochs:
+        return config.learning_rate * (epoch + 1) / config.warmup_epochs
+    span = max(1, config.max_epochs - config.warmup_epochs)
+    progress = min(1.0, (epoch - config.warmup_epochs) / span)
+    cosine = 0.5 * (1.0 + math.cos(math.pi * progress))
+    return config.min_learning_rate + cosine * (config.learning_rate - config.min_learning_rate)
+
+
+@dataclass
+class TrainResult:
+    model: HGG
+    model_args: HGGArgs
+    normalizer: Normalizer
+    config: TrainConfig
+    metrics: dict[str, Any]
+    """`pos_err_m`, `ori_err_deg`, `used_latents`, `kl` on the training split, and the same
+    reconstruction errors on the held-out split as `val_pos_err_m`, `val_ori_err_deg`."""
+    checkpoint: dict[str, Any]
+    epochs: int
+    train_seconds: float
+    primitives_sha256: str
+    n_train: int
+    n_val: int
+    history: list[dict[str, float]] = field(default_factory=list)
+
+    @property
+    def param_count(self) -> int:
+        return param_count(self.model)
+
+
+def _tensors(primitives: PrimitiveSet, normalizer: Normalizer) -> tuple[torch.Tensor, torch.Tensor]:
+    grasps = torch.tensor(normalizer.grasps_to_model(primitives.grasps), dtype=torch.float32)
+    planes = torch.tensor(normalizer.planes_to_model(primitives.planes), dtype=torch.float32)
+    return grasps, planes
+
+
+@torch.no_grad()
+def evaluate_loss(model: HGG, grasps: torch.Tensor, planes: torch.Tensor, beta: float) -> float:
+    """Deterministic loss (decoding the posterior mean) on a split."""
+    if grasps.shape[0] == 0:
+        return float("nan")
+    model.eval()
+    pred, mean, logvar = model(grasps, planes)
+    total, _, _ = hgg_loss(pred, grasps, mean, logvar, beta)
+    return float(total)
+
+
+@torch.no_grad()
+def reconstruction_metrics(
+    model: HGG, normalizer: Normalizer, primitives: PrimitiveSet
+) -> dict[str, Any]:
+    """design.md section 8 metrics: decoder of the encoder's mean, in physical units."""
+    model.eval()
+    grasps, planes = _tensors(primitives, normalizer)
+    pred, mean, logvar = model(grasps, planes)
+    decoded = normalizer.grasps_from_model(pred.double().numpy())
+    pos_err = np.linalg.norm(decoded[:, :3] - primitives.grasps[:, :3], axis=1)
+    ori_err = np.degrees(quat.angle_between(decoded[:, 3:7], primitives.grasps[:, 3:7]))
+    spread_err = np.degrees(np.abs(decoded[:, 7] - primitives.grasps[:, 7]))
+    kl = kl_per_latent(mean, logvar).double().mean(dim=0).numpy()
+    return {
+        "pos_err_m": float(pos_err.mean()),
+        "ori_err_deg": float(ori_err.mean()),
+        "spread_err_deg": float(spread_err.mean()),
+        "used_latents": int((kl > USED_LATENT_KL_NATS).sum()),
+        "kl": float(kl.sum()),
+        "kl_per_latent": [round(float(v), 4) for v in kl],
+    }
+
+
+def train(
+    primitives: PrimitiveSet,
+    config: TrainConfig | None = None,
+    *,
+    progress: bool = False,
+    checkpoint_path: Path | None = None,
+) -> TrainResult:
+    """Train one HGG on `primitives`; returns the best (held-out) model and its metrics."""
+    config = config or default_train_config()
+    if config.max_epochs < 1 or config.eval_interval < 1 or config.batch_size < 1:
+        raise ValueError("max_epochs, eval_interval and batch_size must be >= 1")
+    started = time.perf_counter()
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(config.threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        return _train(primitives, config, progress, checkpoint_path, started)
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _train(
+    primitives: PrimitiveSet,
+    config: TrainConfig,
+    progress: bool,
+    checkpoint_path: Path | None,
+    started: float,
+) -> TrainResult:
+    train_idx, val_idx = split_indices(primitives, config.val_fraction, config.seed)
+    train_set, val_set = primitives.subset(train_idx), primitives.subset(val_idx)
+    normalizer = Normalizer.fit(train_set)
+    x_train, p_train = _tensors(train_set, normalizer)
+    x_val, p_val = _tensors(val_set, normalizer)
+    has_val = len(val_set) > 0
+
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    model_args = args_for_param_count(config.target_params, config.latent_size)
+    model = HGG(model_args)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    n = x_train.shape[0]
+    batch_size = min(config.batch_size, n)
+    logger.info(
+        "training HGG: %d train / %d held-out primitives, %d parameters, n=%d, beta=%g",
+        n,
+        len(val_set),
+        param_count(model),
+        config.latent_size,
+        config.beta,
+    )
+
+    best_loss = math.inf
+    best_state: dict[str, Any] = {}
+    best_epoch = 0
+    step = 0
+    history: list[dict[str, float]] = []
+    epoch = 0
+    val_loss = math.nan
+    bar = tqdm(range(config.max_epochs), desc="train", unit="epoch", disable=not progress)
+    for epoch in bar:
+        lr = learning_rate(epoch, config)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        model.train()
+        order = torch.randperm(n, generator=generator)
+        for start in range(0, n - batch_size + 1, batch_size):  # drop the ragged batch
+            batch = order[start : start + batch_size]
+            x, p = x_train[batch], p_train[batch]
+            noise = torch.randn(x.shape[0], model_args.latent_size, generator=generator)
+            pred, mean, logvar = model(x, p, noise)
+            loss, _, _ = hgg_loss(pred, x, mean, logvar, config.beta)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            step += 1
+
+        if (epoch + 1) % config.eval_interval == 0 or epoch + 1 == config.max_epochs:
+            train_loss = evaluate_loss(model, x_train, p_train, config.beta)
+            val_loss = evaluate_loss(model, x_val, p_val, config.beta) if has_val else train_loss
+            history.append({"epoch": epoch + 1, "lr": lr, "train": train_loss, "val": val_loss})
+            if val_loss < best_loss:
+                best_loss, best_epoch = val_loss, epoch + 1
+                best_state = {
+                    "model": copy.deepcopy(model.state_dict()),
+                    "optimizer": copy.deepcopy(optimizer.state_dict()),
+                    "epoch": epoch + 1,
+                    "step": step,
+                }
+            bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", best=best_epoch)
+            if (epoch + 1) % config.log_interval == 0:
+                logger.info(
+                    "epoch %d lr %.2e train %.5f val %.5f best %.5f@%d",
+                    epoch + 1,
+                    lr,
+                    train_loss,
+                    val_loss,
+                    best_loss,
+                    best_epoch,
+                )
+            if epoch + 1 - best_epoch >= config.patience:
+                logger.info("early stop at epoch %d (best %d)", epoch + 1, best_epoch)
+                break
+    bar.close()
+    if not best_state:
+        raise TrainingError(
+            f"training diverged: the loss is not finite (last held-out loss {val_loss})"
+        )
+
+    model.load_state_dict(best_state["model"])
+    metrics = reconstruction_metrics(model, normalizer, train_set)
+    if has_val:
+        val_metrics = reconstruction_metrics(model, normalizer, val_set)
+        metrics["val_pos_err_m"] = val_metrics["pos_err_m"]
+        metrics["val_ori_err_deg"] = val_metrics["ori_err_deg"]
+    checkpoint: dict[str, Any] = {
+        "model": best_state["model"],
+        "optimizer": best_state["optimizer"],
+        "model_args": asdict(model_args),
+        "normalizer": normalizer.to_json(),
+        "step": best_state["step"],
+        "epoch": best_state["epoch"],
+        "best_val_loss": best_loss,
+        "config": asdict(config),
+        "primitives_sha256": primitives.sha256,
+    }
+    if checkpoint_path is not None:
+        save_checkpoint(checkpoint, checkpoint_path)
+    elapsed = time.perf_counter() - started
+    logger.info("trained in %.1f s, %d epochs, best at %d", elapsed, epoch + 1, best_epoch)
+    return TrainResult(
+        model=model,
+        model_args=model_args,
+        normalizer=normalizer,
+        config=config,
+        metrics=metrics,
+        checkpoint=checkpoint,
+        epochs=epoch + 1,
+        train_seconds=elapsed,
+        primitives_sha256=primitives.sha256,
+        n_train=len(train_set),
+        n_val=len(val_set),
+        history=history,
+    )
+
+
+def save_checkpoint(checkpoint: dict[str, Any], path: Path) -> None:
+    """Write atomically: a temporary file in the same directory, then a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        torch.save(checkpoint, tmp)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load_checkpoint(path: Path) -> tuple[HGG, Normalizer, dict[str, Any]]:
+    """Rebuild the model and normaliser from a checkpoint written by `save_checkpoint`."""
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    model = HGG(HGGArgs(**checkpoint["model_args"]))
+    model.load_state_dict(checkpoint["model"])
+    model.eval()
+    return model, Normalizer.from_json(checkpoint["normalizer"]), checkpoint
