@@ -180,6 +180,16 @@ def object_from_parts(
     )
 
 
+def write_asset(obj: ObjectModel, root: Path = OBJECTS_DIR) -> Path:
+    """Write `obj` as `root/<name>/{object.json, mesh.stl, hulls.npz}`; `load_asset` reads it."""
+    folder = root / obj.name
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "mesh.stl").write_bytes(obj.mesh_to_stl_bytes())
+    (folder / "hulls.npz").write_bytes(obj.hulls_to_bytes())
+    (folder / "object.json").write_text(json.dumps(obj.metadata_json(), indent=2) + "\n")
+    return folder
+
+
 def asset_names(root: Path = OBJECTS_DIR) -> list[str]:
     if not root.is_dir():
         return []
@@ -196,6 +206,7 @@ def load_asset(name: str, root: Path = OBJECTS_DIR) -> ObjectModel:
 
     metadata = json.loads((folder / "object.json").read_text())
     mesh = trimesh.load_mesh(folder / "mesh.stl", process=False)
+    mesh.merge_vertices()  # STL stores each triangle's corners; share them to be watertight
     return object_from_parts(
         metadata,
         np.asarray(mesh.vertices),

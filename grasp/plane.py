@@ -94,3 +94,16 @@ def planes_close(
     pa, pb = normalize_plane(a), normalize_plane(b)
     angle = float(np.arccos(np.clip(np.dot(pa[:3], pb[:3]), -1.0, 1.0)))
     return angle <= normal_tol_rad and abs(pa[3] - pb[3]) <= d_tol_m
+
+
+def closest_plane(planes: ArrayLike, plane: ArrayLike) -> int:
+    """Index of the plane among `planes` (K, 4) that is closest to `plane`: the smallest angle
+    between the normals, ties (within 1e-9 rad) broken by the nearest offset `d`.
+
+    Used to run a grasp given only a free table plane in the nearest stable pose."""
+    candidates = normalize_planes(np.atleast_2d(np.asarray(planes, dtype=np.float64)))
+    target = normalize_plane(plane)
+    angles = np.arccos(np.clip(candidates[:, :3] @ target[:3], -1.0, 1.0))
+    offsets = np.abs(candidates[:, 3] - target[3])
+    order = np.lexsort((offsets, np.round(angles, 9)))
+    return int(order[0])

@@ -28,11 +28,28 @@ def normalize(q: ArrayLike) -> FloatArray:
     return arr / norm
 
 
+CANONICAL_TIE_EPS = 1e-12
+"""Components this close to zero do not decide the sign of a canonical quaternion."""
+
+
 def canonical(q: ArrayLike) -> FloatArray:
-    """The representative with `qw >= 0` (q and -q are the same rotation)."""
+    """The representative with `qw >= 0` (q and -q are the same rotation).
+
+    For half-turns (`qw == 0`) both signs have `qw >= 0`; the tie is broken by the first
+    non-zero of `qz`, `qy`, `qx` being positive, so that every rotation has one representative.
+    """
     arr = as_array(q)
-    sign = np.where(arr[..., 3:4] < 0.0, -1.0, 1.0)
-    return arr * sign
+    sign = np.ones(arr.shape[:-1] + (1,))
+    undecided = np.ones(arr.shape[:-1] + (1,), dtype=bool)
+    for axis in (3, 2, 1, 0):
+        component = arr[..., axis : axis + 1]
+        decisive = undecided & (np.abs(component) > CANONICAL_TIE_EPS)
+        sign = np.where(decisive & (component < 0.0), -1.0, sign)
+        undecided &= ~decisive
+    out = arr * sign
+    # A qw within the tie band may have come out as -0 or -1e-300: keep qw >= 0 exact.
+    out[..., 3] = np.abs(out[..., 3])
+    return out
 
 
 def multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:

@@ -22,8 +22,10 @@ GRASP_COLUMNS = ("x", "y", "z", "qx", "qy", "qz", "qw", "theta")
 PLANE_COLUMNS = ("a", "b", "c", "d")
 GRASP_WITH_PLANE_COLUMNS = GRASP_COLUMNS + PLANE_COLUMNS
 
-SPREAD_TOLERANCE_RAD = 1e-6
-"""Spread values this far outside [0, pi/2] are clamped, farther ones are rejected."""
+SPREAD_TOLERANCE_RAD = 1e-4
+"""Spread values this far outside [0, pi/2] are clamped, farther ones are rejected. Wide
+enough that pi/2 written to 6 significant digits (1.5708, as `Grasp.__str__` prints it)
+parses back."""
 
 POSITION_LIMIT_M = 10.0
 """No grasp of a gripper-sized object lies this far from the object frame's origin."""

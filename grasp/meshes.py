@@ -1,0 +1,559 @@
+"""The one path every mesh takes to become an `ObjectModel`, bundled or uploaded.
+
+`load_mesh_bytes` reads STL, OBJ or PLY bytes; `prepare_object` checks the mesh (finite,
+non-degenerate, gripper-sized), repairs small defects or rejects it with a reason a user can
+act on, computes the stable poses and their table planes, the mass properties (from the
+watertight mesh and the density, never from the hulls) and the convex collision hulls
+(exact pieces when the caller has them, else a CoACD decomposition).
+
+Every problem the user can fix is a `MeshError` (a `ValueError`) whose message says what is
+wrong and, where there is one, what to do about it.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from grasp.objects import STABLE_POSE_MIN_PROBABILITY, ObjectModel, StablePose
+from grasp.plane import plane_from_pose, signed_distance
+
+FloatArray = NDArray[np.float64]
+
+log = logging.getLogger(__name__)
+
+MESH_FILE_TYPES = ("stl", "obj", "ply")
+"""File types an upload may have (design.md section 5)."""
+
+MIN_EXTENT_M = 0.01
+MAX_EXTENT_M = 0.5
+"""The largest side of the bounding box must lie in [1 cm, 0.5 m] (design.md section 5): a
+BarrettHand-sized gripper cannot hold anything smaller or larger."""
+
+UNIT_SCALES_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+"""`units_hint` values and the factor that turns them into metres."""
+
+MIN_VOLUME_FRACTION = 1e-5
+"""A mesh whose volume is below this fraction of the cube on its largest side is treated as
+flat or degenerate (a 0.1 m sheet thinner than 1 micrometre; a 5 mm rod 0.5 m long passes)."""
+
+REST_TOLERANCE_M = 1e-6
+"""A resting pose must put the lowest vertex on the table within this (brief, section 1)."""
+
+SUPPORT_TOLERANCE_M = 1e-5
+"""Vertices this close to the table count as touching it (the support polygon)."""
+
+MIN_TIPPING_ANGLE_RAD = np.radians(5.0)
+"""A pose must survive this much tilt before it topples: the angle, seen from the centre of
+mass, between the vertical and the nearest edge of the support polygon. trimesh's
+quasi-static model also finds 'poses' on a few facets of a tessellated curve (a bent pipe
+standing on the rims of its two socket mouths, really two points: about 2.4 deg of margin);
+they fall over in simulation under contact softness alone, so they are dropped. Edges that
+only rock the object onto a neighbouring facet of the same curved bottom do not count."""
+
+SAME_POSE_ANGLE_RAD = np.radians(10.0)
+"""Resting faces whose normals are this close are one pose: neighbouring facets of a curved
+bottom (a dome, a bowl) that the object rocks between. Their probabilities are summed."""
+
+COACD_THRESHOLD = 0.08
+"""CoACD concavity threshold (its default is 0.05; lower means more, tighter pieces). With
+the piece cap of 16 the looser threshold gave a tighter union on test parts (a mug: hull
+union 1.21 x the mesh volume against 1.30 at 0.05) in under half the time."""
+
+COACD_MAX_HULL_VERTICES = 128
+"""Vertex cap per CoACD piece; the simulator's collision cost grows with it."""
+
+COACD_MCTS_ITERATIONS = 30
+COACD_MCTS_MAX_DEPTH = 2
+COACD_SEED = 0
+"""A shallower, shorter search than CoACD's defaults (150 iterations, depth 3) keeps an
+upload fast; the seed makes the decomposition reproducible."""
+
+
+class MeshError(ValueError):
+    """A mesh that cannot become an object; the message says why, in words a user acts on."""
+
+
+def load_mesh_bytes(data: bytes, file_type: str) -> Any:
+    """Read an STL, OBJ or PLY file's bytes into a `trimesh.Trimesh` (vertices not merged).
+
+    Raises `MeshError` for an unknown type, an empty file, unreadable bytes or a file that
+    holds no triangles.
+    """
+    import trimesh  # local: trimesh is a heavy import
+
+    kind = file_type.lower().lstrip(".")
+    if kind not in MESH_FILE_TYPES:
+        raise MeshError(
+            f"unsupported mesh file type {file_type!r}; use one of {', '.join(MESH_FILE_TYPES)}"
+        )
+    if not data or not data.strip():
+        raise MeshError(f"the {kind.upper()} file is empty")
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type=kind, process=False, force="mesh")
+    except Exception as exc:  # trimesh raises many types on bad bytes
+        raise MeshError(f"could not read the {kind.upper()} file: {exc}") from None
+    if isinstance(loaded, trimesh.Scene):
+        meshes = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        loaded = trimesh.util.concatenate(meshes) if meshes else trimesh.Trimesh()
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshError(f"the {kind.upper()} file holds no triangles")
+    return loaded
+
+
+def prepare_object(
+    name: str,
+    mesh: Any,
+    *,
+    density_kg_m3: float,
+    friction: float,
+    material: str = "unspecified",
+    hulls: Sequence[ArrayLike] | None = None,
+    properties: dict[str, Any] | None = None,
+    max_hulls: int = 16,
+    units_hint: str | None = None,
+) -> ObjectModel:
+    """Check, repair and measure `mesh` (a `trimesh.Trimesh` in `F_obj`) into an `ObjectModel`.
+
+    - `units_hint`: the mesh's length unit (`"m"`, `"cm"`, `"mm"`); `None` means metres, and a
+      mesh that is only plausible in millimetres is then rejected with that hint.
+    - `hulls`: exact convex collision pieces (vertex arrays in `F_obj`) for objects built from
+      simple shapes; without them CoACD decomposes the mesh into at most `max_hulls` pieces.
+
+    The vertices are rounded to float32 first (what STL stores), so the object that comes
+    back and the one `grasp.objects.load_asset` reads from the written files are identical.
+    Stable poses: `trimesh.poses.compute_stable_poses` on the centre of mass; poses with a
+    probability below `STABLE_POSE_MIN_PROBABILITY` are dropped, and so are those that topple
+    into another pose with less than `MIN_TIPPING_ANGLE_RAD` of tilt (tessellation artefacts,
+    such as a pipe elbow "standing" on the rims of its two socket mouths); facets of one curved
+    bottom (within `SAME_POSE_ANGLE_RAD`) are merged into one pose. The rest are renormalised
+    and sorted (index 0 the most probable); each `world_from_obj` puts the lowest vertex on
+    world z = 0 and the centre of mass above the world origin. `properties` records, per pose,
+    the tilt to the nearest support edge (`stable_pose_support_tipping_deg`).
+
+    Time, measured on this project's shared 2-core machine pinned to one core: a 4 996-face
+    mug with a handle and no hulls given (CoACD, 16 pieces) prepares in 5.6-6.1 s; the bundled
+    objects with their exact hulls take 0.1-0.5 s each.
+    """
+    import trimesh  # local: heavy import
+
+    started = time.perf_counter()
+    if not name or not name.strip():
+        raise MeshError("object name is empty")
+    if not (np.isfinite(density_kg_m3) and density_kg_m3 > 0.0):
+        raise MeshError(f"density must be a positive number of kg/m^3, got {density_kg_m3}")
+    if not (np.isfinite(friction) and friction > 0.0):
+        raise MeshError(f"friction must be a positive coefficient, got {friction}")
+    if max_hulls < 1:
+        raise MeshError(f"max_hulls must be at least 1, got {max_hulls}")
+
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0 or len(vertices) < 4:
+        raise MeshError("mesh has no triangles")
+    bad = ~np.all(np.isfinite(vertices), axis=1)
+    if bad.any():
+        raise MeshError(f"mesh has {int(bad.sum())} vertices with NaN or infinite coordinates")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError("mesh faces refer to vertices that do not exist")
+
+    scale = _unit_scale(units_hint)
+    vertices = vertices * scale
+    _check_size(vertices[np.unique(faces)], units_hint)
+
+    work = trimesh.Trimesh(_float32(vertices), faces, process=False)
+    repairs = _make_watertight(work)
+    work = _canonical(work)
+    if not work.is_watertight:  # the float32 round trip merged or split something
+        raise MeshError("mesh is not watertight after rounding to float32 (vertices too close)")
+    if work.body_count != 1:
+        raise MeshError(
+            f"mesh has {work.body_count} separate shells; export one solid part "
+            "(a boolean union of its pieces)"
+        )
+    volume = float(work.volume)
+    if not volume > MIN_VOLUME_FRACTION * float(work.extents.max()) ** 3:
+        raise MeshError(f"mesh encloses no volume ({volume:.3g} m^3): it is flat or degenerate")
+
+    work.density = float(density_kg_m3)
+    com = _snap(np.asarray(work.center_mass, dtype=np.float64), float(work.extents.max()))
+    inertia = np.asarray(work.moment_inertia, dtype=np.float64)
+    inertia = _snap(inertia, float(np.abs(inertia).max()))
+    mass = float(work.mass)
+    poses, tipping_deg = _stable_poses(work, com)
+
+    if hulls is not None:
+        hull_arrays = _check_hulls(hulls)
+        _check_hulls_near(hull_arrays, np.asarray(work.bounds, dtype=np.float64))
+        hull_source = "exact"
+    else:
+        hull_arrays, hull_source = _decompose(work, max_hulls)
+
+    props = dict(properties or {})
+    props.update(
+        {
+            "volume_m3": volume,
+            "extents_m": [float(v) for v in work.extents],
+            "hull_source": hull_source,
+            "hull_count": len(hull_arrays),
+            "stable_pose_support_tipping_deg": tipping_deg,
+            "repairs": repairs,
+            "units": units_hint or "m",
+        }
+    )
+    log.info(
+        "prepared object",
+        extra={
+            "object": name,
+            "faces": len(work.faces),
+            "stable_poses": len(poses),
+            "hulls": len(hull_arrays),
+            "hull_source": hull_source,
+            "seconds": round(time.perf_counter() - started, 3),
+        },
+    )
+    return ObjectModel(
+        name=name,
+        vertices=np.asarray(work.vertices, dtype=np.float64),
+        faces=np.asarray(work.faces, dtype=np.int64),
+        hulls=hull_arrays,
+        stable_poses=poses,
+        mass_kg=mass,
+        density_kg_m3=float(density_kg_m3),
+        friction=float(friction),
+        center_of_mass=(float(com[0]), float(com[1]), float(com[2])),
+        inertia=tuple((float(r[0]), float(r[1]), float(r[2])) for r in inertia),
+        material=material,
+        properties=props,
+    )
+
+
+def canonical_mesh_arrays(vertices: ArrayLike, faces: ArrayLike) -> tuple[FloatArray, Any]:
+    """Vertices and faces as they come back from a binary STL (float32, merged vertices).
+
+    `grasp.objects.load_asset` reads `mesh.stl` the same way, so arrays put through this are
+    stable under a write-and-read round trip.
+    """
+    import trimesh
+
+    mesh = _canonical(trimesh.Trimesh(np.asarray(vertices), np.asarray(faces), process=False))
+    return np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces, dtype=np.int64)
+
+
+def _snap(values: FloatArray, scale: float) -> FloatArray:
+    """Round-off noise (below 1e-12 of `scale`) to exact zeros, so symmetric parts read
+    cleanly in `object.json` (a centre of mass of 0, not 1.3e-18; no -0.0)."""
+    out = np.where(np.abs(values) < 1e-12 * scale, 0.0, values)
+    return out + 0.0
+
+
+def _float32(vertices: FloatArray) -> FloatArray:
+    return vertices.astype(np.float32).astype(np.float64)
+
+
+def _canonical(mesh: Any) -> Any:
+    import trimesh
+
+    data = mesh.export(file_type="stl")
+    out = trimesh.load_mesh(io.BytesIO(data), file_type="stl", process=False)
+    out.merge_vertices()
+    return out
+
+
+def _unit_scale(units_hint: str | None) -> float:
+    if units_hint is None:
+        return 1.0
+    try:
+        return UNIT_SCALES_M[units_hint.lower()]
+    except KeyError:
+        raise MeshError(
+            f"unknown units {units_hint!r}; use one of {', '.join(UNIT_SCALES_M)}"
+        ) from None
+
+
+def _check_size(vertices: FloatArray, units_hint: str | None) -> None:
+    largest = float(np.ptp(vertices, axis=0).max())
+    if largest > MAX_EXTENT_M:
+        hint = ""
+        if units_hint is None and MIN_EXTENT_M <= largest * 0.001 <= MAX_EXTENT_M:
+            hint = "; it looks like millimetres: scale it by 0.001 or give the units as mm"
+        raise MeshError(
+            f"mesh is {largest:.3g} m across, larger than the {MAX_EXTENT_M} m the gripper "
+            f"can hold{hint}"
+        )
+    if largest < MIN_EXTENT_M:
+        raise MeshError(
+            f"mesh is {largest:.3g} m across, smaller than the {MIN_EXTENT_M} m the gripper "
+            "can hold (is it in metres?)"
+        )
+
+
+def _open_edge_count(mesh: Any) -> int:
+    from trimesh.grouping import group_rows
+
+    return len(group_rows(mesh.edges_sorted, require_count=1))
+
+
+def _make_watertight(mesh: Any) -> list[str]:
+    """Repair in place (merge vertices, drop degenerate and duplicate faces, fill holes, fix
+    winding and normals); return what was done. `MeshError` if still not watertight."""
+    import trimesh
+
+    repairs: list[str] = []
+    if mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0.0:
+        return repairs
+    n_vertices = len(mesh.vertices)
+    mesh.merge_vertices()
+    if len(mesh.vertices) < n_vertices:
+        repairs.append(f"merged {n_vertices - len(mesh.vertices)} duplicate vertices")
+    keep = mesh.nondegenerate_faces() & _unique_face_mask(mesh)
+    if not keep.all():
+        repairs.append(f"removed {int((~keep).sum())} degenerate or duplicate faces")
+        mesh.update_faces(keep)
+        mesh.remove_unreferenced_vertices()
+    if not mesh.is_watertight:
+        open_before = _open_edge_count(mesh)
+        trimesh.repair.fill_holes(mesh)
+        if mesh.is_watertight:
+            repairs.append(f"filled holes ({open_before} open edges)")
+    if not mesh.is_watertight:
+        raise MeshError(
+            "mesh is not watertight (it has holes or edges shared by more than two faces) "
+            f"after repair: {_open_edge_count(mesh)} open edges; close it in a CAD tool"
+        )
+    if not mesh.is_winding_consistent or mesh.volume <= 0.0:
+        trimesh.repair.fix_normals(mesh)
+        repairs.append("fixed face winding and normals")
+    return repairs
+
+
+def _unique_face_mask(mesh: Any) -> NDArray[np.bool_]:
+    from trimesh.grouping import unique_rows
+
+    mask = np.zeros(len(mesh.faces), dtype=bool)
+    mask[unique_rows(np.sort(mesh.faces, axis=1))[0]] = True
+    return mask
+
+
+def _stable_poses(mesh: Any, com: FloatArray) -> tuple[tuple[StablePose, ...], list[float]]:
+    """Kept stable poses, most probable first, and the tilt to each one's nearest support
+    edge in degrees."""
+    import trimesh
+
+    transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, center_mass=com)
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    toppling = _Toppling(mesh, com)
+    groups: list[list[Any]] = []  # [probability, world_from_obj, tipping, down, COM height]
+    for transform, probability in zip(transforms, probabilities, strict=True):
+        if probability < STABLE_POSE_MIN_PROBABILITY:
+            continue
+        rotation = np.asarray(transform[:3, :3], dtype=np.float64)
+        world_from_obj = np.eye(4)
+        world_from_obj[:3, :3] = rotation
+        world_from_obj[:2, 3] = -(rotation @ com)[:2]
+        world_from_obj[2, 3] = -float((vertices @ rotation.T)[:, 2].min())
+        world_from_obj = _snap(world_from_obj, 1.0)
+        escape = toppling.escape_angle_rad(world_from_obj)
+        if escape < MIN_TIPPING_ANGLE_RAD:
+            log.info(
+                "dropped a marginal stable pose",
+                extra={"probability": float(probability), "escape_deg": np.degrees(escape)},
+            )
+            continue
+        tipping = toppling.support_angle_rad(world_from_obj)
+        down = rotation.T @ np.array([0.0, 0.0, -1.0])
+        height = float(world_from_obj[2, 3] + (rotation @ com)[2])
+        for group in groups:  # facets of one curved bottom are one pose: sum them, and rest
+            if _angle_rad(group[3], down) <= SAME_POSE_ANGLE_RAD:  # it on the lowest one
+                group[0] += float(probability)
+                if height < group[4] - 1e-9:
+                    group[1], group[2], group[4] = world_from_obj, tipping, height
+                break
+        else:
+            groups.append([float(probability), world_from_obj, tipping, down, height])
+    if not groups:
+        raise MeshError(
+            "mesh has no stable resting pose with a probability of at least "
+            f"{STABLE_POSE_MIN_PROBABILITY} and {np.degrees(MIN_TIPPING_ANGLE_RAD):.0f} deg "
+            "of margin before toppling (it would roll or topple off any face)"
+        )
+    total = sum(g[0] for g in groups)
+    # Most probable first. Symmetric twins (equal up to round-off) keep trimesh's order: the
+    # bundled objects' pose numbers are what primitives and demo grasps refer to.
+    groups.sort(key=lambda g: -g[0])
+    poses = []
+    tipping_deg: list[float] = []
+    for index, (probability, world_from_obj, tipping, _, _) in enumerate(groups):
+        tipping_deg.append(round(float(np.degrees(tipping)), 2))
+        plane = _snap(plane_from_pose(world_from_obj), 1.0)
+        lowest = float(signed_distance(plane, vertices).min())
+        if abs(lowest) > REST_TOLERANCE_M:
+            raise RuntimeError(f"stable pose {index} rests {lowest:.3g} m off the table")
+        poses.append(
+            StablePose(
+                index=index,
+                probability=probability / total,
+                plane=(float(plane[0]), float(plane[1]), float(plane[2]), float(plane[3])),
+                world_from_obj=tuple(tuple(float(v) for v in row) for row in world_from_obj),
+            )
+        )
+    return tuple(poses), tipping_deg
+
+
+def _angle_rad(a: FloatArray, b: FloatArray) -> float:
+    return float(np.arccos(np.clip(np.dot(a, b), -1.0, 1.0)))
+
+
+class _Toppling:
+    """Where each face of the convex hull rolls to, quasi-statically: trimesh's own topple
+    graph (the one `compute_stable_poses` builds), followed to its resting face."""
+
+    def __init__(self, mesh: Any, com: FloatArray) -> None:
+        from trimesh.poses import _create_topple_graph  # private, but the very same model
+
+        self.hull = mesh.convex_hull
+        self.com = com
+        self.faces = np.asarray(self.hull.faces)
+        self.normals = np.asarray(self.hull.face_normals)
+        graph = _create_topple_graph(self.hull, com)
+        n = len(self.faces)
+        sink = np.full(n, -1, dtype=np.int64)
+        for face in range(n):
+            path: list[int] = []
+            node = face
+            while sink[node] < 0 and graph.out_degree(node) > 0 and len(path) <= n:
+                path.append(node)
+                node = next(iter(graph.successors(node)))
+            end = int(sink[node]) if sink[node] >= 0 else node
+            sink[[*path, node]] = end
+        self.sink_normals = self.normals[sink]
+        self.sinks = np.unique(sink)
+
+    def support_angle_rad(self, world_from_obj: FloatArray) -> float:
+        """Tilt to the nearest edge of the support polygon: atan(margin / height) of the
+        centre of mass; 0 when the support is a point or a line."""
+        edges = self._support_edges(world_from_obj)
+        return min((angle for angle, _ in edges), default=0.0)
+
+    def escape_angle_rad(self, world_from_obj: FloatArray) -> float:
+        """The smallest tilt that topples the object out of this pose into another one.
+
+        The pose is a region: every resting face whose normal is within `SAME_POSE_ANGLE_RAD`
+        (neighbouring facets of a curved bottom, which the object rocks between). For each of
+        those faces and each edge of its support polygon, tilting by atan(margin / height)
+        lands the object on the hull face across that edge; the edge counts only if that face
+        rolls on out of the region. pi/2 when no edge leads out, 0 for a point or line support.
+        """
+        down = world_from_obj[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+        region = [f for f in self.sinks if _angle_rad(self.normals[f], down) <= SAME_POSE_ANGLE_RAD]
+        escape = np.pi / 2
+        for face in region:
+            resting = _resting_transform(self.normals[face], np.asarray(self.hull.vertices))
+            edges = self._support_edges(resting)
+            if not edges:
+                return 0.0
+            for angle, landing in edges:
+                if angle < escape and any(
+                    _angle_rad(self.sink_normals[f], down) > SAME_POSE_ANGLE_RAD for f in landing
+                ):
+                    escape = angle
+        return escape
+
+    def _support_edges(self, world_from_obj: FloatArray) -> list[tuple[float, NDArray[np.int64]]]:
+        """(tipping angle, hull faces across the edge) for each edge of the support polygon."""
+        from scipy.spatial import ConvexHull, QhullError
+
+        rotation, translation = world_from_obj[:3, :3], world_from_obj[:3, 3]
+        world = np.asarray(self.hull.vertices) @ rotation.T + translation
+        com = rotation @ self.com + translation
+        down = rotation.T @ np.array([0.0, 0.0, -1.0])
+        ids = np.flatnonzero(world[:, 2] < SUPPORT_TOLERANCE_M)
+        points = world[ids, :2]
+        try:
+            support = ConvexHull(points)
+        except (QhullError, ValueError):  # fewer than 3 contacts, or all on a line
+            return []
+        out = []
+        for simplex, eq in zip(support.simplices, support.equations, strict=True):
+            margin = -float(eq[:2] @ com[:2] + eq[2])
+            on_edge = ids[np.abs((points - points[simplex[0]]) @ eq[:2]) < SUPPORT_TOLERANCE_M]
+            landing = np.flatnonzero(
+                (np.isin(self.faces, on_edge).sum(axis=1) >= 2) & (self.normals @ down < 1 - 1e-9)
+            )
+            out.append((float(np.arctan2(margin, com[2])), landing))
+        return out
+
+
+def _resting_transform(outward_normal: FloatArray, vertices: FloatArray) -> FloatArray:
+    """A world-from-object transform that puts a face with this outward normal on z = 0."""
+    from grasp import quaternion as quat
+
+    out = np.eye(4)
+    out[:3, :3] = quat.to_matrix(quat.from_two_vectors(outward_normal, [0.0, 0.0, -1.0]))
+    out[2, 3] = -float((vertices @ out[:3, :3].T)[:, 2].min())
+    return out
+
+
+def _check_hulls(hulls: Sequence[ArrayLike]) -> tuple[FloatArray, ...]:
+    from scipy.spatial import ConvexHull, QhullError
+
+    out = []
+    for i, hull in enumerate(hulls):
+        points = np.asarray(hull, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 4:
+            raise MeshError(f"hull {i} must be at least 4 points of (x, y, z)")
+        if not np.all(np.isfinite(points)):
+            raise MeshError(f"hull {i} has NaN or infinite coordinates")
+        try:
+            ConvexHull(points)
+        except QhullError:
+            raise MeshError(f"hull {i} is flat (its points span no volume)") from None
+        out.append(points)
+    if not out:
+        raise MeshError("hulls were given but the list is empty")
+    return tuple(out)
+
+
+def _check_hulls_near(hulls: tuple[FloatArray, ...], bounds: FloatArray) -> None:
+    """Given hulls must sit on the mesh: a hull outside its bounds has the wrong units or
+    frame (1 % of the mesh's size is allowed for rounding and chord fill)."""
+    margin = 0.01 * float(np.ptp(bounds, axis=0).max())
+    for i, hull in enumerate(hulls):
+        if np.any(hull < bounds[0] - margin) or np.any(hull > bounds[1] + margin):
+            raise MeshError(
+                f"hull {i} reaches outside the mesh's bounding box (wrong units or frame?)"
+            )
+
+
+def _decompose(mesh: Any, max_hulls: int) -> tuple[tuple[FloatArray, ...], str]:
+    """CoACD pieces (at most `max_hulls`), or the single convex hull if CoACD fails."""
+    try:
+        import coacd
+
+        coacd.set_log_level("error")
+        parts = coacd.run_coacd(
+            coacd.Mesh(np.asarray(mesh.vertices), np.asarray(mesh.faces)),
+            threshold=COACD_THRESHOLD,
+            max_convex_hull=max_hulls,
+            preprocess_mode="off",  # the mesh is already watertight and manifold here
+            mcts_iterations=COACD_MCTS_ITERATIONS,
+            mcts_max_depth=COACD_MCTS_MAX_DEPTH,
+            max_ch_vertex=COACD_MAX_HULL_VERTICES,
+            seed=COACD_SEED,
+        )
+        hulls = tuple(np.asarray(v, dtype=np.float64) for v, _ in parts)
+        if not hulls:
+            raise RuntimeError("CoACD returned no pieces")
+        return _check_hulls(hulls), "coacd"
+    except Exception as exc:  # CoACD is a native library; any failure falls back
+        log.warning(
+            "CoACD failed, using the single convex hull for collision",
+            extra={"error": str(exc)},
+        )
+        return (np.asarray(mesh.convex_hull.vertices, dtype=np.float64),), "convex_hull"

@@ -1,0 +1,292 @@
+"""The mesh path every bundled or uploaded object takes: reading, checks, repair, poses,
+mass properties and hulls."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import ConvexHull
+
+from grasp.meshes import MeshError, load_mesh_bytes, prepare_object
+from grasp.objects import ObjectModel, load_asset, write_asset
+from grasp.plane import plane_from_pose, signed_distance
+
+PLASTIC_KG_M3 = 1200.0
+BOX_M = (0.10, 0.06, 0.04)
+
+
+def box(extents: tuple[float, float, float] = BOX_M) -> trimesh.Trimesh:
+    return trimesh.creation.box(extents)
+
+
+def file_bytes(mesh: trimesh.Trimesh, kind: str) -> bytes:
+    data = mesh.export(file_type=kind)
+    return data.encode() if isinstance(data, str) else bytes(data)
+
+
+def prepare(mesh: trimesh.Trimesh, **kwargs: Any) -> ObjectModel:
+    args: dict[str, Any] = {"density_kg_m3": PLASTIC_KG_M3, "friction": 0.5}
+    args.update(kwargs)
+    return prepare_object("part", mesh, **args)
+
+
+def box_with_handle() -> trimesh.Trimesh:
+    """A 60 x 40 x 40 mm box with a U-shaped bar handle on top (a shape the code never saw)."""
+    from manifold3d import Manifold
+
+    def solid(extents: tuple[float, float, float], centre: tuple[float, float, float]) -> Manifold:
+        return Manifold.cube(extents, center=True).translate(centre)
+
+    body = solid((0.06, 0.04, 0.04), (0.0, 0.0, 0.0))
+    post_a = solid((0.008, 0.008, 0.032), (-0.022, 0.0, 0.034))
+    post_b = solid((0.008, 0.008, 0.032), (0.022, 0.0, 0.034))
+    bar = solid((0.052, 0.008, 0.008), (0.0, 0.0, 0.054))
+    out = (body + post_a + post_b + bar).to_mesh()
+    return trimesh.Trimesh(out.vert_properties[:, :3], out.tri_verts)
+
+
+def inside_some_hull(hulls: tuple[np.ndarray, ...], point: np.ndarray) -> bool:
+    for hull in hulls:
+        eq = ConvexHull(hull).equations
+        if np.all(eq[:, :3] @ point + eq[:, 3] <= 1e-9):
+            return True
+    return False
+
+
+# ---------------------------------------------------------------------------- reading files
+
+
+@pytest.mark.parametrize("kind", ["stl", "obj", "ply"])
+def test_each_supported_format_reads_back_the_same_solid(kind: str) -> None:
+    mesh = load_mesh_bytes(file_bytes(box(), kind), kind.upper())
+    obj = prepare(mesh)
+    assert obj.properties["volume_m3"] == pytest.approx(np.prod(BOX_M), rel=1e-6)
+
+
+def test_unknown_file_type_is_refused_by_name() -> None:
+    with pytest.raises(MeshError, match="unsupported mesh file type 'step'"):
+        load_mesh_bytes(b"solid x\nendsolid x\n", "step")
+
+
+def test_empty_file_is_a_mesh_error() -> None:
+    with pytest.raises(MeshError, match="empty"):
+        load_mesh_bytes(b"", "stl")
+
+
+@pytest.mark.parametrize("kind", ["stl", "obj", "ply"])
+def test_corrupt_bytes_are_a_mesh_error(kind: str) -> None:
+    garbage = bytes(np.random.default_rng(0).integers(0, 256, 300, dtype=np.uint8))
+    with pytest.raises(MeshError, match=kind.upper()):
+        load_mesh_bytes(garbage, kind)
+
+
+def test_truncated_stl_is_a_mesh_error() -> None:
+    data = file_bytes(box(), "stl")
+    with pytest.raises(MeshError):
+        load_mesh_bytes(data[:150], "stl")
+
+
+# --------------------------------------------------------------------------- a good part
+
+
+def test_box_mass_properties_come_from_density_and_volume() -> None:
+    obj = prepare(box())
+    volume = float(np.prod(BOX_M))
+    assert obj.mass_kg == pytest.approx(PLASTIC_KG_M3 * volume, rel=1e-6)
+    assert np.allclose(obj.center_of_mass, 0.0, atol=1e-9)
+    a, b, c = BOX_M
+    expected = obj.mass_kg / 12.0 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
+    assert np.allclose(np.diag(obj.inertia), expected, rtol=1e-5)
+
+
+def test_box_has_six_resting_faces_sorted_and_renormalised() -> None:
+    obj = prepare(box())
+    poses = obj.stable_poses
+    probabilities = [p.probability for p in poses]
+    assert len(poses) == 6
+    assert [p.index for p in poses] == list(range(6))
+    assert probabilities == sorted(probabilities, reverse=True)
+    assert sum(probabilities) == pytest.approx(1.0)
+    # The most probable faces are the two largest (0.10 x 0.06), normals along z.
+    assert abs(poses[0].plane[2]) == pytest.approx(1.0)
+    assert abs(poses[1].plane[2]) == pytest.approx(1.0)
+
+
+def test_every_pose_rests_the_mesh_on_its_table_plane() -> None:
+    obj = prepare(box_with_handle())
+    for pose in obj.stable_poses:
+        world = obj.vertices @ pose.transform()[:3, :3].T + pose.transform()[:3, 3]
+        assert world[:, 2].min() == pytest.approx(0.0, abs=1e-6)
+        heights = signed_distance(pose.plane, obj.vertices)
+        assert heights.min() == pytest.approx(0.0, abs=1e-6)
+        assert np.allclose(pose.plane, plane_from_pose(pose.transform()))
+        # The centre of mass is put above the world origin.
+        com_world = pose.transform()[:3, :3] @ obj.center_of_mass + pose.transform()[:3, 3]
+        assert np.allclose(com_world[:2], 0.0, atol=1e-9)
+
+
+def test_unseen_part_prepares_with_coacd_hulls_that_keep_the_handle_open() -> None:
+    obj = prepare(box_with_handle(), max_hulls=8)
+    hulls = obj.hulls
+    assert obj.properties["hull_source"] == "coacd"
+    assert 2 <= len(hulls) <= 8
+    # The opening under the bar (a finger could pass) is free; body and bar are covered.
+    assert not inside_some_hull(hulls, np.array([0.0, 0.0, 0.035]))
+    assert inside_some_hull(hulls, np.array([0.0, 0.0, 0.0]))
+    assert inside_some_hull(hulls, np.array([0.0, 0.0, 0.054]))
+    assert len(obj.stable_poses) >= 2
+
+
+def test_preparation_is_deterministic() -> None:
+    a = prepare(box_with_handle(), max_hulls=8)
+    b = prepare(box_with_handle(), max_hulls=8)
+    assert a.sha256 == b.sha256
+
+
+def test_prepared_object_survives_the_asset_files_unchanged(tmp_path: Path) -> None:
+    obj = prepare(box_with_handle(), max_hulls=8)
+    write_asset(obj, tmp_path)
+    again = load_asset("part", tmp_path)
+    assert again.sha256 == obj.sha256
+    assert trimesh.Trimesh(again.vertices, again.faces).is_watertight
+
+
+def test_exact_hulls_are_kept_as_given() -> None:
+    hull = np.array(box().vertices)
+    obj = prepare(box(), hulls=[hull])
+    assert obj.properties["hull_source"] == "exact"
+    assert len(obj.hulls) == 1 and np.array_equal(obj.hulls[0], hull)
+
+
+def test_flat_or_misplaced_exact_hulls_are_refused() -> None:
+    flat = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0.1, 0.1, 0]], dtype=float)
+    with pytest.raises(MeshError, match="hull 0 is flat"):
+        prepare(box(), hulls=[flat])
+    in_mm = np.array(box().vertices) * 1000.0
+    with pytest.raises(MeshError, match="outside the mesh"):
+        prepare(box(), hulls=[in_mm])
+
+
+# ------------------------------------------------------------------------------- repairs
+
+
+def test_unmerged_stl_triangles_are_merged() -> None:
+    mesh = load_mesh_bytes(file_bytes(box(), "stl"), "stl")
+    assert not mesh.is_watertight  # each triangle has its own corners
+    obj = prepare(mesh)
+    assert any("merged" in r for r in obj.properties["repairs"])
+
+
+def test_a_missing_face_is_filled() -> None:
+    mesh = box()
+    mesh.update_faces(np.arange(len(mesh.faces)) != 0)  # drop one triangle: a hole
+    assert not mesh.is_watertight
+    obj = prepare(mesh)
+    assert any("filled holes" in r for r in obj.properties["repairs"])
+    assert obj.properties["volume_m3"] == pytest.approx(np.prod(BOX_M), rel=1e-6)
+
+
+def test_inside_out_winding_is_fixed() -> None:
+    mesh = box()
+    mesh.faces = np.fliplr(mesh.faces)
+    assert mesh.volume < 0
+    obj = prepare(mesh)
+    assert obj.mass_kg == pytest.approx(PLASTIC_KG_M3 * np.prod(BOX_M), rel=1e-6)
+    assert "fixed face winding and normals" in obj.properties["repairs"]
+
+
+def test_a_mesh_that_cannot_be_closed_names_its_open_edges() -> None:
+    # A box whose top is gone, plus a fin hanging off one edge: no repair closes this.
+    mesh = box()
+    top = mesh.triangles_center[:, 2] > BOX_M[2] / 2 - 1e-9
+    mesh.update_faces(~top)
+    fin_vertices = np.vstack([mesh.vertices, [[0.0, 0.0, 0.08]]])
+    edge = mesh.edges_unique[0]
+    fin = np.vstack([mesh.faces, [[edge[0], edge[1], len(fin_vertices) - 1]]])
+    broken = trimesh.Trimesh(fin_vertices, fin, process=False)
+    with pytest.raises(MeshError, match=r"not watertight .* after repair: \d+ open edges"):
+        prepare(broken)
+
+
+# ----------------------------------------------------------------------------- refusals
+
+
+def test_nan_vertices_are_refused() -> None:
+    mesh = box()
+    vertices = np.array(mesh.vertices)
+    vertices[3, 1] = np.nan
+    with pytest.raises(MeshError, match="1 vertices with NaN"):
+        prepare(trimesh.Trimesh(vertices, mesh.faces, process=False))
+
+
+def test_too_small_is_refused() -> None:
+    with pytest.raises(MeshError, match="smaller than the 0.01 m"):
+        prepare(box((0.005, 0.004, 0.003)))
+
+
+def test_too_large_is_refused() -> None:
+    with pytest.raises(MeshError, match="larger than the 0.5 m"):
+        prepare(box((0.9, 0.2, 0.2)))
+
+
+def test_a_millimetre_mesh_gets_a_hint_and_prepares_with_the_units_given() -> None:
+    in_mm = box((100.0, 60.0, 40.0))
+    with pytest.raises(MeshError, match="looks like millimetres"):
+        prepare(in_mm)
+    obj = prepare(in_mm, units_hint="mm")
+    assert np.allclose(obj.extents_m, BOX_M)
+
+
+def test_a_flat_mesh_is_refused_as_degenerate() -> None:
+    with pytest.raises(MeshError, match="no volume"):
+        prepare(box((0.1, 0.1, 1e-7)))
+
+
+def test_separate_shells_are_refused() -> None:
+    a, b = box(), box()
+    b.apply_translation([0.2, 0.0, 0.0])
+    with pytest.raises(MeshError, match="2 separate shells"):
+        prepare(
+            trimesh.Trimesh(
+                np.vstack([a.vertices, b.vertices]), np.vstack([a.faces, b.faces + len(a.vertices)])
+            )
+        )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"density_kg_m3": 0.0}, "density"),
+        ({"density_kg_m3": float("nan")}, "density"),
+        ({"friction": -0.1}, "friction"),
+        ({"units_hint": "inch"}, "unknown units"),
+    ],
+)
+def test_bad_physical_arguments_are_refused(kwargs: dict[str, Any], message: str) -> None:
+    with pytest.raises(MeshError, match=message):
+        prepare(box(), **kwargs)
+
+
+def hemisphere() -> trimesh.Trimesh:
+    from manifold3d import Manifold
+
+    dome = Manifold.sphere(0.04, 64) ^ Manifold.cube((0.1, 0.1, 0.05)).translate((-0.05,) * 3)
+    out = dome.to_mesh()
+    return trimesh.Trimesh(out.vert_properties[:, :3], out.tri_verts)
+
+
+def test_a_dome_rocks_on_its_facets_as_one_pose() -> None:
+    # trimesh finds the flat face and four facets round the pole of the dome; the facets have
+    # under 5 deg of support margin but roll back into each other, so they are one pose.
+    obj = prepare(hemisphere(), hulls=[hemisphere().convex_hull.vertices])
+    poses = obj.stable_poses
+    assert len(poses) == 2
+    dome, flat = poses
+    assert dome.probability > 0.6 and flat.probability == pytest.approx(1 - dome.probability)
+    assert flat.plane == pytest.approx((0.0, 0.0, -1.0, 0.0), abs=1e-9)
+    assert dome.plane[2] > 0.99  # the table touches the pole of the dome (z = -0.04)
+    assert obj.properties["stable_pose_support_tipping_deg"][0] < 5.0
