@@ -1,0 +1,252 @@
+"""The simulation worker pool: claims, cached scenes, idempotent outcomes, stable pose choice,
+failing trials, graceful shutdown, a database that is not there yet, and its command line.
+
+The heavier fault scenarios (1000 candidates, kill -9, database outages) are in tests/faults.
+"""
+
+from __future__ import annotations
+
+import re
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.orm import selectinload
+
+from db.engine import make_engine, session_factory
+from db.migrate import upgrade
+from db.models import Candidate, ObjectRecord, Outcome
+from db.queue import add_candidates
+from grasp.objects import UnknownStablePoseError
+from sim_worker.pool import (
+    PoolSettings,
+    RunnerCache,
+    SimWorker,
+    StopFlag,
+    fast_trial_config,
+    trial_stable_pose,
+)
+from tests.faults.factories import (
+    DEMO_GRASP,
+    OBJECT_ID,
+    UPSIDE_DOWN_POSE,
+    add_candidate_rows,
+    add_demo_object,
+    demo_object,
+    demo_variants,
+)
+from tests.faults.processes import pool, wait_until
+
+
+def settings(url: str, **overrides: object) -> PoolSettings:
+    values: dict[str, object] = dict(
+        database_url=url,
+        workers=1,
+        batch=4,
+        lease_s=10.0,
+        poll_s=0.1,
+        trial_profile="fast",
+        exit_when_idle=True,
+    )
+    values.update(overrides)
+    return PoolSettings(**values)  # type: ignore[arg-type]
+
+
+def outcomes(url: str) -> list[Candidate]:
+    engine = make_engine(url)
+    try:
+        with session_factory(engine)() as session:
+            return list(
+                session.scalars(
+                    sa.select(Candidate).options(selectinload(Candidate.outcome))
+                )
+            )
+    finally:
+        engine.dispose()
+
+
+def test_free_plane_runs_in_the_closest_stable_pose() -> None:
+    obj = demo_object()
+    upside_down = np.asarray(obj.stable_pose(UPSIDE_DOWN_POSE).plane)
+    tilted = upside_down + np.array([0.05, 0.0, 0.0, 0.003])  # a slightly tilted table
+    assert trial_stable_pose(obj, None, tilted) == UPSIDE_DOWN_POSE
+    assert trial_stable_pose(obj, None, obj.stable_pose(0).plane) == 0
+    assert trial_stable_pose(obj, 0, upside_down) == 0  # a named pose wins
+    with pytest.raises(UnknownStablePoseError):
+        trial_stable_pose(obj, 1, upside_down)  # this object keeps poses 0 and 2 only
+
+
+def test_scene_is_compiled_once_per_object_version(sqlite_database_url: str) -> None:
+    engine = make_engine(sqlite_database_url)
+    sessions = session_factory(engine)
+    with sessions.begin() as session:
+        add_demo_object(session)
+    cache = RunnerCache(fast_trial_config())
+    with sessions.begin() as session:
+        first = cache.runner(session, OBJECT_ID)
+        assert cache.runner(session, OBJECT_ID) is first
+    with sessions.begin() as session:  # the object changes (a new friction): a new scene
+        row = session.get(ObjectRecord, OBJECT_ID)
+        assert row is not None
+        row.metadata_json = {**row.metadata_json, "friction": 0.5}
+        row.sha256 = row.to_model().sha256
+    with sessions.begin() as session:
+        second = cache.runner(session, OBJECT_ID)
+    assert second is not first and second.obj.friction == 0.5
+    assert cache.compiled == 2
+    engine.dispose()
+
+
+def test_worker_gives_every_candidate_one_real_outcome(database_url: str) -> None:
+    engine = make_engine(database_url)
+    obj = demo_object()
+    with session_factory(engine).begin() as session:
+        add_demo_object(session, obj)
+        ids = add_candidate_rows(session, obj, 24, seed=3)
+    engine.dispose()
+
+    worker = SimWorker(settings(database_url), 0, StopFlag())
+    assert worker.run() == 0
+
+    rows = outcomes(database_url)
+    assert {r.id for r in rows} == set(ids)
+    assert all(r.status == "done" and r.outcome is not None for r in rows)
+    records = [r.outcome.record for r in rows if r.outcome is not None]
+    assert all(rec["trial_profile"] == "fast" for rec in records)
+    assert all(rec["sim_version"].endswith("+fast") for rec in records)
+    # Free-plane candidates ran in the pose their plane belongs to.
+    for r in rows:
+        assert r.outcome is not None
+        expected = trial_stable_pose(obj, r.stable_pose, r.plane())
+        assert r.outcome.record["stable_pose"] == expected
+    # Real trials: the demo variants mostly succeed, the random grasps mostly do not.
+    near = [r for r in rows if np.linalg.norm(r.grasp_vector()[:2]) < 0.01]
+    assert near and sum(r.outcome.success for r in near if r.outcome) >= 0.8 * len(near)
+    assert any(r.outcome is not None and not r.outcome.success for r in rows)
+
+
+def test_a_trial_that_raises_fails_the_candidate_with_the_reason(sqlite_database_url: str) -> None:
+    engine = make_engine(sqlite_database_url)
+    obj = demo_object()
+    grasp = demo_variants(1)[0]
+    with session_factory(engine).begin() as session:
+        add_demo_object(session, obj)
+        plane = np.asarray(obj.stable_pose(0).plane)
+        (bad,) = add_candidates(
+            session,
+            OBJECT_ID,
+            [np.concatenate([grasp, plane])],
+            origin="sample",
+            stable_poses=[4],  # the stored object has no stable pose 4
+            max_attempts=1,
+        )
+    worker = SimWorker(settings(sqlite_database_url), 0, StopFlag())
+    assert worker.run() == 0
+    with session_factory(engine)() as session:
+        row = session.get(Candidate, bad)
+        assert row is not None
+        assert row.status == "failed"
+        assert row.last_error is not None and "no stable pose 4" in row.last_error
+        assert session.scalar(sa.select(sa.func.count()).select_from(Outcome)) == 0
+    engine.dispose()
+
+
+def test_sigterm_finishes_the_trial_releases_the_rest_and_exits_0(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    engine = make_engine(sqlite_database_url)
+    obj = demo_object()
+    with session_factory(engine).begin() as session:
+        add_demo_object(session, obj)
+        rows = np.column_stack(
+            [demo_variants(60, seed=1), np.tile(obj.stable_pose(0).plane, (60, 1))]
+        )
+        add_candidates(session, OBJECT_ID, rows, origin="sample", stable_poses=[0] * 60)
+
+    def count(status: str) -> int:
+        with session_factory(engine)() as session:
+            return int(
+                session.scalar(
+                    sa.select(sa.func.count())
+                    .select_from(Candidate)
+                    .where(Candidate.status == status)
+                )
+                or 0
+            )
+
+    # Full profile and a big batch: the worker holds many candidates when it is stopped.
+    command = pool(sqlite_database_url, tmp_path / "pool.log", "--workers", "1", "--batch", "50")
+    with command:
+        wait_until(lambda: count("done") >= 2, 60, what="first outcomes")
+        command.signal(signal.SIGTERM)
+        assert command.wait(30) == 0
+    done, pending = count("done"), count("pending")
+    assert count("running") == 0 and done + pending == 60
+    assert 2 <= done < 50
+    with session_factory(engine)() as session:
+        attempts = set(
+            session.scalars(sa.select(Candidate.attempts).where(Candidate.status == "pending"))
+        )
+    assert attempts == {0}  # released: the interrupted attempt is given back
+    released = [int(n) for n in re.findall(r", (\d+) released,", command.log())]
+    assert sum(released) == 50 - done and "Traceback" not in command.log()
+    engine.dispose()
+
+
+def test_pool_started_before_the_database_exists_waits_and_recovers(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'late.db'}"
+    command = pool(url, tmp_path / "pool.log", "--workers", "1", "--trial-profile", "fast")
+    with command:
+        wait_until(lambda: "database unavailable" in command.log(), 60, what="a retry log line")
+        assert command.alive()
+        upgrade(url)  # the operator migrates later: the pool picks the work up by itself
+        engine = make_engine(url)
+        obj = demo_object()
+        with session_factory(engine).begin() as session:
+            add_demo_object(session, obj)
+            ids = add_candidate_rows(session, obj, 6)
+
+        def all_done() -> bool:
+            return all(r.status == "done" for r in outcomes(url)) and len(outcomes(url)) == 6
+
+        wait_until(all_done, 60, interval_s=0.5, what="the queue to drain")
+        assert command.stop() == 0
+    assert {r.id for r in outcomes(url)} == set(ids)
+    engine.dispose()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--workers", "0"], "--workers: must be >= 1"),
+        (["--batch", "x"], "--batch: not a number"),
+        (["--database-url", "mysql://h/db"], "unsupported database 'mysql'"),
+        (["--trial-profile", "slow"], "invalid choice: 'slow'"),
+    ],
+)
+def test_bad_arguments_give_one_line_and_exit_2(
+    args: list[str], message: str, tmp_path: Path
+) -> None:
+    command = pool("sqlite:///unused.db", tmp_path / "pool.log", *args)
+    with command:
+        assert command.wait(60) == 2
+    lines = command.log().strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], lines
+
+
+def test_bad_environment_gives_one_line_and_exit_2(tmp_path: Path) -> None:
+    command = pool("sqlite:///unused.db", tmp_path / "pool.log", env={"HGG_SIM_LEASE_S": "0"})
+    with command:
+        assert command.wait(60) == 2
+    lines = command.log().strip().splitlines()
+    assert len(lines) == 1 and "lease_s" in lines[0], lines
+
+
+def test_demo_grasp_constant_matches_the_cli() -> None:
+    from grasp.vector import Grasp
+    from sim_worker.cli import DEMO_GRASPS
+
+    demo = Grasp.parse(DEMO_GRASPS[OBJECT_ID].grasp).as_vector()
+    assert np.allclose(demo, DEMO_GRASP, atol=1e-6)
