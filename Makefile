@@ -8,9 +8,9 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: install system-deps run test lint bench assets clean-data
+.PHONY: install system-deps run test lint bench assets web web-deps viewer-screenshot
 
-install: $(STAMP) system-deps
+install: $(STAMP) system-deps web
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -40,3 +40,31 @@ bench: install
 
 assets: install
 	$(PY) assets/build.py
+
+# The web viewer: three.js from the npm registry (lock file), bundled with esbuild into
+# service/web/dist/, which the API serves at /. Chromium is for the browser test.
+WEB := service/web
+WEB_SOURCES := $(wildcard $(WEB)/src/*.ts $(WEB)/src/*.css) $(WEB)/index.html \
+	$(WEB)/build.mjs $(WEB)/tsconfig.json
+
+web: web-deps $(WEB)/dist/index.html
+
+web-deps:
+	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
+		echo "installing Chromium and chromedriver for the viewer's browser test"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; \
+	fi
+	@if ! command -v npm >/dev/null 2>&1; then \
+		echo "installing Node.js and npm to build the web viewer"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nodejs npm; \
+	fi
+
+# esbuild's postinstall only re-links a binary its optional dependency already ships.
+$(WEB)/node_modules/.package-lock.json: $(WEB)/package.json $(WEB)/package-lock.json
+	cd $(WEB) && npm ci --ignore-scripts --no-audit --no-fund --loglevel=error
+
+$(WEB)/dist/index.html: $(WEB)/node_modules/.package-lock.json $(WEB_SOURCES)
+	cd $(WEB) && npm run --silent build
+
+viewer-screenshot: install
+	$(PY) -m service.web.screenshot --validate

@@ -119,31 +119,66 @@ def table_clearance_m(
     """
     arr = _grasp_array(grasps)
     table = np.asarray(planes, dtype=np.float64)
-    if table.ndim == 1:
-        table = np.broadcast_to(table, (arr.shape[0], 4))
-    if table.shape != (arr.shape[0], 4):
+    if table.shape == (4,):
+        normal: tuple[FloatArray | float, ...] = tuple(float(v) for v in table[:3])
+        offset: FloatArray | float = float(table[3])
+    elif table.shape == (arr.shape[0], 4):
+        normal, offset = (table[:, 0], table[:, 1], table[:, 2]), table[:, 3]
+    else:
         raise ValueError(f"planes must be (4,) or ({arr.shape[0]}, 4), got {table.shape}")
-    # The table normal in F_grip: m_j = (column j of the rotation) . n. A point p of F_grip
-    # is then m . p + (n . position + d) above the table.
-    normal = table[:, :3]
-    m = np.einsum("nji,nj->ni", _rotation(arr[:, 3:7]), normal)
-    base_height = np.einsum("ni,ni->n", arr[:, :3], normal) + table[:, 3]
-    rim_dip = PALM_RADIUS_M * np.hypot(m[:, 0], m[:, 1])
-    palm_front = -GRIP_FRAME_OFFSET_M * m[:, 2]
-    palm_back = -(GRIP_FRAME_OFFSET_M + PALM_DEPTH_M) * m[:, 2]
-    bases = finger_base_points(arr[:, 7])
-    base_heights = np.einsum("nfi,ni->nf", bases, m)
-    tip_heights = base_heights + OPEN_FINGER_LENGTH_M * m[:, 2:3]
-    lowest = np.minimum.reduce(
-        [
-            np.minimum(palm_front, palm_back) - rim_dip,
-            base_heights.min(axis=1),
-            tip_heights.min(axis=1),
-        ]
-    ) + base_height
-    # Backing off along the approach axis (+z of F_grip, whose height rate is m_z) lowers
+    # Everything below is elementwise on (N,) arrays, written out: this runs on every
+    # sampling request, and numpy's per-call overhead dominates at N ~ 50.
+    # m: the table normal in F_grip, m_j = (column j of the rotation) . n; a point p of
+    # F_grip is m . p + (n . position + d) above the table.
+    m0, m1, m2 = _normal_in_grip(arr[:, 3:7], normal)
+    centre = arr[:, 0] * normal[0] + arr[:, 1] * normal[1] + arr[:, 2] * normal[2] + offset
+    # Palm cylinder: its rims at z = -G and z = -(G + D); a rim's lowest point lies
+    # r * hypot(m_x, m_y) below its centre.
+    palm = (
+        -GRIP_FRAME_OFFSET_M * m2
+        - np.maximum(PALM_DEPTH_M * m2, 0.0)
+        - PALM_RADIUS_M * np.hypot(m0, m1)
+    )
+    # Finger bases (`finger_base_points`): fingers 1 and 2 at (K cos t, +/-(Aw + K sin t)),
+    # finger 3 at (-K, 0), all at z = -G; the open fingertips OPEN_FINGER_LENGTH_M along +z.
+    spread = arr[:, 7]
+    pair = KNUCKLE_LENGTH_M * np.cos(spread) * m0 - np.abs(
+        m1 * (SPREAD_AXIS_OFFSET_M + KNUCKLE_LENGTH_M * np.sin(spread))
+    )
+    bases = np.minimum(pair, -KNUCKLE_LENGTH_M * m0) - GRIP_FRAME_OFFSET_M * m2
+    fingers = bases + np.minimum(OPEN_FINGER_LENGTH_M * m2, 0.0)
+    lowest = np.minimum(palm, fingers) + centre
+    # Backing off along the approach axis (+z of F_grip, whose height rate is m_z) moves
     # every point by the same amount.
-    return np.minimum(lowest, lowest - pre_grasp_distance_m * m[:, 2])
+    return lowest - np.maximum(pre_grasp_distance_m * m2, 0.0)
+
+
+def approach_axes(quaternions: ArrayLike) -> FloatArray:
+    """`(N, 3)` approach directions (+z of F_grip in F_obj) of `(N, 4)` unit quaternions:
+    `grasp.vector.approach_vectors` written out, without its normalisation and checks, for
+    the sampler's hot path."""
+    q = np.asarray(quaternions, dtype=np.float64)
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((q.shape[0], 3))
+    out[:, 0] = 2.0 * (x * z + y * w)
+    out[:, 1] = 2.0 * (y * z - x * w)
+    out[:, 2] = 1.0 - 2.0 * (x * x + y * y)
+    return out
+
+
+def _normal_in_grip(
+    quaternions: FloatArray, normal: tuple[FloatArray | float, ...]
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The columns of the rotation of unit quaternions `[qx, qy, qz, qw]`, each dotted with
+    `normal` (one vector, or per-row components)."""
+    x, y, z, w = quaternions[:, 0], quaternions[:, 1], quaternions[:, 2], quaternions[:, 3]
+    xx, yy, zz = x * x, y * y, z * z
+    xy, xz, yz, xw, yw, zw = x * y, x * z, y * z, x * w, y * w, z * w
+    a, b, c = normal
+    m0 = (1.0 - 2.0 * (yy + zz)) * a + 2.0 * (xy + zw) * b + 2.0 * (xz - yw) * c
+    m1 = 2.0 * (xy - zw) * a + (1.0 - 2.0 * (xx + zz)) * b + 2.0 * (yz + xw) * c
+    m2 = 2.0 * (xz + yw) * a + 2.0 * (yz - xw) * b + (1.0 - 2.0 * (xx + yy)) * c
+    return m0, m1, m2
 
 
 def clears_table(
@@ -155,24 +190,6 @@ def clears_table(
     """Which of `(N, 8)` grasps keep every hand point more than `margin_m` above the table
     at the grasp pose and at the pre-grasp pose."""
     return table_clearance_m(grasps, planes, pre_grasp_distance_m) > margin_m
-
-
-def _rotation(quaternions: FloatArray) -> FloatArray:
-    """Rotation matrices `(N, 3, 3)` of unit quaternions `[qx, qy, qz, qw]`; the explicit
-    form of `grasp.quaternion.to_matrix` without its normalisation and checks (the
-    sampler's hot path calls this on every request)."""
-    x, y, z, w = quaternions.T
-    out = np.empty((quaternions.shape[0], 3, 3))
-    out[:, 0, 0] = 1.0 - 2.0 * (y * y + z * z)
-    out[:, 0, 1] = 2.0 * (x * y - z * w)
-    out[:, 0, 2] = 2.0 * (x * z + y * w)
-    out[:, 1, 0] = 2.0 * (x * y + z * w)
-    out[:, 1, 1] = 1.0 - 2.0 * (x * x + z * z)
-    out[:, 1, 2] = 2.0 * (y * z - x * w)
-    out[:, 2, 0] = 2.0 * (x * z - y * w)
-    out[:, 2, 1] = 2.0 * (y * z + x * w)
-    out[:, 2, 2] = 1.0 - 2.0 * (x * x + y * y)
-    return out
 
 
 def _grasp_array(grasps: ArrayLike) -> FloatArray:

@@ -1,0 +1,216 @@
+"""The FastAPI application: `create_app(settings)`.
+
+Nothing happens at import. `create_app` wires routes, error handlers and middleware; the
+lifespan opens the database engine, decides open mode (`service.auth.check_startup`),
+loads the active models (`service.registry`), starts the refresh task, and puts it all on
+`app.state`, where `service.deps` finds it. The database must be migrated already
+(`python -m service` does it; tests use migrated copies).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator, Iterator
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from prometheus_client.core import GaugeMetricFamily, Metric
+
+from db.engine import make_engine, session_factory
+from db.models import Candidate, Job
+from db.queue import queue_counts
+from service import errors
+from service.auth import AuthState, check_startup
+from service.deps import Database, Service
+from service.limits import BodyLimitMiddleware
+from service.metrics import Metrics, MetricsMiddleware
+from service.registry import ModelRegistry
+from service.routes import (
+    grasps,
+    health,
+    jobs,
+    models,
+    objects,
+    primitives,
+    seed,
+    tokens,
+    viewer,
+)
+from service.sampler import SamplerConfig
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+API_TITLE = "HGG grasp service"
+API_DESCRIPTION = (
+    "Grasps for a three-fingered underactuated gripper, sampled from a per-object "
+    "conditional VAE (the HGG) and validated in simulation. Everything is in the object "
+    "frame: metres, radians, quaternions [qx, qy, qz, qw], table planes [a, b, c, d]. "
+    "Errors are RFC 9457 application/problem+json."
+)
+
+
+def _package_version() -> str:
+    try:
+        return version("hgg-grasp-service")
+    except PackageNotFoundError:
+        return "0.0.0"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API for `settings` (from the environment when None)."""
+    settings = settings or Settings()
+    metrics = Metrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = make_engine(settings.database_url)
+        try:
+            open_mode = await asyncio.to_thread(
+                check_startup, engine, settings.host, settings.loopback
+            )
+            registry = ModelRegistry(engine)
+            with contextlib.suppress(Exception):  # logged; /readyz reports it
+                await asyncio.to_thread(registry.refresh)
+            auth = AuthState(engine, loopback=settings.loopback, open_mode=open_mode)
+            app.state.database = Database(
+                engine, session_factory(engine), session_factory(engine, read_only=True)
+            )
+            app.state.registry = registry
+            app.state.auth = auth
+            app.state.service = Service(
+                settings=settings,
+                database=app.state.database,
+                registry=registry,
+                metrics=metrics,
+                sampler_config=app.state.sampler_config,
+            )
+            task = asyncio.create_task(_refresh_forever(registry, auth, settings.model_refresh_s))
+            try:
+                yield
+            finally:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        finally:
+            engine.dispose()
+
+    app = FastAPI(
+        title=API_TITLE,
+        description=API_DESCRIPTION,
+        version=_package_version(),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = metrics
+    app.state.sampler_config = SamplerConfig(
+        oversample=settings.oversample, max_rounds=settings.max_sample_rounds
+    )
+    metrics.add_callback(lambda: _state_metrics(app))
+    errors.install(app)
+    for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer):
+        app.include_router(module.router)
+    # Outermost last: metrics see every response, 413s of the body limit included.
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(MetricsMiddleware, metrics=metrics)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                description=app.description,
+                routes=app.routes,
+            )
+            app.openapi_schema = _with_bearer_auth(_problems_as_problem_json(schema))
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+    return app
+
+
+async def _refresh_forever(registry: ModelRegistry, auth: AuthState, period_s: float) -> None:
+    """The background task: newly active models and the open/closed auth state."""
+    while True:
+        await asyncio.sleep(period_s)
+        with contextlib.suppress(Exception):  # the registry logs its own failures
+            await asyncio.to_thread(registry.refresh)
+        try:
+            await asyncio.to_thread(auth.refresh)
+        except Exception as exc:
+            log.warning("auth refresh failed: %s", str(exc).splitlines()[0] if str(exc) else exc)
+
+
+def _state_metrics(app: FastAPI) -> Iterator[Metric]:
+    """Scrape-time gauges from the running app's state (none before its lifespan starts)."""
+    registry: ModelRegistry | None = getattr(app.state, "registry", None)
+    database: Database | None = getattr(app.state, "database", None)
+    if registry is None or database is None:
+        return
+    serving = GaugeMetricFamily(
+        "hgg_model_version_serving",
+        "The model version this process serves, per object and kind.",
+        labels=["object_id", "kind"],
+    )
+    for (object_id, kind), model in sorted(registry.serving().items()):
+        serving.add_metric([object_id, kind], model.version)
+    yield serving
+    up = GaugeMetricFamily("hgg_database_up", "1 when the database answered this scrape.")
+    depth = GaugeMetricFamily(
+        "hgg_queue_items", "Queue rows per table and status.", labels=["table", "status"]
+    )
+    try:
+        with database.read() as session:
+            counts = {
+                "candidates": queue_counts(session, Candidate),
+                "jobs": queue_counts(session, Job),
+            }
+    except Exception:
+        up.add_metric([], 0)
+        yield up
+        return
+    up.add_metric([], 1)
+    for table, by_status in counts.items():
+        for status, count in sorted(by_status.items()):
+            depth.add_metric([table, status], count)
+    yield up
+    yield depth
+
+
+def _problems_as_problem_json(schema: dict[str, Any]) -> dict[str, Any]:
+    """File every documented error response under `application/problem+json` (what the
+    handlers send), instead of FastAPI's `application/json`."""
+    for path in schema.get("paths", {}).values():
+        for operation in path.values():
+            for status, response in operation.get("responses", {}).items():
+                if str(status)[:1] not in ("4", "5"):
+                    continue
+                content = response.get("content", {})
+                if "application/json" in content:
+                    content[errors.PROBLEM_JSON] = content.pop("application/json")
+    return schema
+
+
+BEARER_SCHEME = "bearer"
+
+
+def _with_bearer_auth(schema: dict[str, Any]) -> dict[str, Any]:
+    """Declare the bearer token scheme, and require it on every operation that can answer
+    401 (the routes with a role dependency, `service.deps`)."""
+    components = schema.setdefault("components", {})
+    components.setdefault("securitySchemes", {})[BEARER_SCHEME] = {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "an API token (`python -m service token create`); not needed in open "
+        "mode (no token exists and the service listens on loopback only)",
+    }
+    for path in schema.get("paths", {}).values():
+        for operation in path.values():
+            if "401" in operation.get("responses", {}):
+                operation["security"] = [{BEARER_SCHEME: []}]
+    return schema

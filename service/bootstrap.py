@@ -1,0 +1,178 @@
+"""The demo data of a fresh installation (design.md section 11, `make run`).
+
+On an EMPTY database (no object at all), `bootstrap_demo` registers every bundled object of
+`assets/objects/` through the same path as `POST /objects {"asset": name}`, its primitives
+from `assets/primitives/<name>.csv` when the file exists, and its committed decoder
+`models_onnx/<name>.onnx` when that exists (as active version 1, with the metrics in the
+ONNX metadata). An object with primitives but no decoder gets a training job, so the
+trainer builds one. Whatever is missing is logged, not fatal.
+
+Everything is read and checked first (an asset that cannot be loaded is logged and left
+out) and then written in ONE transaction: a bootstrap that fails leaves the database empty,
+and the next start tries again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Engine
+
+from db.engine import session_factory
+from db.model_versions import add_model_version
+from db.models import JobKind, ObjectRecord, PrimitiveSource
+from db.queue import enqueue_job
+from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
+from service import catalog
+from service.errors import ServiceError
+from service.registry import ModelLoadError, load_decoder, stable_planes
+
+log = logging.getLogger(__name__)
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models_onnx"
+"""Committed decoders, one `<object>.onnx` each (written by `python -m training train`)."""
+
+
+@dataclass
+class DemoObject:
+    model: ObjectModel
+    primitives: catalog.PrimitiveRows | None = None
+    onnx: bytes | None = None
+    onnx_metadata: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class BootstrapReport:
+    objects: list[str] = field(default_factory=list)
+    primitives: dict[str, int] = field(default_factory=dict)
+    models: dict[str, int] = field(default_factory=dict)
+    training_jobs: dict[str, str] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+
+
+def database_is_empty(engine: Engine) -> bool:
+    with session_factory(engine, read_only=True)() as session:
+        return session.scalar(sa.select(sa.func.count()).select_from(ObjectRecord)) == 0
+
+
+def onnx_metadata(data: bytes) -> dict[str, str]:
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(data, providers=["CPUExecutionProvider"])
+    return dict(session.get_modelmeta().custom_metadata_map)
+
+
+def _prepare(
+    name: str, objects_dir: Path, primitives_dir: Path, models_dir: Path, report: BootstrapReport
+) -> DemoObject:
+    demo = DemoObject(model=catalog.asset_model(name, objects_dir))
+    planes = stable_planes(demo.model.metadata_json())
+    csv_path = primitives_dir / f"{name}.csv"
+    if csv_path.is_file():
+        try:
+            items = catalog.read_primitives_csv(csv_path)
+            demo.primitives = catalog.validate_primitives(name, planes, items)
+        except ServiceError as exc:
+            row = re.match(r"primitives\[(\d+)\]", exc.field or "")
+            where = f" (line {int(row.group(1)) + 2})" if row else ""  # + the header line
+            report.missing.append(f"{name}: primitives {csv_path}{where} rejected: {exc.detail}")
+        except (OSError, UnicodeDecodeError) as exc:
+            report.missing.append(f"{name}: primitives {csv_path} unreadable: {exc}")
+    else:
+        report.missing.append(f"{name}: no primitives ({csv_path} does not exist)")
+    onnx_path = models_dir / f"{name}.onnx"
+    if onnx_path.is_file():
+        data = onnx_path.read_bytes()
+        try:
+            load_decoder(
+                data,
+                object_id=name,
+                version=1,
+                sha256=hashlib.sha256(data).hexdigest(),
+                planes=planes,
+            )
+            demo.onnx, demo.onnx_metadata = data, onnx_metadata(data)
+        except ModelLoadError as exc:
+            report.missing.append(f"{name}: decoder {onnx_path} rejected: {exc}")
+        meta_object = demo.onnx_metadata.get("object_id")
+        if meta_object not in (None, name):
+            log.warning("%s says it is a decoder of %r, registered for %r", onnx_path,
+                        meta_object, name)
+    else:
+        report.missing.append(f"{name}: no decoder ({onnx_path} does not exist)")
+    return demo
+
+
+def _metrics(metadata: dict[str, str]) -> dict[str, Any]:
+    try:
+        metrics = json.loads(metadata.get("metrics", "{}"))
+    except json.JSONDecodeError:
+        return {}
+    return metrics if isinstance(metrics, dict) else {}
+
+
+def bootstrap_demo(
+    engine: Engine,
+    *,
+    objects_dir: Path = OBJECTS_DIR,
+    primitives_dir: Path = PRIMITIVES_DIR,
+    models_dir: Path = MODELS_DIR,
+) -> BootstrapReport:
+    """Register the demo objects, primitives and decoders (see the module docstring)."""
+    report = BootstrapReport()
+    demos: dict[str, DemoObject] = {}
+    for name in asset_names(objects_dir):
+        try:
+            demos[name] = _prepare(name, objects_dir, primitives_dir, models_dir, report)
+        except Exception as exc:  # a broken bundled asset: the others still load
+            report.missing.append(f"{name}: the asset cannot be loaded ({type(exc).__name__}: "
+                                  f"{exc})")
+    with session_factory(engine).begin() as session:
+        for name, demo in demos.items():
+            catalog.register_asset(session, demo.model, object_id=name)
+            report.objects.append(name)
+            if demo.primitives is not None:
+                stored, _ = catalog.add_primitives(
+                    session, name, demo.primitives, source=PrimitiveSource.EXPERT,
+                    queue_training=False,
+                )
+                report.primitives[name] = stored
+            if demo.onnx is not None:
+                row = add_model_version(
+                    session,
+                    name,
+                    demo.onnx,
+                    metrics=_metrics(demo.onnx_metadata),
+                    notes=f"bundled models_onnx/{name}.onnx (training version "
+                    f"{demo.onnx_metadata.get('model_version', 'unknown')})",
+                    primitives_sha256=demo.onnx_metadata.get("primitives_sha256"),
+                    activate_it=True,
+                )
+                report.models[name] = row.version
+            elif demo.primitives is not None:
+                job = enqueue_job(session, JobKind.TRAIN, name, {"reason": "demo bootstrap"})
+                report.training_jobs[name] = job.id
+    for line in report.missing:
+        log.warning("demo bootstrap: %s", line)
+    log.info(
+        "demo bootstrap: %d objects (%s), primitives %s, decoders %s, training queued for %s",
+        len(report.objects),
+        ", ".join(report.objects) or "none",
+        report.primitives or "none",
+        report.models or "none",
+        ", ".join(report.training_jobs) or "none",
+        extra={
+            "objects": report.objects,
+            "primitives": report.primitives,
+            "models": report.models,
+            "training_jobs": list(report.training_jobs),
+        },
+    )
+    return report

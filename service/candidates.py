@@ -1,0 +1,110 @@
+"""Sampled grasps stored for validation (`validate: true`) and their trial outcomes."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
+from db.queue import add_candidates
+from grasp.vector import approach_vectors, pre_grasp_positions
+from service.errors import InvalidInput, UnknownGrasp
+from service.pagination import decode_cursor, encode_cursor
+from service.sampler import SampleResult
+from service.schemas import GraspRecord, OutcomeOut
+
+
+def queue_sampled(
+    session: Session, object_id: str, model_version: int, result: SampleResult
+) -> tuple[list[str], str]:
+    """Store `result`'s grasps as pending candidates of one batch; their ids and the batch."""
+    batch_id = new_uuid()
+    k = result.grasps.shape[0]
+    rows = np.column_stack([result.grasps, np.broadcast_to(result.table.plane, (k, 4))])
+    ids = add_candidates(
+        session,
+        object_id,
+        rows,
+        origin=CandidateOrigin.SAMPLE,
+        stable_poses=[result.table.stable_pose] * k,
+        scores=None if result.scores is None else result.scores.tolist(),
+        model_version=model_version,
+        batch_id=batch_id,
+    )
+    return ids, batch_id
+
+
+def record(candidate: Candidate, outcome: Outcome | None) -> GraspRecord:
+    grasp = candidate.grasp_vector()
+    return GraspRecord(
+        id=candidate.id,
+        object_id=candidate.object_id,
+        status=candidate.status,  # type: ignore[arg-type]
+        origin=candidate.origin,
+        model_version=candidate.model_version,
+        stable_pose=candidate.stable_pose,
+        table_plane=candidate.plane().tolist(),
+        position=grasp[:3].tolist(),
+        quaternion=grasp[3:7].tolist(),
+        spread=float(grasp[7]),
+        pre_grasp_position=pre_grasp_positions(grasp[None, :])[0].tolist(),
+        approach=approach_vectors(grasp[None, 3:7])[0].tolist(),
+        score=candidate.score,
+        batch_id=candidate.batch_id,
+        attempts=candidate.attempts,
+        last_error=candidate.last_error,
+        outcome=None if outcome is None else OutcomeOut(**outcome.to_json()),
+        created_at=candidate.created_at,
+        updated_at=candidate.updated_at,
+    )
+
+
+def get_record(session: Session, candidate_id: str) -> GraspRecord:
+    candidate = session.get(Candidate, candidate_id)
+    if candidate is None:
+        raise UnknownGrasp(f"no grasp {candidate_id!r}", field="grasp_id")
+    return record(candidate, session.get(Outcome, candidate_id))
+
+
+def list_records(
+    session: Session,
+    object_id: str,
+    status: str | None,
+    cursor: str | None,
+    limit: int,
+) -> tuple[list[GraspRecord], str | None]:
+    """The object's candidates, oldest first, optionally of one status."""
+    query = sa.select(Candidate).where(Candidate.object_id == object_id)
+    if status is not None:
+        if status not in {s.value for s in QueueStatus}:
+            raise InvalidInput(f"unknown status {status!r}", field="status")
+        query = query.where(Candidate.status == status)
+    if cursor is not None:
+        created, after = decode_cursor(cursor, (str, str))
+        try:
+            created_at = datetime.fromisoformat(created)
+        except ValueError:
+            raise InvalidInput("cursor is not one this service returned", field="cursor") from None
+        query = query.where(
+            sa.or_(
+                Candidate.created_at > created_at,
+                sa.and_(Candidate.created_at == created_at, Candidate.id > after),
+            )
+        )
+    rows = list(
+        session.scalars(query.order_by(Candidate.created_at, Candidate.id).limit(limit + 1))
+    )
+    more = len(rows) > limit
+    rows = rows[:limit]
+    outcomes: dict[str, Outcome] = {}
+    if rows:
+        found = sa.select(Outcome).where(Outcome.candidate_id.in_([r.id for r in rows]))
+        outcomes = {o.candidate_id: o for o in session.scalars(found)}
+    page = [record(r, outcomes.get(r.id)) for r in rows]
+    next_cursor = (
+        encode_cursor(rows[-1].created_at.isoformat(), rows[-1].id) if more and rows else None
+    )
+    return page, next_cursor

@@ -1,0 +1,390 @@
+"""Objects and primitives in the database: registering (bundled assets and uploads),
+reading, paging, and storing primitives with their training job.
+
+Every write here runs in the caller's transaction and either completes or raises before
+the caller commits, so a failed request leaves nothing behind. Slow preparation (reading and
+repairing a mesh, the convex decomposition) happens before the transaction opens.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from numpy.typing import NDArray
+from pydantic import ValidationError
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, defer
+
+from db.models import (
+    JobKind,
+    ModelKind,
+    ModelVersion,
+    ObjectRecord,
+    ObjectSource,
+    Primitive,
+    make_object_id,
+    utcnow,
+    validate_object_id,
+)
+from db.queue import enqueue_job
+from grasp.meshes import MESH_FILE_TYPES, MeshError, load_mesh_bytes, prepare_object
+from grasp.objects import OBJECTS_DIR, ObjectModel, UnknownObjectError, load_asset
+from grasp.vector import GRASP_WITH_PLANE_COLUMNS, GraspError, validate_grasp_array
+from service.errors import BadGrasp, BadMesh, InvalidInput, ObjectExists, UnknownObject
+from service.pagination import decode_cursor, encode_cursor
+from service.registry import stable_planes
+from service.sampler import resolve_table
+from service.schemas import ObjectOut, PrimitiveIn, PrimitiveOut, StablePoseOut
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_UPLOAD_DENSITY_KG_M3 = 1150.0
+"""Density of an uploaded part when the operator gives none: a common engineering plastic
+(ABS 1040-1060, PA6 1130-1150, PLA 1240 kg/m^3 in manufacturers' datasheets)."""
+
+DEFAULT_UPLOAD_FRICTION = 0.5
+"""Friction of an uploaded part when none is given: rubber pads on a plastic or painted
+surface, about 0.4-0.7 in common friction tables; 0.5 is an estimate, not a measurement."""
+
+_HEAVY_COLUMNS = (
+    defer(ObjectRecord.mesh_bytes),
+    defer(ObjectRecord.mesh_stl),
+    defer(ObjectRecord.hulls),
+)
+"""Meshes and hulls are only read by the mesh route and by processes that simulate."""
+
+
+# ------------------------------------------------------------------------------ reading
+
+
+def get_object(session: Session, object_id: str, *, with_meshes: bool = False) -> ObjectRecord:
+    """The object's row (meshes deferred unless `with_meshes`); `UnknownObject` if none."""
+    query = sa.select(ObjectRecord).where(ObjectRecord.id == object_id)
+    if not with_meshes:
+        query = query.options(*_HEAVY_COLUMNS)
+    row = session.scalars(query).one_or_none()
+    if row is None:
+        raise UnknownObject(f"no object {object_id!r} (GET /objects lists them)", field="object_id")
+    return row
+
+
+def active_versions(session: Session, object_ids: Sequence[str]) -> dict[str, int]:
+    """Object id -> active decoder version, for the ids that have one."""
+    if not object_ids:
+        return {}
+    rows = session.execute(
+        sa.select(ModelVersion.object_id, ModelVersion.version).where(
+            ModelVersion.object_id.in_(list(object_ids)),
+            ModelVersion.kind == ModelKind.DECODER.value,
+            ModelVersion.active.is_(True),
+        )
+    ).all()
+    return {r.object_id: r.version for r in rows}
+
+
+def object_out(row: ObjectRecord, active_version: int | None) -> ObjectOut:
+    meta = row.metadata_json
+    props = dict(meta.get("properties", {}))
+    extents = props.get("extents_m") or [0.0, 0.0, 0.0]
+    return ObjectOut(
+        id=row.id,
+        name=row.name,
+        source=row.source,  # type: ignore[arg-type]
+        mesh_format=row.mesh_format,
+        stable_poses=[
+            StablePoseOut(index=p["index"], plane=p["plane"], probability=p["probability"])
+            for p in meta.get("stable_poses", [])
+        ],
+        mass_kg=float(meta["mass_kg"]),
+        density_kg_m3=float(meta["density_kg_m3"]),
+        friction=float(meta["friction"]),
+        material=str(meta.get("material", "unspecified")),
+        extents_m=[float(v) for v in extents],
+        center_of_mass=[float(v) for v in meta["center_of_mass"]],
+        sha256=row.sha256,
+        created_at=row.created_at,
+        active_model_version=active_version,
+        properties=props,
+    )
+
+
+def list_objects(
+    session: Session, cursor: str | None, limit: int
+) -> tuple[list[ObjectOut], str | None]:
+    query = sa.select(ObjectRecord).options(*_HEAVY_COLUMNS).order_by(ObjectRecord.id)
+    if cursor is not None:
+        (after,) = decode_cursor(cursor, (str,))
+        query = query.where(ObjectRecord.id > after)
+    rows = list(session.scalars(query.limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    active = active_versions(session, [r.id for r in rows])
+    page = [object_out(r, active.get(r.id)) for r in rows]
+    return page, encode_cursor(rows[-1].id) if more and rows else None
+
+
+def planes_of(row: ObjectRecord) -> dict[int, FloatArray]:
+    return stable_planes(row.metadata_json)
+
+
+# -------------------------------------------------------------------------- registering
+
+
+def asset_model(name: str, root: Path = OBJECTS_DIR) -> ObjectModel:
+    """A bundled asset's `ObjectModel`; `UnknownObject` names the known ones."""
+    try:
+        return load_asset(name, root)
+    except UnknownObjectError as exc:
+        raise UnknownObject(str(exc), field="asset") from None
+
+
+def prepare_upload(
+    data: bytes,
+    *,
+    filename: str | None,
+    file_type: str | None,
+    name: str,
+    density_kg_m3: float | None,
+    friction: float | None,
+    material: str | None,
+    units: str | None,
+) -> tuple[ObjectModel, str]:
+    """Read and prepare an uploaded mesh (slow: repair, stable poses, decomposition) into an
+    `ObjectModel` and its file type; `BadMesh` says what is wrong with it."""
+    kind = (file_type or Path(filename or "").suffix.lstrip(".")).lower()
+    if kind not in MESH_FILE_TYPES:
+        raise BadMesh(
+            f"cannot tell the mesh's file type from {filename or 'the upload'!r}: name the file "
+            f"*.stl, *.obj or *.ply, or send the field format={'|'.join(MESH_FILE_TYPES)}",
+            field="mesh",
+        )
+    try:
+        mesh = load_mesh_bytes(data, kind)
+        model = prepare_object(
+            name,
+            mesh,
+            density_kg_m3=DEFAULT_UPLOAD_DENSITY_KG_M3 if density_kg_m3 is None else density_kg_m3,
+            friction=DEFAULT_UPLOAD_FRICTION if friction is None else friction,
+            material=material or "unspecified",
+            units_hint=units,
+            properties={"uploaded_as": filename or f"mesh.{kind}"},
+        )
+    except MeshError as exc:
+        raise BadMesh(str(exc), field="mesh") from None
+    except Exception as exc:  # a file that parses but breaks a geometry routine
+        log.exception("mesh preparation failed", extra={"upload": filename})
+        raise BadMesh(
+            f"the mesh could not be processed ({type(exc).__name__}: {exc}); check that it "
+            "is one closed solid",
+            field="mesh",
+        ) from None
+    return model, kind
+
+
+def insert_object(
+    session: Session,
+    model: ObjectModel,
+    *,
+    object_id: str,
+    name: str,
+    source: str,
+    mesh_bytes: bytes | None = None,
+    mesh_format: str = "stl",
+) -> ObjectRecord:
+    """Store a prepared object; `ObjectExists` when the id is taken."""
+    try:
+        validate_object_id(object_id)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), field="id") from None
+    if session.get(ObjectRecord, object_id) is not None:
+        raise ObjectExists(f"object {object_id!r} exists already", field="id")
+    row = ObjectRecord.from_model(
+        model,
+        object_id=object_id,
+        name=name,
+        source=source,
+        mesh_bytes=mesh_bytes,
+        mesh_format=mesh_format,
+    )
+    try:
+        with session.begin_nested():
+            session.add(row)
+    except IntegrityError:  # another request took the id between the check and the insert
+        raise ObjectExists(f"object {object_id!r} exists already", field="id") from None
+    return row
+
+
+def register_asset(
+    session: Session, model: ObjectModel, object_id: str | None = None
+) -> ObjectRecord:
+    """Store a bundled asset (from `asset_model`, loaded outside the transaction): the path
+    of `POST /objects {"asset": ...}` and of the demo bootstrap."""
+    return insert_object(
+        session,
+        model,
+        object_id=object_id or model.name,
+        name=model.name,
+        source=ObjectSource.ASSET,
+    )
+
+
+def new_object_id(name: str, requested: str | None) -> str:
+    if requested:
+        return requested
+    try:
+        return make_object_id(name)
+    except ValueError as exc:
+        raise InvalidInput(str(exc), field="name") from None
+
+
+# ---------------------------------------------------------------------------- primitives
+
+
+@dataclass(frozen=True)
+class PrimitiveRows:
+    rows: FloatArray
+    """`(N, 12)` canonical grasps and unit-normal planes."""
+    stable_poses: list[int | None]
+    grasp_types: list[str | None]
+
+
+_GRASP_ERROR_ROW = re.compile(r"^row (\d+): (\w+)")
+_GRASP_FIELDS = {
+    **{c: "position" for c in ("x", "y", "z", "position")},
+    **{c: "quaternion" for c in ("qx", "qy", "qz", "qw", "quaternion")},
+    "theta": "spread",
+}
+
+
+def validate_primitives(
+    object_id: str, planes: Mapping[int, FloatArray], items: Sequence[PrimitiveIn]
+) -> PrimitiveRows:
+    """Check primitives against the object (its stable poses) and the grasp rules; errors
+    name the field, e.g. `primitives[3].quaternion`."""
+    tables = [
+        resolve_table(
+            object_id, planes, item.stable_pose, item.table_plane, field_prefix=f"primitives[{i}]."
+        )
+        for i, item in enumerate(items)
+    ]
+    grasps = np.array(
+        [[*item.position, *item.quaternion, item.spread] for item in items], dtype=np.float64
+    )
+    try:
+        canonical = validate_grasp_array(grasps)
+    except GraspError as exc:
+        match = _GRASP_ERROR_ROW.match(str(exc))
+        field = "primitives"
+        if match:
+            field = f"primitives[{match.group(1)}].{_GRASP_FIELDS.get(match.group(2), 'position')}"
+        raise BadGrasp(str(exc).replace("row ", "primitive ", 1), field=field) from None
+    rows = np.column_stack([canonical, np.asarray([t.plane for t in tables])])
+    return PrimitiveRows(
+        rows=rows,
+        stable_poses=[t.stable_pose for t in tables],
+        grasp_types=[item.grasp_type for item in items],
+    )
+
+
+def add_primitives(
+    session: Session,
+    object_id: str,
+    primitives: PrimitiveRows,
+    *,
+    source: str,
+    queue_training: bool = True,
+) -> tuple[int, str | None]:
+    """Store primitives and queue the object's training (one pending job at most); returns
+    the number stored and the training job's id (None without `queue_training`)."""
+    now = utcnow()
+    values: list[dict[str, Any]] = [
+        {
+            **dict(zip(GRASP_WITH_PLANE_COLUMNS, map(float, row), strict=True)),
+            "object_id": object_id,
+            "source": str(source),
+            "stable_pose": pose,
+            "grasp_type": kind,
+            "created_at": now,
+        }
+        for row, pose, kind in zip(
+            primitives.rows, primitives.stable_poses, primitives.grasp_types, strict=True
+        )
+    ]
+    session.execute(sa.insert(Primitive), values)
+    if not queue_training:
+        return len(values), None
+    job = enqueue_job(
+        session, JobKind.TRAIN, object_id, {"reason": f"{len(values)} primitives added"}
+    )
+    return len(values), job.id
+
+
+def primitive_out(row: Primitive) -> PrimitiveOut:
+    v = row.vector()
+    return PrimitiveOut(
+        id=row.id,
+        position=v[:3].tolist(),
+        quaternion=v[3:7].tolist(),
+        spread=float(v[7]),
+        table_plane=v[8:12].tolist(),
+        stable_pose=row.stable_pose,
+        grasp_type=row.grasp_type,
+        source=row.source,
+        created_at=row.created_at,
+    )
+
+
+def list_primitives(
+    session: Session, object_id: str, cursor: str | None, limit: int
+) -> tuple[list[PrimitiveOut], str | None]:
+    query = sa.select(Primitive).where(Primitive.object_id == object_id).order_by(Primitive.id)
+    if cursor is not None:
+        (after,) = decode_cursor(cursor, (int,))
+        query = query.where(Primitive.id > after)
+    rows = list(session.scalars(query.limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return [primitive_out(r) for r in rows], encode_cursor(rows[-1].id) if more and rows else None
+
+
+def read_primitives_csv(path: Path) -> list[PrimitiveIn]:
+    """A design.md section 7 primitives CSV as API primitives (the same checks follow).
+
+    Raises `InvalidInput` naming the CSV line of a malformed row.
+    """
+    header = ("x", "y", "z", "qx", "qy", "qz", "qw", "theta", "a", "b", "c", "d")
+    out: list[PrimitiveIn] = []
+    with path.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        missing = [c for c in (*header, "stable_pose") if c not in (reader.fieldnames or [])]
+        if missing:
+            raise InvalidInput(f"{path.name}: header lacks {', '.join(missing)}", field="csv")
+        for row in reader:
+            try:
+                values = [float(row[c]) for c in header]
+                out.append(
+                    PrimitiveIn(
+                        position=values[0:3],
+                        quaternion=values[3:7],
+                        spread=values[7],
+                        table_plane=values[8:12],
+                        stable_pose=int(row["stable_pose"]),
+                        grasp_type=(row.get("grasp_type") or None),
+                    )
+                )
+            except (ValueError, TypeError, ValidationError) as exc:
+                first = str(exc).splitlines()[0]
+                raise InvalidInput(
+                    f"{path.name}: line {reader.line_num}: {first}", field="csv"
+                ) from None
+    return out

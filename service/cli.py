@@ -1,0 +1,187 @@
+"""`python -m service`: run the API, or manage its tokens.
+
+    python -m service                       # migrate, bootstrap the demo data, serve
+    python -m service serve [--host H] [--port P]
+    python -m service token create --role cell|operator|admin [--name N]
+    python -m service token list
+    python -m service token revoke ID
+
+Configuration comes from `HGG_*` environment variables (`service.settings.Settings`); the
+flags override host and port. Errors the user can fix print one line on stderr and exit 2;
+a database that cannot be reached exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+from typing import NoReturn
+
+import sqlalchemy as sa
+from pydantic import ValidationError
+
+from service.settings import Settings
+
+EXIT_USAGE = 2
+EXIT_FAILURE = 1
+
+log = logging.getLogger("service")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see --help)\n")
+
+
+class UsageError(Exception):
+    """Bad configuration or arguments: one line, exit 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m service",
+        description="The HGG grasp service API. Without a command it serves: it migrates the "
+        "database (HGG_DATABASE_URL, default sqlite:///data/hgg.db), registers the demo "
+        "objects on an empty database (HGG_BOOTSTRAP_DEMO) and listens on HGG_HOST:HGG_PORT "
+        "(127.0.0.1:8000).",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    serve = commands.add_parser(
+        "serve", help="migrate, bootstrap and serve (the default)",
+        description="Migrate the database, register the demo data on an empty database, "
+        "and serve the API.",
+    )
+    serve.add_argument("--host", help="interface to bind (default $HGG_HOST or 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="port (default $HGG_PORT or 8000)")
+
+    token = commands.add_parser(
+        "token", help="create, list or revoke API tokens",
+        description="API bearer tokens, stored hashed in the database.",
+    )
+    actions = token.add_subparsers(dest="action", metavar="ACTION", parser_class=_Parser)
+    actions.required = True
+    create = actions.add_parser(
+        "create", help="create a token and print it (once)",
+        description="Create a token; its value is printed once on stdout and never again.",
+    )
+    create.add_argument("--role", required=True, choices=("cell", "operator", "admin"),
+                        help="cell: sample and read; operator: + objects, primitives, "
+                        "seeding, activation; admin: + tokens")
+    create.add_argument("--name", help="a label, e.g. the cell's name (default: the role)")
+    actions.add_parser("list", help="list live tokens", description="List live tokens.")
+    revoke = actions.add_parser("revoke", help="revoke a token", description="Revoke a token.")
+    revoke.add_argument("id", type=int, help="token id (see `token list`)")
+    return parser
+
+
+def _settings(host: str | None = None, port: int | None = None) -> Settings:
+    overrides: dict[str, object] = {}
+    if host is not None:
+        overrides["host"] = host
+    if port is not None:
+        overrides["port"] = port
+    try:
+        return Settings(**overrides)  # type: ignore[arg-type]
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"])
+        raise UsageError(f"setting {where} (HGG_{where.upper()}): {err['msg']}") from None
+
+
+def _configure_logging(level: int) -> None:
+    logging.basicConfig(
+        level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
+
+
+def serve(host: str | None, port: int | None) -> int:
+    import uvicorn
+
+    from db.engine import make_engine, redact
+    from db.migrate import upgrade
+    from service.app import create_app
+    from service.auth import StartupRefused, check_startup
+    from service.bootstrap import bootstrap_demo, database_is_empty
+
+    settings = _settings(host, port)
+    _configure_logging(settings.log_level_number)
+    log.info("database %s", redact(settings.database_url))
+    upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        check_startup(engine, settings.host, settings.loopback, announce=False)
+        if settings.bootstrap_demo and database_is_empty(engine):
+            bootstrap_demo(engine)
+    except StartupRefused as exc:
+        raise UsageError(str(exc)) from None
+    finally:
+        engine.dispose()
+    shown_host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    base = f"http://{shown_host}:{settings.port}"
+    print(f"HGG grasp service on {base} (docs: {base}/docs)", flush=True)
+    print(
+        f"  try: curl -s -X POST {base}/objects/pulley/grasps -H 'Content-Type: "
+        "application/json' -d '{\"stable_pose\": 0, \"n\": 4}'",
+        flush=True,
+    )
+    uvicorn.run(
+        create_app(settings),
+        host=settings.host,
+        port=settings.port,
+        log_level=settings.log_level,
+        access_log=settings.access_log,
+        lifespan="on",
+    )
+    return 0
+
+
+def token_command(args: argparse.Namespace) -> int:
+    from db.engine import make_engine, session_factory
+    from db.migrate import upgrade
+    from db.tokens import create_token, list_tokens, revoke_token
+
+    settings = _settings()
+    _configure_logging(logging.WARNING)
+    upgrade(settings.database_url)
+    engine = make_engine(settings.database_url)
+    try:
+        with session_factory(engine).begin() as session:
+            if args.action == "create":
+                name = args.name or args.role
+                raw = create_token(session, args.role, name)
+                print(raw)
+                print(
+                    f"created {args.role} token {name!r}; it is shown only this once: "
+                    "send it as 'Authorization: Bearer <token>'",
+                    file=sys.stderr,
+                )
+            elif args.action == "list":
+                for token in list_tokens(session):
+                    used = token.last_used_at.isoformat() if token.last_used_at else "never"
+                    print(f"{token.id}\t{token.role}\t{token.name}\tlast used {used}")
+            elif not revoke_token(session, args.id):
+                raise UsageError(f"no live token {args.id} (see `token list`)")
+            else:
+                print(f"revoked token {args.id}")
+    finally:
+        engine.dispose()
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "token":
+            return token_command(args)
+        return serve(getattr(args, "host", None), getattr(args, "port", None))
+    except UsageError as exc:
+        print(f"python -m service: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except sa.exc.SQLAlchemyError as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"python -m service: error: database: {first}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
+        return 0

@@ -1,0 +1,321 @@
+"""A small typed client for cell controllers and scripts (httpx, synchronous).
+
+    with GraspClient("http://127.0.0.1:8000", token=TOKEN) as client:
+        answer = client.sample("pulley", stable_pose=0, n=8, seed=1)
+        first = answer.grasps[0].position
+        queued = client.validate("pulley", stable_pose=0, n=4)
+        records = client.wait([g.id for g in queued.grasps if g.id], timeout_s=120)
+
+Every call has a timeout. Connection failures (refused, reset before the request was sent,
+connect timeouts) are retried with exponential backoff; requests that change nothing are
+also retried on read timeouts and on 503. An error response raises `ProblemError` carrying
+the problem+json document; giving up on the connection raises `ServiceUnreachable`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import Any, TypeVar
+
+import httpx
+from pydantic import BaseModel
+
+from service.schemas import (
+    GraspRecord,
+    JobOut,
+    ModelList,
+    ModelOut,
+    ObjectList,
+    ObjectOut,
+    PrimitiveIn,
+    PrimitivesAccepted,
+    Readiness,
+    SampleResponse,
+    SeedAccepted,
+)
+
+T = TypeVar("T", bound=BaseModel)
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+DEFAULT_TIMEOUT_S = 10.0
+UPLOAD_TIMEOUT_S = 120.0
+"""Uploads run the mesh preparation (repair, stable poses, convex decomposition) in-line."""
+
+TERMINAL_STATES = ("done", "failed")
+
+
+class ProblemError(Exception):
+    """The service answered with an error; `problem` is its RFC 9457 document."""
+
+    def __init__(self, status: int, problem: Mapping[str, Any]) -> None:
+        self.status = status
+        self.problem = dict(problem)
+        self.type = str(self.problem.get("type", "about:blank"))
+        self.title = str(self.problem.get("title", ""))
+        self.detail = str(self.problem.get("detail", ""))
+        self.field = self.problem.get("field")
+        super().__init__(f"{status} {self.title}: {self.detail}")
+
+
+class ServiceUnreachable(ConnectionError):
+    """No answer from the service after the retries."""
+
+
+class GraspClient:
+    def __init__(
+        self,
+        base_url: str = DEFAULT_URL,
+        token: str | None = None,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        retries: int = 3,
+        backoff_s: float = 0.2,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        headers = {"Accept": "application/json"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self._http = httpx.Client(
+            base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s, transport=transport
+        )
+        self.retries = retries
+        self.backoff_s = backoff_s
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> GraspClient:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------------- transport
+
+    def _request(
+        self, method: str, path: str, *, idempotent: bool, **kwargs: Any
+    ) -> httpx.Response:
+        retryable: tuple[type[Exception], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
+        if idempotent:
+            retryable += (httpx.ReadTimeout, httpx.RemoteProtocolError, httpx.ReadError)
+        for attempt in range(self.retries + 1):
+            last = attempt == self.retries
+            try:
+                response = self._http.request(method, path, **kwargs)
+            except retryable as exc:
+                if last:
+                    raise ServiceUnreachable(
+                        f"{method} {self._http.base_url}{path}: {type(exc).__name__}: {exc} "
+                        f"(after {self.retries + 1} attempts)"
+                    ) from exc
+            else:
+                if not (idempotent and response.status_code == 503 and not last):
+                    return response
+            time.sleep(self.backoff_s * 2**attempt)
+        raise AssertionError("unreachable: the loop returns or raises")
+
+    def _call(
+        self, model: type[T], method: str, path: str, *, idempotent: bool = True, **kwargs: Any
+    ) -> T:
+        response = self._request(method, path, idempotent=idempotent, **kwargs)
+        _raise_for_problem(response)
+        return model.model_validate_json(response.content)
+
+    # --------------------------------------------------------------------------- grasps
+
+    def sample(
+        self,
+        object_id: str,
+        stable_pose: int | None = None,
+        table_plane: Sequence[float] | None = None,
+        n: int = 8,
+        validate: bool = False,
+        seed: int | None = None,
+        min_score: float | None = None,
+    ) -> SampleResponse:
+        """`POST /objects/{id}/grasps`: n grasps for a stable pose or a table plane."""
+        body: dict[str, Any] = {"n": n, "validate": validate}
+        if stable_pose is not None:
+            body["stable_pose"] = stable_pose
+        if table_plane is not None:
+            body["table_plane"] = [float(v) for v in table_plane]
+        if seed is not None:
+            body["seed"] = seed
+        if min_score is not None:
+            body["min_score"] = min_score
+        # Sampling without validation writes nothing, so it may be retried after a timeout.
+        return self._call(
+            SampleResponse,
+            "POST",
+            f"/objects/{object_id}/grasps",
+            json=body,
+            idempotent=not validate,
+        )
+
+    def validate(
+        self,
+        object_id: str,
+        stable_pose: int | None = None,
+        table_plane: Sequence[float] | None = None,
+        n: int = 8,
+        seed: int | None = None,
+    ) -> SampleResponse:
+        """Sample and queue the grasps for simulated trials; each grasp has an `id`."""
+        return self.sample(object_id, stable_pose, table_plane, n, validate=True, seed=seed)
+
+    def grasp(self, grasp_id: str) -> GraspRecord:
+        return self._call(GraspRecord, "GET", f"/grasps/{grasp_id}")
+
+    def wait(
+        self, ids: Iterable[str], timeout_s: float = 120.0, poll_s: float = 0.25
+    ) -> dict[str, GraspRecord]:
+        """Poll until every grasp is `done` or `failed`; `TimeoutError` names what is not."""
+        pending = list(dict.fromkeys(ids))
+        out: dict[str, GraspRecord] = {}
+        deadline = time.monotonic() + timeout_s
+        while True:
+            for grasp_id in list(pending):
+                record = self.grasp(grasp_id)
+                if record.status in TERMINAL_STATES:
+                    out[grasp_id] = record
+                    pending.remove(grasp_id)
+            if not pending:
+                return out
+            if time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"{len(pending)} of {len(pending) + len(out)} grasps not finished after "
+                    f"{timeout_s} s: {', '.join(pending[:5])}{' ...' if len(pending) > 5 else ''}"
+                )
+            time.sleep(poll_s)
+
+    # ------------------------------------------------------------- objects, primitives
+
+    def objects(self, cursor: str | None = None, limit: int = 100) -> ObjectList:
+        params: dict[str, Any] = {"limit": limit}
+        if cursor:
+            params["cursor"] = cursor
+        return self._call(ObjectList, "GET", "/objects", params=params)
+
+    def get_object(self, object_id: str) -> ObjectOut:
+        return self._call(ObjectOut, "GET", f"/objects/{object_id}")
+
+    def register_asset(self, asset: str, object_id: str | None = None) -> ObjectOut:
+        body: dict[str, Any] = {"asset": asset}
+        if object_id:
+            body["id"] = object_id
+        return self._call(ObjectOut, "POST", "/objects", json=body, idempotent=False)
+
+    def upload_mesh(
+        self,
+        path: str | Path,
+        name: str,
+        *,
+        object_id: str | None = None,
+        density_kg_m3: float | None = None,
+        friction: float | None = None,
+        units: str | None = None,
+    ) -> ObjectOut:
+        path = Path(path)
+        fields = {
+            "name": name,
+            "id": object_id,
+            "density_kg_m3": density_kg_m3,
+            "friction": friction,
+            "units": units,
+        }
+        data = {k: str(v) for k, v in fields.items() if v is not None}
+        with path.open("rb") as handle:
+            return self._call(
+                ObjectOut,
+                "POST",
+                "/objects",
+                data=data,
+                files={"mesh": (path.name, handle.read())},
+                timeout=UPLOAD_TIMEOUT_S,
+                idempotent=False,
+            )
+
+    def upload_primitives(
+        self, object_id: str, primitives: Sequence[PrimitiveIn | Mapping[str, Any]]
+    ) -> PrimitivesAccepted:
+        """`POST /objects/{id}/primitives`; returns the count and the training job id."""
+        items = [
+            p.model_dump(exclude_none=True) if isinstance(p, PrimitiveIn) else dict(p)
+            for p in primitives
+        ]
+        return self._call(
+            PrimitivesAccepted,
+            "POST",
+            f"/objects/{object_id}/primitives",
+            json={"primitives": items},
+            idempotent=False,
+        )
+
+    def seed(self, object_id: str, count: int = 150) -> SeedAccepted:
+        return self._call(
+            SeedAccepted, "POST", f"/objects/{object_id}/seed", json={"count": count},
+            idempotent=False,
+        )
+
+    # ------------------------------------------------------------------- models, jobs
+
+    def models(self, object_id: str) -> ModelList:
+        return self._call(ModelList, "GET", f"/objects/{object_id}/models")
+
+    def activate(self, object_id: str, version: int) -> ModelOut:
+        # Activating the same version twice is harmless: safe to retry.
+        return self._call(ModelOut, "POST", f"/objects/{object_id}/models/{version}/activate")
+
+    def get_job(self, job_id: str) -> JobOut:
+        return self._call(JobOut, "GET", f"/jobs/{job_id}")
+
+    def wait_job(self, job_id: str, timeout_s: float = 900.0, poll_s: float = 1.0) -> JobOut:
+        """Poll a job until it is `done` or `failed`; `TimeoutError` otherwise."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            job = self.get_job(job_id)
+            if job.status in TERMINAL_STATES:
+                return job
+            if time.monotonic() >= deadline:
+                raise TimeoutError(
+                    f"job {job_id} is still {job.status} after {timeout_s} s "
+                    f"(progress {job.progress:.0%})"
+                )
+            time.sleep(poll_s)
+
+    # ------------------------------------------------------------------------- health
+
+    def ready(self) -> Readiness:
+        return self._call(Readiness, "GET", "/readyz")
+
+    def healthy(self) -> bool:
+        try:
+            response = self._request("GET", "/healthz", idempotent=True)
+        except ServiceUnreachable:
+            return False
+        return response.status_code == 200
+
+
+def _raise_for_problem(response: httpx.Response) -> None:
+    if response.status_code < 400:
+        return
+    try:
+        problem = response.json()
+        if not isinstance(problem, dict):
+            raise ValueError("not an object")
+    except ValueError:
+        problem = {
+            "type": "about:blank",
+            "title": response.reason_phrase,
+            "status": response.status_code,
+            "detail": response.text[:500],
+        }
+    raise ProblemError(response.status_code, problem)

@@ -1,0 +1,194 @@
+"""Every dependency of the routes, as `Annotated` aliases, so a route reads like prose:
+
+    async def sample(object_id: ObjectIdPath, body: SampleRequest, _: CellRole,
+                     registry: RegistryDep, ...) -> Response
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from email.message import Message
+from typing import Annotated, Any, TypeVar
+
+from fastapi import Depends, Path, Query, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, ValidationError
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from db.models import Role
+from service.auth import AuthState, Principal, require
+from service.errors import UnsupportedMediaType
+from service.metrics import Metrics
+from service.registry import ModelRegistry
+from service.sampler import SamplerConfig
+from service.schemas import DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, OBJECT_ID_REGEX
+from service.settings import Settings
+
+
+@dataclass(frozen=True)
+class Database:
+    """The app's engine and its two session factories. `write()` is one transaction
+    (`BEGIN IMMEDIATE` on SQLite); `read()` takes no write lock."""
+
+    engine: Engine
+    _write: sessionmaker[Session]
+    _read: sessionmaker[Session]
+
+    def write(self) -> AbstractContextManager[Session]:
+        return self._write.begin()
+
+    def read(self) -> Session:
+        return self._read()
+
+
+# Every dependency here is `async`: FastAPI runs a plain `def` dependency in the thread
+# pool, which costs more than the sampling itself.
+async def _settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+async def _database(request: Request) -> Database:
+    database: Database = request.app.state.database
+    return database
+
+
+async def _registry(request: Request) -> ModelRegistry:
+    registry: ModelRegistry = request.app.state.registry
+    return registry
+
+
+async def _metrics(request: Request) -> Metrics:
+    metrics: Metrics = request.app.state.metrics
+    return metrics
+
+
+async def _sampler_config(request: Request) -> SamplerConfig:
+    config: SamplerConfig = request.app.state.sampler_config
+    return config
+
+
+SettingsDep = Annotated[Settings, Depends(_settings)]
+DatabaseDep = Annotated[Database, Depends(_database)]
+RegistryDep = Annotated[ModelRegistry, Depends(_registry)]
+MetricsDep = Annotated[Metrics, Depends(_metrics)]
+SamplerConfigDep = Annotated[SamplerConfig, Depends(_sampler_config)]
+
+
+@dataclass(frozen=True)
+class Service:
+    """All of the app's state in one dependency, for the sampling route: it is the hot path,
+    and one dependency costs less than five."""
+
+    settings: Settings
+    database: Database
+    registry: ModelRegistry
+    metrics: Metrics
+    sampler_config: SamplerConfig
+
+
+def service_of(request: Request) -> Service:
+    service: Service = request.app.state.service
+    return service
+
+
+async def authorize(request: Request, role: str) -> Principal:
+    """Authenticate the caller and require `role` (`CellRole` and friends call this; the
+    sampling route calls it directly, see there)."""
+    auth: AuthState = request.app.state.auth
+    header = request.headers.get("authorization")
+    if header is None and auth.open_mode:
+        principal = auth.authenticate(None)  # no database access in open mode
+    else:
+        principal = await run_in_threadpool(auth.authenticate, header)
+    return require(principal, role, f"{request.method} {request.url.path}")
+
+
+def _role(role: str) -> Callable[[Request], Coroutine[Any, Any, Principal]]:
+    """A dependency that authenticates the caller and requires `role`. One node, reading the
+    header itself: each dependency FastAPI resolves costs tens of microseconds. (`app.openapi`
+    documents the bearer scheme on every route that can answer 401.)"""
+
+    async def check(request: Request) -> Principal:
+        return await authorize(request, role)
+
+    return check
+
+
+CellRole = Annotated[Principal, Depends(_role(Role.CELL.value))]
+OperatorRole = Annotated[Principal, Depends(_role(Role.OPERATOR.value))]
+AdminRole = Annotated[Principal, Depends(_role(Role.ADMIN.value))]
+
+
+async def require_json(request: Request) -> None:
+    """415 unless the body is declared JSON (`application/json` or `application/*+json`)."""
+    content_type = request.headers.get("content-type")
+    if content_type == "application/json" or (
+        content_type is not None and content_type.startswith("application/json;")
+    ):
+        return
+    if content_type is None:
+        raise UnsupportedMediaType(
+            "send the body as JSON with 'Content-Type: application/json'", field="Content-Type"
+        )
+    message = Message()
+    message["content-type"] = content_type
+    subtype = message.get_content_subtype()
+    if message.get_content_maintype() != "application" or not (
+        subtype == "json" or subtype.endswith("+json")
+    ):
+        raise UnsupportedMediaType(
+            f"this operation takes JSON, not {message.get_content_type()}: send "
+            "'Content-Type: application/json'",
+            field="Content-Type",
+        )
+
+
+JsonBody = Depends(require_json)
+"""Use as `dependencies=[JsonBody]` on routes that take a JSON body."""
+
+Body = TypeVar("Body", bound=BaseModel)
+
+
+def invalid_body(exc: ValidationError) -> RequestValidationError:
+    """A pydantic error of a body parsed by hand, as FastAPI's own (same handler, same 422
+    or, for malformed JSON, 400)."""
+    return RequestValidationError(
+        [{**err, "loc": ("body", *err["loc"])} for err in exc.errors(include_url=False)]
+    )
+
+
+async def json_body(request: Request, model: type[Body]) -> Body:
+    """The request's JSON body as `model`, checked as FastAPI checks a declared body (after
+    the 415 of `require_json`); for routes that parse it themselves."""
+    await require_json(request)
+    try:
+        return model.model_validate_json(await request.body())
+    except ValidationError as exc:
+        raise invalid_body(exc) from None
+
+
+def json_request_body(model: type[BaseModel]) -> dict[str, Any]:
+    """`openapi_extra` documenting `model` as the JSON body of a route that parses its body
+    itself (`json_body`)."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": model.model_json_schema()}},
+        }
+    }
+
+ObjectIdPath = Annotated[
+    str,
+    Path(pattern=OBJECT_ID_REGEX, description="object id (a slug)", examples=["pulley"]),
+]
+Limit = Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE, description="page size")]
+Cursor = Annotated[
+    str | None,
+    Query(max_length=512, description="`next_cursor` of the previous page"),
+]
+DEFAULT_LIMIT = DEFAULT_PAGE_SIZE

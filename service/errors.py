@@ -1,0 +1,301 @@
+"""Domain errors that carry their HTTP status, and the one place that turns errors into
+RFC 9457 `application/problem+json` responses.
+
+A route never builds an error response itself: it (or the code it calls) raises a
+`ServiceError` subclass with a `detail` sentence and the `field` at fault. `install(app)`
+registers the handlers: `ServiceError`, FastAPI's request validation errors (malformed JSON
+is a 400, a schema violation a 422 naming the field), Starlette's HTTP errors (unknown path,
+wrong method) and, last, any other exception (a 500 that says nothing internal).
+
+Problem documents look like:
+
+    {"type": "/problems/unknown-stable-pose", "title": "Unknown stable pose", "status": 422,
+     "detail": "object 'pulley' has no stable pose 7 (it has 0, 1)", "field": "stable_pose",
+     "instance": "/objects/pulley/grasps"}
+
+`type` is a relative URI; `GET /problems/{slug}` describes each type.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from http import HTTPStatus
+from typing import Any, ClassVar
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import OperationalError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger(__name__)
+
+PROBLEM_JSON = "application/problem+json"
+PROBLEM_TYPE_PREFIX = "/problems/"
+
+
+class ServiceError(Exception):
+    """An error a client can act on. Subclasses fix `status`, `slug` and `title`."""
+
+    status: ClassVar[int] = 500
+    slug: ClassVar[str] = "internal-error"
+    title: ClassVar[str] = "Internal server error"
+    description: ClassVar[str] = "The service failed; the request may be retried."
+
+    def __init__(
+        self,
+        detail: str,
+        *,
+        field: str | None = None,
+        headers: dict[str, str] | None = None,
+        **extra: Any,
+    ) -> None:
+        super().__init__(detail)
+        self.detail = detail
+        self.field = field
+        self.headers = headers or {}
+        self.extra = extra
+
+    def problem(self, instance: str | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "type": PROBLEM_TYPE_PREFIX + self.slug,
+            "title": self.title,
+            "status": self.status,
+            "detail": self.detail,
+        }
+        if self.field is not None:
+            body["field"] = self.field
+        if instance is not None:
+            body["instance"] = instance
+        body.update(self.extra)
+        return body
+
+
+class MalformedJSON(ServiceError):
+    status, slug, title = 400, "malformed-json", "Malformed JSON"
+    description = "The request body is not valid JSON."
+
+
+class NotAuthenticated(ServiceError):
+    status, slug, title = 401, "not-authenticated", "Not authenticated"
+    description = "No bearer token was sent, or it is unknown or revoked."
+
+
+class Forbidden(ServiceError):
+    status, slug, title = 403, "forbidden", "Forbidden"
+    description = "The token's role does not allow this operation."
+
+
+class NotFound(ServiceError):
+    status, slug, title = 404, "not-found", "Not found"
+    description = "Nothing of that name here."
+
+
+class UnknownObject(ServiceError):
+    status, slug, title = 404, "unknown-object", "Unknown object"
+    description = "No object of that id (or no bundled asset of that name)."
+
+
+class UnknownModelVersion(ServiceError):
+    status, slug, title = 404, "unknown-model-version", "Unknown model version"
+    description = "The object has no model version of that number."
+
+
+class UnknownGrasp(ServiceError):
+    status, slug, title = 404, "unknown-grasp", "Unknown grasp"
+    description = "No validated grasp (candidate) of that id."
+
+
+class UnknownJob(ServiceError):
+    status, slug, title = 404, "unknown-job", "Unknown job"
+    description = "No job of that id."
+
+
+class UnknownToken(ServiceError):
+    status, slug, title = 404, "unknown-token", "Unknown token"
+    description = "No live token of that id."
+
+
+class ObjectExists(ServiceError):
+    status, slug, title = 409, "object-exists", "Object exists"
+    description = "An object with that id is already registered; pick another id."
+
+
+class NoActiveModel(ServiceError):
+    status, slug, title = 409, "no-active-model", "No active model"
+    description = (
+        "The object has no active decoder yet: add primitives (or seed them) and wait for "
+        "the training job, or activate a version."
+    )
+
+
+class PayloadTooLarge(ServiceError):
+    status, slug, title = 413, "payload-too-large", "Payload too large"
+    description = "The request body is larger than the service accepts (HGG_MAX_UPLOAD_BYTES)."
+
+
+class UnsupportedMediaType(ServiceError):
+    status, slug, title = 415, "unsupported-media-type", "Unsupported media type"
+    description = "The request's Content-Type is not one this operation accepts."
+
+
+class InvalidInput(ServiceError):
+    status, slug, title = 422, "invalid-input", "Invalid input"
+    description = "A field of the request is missing, of the wrong type or out of range."
+
+
+class UnknownStablePose(InvalidInput):
+    slug, title = "unknown-stable-pose", "Unknown stable pose"
+    description = "The object has no stable pose of that index."
+
+
+class BadPlane(InvalidInput):
+    slug, title = "bad-table-plane", "Bad table plane"
+    description = "The table plane is not 4 finite numbers with a non-zero normal."
+
+
+class BadGrasp(InvalidInput):
+    slug, title = "bad-grasp", "Bad grasp"
+    description = (
+        "A grasp is not finite, its quaternion is not unit (within 1e-3) or its spread is "
+        "outside [0, pi/2]."
+    )
+
+
+class BadMesh(InvalidInput):
+    slug, title = "bad-mesh", "Bad mesh"
+    description = "The mesh cannot become an object (the detail says why and what to do)."
+
+
+class NotReady(ServiceError):
+    status, slug, title = 503, "not-ready", "Not ready"
+    description = "The database is unreachable or the models are not loaded yet."
+
+
+def problem_types() -> dict[str, type[ServiceError]]:
+    """Every problem type by slug (for `GET /problems/{slug}`)."""
+    out: dict[str, type[ServiceError]] = {}
+    stack: list[type[ServiceError]] = [ServiceError]
+    while stack:
+        cls = stack.pop()
+        out[cls.slug] = cls
+        stack.extend(cls.__subclasses__())
+    return out
+
+
+def problem_response(
+    body: dict[str, Any], headers: dict[str, str] | None = None
+) -> JSONResponse:
+    return JSONResponse(body, status_code=body["status"], media_type=PROBLEM_JSON, headers=headers)
+
+
+def _field_path(loc: tuple[Any, ...] | list[Any]) -> str:
+    """`("body", "primitives", 3, "quaternion")` -> `primitives[3].quaternion`."""
+    parts = list(loc)
+    if parts and parts[0] in ("body", "query", "path", "header", "cookie"):
+        parts = parts[1:]
+    text = ""
+    for part in parts:
+        if isinstance(part, int):
+            text += f"[{part}]"
+        else:
+            text += f".{part}" if text else str(part)
+    return text or "body"
+
+
+def _validation_problem(exc: RequestValidationError) -> ServiceError:
+    errors = list(exc.errors())
+    for err in errors:
+        if err.get("type") == "json_invalid":
+            reason = err.get("ctx", {}).get("error", "")
+            return MalformedJSON(f"request body is not valid JSON: {reason}".rstrip(": "))
+    listed = []
+    for err in errors:
+        loc = tuple(err.get("loc", ()))
+        listed.append(
+            {
+                "field": _field_path(loc),
+                "in": str(loc[0]) if loc else "body",
+                "message": str(err.get("msg", "invalid")),
+                "type": str(err.get("type", "invalid")),
+            }
+        )
+    if not listed:
+        return InvalidInput("the request is invalid")
+    first = listed[0]
+    more = f" (and {len(listed) - 1} more)" if len(listed) > 1 else ""
+    return InvalidInput(
+        f"{first['field']}: {first['message']}{more}", field=first["field"], errors=listed
+    )
+
+
+def install(app: FastAPI) -> None:
+    """Register the handlers that make every error a problem+json document."""
+
+    async def on_service_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, ServiceError)
+        if exc.status >= 500:
+            log.error("request failed: %s", exc.detail, extra={"path": request.url.path})
+        return problem_response(exc.problem(request.url.path), exc.headers)
+
+    async def on_validation_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, RequestValidationError)
+        error = _validation_problem(exc)
+        return problem_response(error.problem(request.url.path))
+
+    async def on_http_error(request: Request, exc: Exception) -> JSONResponse:
+        assert isinstance(exc, StarletteHTTPException)
+        try:
+            phrase = HTTPStatus(exc.status_code).phrase
+        except ValueError:
+            phrase = "Error"
+        detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
+        if exc.status_code == 404 and detail == phrase:
+            detail = f"no route {request.method} {request.url.path} (see /docs)"
+        elif exc.status_code == 405:
+            detail = f"method {request.method} is not allowed on {request.url.path}"
+        body = {
+            "type": "about:blank",
+            "title": phrase,
+            "status": exc.status_code,
+            "detail": detail,
+            "instance": request.url.path,
+        }
+        return problem_response(body, dict(exc.headers or {}))
+
+    async def on_database_down(request: Request, exc: Exception) -> JSONResponse:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        log.error("database error: %s", first, extra={"path": request.url.path})
+        error = NotReady(
+            "the database is unavailable; retry shortly", headers={"Retry-After": "1"}
+        )
+        return problem_response(error.problem(request.url.path), error.headers)
+
+    async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error", extra={"path": request.url.path}, exc_info=exc)
+        error = ServiceError("the service failed while handling this request; see its log")
+        return problem_response(error.problem(request.url.path))
+
+    app.add_exception_handler(ServiceError, on_service_error)
+    app.add_exception_handler(RequestValidationError, on_validation_error)
+    app.add_exception_handler(StarletteHTTPException, on_http_error)
+    app.add_exception_handler(OperationalError, on_database_down)
+    app.add_exception_handler(Exception, on_unexpected)
+
+
+AUTH_PROBLEMS = (401, 403)
+"""Statuses every authenticated route can answer."""
+JSON_BODY_PROBLEMS = (400, 413, 415, 422)
+"""Statuses every route with a JSON body can answer."""
+
+
+def problem_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` for these error statuses (`app.openapi` files them under
+    `application/problem+json`)."""
+    from service.schemas import Problem
+
+    return {
+        status: {"model": Problem, "description": HTTPStatus(status).phrase}
+        for status in sorted(set(statuses))
+    }

@@ -1,0 +1,142 @@
+"""Prometheus metrics of one app: request counts and latencies per route, sampling counts,
+served model versions and queue depths, on a registry of its own (several apps in one
+process, as in the tests, do not share counters).
+
+`MetricsMiddleware` is plain ASGI (no `BaseHTTPMiddleware`, which costs a task per request)
+and labels by route template (`/objects/{object_id}/grasps`), never by raw path, so label
+cardinality stays bounded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.registry import Collector
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+LATENCY_BUCKETS_S = (
+    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0,
+)
+"""Sampling answers in about a millisecond (the target p99 is 10 ms); uploads take seconds."""
+
+SAMPLE_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024)
+
+
+class _Callback(Collector):
+    """A collector whose samples come from a function at scrape time."""
+
+    def __init__(self, produce: Callable[[], Iterator[Metric]]) -> None:
+        self._produce = produce
+
+    def collect(self) -> Iterator[Metric]:
+        return self._produce()
+
+
+class Metrics:
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.requests = Counter(
+            "hgg_http_requests",
+            "HTTP requests answered, by method, route template and status code.",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self.latency = Histogram(
+            "hgg_http_request_duration_seconds",
+            "Time from receiving a request to the end of its response.",
+            ["method", "route"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.sample_requests = Counter(
+            "hgg_sample_requests",
+            "Grasp sampling requests answered, by object and whether all n came back.",
+            ["object_id", "complete"],
+            registry=self.registry,
+        )
+        self.grasps_returned = Counter(
+            "hgg_grasps_returned",
+            "Grasps returned by the sampling endpoint.",
+            ["object_id"],
+            registry=self.registry,
+        )
+        self.grasps_decoded = Counter(
+            "hgg_grasps_decoded",
+            "Grasps decoded (returned or dropped by the table-clearance filter).",
+            ["object_id"],
+            registry=self.registry,
+        )
+        self.sample_size = Histogram(
+            "hgg_sample_size",
+            "n asked for per sampling request.",
+            buckets=SAMPLE_SIZE_BUCKETS,
+            registry=self.registry,
+        )
+        self.grasps_queued = Counter(
+            "hgg_grasps_queued_for_validation",
+            "Grasps stored as candidates for simulated trials (validate: true).",
+            ["object_id"],
+            registry=self.registry,
+        )
+
+    def add_callback(self, produce: Callable[[], Iterator[Metric]]) -> None:
+        self.registry.register(_Callback(produce))
+
+    def observe_sample(
+        self, object_id: str, requested: int, returned: int, decoded: int, queued: int
+    ) -> None:
+        self.sample_requests.labels(object_id, str(returned == requested).lower()).inc()
+        self.grasps_returned.labels(object_id).inc(returned)
+        self.grasps_decoded.labels(object_id).inc(decoded)
+        self.sample_size.observe(requested)
+        if queued:
+            self.grasps_queued.labels(object_id).inc(queued)
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)
+
+
+def gauge(name: str, documentation: str, labels: list[str]) -> GaugeMetricFamily:
+    return GaugeMetricFamily(name, documentation, labels=labels)
+
+
+class MetricsMiddleware:
+    """Counts every HTTP request and times it, labelled by the matched route's template."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app = app
+        self.metrics = metrics
+        self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+
+        async def send_and_watch(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_and_watch)
+        finally:
+            route: Any = scope.get("route")
+            template = getattr(route, "path", None) or "unmatched"
+            key = (str(scope.get("method", "")), template, status)
+            children = self._children.get(key)
+            if children is None:  # `labels()` costs a few microseconds: look it up once
+                method = key[0]
+                children = self._children[key] = (
+                    self.metrics.requests.labels(method, template, str(status)),
+                    self.metrics.latency.labels(method, template),
+                )
+            children[0].inc()
+            children[1].observe(time.perf_counter() - started)

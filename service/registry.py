@@ -1,0 +1,335 @@
+"""The model registry: one onnxruntime session per ACTIVE model of each object, kept in step
+with the database without a restart.
+
+`refresh()` runs one cheap query, the active `(object_id, kind, version, sha256)` rows, and
+compares it with what is loaded. A new or changed entry is loaded (ONNX bytes from the
+database, a session with one intra-op thread, one warm-up inference) BEFORE the old one is
+dropped, and then swapped in by replacing the whole mapping at once: a request takes one
+`LoadedModel` from the mapping it read and decodes with it to the end, so it never sees half
+a swap. A load that fails leaves the old version serving (MLServer's `_reload_model`) and is
+not retried until the database names another version or bytes. An entry whose object no
+longer has an active model is dropped.
+
+The app's background task calls `refresh()` every `HGG_MODEL_REFRESH_S` seconds (in a
+thread); an activation through this process's API calls it at once, so its response
+already tells what serves.
+
+Which of the object's table planes a request uses is the sampler's business; the registry
+caches each served object's stable planes with its model, because objects do not change
+once stored and the sampling path then needs no database round trip.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from numpy.typing import NDArray
+from sqlalchemy.engine import Engine
+
+from db.engine import session_factory
+from db.models import ModelKind, ModelVersion, ObjectRecord, utcnow
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+
+SERVED_KINDS = (ModelKind.DECODER.value,)
+"""Kinds this process loads. Ranking (a later issue) adds the evaluator here and a scorer
+in `service.sampler`."""
+
+DECODER_INPUTS = ("z", "plane")
+DECODER_OUTPUT = "grasp"
+WARMUP_BATCH = 8
+
+
+class ModelLoadError(RuntimeError):
+    """ONNX bytes that do not make a working decoder (bad graph, wrong inputs, bad output)."""
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """One loaded, warmed model version and what the sampler needs to use it."""
+
+    object_id: str
+    kind: str
+    version: int
+    sha256: str
+    session: Any = field(repr=False)
+    """`onnxruntime.InferenceSession` (its `run` is thread-safe)."""
+    latent_size: int
+    planes: Mapping[int, FloatArray] = field(repr=False)
+    """Stable pose index -> its table plane `[a, b, c, d]` (unit normal), F_obj."""
+    loaded_at: datetime
+    load_seconds: float
+
+    def decode(self, z: NDArray[np.float32], planes: NDArray[np.float32]) -> FloatArray:
+        """`(N, n)` latents and `(N, 4)` planes -> `(N, 8)` grasps (float64)."""
+        (out,) = self.session.run([DECODER_OUTPUT], {"z": z, "plane": planes})
+        return np.asarray(out, dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class ActiveRow:
+    object_id: str
+    kind: str
+    version: int
+    sha256: str
+
+
+@dataclass
+class RefreshReport:
+    loaded: list[tuple[str, str, int]] = field(default_factory=list)
+    dropped: list[tuple[str, str, int]] = field(default_factory=list)
+    failed: list[tuple[str, str, int, str]] = field(default_factory=list)
+
+
+def session_options() -> Any:
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    # One thread per session: the API serves many small requests concurrently, and ORT's
+    # own pool would fight them (and every other process) for the cores.
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    return options
+
+
+def load_decoder(
+    onnx: bytes,
+    *,
+    object_id: str,
+    version: int,
+    sha256: str,
+    planes: Mapping[int, FloatArray],
+) -> LoadedModel:
+    """Build and warm a decoder session; `ModelLoadError` says what is wrong with it."""
+    import onnxruntime as ort
+
+    started = time.perf_counter()
+    try:
+        session = ort.InferenceSession(onnx, session_options(), providers=["CPUExecutionProvider"])
+    except Exception as exc:  # onnxruntime raises its own exception types for bad graphs
+        raise ModelLoadError(f"onnxruntime cannot load the graph: {exc}") from None
+    inputs = {i.name: i.shape for i in session.get_inputs()}
+    outputs = [o.name for o in session.get_outputs()]
+    if set(inputs) != set(DECODER_INPUTS) or DECODER_OUTPUT not in outputs:
+        raise ModelLoadError(
+            f"a decoder takes inputs {DECODER_INPUTS} and gives {DECODER_OUTPUT!r}; this graph "
+            f"takes {sorted(inputs)} and gives {outputs}"
+        )
+    latent_size = inputs["z"][-1]
+    if not isinstance(latent_size, int) or latent_size < 1:
+        raise ModelLoadError(f"the decoder's latent size is not fixed: z has shape {inputs['z']}")
+    model = LoadedModel(
+        object_id=object_id,
+        kind=ModelKind.DECODER.value,
+        version=version,
+        sha256=sha256,
+        session=session,
+        latent_size=latent_size,
+        planes=planes,
+        loaded_at=utcnow(),
+        load_seconds=0.0,
+    )
+    _warm(model)
+    return _with_load_time(model, time.perf_counter() - started)
+
+
+def _warm(model: LoadedModel) -> None:
+    """One inference on every stable plane, so the first request pays no lazy set-up, and
+    a check that the output is a batch of grasps."""
+    planes = list(model.planes.values()) or [np.array([0.0, 0.0, 1.0, 0.0])]
+    table = np.asarray([planes[i % len(planes)] for i in range(WARMUP_BATCH)], dtype=np.float32)
+    z = np.zeros((WARMUP_BATCH, model.latent_size), dtype=np.float32)
+    try:
+        out = model.decode(z, table)
+    except Exception as exc:
+        raise ModelLoadError(f"the warm-up inference failed: {exc}") from None
+    if out.shape != (WARMUP_BATCH, 8) or not np.all(np.isfinite(out)):
+        raise ModelLoadError(
+            f"the warm-up inference gave {out.shape} (finite: {bool(np.isfinite(out).all())}); "
+            "a decoder must give (N, 8) finite grasps"
+        )
+
+
+def _with_load_time(model: LoadedModel, seconds: float) -> LoadedModel:
+    return LoadedModel(
+        object_id=model.object_id,
+        kind=model.kind,
+        version=model.version,
+        sha256=model.sha256,
+        session=model.session,
+        latent_size=model.latent_size,
+        planes=model.planes,
+        loaded_at=model.loaded_at,
+        load_seconds=round(seconds, 4),
+    )
+
+
+def stable_planes(metadata: Mapping[str, Any]) -> dict[int, FloatArray]:
+    """Stable pose index -> table plane, from an object's `metadata_json`."""
+    out: dict[int, FloatArray] = {}
+    for pose in metadata.get("stable_poses", []):
+        plane = np.asarray(pose["plane"], dtype=np.float64)
+        out[int(pose["index"])] = plane / np.linalg.norm(plane[:3])
+    return out
+
+
+class ModelRegistry:
+    """The served models of this process; see the module docstring."""
+
+    def __init__(self, engine: Engine) -> None:
+        self._read = session_factory(engine, read_only=True)
+        self._models: dict[tuple[str, str], LoadedModel] = {}
+        self._failed: dict[tuple[str, str], tuple[int, str, str]] = {}
+        """(object, kind) -> (version, sha256, error) of a load that failed; not retried."""
+        self._lock = threading.Lock()  # one refresh at a time (the task, or a direct call)
+        self._refreshed_once = False
+        self.last_refresh_error: str | None = None
+
+    # ------------------------------------------------------------------------ reading
+
+    def get(self, object_id: str, kind: str = ModelKind.DECODER.value) -> LoadedModel | None:
+        """The model serving `object_id`, or None. Callers use what they got to the end."""
+        return self._models.get((object_id, kind))
+
+    def serving(self) -> dict[tuple[str, str], LoadedModel]:
+        return dict(self._models)
+
+    @property
+    def ready(self) -> bool:
+        """The first refresh ran and every active model is loaded and warm (a version that
+        failed to load while an older one serves still counts as serving)."""
+        if not self._refreshed_once or self.last_refresh_error is not None:
+            return False
+        return all(key in self._models for key in self._failed)
+
+    def failures(self) -> dict[str, str]:
+        return {
+            f"{obj}/{kind} v{version}": error
+            for (obj, kind), (version, _sha, error) in self._failed.items()
+        }
+
+    # ------------------------------------------------------------------------ refresh
+
+    def active_rows(self) -> list[ActiveRow]:
+        with self._read() as session:
+            rows = session.execute(
+                sa.select(
+                    ModelVersion.object_id,
+                    ModelVersion.kind,
+                    ModelVersion.version,
+                    ModelVersion.sha256,
+                ).where(ModelVersion.active.is_(True), ModelVersion.kind.in_(SERVED_KINDS))
+            ).all()
+        return [ActiveRow(r.object_id, r.kind, r.version, r.sha256) for r in rows]
+
+    def refresh(self) -> RefreshReport:
+        """Bring the loaded models in line with the database's active versions (blocking;
+        the background task runs it in a thread)."""
+        with self._lock:
+            try:
+                report = self._refresh()
+            except Exception as exc:  # database down: keep serving what is loaded
+                self.last_refresh_error = f"{type(exc).__name__}: {exc}".splitlines()[0]
+                log.warning("model refresh failed: %s", self.last_refresh_error)
+                raise
+            self.last_refresh_error = None
+            self._refreshed_once = True
+            return report
+
+    def _refresh(self) -> RefreshReport:
+        report = RefreshReport()
+        active = {(r.object_id, r.kind): r for r in self.active_rows()}
+        current = self._models
+        new_models = dict(current)
+        for key, row in active.items():
+            loaded = current.get(key)
+            if loaded is not None and (loaded.version, loaded.sha256) == (row.version, row.sha256):
+                self._failed.pop(key, None)
+                continue
+            failed = self._failed.get(key)
+            if failed is not None and failed[:2] == (row.version, row.sha256):
+                continue
+            try:
+                model = self._load(row)
+            except ModelLoadError as exc:
+                self._failed[key] = (row.version, row.sha256, str(exc))
+                report.failed.append((row.object_id, row.kind, row.version, str(exc)))
+                log.error(
+                    "%s %s version %d failed to load (%s); %s",
+                    row.object_id,
+                    row.kind,
+                    row.version,
+                    exc,
+                    f"version {loaded.version} keeps serving" if loaded else "none serves",
+                    extra={"object": row.object_id, "version": row.version, "error": str(exc)},
+                )
+                continue
+            new_models[key] = model
+            self._failed.pop(key, None)
+            report.loaded.append((row.object_id, row.kind, row.version))
+            log.info(
+                "%s %s version %d loaded in %.3f s%s",
+                row.object_id,
+                row.kind,
+                row.version,
+                model.load_seconds,
+                f", replacing version {loaded.version}" if loaded else "",
+                extra={
+                    "object": row.object_id,
+                    "kind": row.kind,
+                    "version": row.version,
+                    "replaces": loaded.version if loaded else None,
+                    "load_s": model.load_seconds,
+                },
+            )
+        for key, loaded in current.items():
+            if key not in active:
+                new_models.pop(key, None)
+                report.dropped.append((loaded.object_id, loaded.kind, loaded.version))
+                log.info(
+                    "%s %s version %d is no longer active: dropped",
+                    loaded.object_id,
+                    loaded.kind,
+                    loaded.version,
+                )
+        for key in list(self._failed):
+            if key not in active:
+                del self._failed[key]
+        if report.loaded or report.dropped:
+            self._models = new_models  # one assignment: readers see the old or the new map
+        return report
+
+    def _load(self, row: ActiveRow) -> LoadedModel:
+        with self._read() as session:
+            onnx = session.scalar(
+                sa.select(ModelVersion.onnx).where(
+                    ModelVersion.object_id == row.object_id,
+                    ModelVersion.kind == row.kind,
+                    ModelVersion.version == row.version,
+                )
+            )
+            metadata = session.scalar(
+                sa.select(ObjectRecord.metadata_json).where(ObjectRecord.id == row.object_id)
+            )
+        if onnx is None or metadata is None:
+            raise ModelLoadError("the version or its object vanished while loading")
+        return load_decoder(
+            onnx,
+            object_id=row.object_id,
+            version=row.version,
+            sha256=row.sha256,
+            planes=stable_planes(metadata),
+        )

@@ -1,0 +1,181 @@
+"""Grasps: sample from the active decoder (`POST /objects/{id}/grasps`), and follow the
+ones queued for validation (`GET /grasps/{id}`, `GET /objects/{id}/grasps`)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import orjson
+from fastapi import APIRouter, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+
+from db.models import Role
+from service import candidates, catalog
+from service.deps import (
+    DEFAULT_LIMIT,
+    CellRole,
+    Cursor,
+    Database,
+    DatabaseDep,
+    Limit,
+    ObjectIdPath,
+    authorize,
+    json_body,
+    json_request_body,
+    service_of,
+)
+from service.errors import (
+    AUTH_PROBLEMS,
+    JSON_BODY_PROBLEMS,
+    InvalidInput,
+    NoActiveModel,
+    problem_responses,
+)
+from service.registry import LoadedModel
+from service.sampler import SampleResult, resolve_table, sample
+from service.schemas import (
+    GraspRecord,
+    GraspRecordList,
+    QueueState,
+    SampleRequest,
+    SampleResponse,
+)
+
+router = APIRouter(tags=["grasps"])
+
+
+def _missing_model(db: Database, object_id: str) -> NoActiveModel:
+    """The error for an object the registry does not serve (raises `UnknownObject` when
+    there is no such object at all)."""
+    with db.read() as session:
+        catalog.get_object(session, object_id)
+    return NoActiveModel(
+        f"object {object_id!r} has no active decoder yet: add primitives "
+        f"(POST /objects/{object_id}/primitives) or seed them, wait for the training job, "
+        f"or activate a version (GET /objects/{object_id}/models)",
+        field="object_id",
+    )
+
+
+def _body(
+    object_id: str,
+    model: LoadedModel,
+    result: SampleResult,
+    ids: list[str] | None,
+    batch_id: str | None,
+) -> dict[str, Any]:
+    scores = result.scores.tolist() if result.scores is not None else [None] * len(result.grasps)
+    grasps = []
+    for i, (g, pre, approach, score) in enumerate(
+        zip(
+            result.grasps.tolist(),
+            result.pre_grasp_positions.tolist(),
+            result.approaches.tolist(),
+            scores,
+            strict=True,
+        )
+    ):
+        item: dict[str, Any] = {
+            "position": g[:3],
+            "quaternion": g[3:7],
+            "spread": g[7],
+            "pre_grasp_position": pre,
+            "approach": approach,
+            "score": score,
+        }
+        if ids is not None:
+            item["id"] = ids[i]
+        grasps.append(item)
+    return {
+        "object_id": object_id,
+        "model_version": model.version,
+        "ranked": result.ranked,
+        "stable_pose": result.table.stable_pose,
+        "table_plane": result.table.plane.tolist(),
+        "requested": result.requested,
+        "complete": result.complete,
+        "detail": result.detail,
+        "batch_id": batch_id,
+        "grasps": grasps,
+    }
+
+
+@router.post(
+    "/objects/{object_id}/grasps",
+    response_model=SampleResponse,
+    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404, 409),
+    openapi_extra=json_request_body(SampleRequest),
+)
+async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
+    """Sample n grasps of the object on a table from its active decoder."""
+    # The hot path: the checks other routes get from dependencies (role, 415, body) are
+    # made here by the same functions, in the same order, because FastAPI's injection of
+    # three dependencies and a body costs more than decoding and filtering the grasps. The
+    # path stays on the event loop and off the database: the registry holds the model and
+    # the object's planes.
+    await authorize(request, Role.CELL.value)
+    body = await json_body(request, SampleRequest)
+    service = service_of(request)
+    db, config, metrics = service.database, service.sampler_config, service.metrics
+    model = service.registry.get(object_id)
+    if model is None:
+        raise await run_in_threadpool(_missing_model, db, object_id)
+    if body.n > service.settings.max_grasps:
+        raise InvalidInput(
+            f"n is {body.n}; this service returns at most {service.settings.max_grasps} "
+            "grasps a request (HGG_MAX_GRASPS)",
+            field="n",
+        )
+    table = resolve_table(object_id, model.planes, body.stable_pose, body.table_plane)
+    result = sample(
+        model, table, body.n, seed=body.seed, config=config, min_score=body.min_score
+    )
+    ids: list[str] | None = None
+    batch_id: str | None = None
+    if body.validate_:
+
+        def queue() -> tuple[list[str], str]:
+            with db.write() as session:
+                return candidates.queue_sampled(session, object_id, model.version, result)
+
+        ids, batch_id = await run_in_threadpool(queue)
+    metrics.observe_sample(
+        object_id, body.n, len(result.grasps), result.decoded, len(ids or ())
+    )
+    # orjson: the standard encoder spends ~0.5 us on each float's repr, 300 us for n = 32.
+    content = orjson.dumps(_body(object_id, model, result, ids, batch_id))
+    return Response(content, media_type="application/json")
+
+
+GraspIdPath = Annotated[str, Path(min_length=1, max_length=64, description="grasp id")]
+
+
+@router.get(
+    "/grasps/{grasp_id}",
+    response_model=GraspRecord,
+    responses=problem_responses(*AUTH_PROBLEMS, 404, 422),
+)
+def get_grasp(grasp_id: GraspIdPath, _: CellRole, db: DatabaseDep) -> GraspRecord:
+    """A grasp queued for validation: its status and, once done, its trial outcome."""
+    with db.read() as session:
+        return candidates.get_record(session, grasp_id)
+
+
+@router.get(
+    "/objects/{object_id}/grasps",
+    response_model=GraspRecordList,
+    responses=problem_responses(*AUTH_PROBLEMS, 404, 422),
+)
+def list_grasps(
+    object_id: ObjectIdPath,
+    _: CellRole,
+    db: DatabaseDep,
+    status: Annotated[QueueState | None, Query(description="only grasps in this state")] = None,
+    cursor: Cursor = None,
+    limit: Limit = DEFAULT_LIMIT,
+) -> GraspRecordList:
+    """The object's validated (or queued) grasps, oldest first, a page at a time."""
+    with db.read() as session:
+        catalog.get_object(session, object_id)
+        page, next_cursor = candidates.list_records(session, object_id, status, cursor, limit)
+    return GraspRecordList(object_id=object_id, grasps=page, next_cursor=next_cursor)

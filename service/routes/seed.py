@@ -1,0 +1,31 @@
+"""`/objects/{id}/seed`: let the sim workers find primitives for an object."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from db.models import JobKind
+from db.queue import enqueue_job
+from service import catalog
+from service.deps import DatabaseDep, JsonBody, ObjectIdPath, OperatorRole
+from service.errors import AUTH_PROBLEMS, JSON_BODY_PROBLEMS, problem_responses
+from service.schemas import SeedAccepted, SeedRequest
+
+router = APIRouter(tags=["primitives"])
+
+
+@router.post(
+    "/objects/{object_id}/seed",
+    status_code=202,
+    response_model=SeedAccepted,
+    dependencies=[JsonBody],
+    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404),
+)
+def seed_primitives(
+    object_id: ObjectIdPath, body: SeedRequest, _: OperatorRole, db: DatabaseDep
+) -> SeedAccepted:
+    """Queue a seeding job: simulated trials whose successes become primitives."""
+    with db.write() as session:
+        catalog.get_object(session, object_id)
+        job = enqueue_job(session, JobKind.SEED, object_id, {"count": body.count})
+        return SeedAccepted(seeding_job=job.id)

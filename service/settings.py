@@ -1,0 +1,111 @@
+"""The API process's configuration: one pydantic-settings class, environment prefix `HGG_`.
+
+    HGG_DATABASE_URL=postgresql://postgres@127.0.0.1:5432/hgg HGG_PORT=8080 python -m service
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import logging
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from db.engine import DEFAULT_DATABASE_URL, DatabaseURLError, normalize_url
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
+
+
+class Settings(BaseSettings):
+    """Every knob of `python -m service`; each field is also `HGG_<NAME>` in the environment."""
+
+    model_config = SettingsConfigDict(env_prefix="HGG_", extra="ignore", frozen=True)
+
+    database_url: str = Field(
+        default=DEFAULT_DATABASE_URL,
+        description="SQLite file or PostgreSQL URL; postgres:// and postgresql:// are "
+        "normalised to the psycopg 3 driver",
+    )
+    host: str = Field(
+        default="127.0.0.1", description="interface to bind; a non-loopback one needs tokens"
+    )
+    port: int = Field(default=8000, ge=1, le=65535)
+    max_upload_bytes: int = Field(
+        default=32 * 1024 * 1024,
+        ge=1024,
+        description="largest request body accepted (mesh uploads, primitive lists); 413 above",
+    )
+    max_grasps: int = Field(
+        default=1024, ge=1, le=1024, description="largest n of one sample request (1..1024)"
+    )
+    oversample: float = Field(
+        default=1.5,
+        ge=1.0,
+        le=64.0,
+        description="decode this many times n in the first round, since the clearance "
+        "filter drops some",
+    )
+    max_sample_rounds: int = Field(
+        default=4, ge=1, le=64, description="decode rounds before returning fewer grasps than asked"
+    )
+    model_refresh_s: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=3600.0,
+        description="how often (s) the registry looks for newly active models",
+    )
+    bootstrap_demo: bool = Field(
+        default=True,
+        description="on an empty database, register the demo objects, primitives, models",
+    )
+    log_level: str = Field(default="info", description=", ".join(LOG_LEVELS))
+    access_log: bool = Field(
+        default=False,
+        description="log every request (uvicorn's access log); /metrics counts them anyway",
+    )
+
+    @field_validator("database_url", mode="before")
+    @classmethod
+    def _normalise_url(cls, value: object) -> str:
+        text = DEFAULT_DATABASE_URL if value is None or value == "" else str(value)
+        try:
+            return normalize_url(text).render_as_string(hide_password=False)
+        except DatabaseURLError as exc:
+            raise ValueError(str(exc)) from None
+
+    @field_validator("host", mode="before")
+    @classmethod
+    def _normalise_host(cls, value: object) -> str:
+        text = str(value).strip()
+        if text.startswith("[") and text.endswith("]"):  # "[::1]" as in a URL
+            text = text[1:-1]
+        if not text:
+            raise ValueError("host is empty")
+        return text.lower()
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _normalise_level(cls, value: object) -> str:
+        text = str(value).strip().lower()
+        if text not in LOG_LEVELS:
+            raise ValueError(f"log level must be one of {', '.join(LOG_LEVELS)}, got {value!r}")
+        return text
+
+    @property
+    def loopback(self) -> bool:
+        """Whether `host` only accepts connections from this machine."""
+        return is_loopback(self.host)
+
+    @property
+    def log_level_number(self) -> int:
+        return logging.getLevelNamesMapping()[self.log_level.upper()]
+
+
+def is_loopback(host: str) -> bool:
+    """`localhost`, 127.0.0.0/8 and ::1 are loopback; `0.0.0.0`, `::` and names are not."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -1,0 +1,221 @@
+"""Sampling (`POST /objects/{id}/grasps`) and validated grasps (`/grasps/{id}`), in-process,
+on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import Engine
+
+from db.engine import session_factory
+from db.queue import claim_candidates, complete_candidate
+from grasp import quaternion as quat
+from grasp.clearance import clears_table
+from grasp.gripper import PRE_GRASP_DISTANCE_M
+from tests.service.factories import add_object, assert_problem, pulley_model, row_counts
+
+PULLEY = "/objects/pulley/grasps"
+
+
+def grasp_arrays(body: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    grasps = np.array(
+        [[*g["position"], *g["quaternion"], g["spread"]] for g in body["grasps"]]
+    )
+    pre = np.array([g["pre_grasp_position"] for g in body["grasps"]])
+    approach = np.array([g["approach"] for g in body["grasps"]])
+    return grasps, pre, approach
+
+
+@pytest.mark.parametrize("stable_pose", [0, 1])
+def test_sampled_grasps_are_canonical_and_clear_the_table(
+    api: TestClient, stable_pose: int
+) -> None:
+    response = api.post(PULLEY, json={"stable_pose": stable_pose, "n": 32, "seed": 3})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["object_id"] == "pulley" and body["model_version"] == 1
+    assert body["ranked"] is False and body["complete"] is True and body["requested"] == 32
+    assert body["stable_pose"] == stable_pose
+    plane = np.asarray(pulley_model().stable_pose(stable_pose).plane)
+    np.testing.assert_allclose(body["table_plane"], plane)
+    grasps, pre, approach = grasp_arrays(body)
+    assert grasps.shape == (32, 8)
+    np.testing.assert_allclose(np.linalg.norm(grasps[:, 3:7], axis=1), 1.0, atol=1e-12)
+    assert np.all(grasps[:, 6] >= 0.0)
+    assert np.all((grasps[:, 7] >= 0.0) & (grasps[:, 7] <= math.pi / 2))
+    rotation = quat.to_matrix(grasps[:, 3:7])
+    np.testing.assert_allclose(approach, rotation[:, :, 2], atol=1e-12)
+    np.testing.assert_allclose(pre, grasps[:, :3] - PRE_GRASP_DISTANCE_M * approach, atol=1e-12)
+    # Every hand point above the table at the grasp and at the pre-grasp pose.
+    assert clears_table(grasps, plane).all()
+    assert all(g["score"] is None and "id" not in g for g in body["grasps"])
+
+
+def test_the_same_seed_gives_the_same_grasps(api: TestClient) -> None:
+    first = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "seed": 42}).json()
+    again = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "seed": 42}).json()
+    other = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "seed": 43}).json()
+    assert first["grasps"] == again["grasps"]
+    assert grasp_arrays(first)[0].tolist() != grasp_arrays(other)[0].tolist()
+    unseeded = [api.post(PULLEY, json={"stable_pose": 0, "n": 4}).json() for _ in range(2)]
+    assert unseeded[0]["grasps"] != unseeded[1]["grasps"]
+
+
+def test_a_table_plane_is_normalised_and_matched_to_its_stable_pose(api: TestClient) -> None:
+    plane = np.asarray(pulley_model().stable_pose(1).plane)
+    response = api.post(PULLEY, json={"table_plane": (3.0 * plane).tolist(), "n": 8, "seed": 1})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    np.testing.assert_allclose(body["table_plane"], plane, atol=1e-12)
+    assert body["stable_pose"] == 1
+    # The same table named by its index gives the same grasps.
+    by_index = api.post(PULLEY, json={"stable_pose": 1, "n": 8, "seed": 1}).json()
+    assert by_index["grasps"] == body["grasps"]
+
+
+def test_a_tilted_table_is_not_a_stable_pose_but_is_served(api: TestClient) -> None:
+    tilted = [0.0, math.sin(0.3), math.cos(0.3), 0.02]
+    body = api.post(PULLEY, json={"table_plane": tilted, "n": 8, "seed": 2}).json()
+    assert body["stable_pose"] is None
+    grasps, _, _ = grasp_arrays(body)
+    assert len(grasps) > 0
+    assert clears_table(grasps, np.asarray(tilted)).all()
+
+
+def test_a_table_no_grasp_can_clear_returns_none_and_says_why(api: TestClient) -> None:
+    # A table half a metre above the object's centre, normal up: every decoded grasp is
+    # near the object, so through that table. The loop gives up after its rounds.
+    response = api.post(PULLEY, json={"table_plane": [0.0, 0.0, 1.0, -0.5], "n": 64, "seed": 0})
+    assert response.status_code == 200
+    body = response.json()
+    assert body["grasps"] == [] and body["complete"] is False and body["requested"] == 64
+    assert "only 0 of 64 grasps cleared the table after 4 rounds" in body["detail"]
+
+
+BAD_SAMPLE_REQUESTS = [
+    ('{"table_plane": [NaN, 0, 1, 0]}', 422, "table_plane"),
+    ('{"table_plane": [0, 0, Infinity, 0]}', 422, "table_plane"),
+    ('{"table_plane": [0, 0, 0, 0.1]}', 422, "table_plane"),
+    ('{"table_plane": [0, 0, 1]}', 422, "table_plane"),
+    ('{"stable_pose": 0, "n": 0}', 422, "n"),
+    ('{"stable_pose": 0, "n": 1025}', 422, "n"),
+    ('{"stable_pose": 0, "n": 2.5}', 422, "n"),
+    ('{"stable_pose": 7}', 422, "stable_pose"),
+    ('{"stable_pose": -1}', 422, "stable_pose"),
+    ('{"n": 4}', 422, "stable_pose"),
+    ('{"stable_pose": 0, "table_plane": [0, 0, 1, 0.015]}', 422, "table_plane"),
+    ('{"stable_pose": 0, "colour": "red"}', 422, "colour"),
+    ('{"stable_pose": 0, "seed": -3}', 422, "seed"),
+    ('{"stable_pose": 0,', 400, None),
+    ("[1, 2]", 422, "body"),
+]
+"""(body, status, field named): each also sent with `validate: true`, which must not store
+anything either."""
+
+
+def test_bad_sample_requests_are_problems_that_name_the_field(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    # One app for all cases (each case is a request, not a new database).
+    before = row_counts(pulley_db)
+    for payload, status, field in BAD_SAMPLE_REQUESTS:
+        headers = {"Content-Type": "application/json"}
+        response = api.post(PULLEY, content=payload, headers=headers)
+        assert_problem(response, status, field)
+        validating = payload.replace("{", '{"validate": true, ', 1)
+        assert_problem(api.post(PULLEY, content=validating, headers=headers), status)
+    assert row_counts(pulley_db) == before
+
+
+def test_wrong_content_types_are_415(api: TestClient, pulley_db: Engine) -> None:
+    before = row_counts(pulley_db)
+    for headers in ({"Content-Type": "text/plain"}, {"Content-Type": "application/xml"}, {}):
+        response = api.post(PULLEY, content=b'{"stable_pose": 0}', headers=headers)
+        assert_problem(response, 415, "Content-Type")
+    form = api.post(PULLEY, data={"stable_pose": "0"})
+    assert_problem(form, 415, "Content-Type")
+    assert row_counts(pulley_db) == before
+
+
+def test_unknown_objects_and_objects_without_a_model(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    assert_problem(api.post("/objects/nothing/grasps", json={"stable_pose": 0}), 404, "object_id")
+    assert_problem(api.post("/objects/Not_A_Slug!/grasps", json={"stable_pose": 0}), 422)
+    add_object(pulley_db, object_id="pulley-2")
+    body = assert_problem(
+        api.post("/objects/pulley-2/grasps", json={"stable_pose": 0}), 409, "object_id"
+    )
+    assert body["type"] == "/problems/no-active-model"
+    assert "primitives" in body["detail"]
+
+
+def test_max_grasps_setting_caps_n(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    client = make_client(max_grasps=10)
+    assert client.post(PULLEY, json={"stable_pose": 0, "n": 10}).status_code == 200
+    body = assert_problem(client.post(PULLEY, json={"stable_pose": 0, "n": 11}), 422, "n")
+    assert "10" in body["detail"]
+
+
+def test_min_score_is_accepted_and_reported_unused_without_an_evaluator(api: TestClient) -> None:
+    body = api.post(PULLEY, json={"stable_pose": 0, "n": 4, "min_score": 0.5}).json()
+    assert body["ranked"] is False and len(body["grasps"]) == 4
+    assert "min_score ignored" in body["detail"]
+
+
+def test_validate_stores_candidates_and_follows_them_to_their_outcome(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    before = row_counts(pulley_db)
+    body = api.post(PULLEY, json={"stable_pose": 1, "n": 5, "validate": True, "seed": 9}).json()
+    ids = [g["id"] for g in body["grasps"]]
+    assert len(set(ids)) == 5 and body["batch_id"]
+    assert row_counts(pulley_db)["candidates"] == before["candidates"] + 5
+
+    record = api.get(f"/grasps/{ids[0]}").json()
+    assert record["status"] == "pending" and record["outcome"] is None
+    assert record["stable_pose"] == 1 and record["model_version"] == 1
+    assert record["batch_id"] == body["batch_id"]
+    np.testing.assert_allclose(record["position"], body["grasps"][0]["position"])
+    np.testing.assert_allclose(
+        record["pre_grasp_position"], body["grasps"][0]["pre_grasp_position"]
+    )
+
+    # A sim worker claims the candidates and reports one outcome.
+    with session_factory(pulley_db).begin() as session:
+        claimed = claim_candidates(session, "test-worker", limit=5)
+        assert {c.id for c in claimed} == set(ids)
+        complete_candidate(session, ids[0], "test-worker", {
+            "success": True, "reason": "success", "lift_height_m": 0.149, "slip_m": 0.002,
+            "slip_deg": 0.8, "contacts": 3, "sim_seconds": 3.1, "wall_seconds": 0.4,
+            "sim_version": "mujoco-test", "quality": 0.875,
+        })
+    done = api.get(f"/grasps/{ids[0]}").json()
+    assert done["status"] == "done"
+    assert done["outcome"]["success"] is True and done["outcome"]["quality"] == 0.875
+    assert done["outcome"]["reason"] == "success" and done["outcome"]["contacts"] == 3
+    assert api.get(f"/grasps/{ids[1]}").json()["status"] == "running"
+
+    listed = api.get("/objects/pulley/grasps", params={"status": "running"}).json()
+    assert {g["id"] for g in listed["grasps"]} == set(ids[1:])
+    page = api.get("/objects/pulley/grasps", params={"limit": 2}).json()
+    seen = [g["id"] for g in page["grasps"]]
+    while page["next_cursor"]:
+        page = api.get(
+            "/objects/pulley/grasps", params={"limit": 2, "cursor": page["next_cursor"]}
+        ).json()
+        seen += [g["id"] for g in page["grasps"]]
+    assert sorted(seen) == sorted(ids)
+
+
+def test_grasp_lookups_that_fail(api: TestClient) -> None:
+    assert_problem(api.get("/grasps/no-such-grasp"), 404, "grasp_id")
+    assert_problem(api.get("/objects/pulley/grasps", params={"status": "lost"}), 422, "status")
+    assert_problem(api.get("/objects/pulley/grasps", params={"cursor": "garbage"}), 422, "cursor")
+    assert_problem(api.get("/objects/nothing/grasps"), 404, "object_id")

@@ -1,0 +1,97 @@
+"""Probes, metrics, problem types, and errors outside any route."""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import Engine
+
+from db.engine import make_engine, session_factory
+from service.deps import Database
+from tests.service.factories import assert_problem
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    """The value of one sample in Prometheus text (0 when absent)."""
+    wanted = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
+    for line in text.splitlines():
+        match = re.fullmatch(r"([a-zA-Z_:][\w:]*)(?:\{(.*)\})? (\S+)", line)
+        if not match or match.group(1) != name:
+            continue
+        got = ",".join(sorted((match.group(2) or "").split(","))) if match.group(2) else ""
+        if got == wanted:
+            return float(match.group(3))
+    return 0.0
+
+
+def test_probes(api: TestClient) -> None:
+    assert api.get("/healthz").json() == {"status": "ok"}
+    ready = api.get("/readyz").json()
+    assert ready == {"status": "ready", "database": "ok", "models": {"pulley": 1}, "auth": "open"}
+
+
+def test_readyz_and_routes_answer_503_when_the_database_is_gone(
+    make_client: Callable[..., TestClient],
+) -> None:
+    api = make_client()
+    # Swap the app's database for one nothing listens on (port 1).
+    dead = make_engine(
+        "postgresql+psycopg://nobody@127.0.0.1:1/none", connect_args={"connect_timeout": 1}
+    )
+    api.app.state.database = Database(  # type: ignore[attr-defined]
+        dead, session_factory(dead), session_factory(dead, read_only=True)
+    )
+    body = assert_problem(api.get("/readyz"), 503, "database")
+    assert "does not answer" in body["detail"]
+    assert_problem(api.get("/objects"), 503)
+    dead.dispose()
+
+
+def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -> None:
+    for n in (8, 16):
+        response = api.post("/objects/pulley/grasps", json={"stable_pose": 0, "n": n})
+        assert response.status_code == 200
+    api.post("/objects/pulley/grasps", json={"stable_pose": 9})
+    api.post("/objects/pulley/grasps", json={"stable_pose": 1, "n": 2, "validate": True})
+    response = api.get("/metrics")
+    assert response.status_code == 200 and response.headers["content-type"].startswith("text/plain")
+    text = response.text
+    route = "/objects/{object_id}/grasps"
+    assert metric(text, "hgg_http_requests_total", method="POST", route=route, status="200") == 3
+    assert metric(text, "hgg_http_requests_total", method="POST", route=route, status="422") == 1
+    assert metric(text, "hgg_grasps_returned_total", object_id="pulley") == 26
+    assert metric(text, "hgg_grasps_queued_for_validation_total", object_id="pulley") == 2
+    assert metric(text, "hgg_sample_requests_total", object_id="pulley", complete="true") == 3
+    assert metric(text, "hgg_http_request_duration_seconds_count", method="POST", route=route) == 4
+    assert metric(text, "hgg_model_version_serving", object_id="pulley", kind="decoder") == 1
+    assert metric(text, "hgg_queue_items", table="candidates", status="pending") == 2
+    assert metric(text, "hgg_database_up") == 1
+
+
+def test_problem_types_are_documented(api: TestClient) -> None:
+    body = api.get("/problems/unknown-stable-pose").json()
+    assert body == {
+        "type": "/problems/unknown-stable-pose",
+        "title": "Unknown stable pose",
+        "status": 422,
+        "description": "The object has no stable pose of that index.",
+    }
+    assert_problem(api.get("/problems/no-such-problem"), 404, "slug")
+
+
+def test_unknown_routes_and_methods_are_problems(api: TestClient) -> None:
+    assert assert_problem(api.get("/no/such/route"), 404)["type"] == "about:blank"
+    assert "not allowed" in assert_problem(api.delete("/objects"), 405)["detail"]
+
+
+def test_openapi_documents_errors_as_problem_json(api: TestClient) -> None:
+    schema = api.get("/openapi.json").json()
+    sample = schema["paths"]["/objects/{object_id}/grasps"]["post"]
+    assert set(sample["responses"]) >= {"200", "400", "401", "403", "404", "409", "413", "415",
+                                        "422"}
+    assert "application/problem+json" in sample["responses"]["422"]["content"]
+    upload = schema["paths"]["/objects"]["post"]["requestBody"]["content"]
+    assert {"multipart/form-data", "application/json"} <= set(upload)
+    assert sample["requestBody"]["content"]["application/json"]["schema"]

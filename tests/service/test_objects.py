@@ -1,0 +1,176 @@
+"""`/objects`: bundled assets, mesh uploads, listing, meshes; on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import io
+import struct
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+import trimesh
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import Engine
+
+from grasp.objects import load_asset
+from tests.service.factories import assert_problem, row_counts
+
+
+def box_stl(extents_m: tuple[float, float, float] = (0.08, 0.05, 0.03)) -> bytes:
+    data = trimesh.creation.box(extents=extents_m).export(file_type="stl")
+    assert isinstance(data, bytes)
+    return data
+
+
+def test_register_a_bundled_asset_and_read_it_back(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    api = make_client()
+    response = api.post("/objects", json={"asset": "pulley"})
+    assert response.status_code == 201, response.text
+    body = response.json()
+    model = load_asset("pulley")
+    assert body["id"] == "pulley" and body["source"] == "asset"
+    assert [p["index"] for p in body["stable_poses"]] == [0, 1]
+    np.testing.assert_allclose(body["stable_poses"][1]["plane"], model.stable_pose(1).plane)
+    assert body["mass_kg"] == model.mass_kg and body["active_model_version"] is None
+    assert api.get("/objects/pulley").json() == body
+
+    renamed = api.post("/objects", json={"asset": "pulley", "id": "pulley-b"})
+    assert renamed.status_code == 201 and renamed.json()["id"] == "pulley-b"
+    before = row_counts(engine)
+    assert_problem(api.post("/objects", json={"asset": "pulley"}), 409, "id")
+    assert_problem(api.post("/objects", json={"asset": "teapot"}), 404, "asset")
+    assert_problem(api.post("/objects", json={"asset": "pulley", "id": "Bad Id"}), 422, "id")
+    assert_problem(api.post("/objects", json={"name": "pulley"}), 422)
+    assert_problem(
+        api.post("/objects", content=b'{"asset": ', headers={"Content-Type": "application/json"}),
+        400,
+    )
+    assert_problem(api.post("/objects", content=b"asset=pulley",
+                            headers={"Content-Type": "text/plain"}), 415, "Content-Type")
+    assert row_counts(engine) == before
+    assert_problem(api.get("/objects/nothing"), 404, "object_id")
+
+
+def test_list_objects_a_page_at_a_time(make_client: Callable[..., TestClient]) -> None:
+    api = make_client()
+    for asset in ("pulley", "cinder_block", "bent_pipe"):
+        assert api.post("/objects", json={"asset": asset}).status_code == 201
+    first = api.get("/objects", params={"limit": 2}).json()
+    assert [o["id"] for o in first["objects"]] == ["bent_pipe", "cinder_block"]
+    second = api.get("/objects", params={"limit": 2, "cursor": first["next_cursor"]}).json()
+    assert [o["id"] for o in second["objects"]] == ["pulley"]
+    assert second["next_cursor"] is None
+    assert len(api.get("/objects").json()["objects"]) == 3
+    assert_problem(api.get("/objects", params={"cursor": "not-a-cursor"}), 422, "cursor")
+    assert_problem(api.get("/objects", params={"limit": 0}), 422, "limit")
+
+
+def test_meshes_come_as_glb_stl_or_the_original(make_client: Callable[..., TestClient]) -> None:
+    api = make_client()
+    api.post("/objects", json={"asset": "cinder_block"})
+    glb = api.get("/objects/cinder_block/mesh")
+    assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
+    assert glb.content[:4] == b"glTF"
+    stl = api.get("/objects/cinder_block/mesh", params={"format": "stl"})
+    assert stl.headers["content-type"] == "model/stl"
+    (faces,) = struct.unpack("<I", stl.content[80:84])
+    assert len(stl.content) == 84 + 50 * faces
+    assert faces == len(load_asset("cinder_block").faces)
+    loaded = trimesh.load(io.BytesIO(glb.content), file_type="glb", force="mesh")
+    assert isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == faces
+    assert_problem(api.get("/objects/cinder_block/mesh", params={"format": "obj"}), 422, "format")
+
+
+def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
+    api = make_client()
+    response = api.post(
+        "/objects",
+        files={"mesh": ("block.stl", box_stl(), "model/stl")},
+        data={"name": "Test Block", "density_kg_m3": "700", "friction": "0.7"},
+    )
+    assert response.status_code == 201, response.text
+    body = response.json()
+    assert body["id"].startswith("test-block-") and body["name"] == "Test Block"
+    assert body["source"] == "upload" and body["mesh_format"] == "stl"
+    # A box rests on each of its faces; most probably on one of the two largest.
+    assert len(body["stable_poses"]) == 6
+    top = body["stable_poses"][0]
+    assert abs(top["plane"][2]) == 1.0 and top["plane"][3] == pytest.approx(0.015)
+    assert abs(sum(p["probability"] for p in body["stable_poses"]) - 1.0) < 1e-9
+    assert body["mass_kg"] == pytest.approx(0.08 * 0.05 * 0.03 * 700, rel=1e-4)
+    assert body["friction"] == 0.7
+    original = api.get(f"/objects/{body['id']}/mesh", params={"format": "original"})
+    assert original.content == box_stl()
+
+    named = api.post(
+        "/objects",
+        files={"mesh": ("part.obj", trimesh.creation.box(extents=(0.05,) * 3).export(
+            file_type="obj").encode(), "text/plain")},
+        data={"name": "cube", "id": "cube-1"},
+    )
+    assert named.status_code == 201, named.text
+    assert named.json()["id"] == "cube-1" and named.json()["mesh_format"] == "obj"
+
+
+def test_bad_uploads_are_problems_and_store_nothing(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    api = make_client(max_upload_bytes=64 * 1024)
+    before = row_counts(engine)
+    corrupt = api.post(
+        "/objects", files={"mesh": ("part.stl", b"solid x\n not really facets\n", "model/stl")},
+        data={"name": "broken"},
+    )
+    assert_problem(corrupt, 422, "mesh")
+    binary_garbage = api.post(
+        "/objects", files={"mesh": ("part.ply", bytes(range(256)) * 4, "application/ply")},
+        data={"name": "broken"},
+    )
+    assert_problem(binary_garbage, 422, "mesh")
+    huge = box_stl((0.8, 0.8, 0.8))  # larger than the gripper can hold
+    assert "0.5 m" in assert_problem(
+        api.post("/objects", files={"mesh": ("big.stl", huge)}, data={"name": "big"}), 422, "mesh"
+    )["detail"]
+    assert_problem(
+        api.post("/objects", files={"mesh": ("part.step", box_stl())}, data={"name": "x"}),
+        422,
+        "mesh",
+    )
+    assert_problem(
+        api.post("/objects", files={"drawing": ("a.pdf", b"%PDF")}, data={"name": "no mesh"}),
+        422,
+        "mesh",
+    )
+    assert_problem(api.post("/objects", data={"name": "a form"}), 415, "Content-Type")
+    assert_problem(
+        api.post("/objects", files={"mesh": ("a.stl", box_stl())}, data={"density_kg_m3": "-1",
+                                                                        "name": "neg"}),
+        422,
+        "density_kg_m3",
+    )
+    assert_problem(api.post("/objects", files={"mesh": ("a.stl", box_stl())}), 422, "name")
+    oversized = api.post(
+        "/objects", files={"mesh": ("big.stl", b"\0" * (65 * 1024))}, data={"name": "big"}
+    )
+    body = assert_problem(oversized, 413)
+    assert body["max_bytes"] == 64 * 1024
+    assert row_counts(engine) == before
+
+
+def test_an_oversized_body_without_content_length_is_cut_off(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    api = make_client(max_upload_bytes=4096)
+
+    def chunks() -> object:
+        for _ in range(10):
+            yield b"x" * 1024
+
+    before = row_counts(engine)
+    response = api.post(
+        "/objects", content=chunks(), headers={"Content-Type": "application/json"}
+    )
+    assert_problem(response, 413)
+    assert row_counts(engine) == before

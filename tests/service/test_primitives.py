@@ -1,0 +1,143 @@
+"""Primitives, seeding and jobs: `POST/GET /objects/{id}/primitives`, `/seed`, `/jobs/{id}`;
+on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from fastapi.testclient import TestClient
+from sqlalchemy.engine import Engine
+
+from db.engine import session_factory
+from db.queue import claim_jobs, complete_job
+from tests.service.factories import assert_problem, pulley_planes, row_counts, synthetic_primitives
+
+
+def primitive_items(n: int = 6) -> list[dict[str, Any]]:
+    """`n` API primitives of the pulley: the first half by stable pose, the rest by plane."""
+    rows, poses, types = synthetic_primitives(pulley_planes(), per_plane=n)
+    items = []
+    for i, (row, pose, kind) in enumerate(zip(rows[:n], poses[:n], types[:n], strict=True)):
+        item: dict[str, Any] = {
+            "position": row[:3].tolist(),
+            "quaternion": row[3:7].tolist(),
+            "spread": float(row[7]),
+            "grasp_type": kind,
+        }
+        if i < n // 2:
+            item["stable_pose"] = pose
+        else:
+            item["table_plane"] = (2.0 * row[8:12]).tolist()  # not unit: normalised
+        items.append(item)
+    return items
+
+
+def test_primitives_are_stored_with_one_pending_training_job(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    items = primitive_items(6)
+    response = api.post("/objects/pulley/primitives", json={"primitives": items})
+    assert response.status_code == 202, response.text
+    accepted = response.json()
+    assert accepted["stored"] == 6
+    again = api.post("/objects/pulley/primitives", json={"primitives": items[:2]}).json()
+    assert again["training_job"] == accepted["training_job"]  # no pile-up of retrains
+    assert row_counts(pulley_db)["jobs"] == 1
+
+    job = api.get(f"/jobs/{accepted['training_job']}").json()
+    assert job["kind"] == "train" and job["status"] == "pending" and job["object_id"] == "pulley"
+
+    listed = api.get("/objects/pulley/primitives", params={"limit": 5}).json()
+    assert len(listed["primitives"]) == 5 and listed["next_cursor"]
+    rest = api.get(
+        "/objects/pulley/primitives", params={"limit": 5, "cursor": listed["next_cursor"]}
+    ).json()
+    stored = listed["primitives"] + rest["primitives"]
+    assert len(stored) == 8 and rest["next_cursor"] is None
+    first = stored[0]
+    np.testing.assert_allclose(first["position"], items[0]["position"])
+    assert first["source"] == "api" and first["grasp_type"] == items[0]["grasp_type"]
+    # Given planes are normalised and matched to the stable pose they are.
+    by_plane = stored[3]
+    np.testing.assert_allclose(np.linalg.norm(by_plane["table_plane"][:3]), 1.0)
+    assert by_plane["stable_pose"] is not None
+    np.testing.assert_allclose(np.linalg.norm(first["quaternion"]), 1.0)
+
+
+def test_once_the_trainer_has_the_job_new_primitives_queue_another(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    first = api.post("/objects/pulley/primitives", json={"primitives": primitive_items(2)}).json()
+    with session_factory(pulley_db).begin() as session:
+        (job,) = claim_jobs(session, "trainer-1", kinds=["train"])
+        assert job.id == first["training_job"]
+    assert api.get(f"/jobs/{job.id}").json()["status"] == "running"
+    second = api.post("/objects/pulley/primitives", json={"primitives": primitive_items(2)}).json()
+    assert second["training_job"] != first["training_job"]
+    with session_factory(pulley_db).begin() as session:
+        complete_job(session, job.id, "trainer-1", {"version": 3})
+    done = api.get(f"/jobs/{job.id}").json()
+    assert done["status"] == "done" and done["result"] == {"version": 3}
+    assert done["progress"] == 1.0 and done["finished_at"] is not None
+
+
+def bad_primitives() -> list[tuple[list[dict[str, Any]], int, str]]:
+    good = primitive_items(3)
+
+    def with_(index: int, **changes: Any) -> list[dict[str, Any]]:
+        items = [dict(p) for p in good]
+        items[index].update(changes)
+        return items
+
+    no_table = [dict(p) for p in good]
+    del no_table[0]["stable_pose"]  # item 0 had only a stable pose
+    return [
+        (with_(1, quaternion=[0.0, 0.0, 0.0, 1.2]), 422, "primitives[1].quaternion"),
+        (with_(2, spread=math.pi), 422, "primitives[2].spread"),
+        (with_(0, position=[0.0, 0.0, 20.0]), 422, "primitives[0].position"),
+        (with_(0, stable_pose=5), 422, "primitives[0].stable_pose"),
+        (with_(2, table_plane=[0.0, 0.0, 0.0, 1.0]), 422, "primitives[2].table_plane"),
+        (no_table, 422, "primitives[0].stable_pose"),
+        (with_(1, position=[0.0, 0.0]), 422, "primitives[1].position"),
+        (with_(0, grip="firm"), 422, "primitives[0].grip"),
+        ([], 422, "primitives"),
+    ]
+
+
+def test_bad_primitives_are_rejected_whole(api: TestClient, pulley_db: Engine) -> None:
+    before = row_counts(pulley_db)
+    for items, status, field in bad_primitives():
+        response = api.post("/objects/pulley/primitives", json={"primitives": items})
+        assert_problem(response, status, field)
+    non_finite = '{"primitives": [{"position": [NaN, 0, 0], "quaternion": [0, 0, 0, 1], ' \
+        '"spread": 0, "stable_pose": 0}]}'
+    response = api.post(
+        "/objects/pulley/primitives", content=non_finite,
+        headers={"Content-Type": "application/json"},
+    )
+    assert_problem(response, 422, "primitives[0].position[0]")
+    assert_problem(
+        api.post("/objects/nothing/primitives", json={"primitives": primitive_items(1)}),
+        404,
+        "object_id",
+    )
+    assert_problem(
+        api.post("/objects/pulley/primitives", content=b"{}", headers={"Content-Type": "text/csv"}),
+        415,
+    )
+    assert row_counts(pulley_db) == before
+
+
+def test_seeding_queues_a_seed_job(api: TestClient, pulley_db: Engine) -> None:
+    response = api.post("/objects/pulley/seed", json={"count": 40})
+    assert response.status_code == 202, response.text
+    job = api.get(f"/jobs/{response.json()['seeding_job']}").json()
+    assert job["kind"] == "seed" and job["payload"] == {"count": 40}
+    assert job["status"] == "pending" and job["attempts"] == 0
+    before = row_counts(pulley_db)
+    assert_problem(api.post("/objects/pulley/seed", json={"count": 0}), 422, "count")
+    assert_problem(api.post("/objects/nothing/seed", json={"count": 10}), 404, "object_id")
+    assert row_counts(pulley_db) == before
+    assert_problem(api.get("/jobs/not-a-job"), 404, "job_id")

@@ -1,0 +1,156 @@
+"""Ranking sampled grasps: best first, diverse, `min_score`, the unranked fallback, and the
+sampler ranking with a real exported evaluator."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from grasp import quaternion as quat
+from service.ranking import check_evaluator, evaluator_scorer, rank, select
+from service.registry import load_decoder, stable_planes
+from service.sampler import TablePlane, default_sampler_config, sample
+from tests.service.factories import pulley_model, pulley_planes, tiny_decoder_onnx
+from training.evaluator import default_evaluator_config, export_evaluator, fit_evaluator
+from training.outcomes import labelled_from_arrays
+
+DOWN = quat.from_axis_angle([1.0, 0.0, 0.0], math.pi)
+"""Approach straight down (-z of F_obj)."""
+
+
+def grasp(
+    x: float, y: float = 0.0, z: float = 0.1, q: np.ndarray = DOWN, spread: float = 0.0
+) -> np.ndarray:
+    return np.array([x, y, z, *quat.canonical(q), spread])
+
+
+def clusters() -> tuple[np.ndarray, np.ndarray]:
+    """Nine grasps in three tight clusters (1-3 mm apart inside a cluster, 5 cm between
+    clusters); cluster A holds the five best scores, then B, then C."""
+    rows, scores = [], []
+    for centre, base in ((0.0, 0.9), (0.05, 0.6), (0.10, 0.3)):
+        for k in range(3):
+            rows.append(grasp(centre + 0.001 * k))
+            scores.append(base - 0.01 * k)
+    rows += [grasp(0.003), grasp(0.002, 0.001)]  # two more near-copies of A's best
+    scores += [0.88, 0.87]
+    return np.array(rows), np.array(scores)
+
+
+def test_best_n_are_distinct_grasps_not_copies_of_the_best() -> None:
+    grasps, scores = clusters()
+    naive = np.argsort(-scores)[:3]
+    assert np.ptp(grasps[naive, 0]) < 0.005  # plain top-3: three copies of cluster A
+    picked = rank(grasps, scores, 3)
+    assert picked.tolist() == [0, 3, 6]  # the best of A, of B and of C, best first
+    assert np.all(np.diff(scores[picked]) < 0)
+
+
+def test_orientation_and_spread_make_a_grasp_distinct() -> None:
+    turned = quat.multiply(quat.from_axis_angle([0.0, 0.0, 1.0], math.radians(40)), DOWN)
+    grasps = np.array(
+        [grasp(0.0), grasp(0.001), grasp(0.0, q=turned), grasp(0.0, spread=math.pi / 2)]
+    )
+    scores = np.array([0.9, 0.8, 0.7, 0.6])
+    assert rank(grasps, scores, 3).tolist() == [0, 2, 3]
+    # q and -q are the same rotation: a flipped sign is still a near-copy.
+    flipped = grasps.copy()
+    flipped[1, 3:7] *= -1.0
+    assert 1 not in rank(flipped, scores, 3).tolist()
+
+
+def test_near_copies_fill_up_to_n_only_after_every_distinct_grasp() -> None:
+    grasps, scores = clusters()
+    chosen = select(grasps, scores, 5)
+    assert chosen.indices.tolist() == [0, 3, 6, 1, 2]  # distinct first, then the next best
+    assert chosen.near_copies == 2
+    assert any("near-copies" in note for note in chosen.notes(None))
+    strict = select(grasps, scores, 5, fill=False)
+    assert strict.indices.tolist() == [0, 3, 6] and strict.near_copies == 0
+
+
+def test_min_score_drops_low_scores_and_says_so() -> None:
+    grasps, scores = clusters()
+    chosen = select(grasps, scores, 4, min_score=0.55)
+    assert all(scores[i] >= 0.55 for i in chosen.indices)
+    assert chosen.below_min_score == 3  # cluster C
+    assert chosen.indices.tolist()[:2] == [0, 3]
+    none = select(grasps, scores, 4, min_score=0.95)
+    assert none.indices.size == 0
+    notes = " ".join(none.notes(0.95))
+    assert "11 of 11 scored candidates were below min_score 0.95" in notes
+    assert "0 of 4 grasps passed" in notes
+
+
+def test_without_scores_the_order_is_kept_unranked() -> None:
+    grasps, _ = clusters()
+    chosen = select(grasps, None, 4, min_score=0.5)
+    assert chosen.indices.tolist() == [0, 1, 2, 3] and not chosen.ranked
+    assert rank(grasps, None, 50).tolist() == list(range(11))
+
+
+def test_nan_scores_rank_last() -> None:
+    grasps, scores = clusters()
+    scores[3] = np.nan
+    assert rank(grasps, scores, 3).tolist() == [0, 4, 6]
+
+
+def test_mismatched_scores_are_refused() -> None:
+    grasps, scores = clusters()
+    with pytest.raises(ValueError, match="10 scores for 11 grasps"):
+        rank(grasps, scores[:10], 3)
+
+
+def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
+    decoder = load_decoder(
+        tiny_decoder_onnx("pulley", pulley_planes()),
+        object_id="pulley",
+        version=1,
+        sha256="x",
+        planes=stable_planes(pulley_model().metadata_json()),
+    )
+    plane = np.asarray(pulley_planes()[0])
+    table = TablePlane(plane=plane, stable_pose=0)
+    # An evaluator that learnt "wide spread succeeds, mostly" from labelled decoder samples
+    # (15 % of the labels flipped, so its scores are graded, not all 0 or 1).
+    pool = sample(decoder, table, 600, seed=1)
+    labels = (pool.grasps[:, 7] > 0.6) ^ (np.random.default_rng(0).random(600) < 0.15)
+    labelled = labelled_from_arrays(pool.grasps, np.tile(plane, (600, 1)), labels)
+    result = fit_evaluator(labelled, replace(default_evaluator_config(), max_epochs=60))
+    path = export_evaluator(result, tmp_path / "pulley.evaluator.onnx", "pulley").path
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    check_evaluator(session, pulley_planes())  # what the registry runs before serving it
+    with pytest.raises(ValueError, match="an evaluator takes inputs"):
+        check_evaluator(decoder.session, pulley_planes())
+    scorer = evaluator_scorer(session)
+
+    unranked = sample(decoder, table, 16, seed=5)
+    ranked = sample(decoder, table, 16, seed=5, scorer=scorer)
+    assert not unranked.ranked and unranked.scores is None
+    assert ranked.ranked and ranked.grasps.shape == (16, 8) and ranked.scores is not None
+    np.testing.assert_allclose(ranked.scores, scorer(ranked.grasps, plane), atol=1e-6)
+    assert ranked.scores.mean() > scorer(unranked.grasps, plane).mean()
+    assert ranked.decoded >= 16 * default_sampler_config().rank_oversample
+    assert "near-copies" not in (ranked.detail or "")
+    picked = ranked.grasps
+    for i in range(16):  # so no two returned grasps are near-copies
+        others = np.delete(np.arange(16), i)
+        close = np.linalg.norm(picked[others, :3] - picked[i, :3], axis=1) < 0.01
+        same = np.degrees(quat.angle_between(picked[others, 3:7], picked[i, 3:7])) < 15.0
+        spread = np.degrees(np.abs(picked[others, 7] - picked[i, 7])) < 15.0
+        assert not np.any(close & same & spread)
+
+    # The same seed and batch sizes decode the very candidates the ranked call scored.
+    candidates = sample(decoder, table, 64, seed=5)
+    every = scorer(candidates.grasps, plane)
+    assert ranked.scores[0] == pytest.approx(every.max(), abs=1e-9)
+    threshold = float(np.sort(every)[-5])
+    strict = sample(decoder, table, 16, seed=5, scorer=scorer, min_score=threshold)
+    assert strict.scores is not None and 1 <= strict.grasps.shape[0] <= 5
+    assert np.all(strict.scores >= threshold) and not strict.complete
+    assert "59 of 64 scored candidates were below min_score" in (strict.detail or "")

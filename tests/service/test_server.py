@@ -1,0 +1,260 @@
+"""The real thing: `python -m service` in a subprocess (uvicorn on a free port, its own SQLite
+file, the demo bootstrap), driven over HTTP with `service.client.GraspClient`."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from db.engine import make_engine, session_factory
+from db.queue import claim_candidates, claim_jobs, complete_candidate, complete_job
+from service.client import GraspClient, ProblemError, ServiceUnreachable
+from tests.service.factories import add_decoder, pulley_planes, synthetic_primitives
+
+ROOT = Path(__file__).resolve().parents[2]
+START_TIMEOUT_S = 60.0
+
+OUTCOME = {
+    "success": True, "reason": "success", "lift_height_m": 0.15, "slip_m": 0.001,
+    "slip_deg": 0.5, "contacts": 3, "sim_seconds": 3.0, "wall_seconds": 0.5,
+    "sim_version": "mujoco-test",
+}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class Server:
+    def __init__(self, url: str, database_url: str, process: subprocess.Popen[bytes], log: Path):
+        self.url, self.database_url, self.process, self.log = url, database_url, process, log
+
+    def client(self, token: str | None = None) -> GraspClient:
+        return GraspClient(self.url, token=token, timeout_s=10.0, backoff_s=0.05)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    folder = tmp_path_factory.mktemp("server")
+    database_url = f"sqlite:///{folder / 'hgg.db'}"
+    port = free_port()
+    env = dict(
+        os.environ,
+        HGG_DATABASE_URL=database_url,
+        HGG_PORT=str(port),
+        HGG_MODEL_REFRESH_S="0.2",
+        HGG_BOOTSTRAP_DEMO="true",
+    )
+    log = folder / "server.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    server = Server(f"http://127.0.0.1:{port}", database_url, process, log)
+    deadline = time.monotonic() + START_TIMEOUT_S
+    with server.client() as probe:
+        while not probe.healthy():
+            if process.poll() is not None or time.monotonic() > deadline:
+                process.kill()
+                pytest.fail(f"the service did not start:\n{log.read_text()[-3000:]}")
+            time.sleep(0.2)
+    yield server
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+
+
+@pytest.fixture(scope="module")
+def pulley_version(server: Server, decoders: tuple[bytes, bytes]) -> Callable[[int], int]:
+    """Stores the test decoders (inactive) in the server's database; maps 1 and 2 to their
+    version numbers there (a committed decoder may already be version 1)."""
+    engine = make_engine(server.database_url)
+    try:
+        versions = [add_decoder(engine, onnx, activate=False) for onnx in decoders]
+    finally:
+        engine.dispose()
+    return lambda which: versions[which - 1]
+
+
+def test_the_demo_bootstrap_registered_the_bundled_objects(server: Server) -> None:
+    with server.client() as client:
+        ids = [o.id for o in client.objects().objects]
+        assert {"bent_pipe", "cinder_block", "pulley"} <= set(ids)
+        assert client.ready().status == "ready"
+        pulley = client.get_object("pulley")
+        assert [p.index for p in pulley.stable_poses] == [0, 1]
+    assert "HGG grasp service on http://127.0.0.1" in server.log.read_text()
+
+
+def test_sample_over_http(server: Server, pulley_version: Callable[[int], int]) -> None:
+    with server.client() as client:
+        activated = client.activate("pulley", pulley_version(1))
+        assert activated.serving and activated.active
+        first = client.sample("pulley", stable_pose=0, n=8, seed=11)
+        again = client.sample("pulley", stable_pose=0, n=8, seed=11)
+        assert first.model_version == pulley_version(1) and len(first.grasps) == 8
+        assert first.grasps == again.grasps and first.complete
+        by_plane = client.sample("pulley", table_plane=first.table_plane, n=8, seed=11)
+        assert by_plane.stable_pose == 0 and by_plane.grasps == first.grasps
+
+        with pytest.raises(ProblemError) as error:
+            client.sample("pulley", stable_pose=9)
+        assert error.value.status == 422 and error.value.field == "stable_pose"
+        assert error.value.problem["type"] == "/problems/unknown-stable-pose"
+        with pytest.raises(ProblemError) as missing:
+            client.sample("nothing", stable_pose=0)
+        assert missing.value.status == 404
+
+
+def test_validate_and_wait_for_the_outcomes(
+    server: Server, pulley_version: Callable[[int], int]
+) -> None:
+    with server.client() as client:
+        client.activate("pulley", pulley_version(1))
+        queued = client.validate("pulley", stable_pose=1, n=3, seed=4)
+        ids = [g.id for g in queued.grasps if g.id is not None]
+        assert len(ids) == 3
+        with pytest.raises(TimeoutError, match="3 of 3 grasps not finished"):
+            client.wait(ids, timeout_s=0.3, poll_s=0.1)
+
+        def sim_worker() -> None:  # what `python -m sim_worker` does, minus the simulator
+            engine = make_engine(server.database_url)
+            try:
+                with session_factory(engine).begin() as session:
+                    for candidate in claim_candidates(session, "worker-t", limit=10):
+                        complete_candidate(session, candidate.id, "worker-t", OUTCOME)
+            finally:
+                engine.dispose()
+
+        worker = threading.Timer(0.3, sim_worker)
+        worker.start()
+        records = client.wait(ids, timeout_s=20, poll_s=0.1)
+        worker.join()
+        assert set(records) == set(ids)
+        assert all(r.status == "done" and r.outcome and r.outcome.success for r in records.values())
+
+
+def test_upload_primitives_and_follow_the_training_job(server: Server) -> None:
+    rows, poses, types = synthetic_primitives(pulley_planes(), per_plane=4)
+    items = [
+        {"position": r[:3].tolist(), "quaternion": r[3:7].tolist(), "spread": float(r[7]),
+         "stable_pose": p, "grasp_type": t}
+        for r, p, t in zip(rows, poses, types, strict=True)
+    ]
+    with server.client() as client:
+        accepted = client.upload_primitives("pulley", items)
+        assert accepted.stored == 8
+        job = client.get_job(accepted.training_job)
+        assert job.kind == "train" and job.status == "pending"
+        with pytest.raises(TimeoutError, match="still pending"):
+            client.wait_job(job.id, timeout_s=0.3, poll_s=0.1)
+        engine = make_engine(server.database_url)
+        try:
+            with session_factory(engine).begin() as session:
+                (claimed,) = claim_jobs(session, "trainer-t", kinds=["train"])
+                complete_job(session, claimed.id, "trainer-t", {"model_version": 7})
+        finally:
+            engine.dispose()
+        finished = client.wait_job(job.id, timeout_s=10, poll_s=0.1)
+        assert finished.status == "done" and finished.result == {"model_version": 7}
+
+
+def test_requests_during_swaps_over_http_all_succeed(
+    server: Server, pulley_version: Callable[[int], int]
+) -> None:
+    statuses: list[int] = []
+    stop = threading.Event()
+
+    def cell() -> None:
+        with server.client() as client:
+            while not stop.is_set():
+                try:
+                    statuses.append(len(client.sample("pulley", stable_pose=0, n=32).grasps))
+                except ProblemError as exc:
+                    statuses.append(-exc.status)
+
+    threads = [threading.Thread(target=cell) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    try:
+        with server.client() as operator:
+            for i in range(8):
+                operator.activate("pulley", pulley_version(1 + i % 2))
+                time.sleep(0.05)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=30)
+    assert len(statuses) > 20
+    assert all(s > 0 for s in statuses), sorted(set(statuses))
+
+
+def test_the_first_token_closes_open_mode(server: Server) -> None:
+    env = dict(os.environ, HGG_DATABASE_URL=server.database_url)
+    made = subprocess.run(
+        [sys.executable, "-m", "service", "token", "create", "--role", "cell", "--name", "c1"],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=60, check=False,
+    )
+    assert made.returncode == 0, made.stderr
+    token = made.stdout.strip()
+    assert len(token) >= 40 and "shown only this once" in made.stderr
+    with server.client() as anonymous:
+        deadline = time.monotonic() + 10
+        while True:
+            try:
+                anonymous.objects()
+            except ProblemError as exc:
+                assert exc.status == 401
+                break
+            assert time.monotonic() < deadline, "open mode did not end"
+            time.sleep(0.1)
+    with server.client(token) as cell:
+        assert {o.id for o in cell.objects().objects} >= {"pulley"}
+        with pytest.raises(ProblemError) as error:
+            cell.register_asset("pulley", object_id="pulley-copy")
+        assert error.value.status == 403
+
+
+def test_an_unreachable_service_is_reported_after_retries() -> None:
+    port = free_port()  # nothing listens there now
+    with GraspClient(f"http://127.0.0.1:{port}", retries=2, backoff_s=0.01) as client:
+        assert client.healthy() is False
+        started = time.monotonic()
+        with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
+            client.objects()
+        assert time.monotonic() - started < 5
+
+
+def test_bad_configuration_exits_2_with_one_line(tmp_path: Path) -> None:
+    env = dict(os.environ, HGG_DATABASE_URL=f"sqlite:///{tmp_path / 'x.db'}", HGG_HOST="0.0.0.0",
+               HGG_BOOTSTRAP_DEMO="false")
+    refused = subprocess.run(
+        [sys.executable, "-m", "service"], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=60, check=False,
+    )
+    assert refused.returncode == 2
+    assert refused.stderr.strip().splitlines()[-1].startswith(
+        "python -m service: error: refusing to serve on 0.0.0.0 without API tokens"
+    )
+    assert "Traceback" not in refused.stderr
+    bad_port = subprocess.run(
+        [sys.executable, "-m", "service", "serve", "--port", "http"], cwd=ROOT,
+        capture_output=True, text=True, timeout=60, check=False,
+    )
+    assert bad_port.returncode == 2 and len(bad_port.stderr.strip().splitlines()) == 1

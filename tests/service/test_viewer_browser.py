@@ -1,0 +1,379 @@
+"""The web viewer (`/`) in headless Chromium against a real `python -m service` process.
+
+One service (temp SQLite holding the pulley and a tiny trained decoder) and one browser serve
+the module; the token test starts its own service, since a token ends open mode. The sim
+worker pool and the trainer run as real subprocesses where a test needs them. Screenshots go
+to `test-artifacts/` (ignored by git) for a person to look at.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from selenium.webdriver.common.by import By
+from selenium.webdriver.common.keys import Keys
+from selenium.webdriver.support.ui import Select
+
+from db.engine import make_engine, session_factory
+from db.tokens import create_token
+from grasp import gripper
+from service.routes.viewer import WEB_DIST
+from service.web.browser import (
+    REPO_ROOT,
+    body_data,
+    canvas_png,
+    changed_share,
+    chromium,
+    console_errors,
+    frames,
+    image_stats,
+    missing_browser,
+    open_viewer,
+    page_errors,
+    sample_grasps,
+    service_process,
+    wait_until,
+)
+from tests.service.factories import add_decoder, add_object, pulley_planes, synthetic_primitives
+
+pytestmark = pytest.mark.timeout(300)
+
+ARTIFACTS = REPO_ROOT / "test-artifacts"
+PAGE_TIMEOUT_S = 60.0
+SIM_TIMEOUT_S = 120.0
+SERVICE_ENV = {"HGG_BOOTSTRAP_DEMO": "false", "HGG_LOG_LEVEL": "warning"}
+PULLEY_THICKNESS_M = 0.03
+"""The pulley asset's extent along its axis (assets/build.py)."""
+
+
+@dataclass(frozen=True)
+class LiveService:
+    base_url: str
+    database_url: str
+
+
+def _pulley_database(template: Path, path: Path, decoder: bytes) -> str:
+    shutil.copyfile(template, path)
+    url = f"sqlite:///{path}"
+    engine = make_engine(url)
+    try:
+        add_object(engine)
+        add_decoder(engine, decoder)
+    finally:
+        engine.dispose()
+    return url
+
+
+@pytest.fixture(scope="module")
+def browser_ready() -> None:
+    why = missing_browser()
+    if why is not None:
+        pytest.fail(f"the viewer's browser tests need Chromium: {why} (make install adds it)")
+    if not (WEB_DIST / "index.html").is_file():
+        pytest.fail(f"the viewer is not built ({WEB_DIST} is missing): run `make web`")
+
+
+@pytest.fixture(scope="module")
+def service(
+    browser_ready: None,
+    migrated_templates: Any,
+    decoders: tuple[bytes, bytes],
+    tmp_path_factory: pytest.TempPathFactory,
+) -> Iterator[LiveService]:
+    root = tmp_path_factory.mktemp("viewer")
+    url = _pulley_database(migrated_templates.sqlite_template(), root / "hgg.db", decoders[0])
+    with service_process(url, env=SERVICE_ENV, log_path=root / "service.log") as base_url:
+        yield LiveService(base_url, url)
+
+
+@pytest.fixture(scope="module")
+def browser(browser_ready: None) -> Iterator[Any]:
+    with chromium() as driver:
+        yield driver
+
+
+@pytest.fixture
+def page(browser: Any, service: LiveService) -> Any:
+    """The browser on a fresh copy of the page: no token, the console drained."""
+    browser.get(f"{service.base_url}/viewer/gripper.json")
+    browser.execute_script("sessionStorage.clear()")
+    console_errors(browser)
+    return browser
+
+
+def _artifact(driver: Any, name: str) -> Path:
+    ARTIFACTS.mkdir(exist_ok=True)
+    path = ARTIFACTS / name
+    driver.save_screenshot(str(path))
+    return path
+
+
+def _row_labels(driver: Any) -> list[str]:
+    return [
+        str(label)
+        for label in driver.execute_script(
+            "return [...document.querySelectorAll('#grasp-list tr.grasp-row td:last-child')]"
+            ".map(c => c.textContent.trim())"
+        )
+    ]
+
+
+def _wait_for_frame_after(driver: Any, before: int) -> None:
+    wait_until(driver, lambda d: frames(d) > before, PAGE_TIMEOUT_S, "the view to redraw")
+
+
+# ---------------------------------------------------------------------------- over HTTP
+
+
+def test_page_and_bundle_are_served_with_their_content_types(service: LiveService) -> None:
+    with httpx.Client(base_url=service.base_url, timeout=10.0) as http:
+        page = http.get("/")
+        assert page.status_code == 200
+        assert page.headers["content-type"] == "text/html; charset=utf-8"
+        assert "default-src 'self'" in page.headers["content-security-policy"]
+        assert '<script type="module" src="/viewer/app.js">' in page.text
+        assert http.head("/").status_code == 200
+
+        script = http.get("/viewer/app.js")
+        assert script.status_code == 200
+        assert script.headers["content-type"] == "text/javascript; charset=utf-8"
+        assert len(script.content) > 100_000  # three.js is bundled, not fetched from a CDN
+        style = http.get("/viewer/app.css")
+        assert style.headers["content-type"] == "text/css; charset=utf-8"
+
+        for name in ("nothing.js", "..%2F..%2Froutes%2Fviewer.py", "index.html"):
+            missing = http.get(f"/viewer/{name}")
+            assert missing.status_code == 404, name
+            assert missing.headers["content-type"] == "application/problem+json"
+
+        dims = http.get("/viewer/gripper.json").json()
+        assert dims["palm_radius_m"] == gripper.PALM_RADIUS_M
+        assert dims["knuckle_length_m"] == gripper.KNUCKLE_LENGTH_M
+        assert dims["proximal_length_m"] + dims["distal_length_m"] == pytest.approx(
+            gripper.PROXIMAL_LENGTH_M + gripper.DISTAL_LENGTH_M
+        )
+        assert dims["pre_grasp_distance_m"] == gripper.PRE_GRASP_DISTANCE_M
+
+
+def test_an_unbuilt_viewer_answers_with_a_problem_that_says_what_to_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service import errors
+    from service.routes import viewer
+
+    monkeypatch.setattr(viewer, "WEB_DIST", tmp_path / "dist")
+    app = FastAPI()
+    errors.install(app)
+    app.include_router(viewer.router)
+    with TestClient(app) as client:
+        for path in ("/", "/viewer/app.js"):
+            response = client.get(path)
+            assert response.status_code == 503, path
+            assert response.headers["content-type"] == "application/problem+json"
+            assert "make web" in response.json()["detail"]
+
+
+# ------------------------------------------------------------------------- in a browser
+
+
+def test_viewer_shows_the_pulley_and_draws_n_sampled_grasps(
+    page: Any, service: LiveService
+) -> None:
+    n = 8
+    open_viewer(page, service.base_url, "pulley", 1, PAGE_TIMEOUT_S)
+    _wait_for_frame_after(page, 0)
+    empty = canvas_png(page)
+    rows = sample_grasps(page, n, PAGE_TIMEOUT_S)
+    drawn = canvas_png(page)
+    _artifact(page, "viewer_browser.png")
+
+    assert rows == n
+    assert body_data(page, "grasps") == str(n)
+    assert page_errors(page) == []
+    assert console_errors(page) == []
+    # WebGL drew something: many colours (shaded mesh, table, grid), not a blank canvas.
+    empty_stats = image_stats(empty)
+    assert empty_stats.colors > 100, empty_stats
+    assert empty_stats.non_background_share > 0.05, empty_stats
+    # ... and the hands changed a good part of the picture.
+    share = changed_share(empty, drawn)
+    assert share > 0.02, f"only {share:.3%} of the canvas changed after drawing {n} grasps"
+
+    # A row click selects that grasp and shows its numbers.
+    page.find_elements(By.CSS_SELECTOR, "#grasp-list tr.grasp-row")[2].click()
+    card = page.find_element(By.ID, "details-card")
+    wait_until(page, lambda d: card.is_displayed(), PAGE_TIMEOUT_S, "the grasp's details")
+    text = card.text
+    assert "#3" in text and "position" in text and "spread" in text and "approach" in text
+
+
+def test_the_object_rests_on_the_table_in_each_stable_pose(page: Any, service: LiveService) -> None:
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    poses = Select(page.find_element(By.ID, "pose-select"))
+    seen = []
+    for pose in ("0", "1"):
+        poses.select_by_value(pose)
+        bounds = page.execute_script("return window.hggViewer.objectBounds()")
+        seen.append((pose, bounds))
+        # The pose's plane is the table: the lowest point of the mesh is on z = 0.
+        assert abs(bounds["min"][2]) < 5e-4, seen
+        assert bounds["max"][2] == pytest.approx(PULLEY_THICKNESS_M, abs=1e-3), seen
+    assert "pose=1" in page.current_url
+
+
+def test_the_page_draws_the_hand_of_grasp_gripper(page: Any, service: LiveService) -> None:
+    page.get(f"{service.base_url}/")
+    wait_until(page, lambda d: body_data(d, "ready") == "1", PAGE_TIMEOUT_S, "the page")
+    for spread in (0.0, math.pi / 6, math.pi / 4, 1.0, math.pi / 2):
+        drawn = page.execute_script("return window.hggViewer.fingerBases(arguments[0])", spread)
+        for js, py in zip(drawn, gripper.finger_bases(spread), strict=True):
+            assert js["finger"] == py.finger
+            assert js["position"] == pytest.approx(py.position, abs=1e-12)
+            assert js["closing"] == pytest.approx(py.closing, abs=1e-12)
+
+
+def test_validated_grasps_go_from_pending_to_their_outcome(
+    page: Any, service: LiveService, tmp_path: Path
+) -> None:
+    n = 4
+    open_viewer(page, service.base_url, "pulley", 1, PAGE_TIMEOUT_S)
+    assert sample_grasps(page, n, PAGE_TIMEOUT_S, validate=True) == n
+    # No worker runs yet: every candidate is queued.
+    assert _row_labels(page) == ["pending"] * n
+
+    log = tmp_path / "sim.log"
+    with log.open("wb") as sink:
+        pool = subprocess.Popen(
+            [sys.executable, "-m", "sim_worker", "pool", "--workers", "1",
+             "--trial-profile", "fast", "--exit-when-idle"],
+            cwd=REPO_ROOT,
+            env={**os.environ, "HGG_DATABASE_URL": service.database_url, "MUJOCO_GL": "egl"},
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            wait_until(
+                page,
+                lambda d: all(label not in ("pending", "running") for label in _row_labels(d)),
+                SIM_TIMEOUT_S,
+                "the sim workers' outcomes",
+            )
+        finally:
+            pool.terminate()
+            pool.wait(timeout=30)
+    _artifact(page, "viewer_validated.png")
+
+    # Each row says what GET /grasps/{id} says.
+    grasp_ids = [
+        row.get_attribute("data-grasp-id")
+        for row in page.find_elements(By.CSS_SELECTOR, "#grasp-list tr.grasp-row")
+    ]
+    assert len(grasp_ids) == n
+    with httpx.Client(base_url=service.base_url, timeout=10.0) as http:
+        records = [http.get(f"/grasps/{gid}").json() for gid in grasp_ids]
+    expected = [
+        "trial error" if r["status"] == "failed"
+        else "success" if r["outcome"]["success"] else r["outcome"]["reason"]
+        for r in records
+    ]
+    assert _row_labels(page) == expected
+    assert page_errors(page) == []
+    assert console_errors(page) == []
+
+
+def test_a_token_typed_into_the_page_is_sent_as_bearer(
+    browser: Any,
+    migrated_templates: Any,
+    decoders: tuple[bytes, bytes],
+    tmp_path: Path,
+) -> None:
+    url = _pulley_database(migrated_templates.sqlite_template(), tmp_path / "hgg.db", decoders[0])
+    engine = make_engine(url)
+    with session_factory(engine).begin() as session:
+        token = create_token(session, "cell", "viewer-test")
+    engine.dispose()
+    with service_process(url, env=SERVICE_ENV, log_path=tmp_path / "service.log") as base_url:
+        browser.get(f"{base_url}/viewer/gripper.json")
+        browser.execute_script("sessionStorage.clear()")
+        browser.get(f"{base_url}/")
+        wait_until(browser, lambda d: body_data(d, "ready"), PAGE_TIMEOUT_S, "the page")
+        # Without a token the API's problem+json is shown, not swallowed.
+        shown = page_errors(browser)
+        assert any("401" in e and "bearer token" in e for e in shown), shown
+        assert "tokens required" in browser.find_element(By.ID, "service-status").text
+
+        field = browser.find_element(By.ID, "token")
+        field.send_keys(token, Keys.TAB)
+        wait_until(
+            browser,
+            lambda d: body_data(d, "object") == "pulley" and body_data(d, "mesh") == "ready",
+            PAGE_TIMEOUT_S,
+            "the pulley, with the token",
+        )
+        assert page_errors(browser) == []
+        assert browser.execute_script("return sessionStorage.getItem('hgg.token')") == token
+        assert sample_grasps(browser, 3, PAGE_TIMEOUT_S) == 3
+        console_errors(browser)  # the 401s before the token was typed
+
+
+def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
+    page: Any, service: LiveService, tmp_path: Path
+) -> None:
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    upload = page.find_element(By.ID, "primitives-file")
+    button = page.find_element(By.ID, "primitives-button")
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("x,y,z\n0.1,0.2,0.3\n")
+    upload.send_keys(str(bad))
+    button.click()
+    wait_until(page, lambda d: page_errors(d), PAGE_TIMEOUT_S, "the CSV error")
+    assert "header lacks qx" in page_errors(page)[0]
+
+    rows, poses, types = synthetic_primitives(pulley_planes(), per_plane=20, seed=3)
+    good = tmp_path / "pulley.csv"
+    with good.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["x", "y", "z", "qx", "qy", "qz", "qw", "theta",
+                         "a", "b", "c", "d", "stable_pose", "grasp_type"])
+        for row, pose, kind in zip(rows, poses, types, strict=True):
+            writer.writerow([*row.tolist(), pose, kind])
+    upload.send_keys(str(good))
+    button.click()
+    status = (By.CSS_SELECTOR, "#job-status dl")
+    wait_until(page, lambda d: d.find_elements(*status), PAGE_TIMEOUT_S, "the training job")
+    assert f"{len(rows)} primitives stored" in page.find_element(By.ID, "job-status").text
+    assert page.find_element(*status).get_attribute("data-status") == "pending"
+
+    with (tmp_path / "train.log").open("wb") as sink:
+        trainer = subprocess.run(
+            [sys.executable, "-m", "training", "worker", "--once",
+             "--trial-profile", "fast", "--quick-sim-grasps", "4"],
+            cwd=REPO_ROOT,
+            env={**os.environ, "HGG_DATABASE_URL": service.database_url, "MUJOCO_GL": "egl"},
+            stdout=sink,
+            stderr=subprocess.STDOUT,
+            timeout=240,
+        )
+    assert trainer.returncode == 0, (tmp_path / "train.log").read_text()[-2000:]
+    wait_until(
+        page,
+        lambda d: d.find_element(*status).get_attribute("data-status") == "done",
+        PAGE_TIMEOUT_S,
+        "the page to see the job done",
+    )
+    assert "100 %" in page.find_element(By.ID, "job-status").text
