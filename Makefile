@@ -25,8 +25,19 @@ system-deps:
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libegl-mesa0 libgl1; \
 	fi
 
+# The whole system on SQLite (HGG_DATABASE_URL, default sqlite:///data/hgg.db): the API at
+# http://$(HGG_HOST):$(HGG_PORT) (bootstraps the demo objects, primitives and decoders on an
+# empty database), the sim worker pool and the trainer. Ctrl-C stops all three cleanly.
+HGG_SIM_WORKERS ?= 2
+export HGG_SIM_WORKERS
 run: install
-	$(PY) -m sim_worker trial --object pulley --stable-pose 0 --demo
+	@mkdir -p data
+	$(PY) -m db.migrate upgrade
+	@trap 'kill -TERM $$api $$pool $$trainer 2>/dev/null; wait' INT TERM; \
+	$(PY) -m sim_worker pool & pool=$$!; \
+	$(PY) -m training worker & trainer=$$!; \
+	$(PY) -m service & api=$$!; \
+	wait $$api; kill -TERM $$pool $$trainer 2>/dev/null; wait
 
 lint: install
 	$(VENV)/bin/ruff check .

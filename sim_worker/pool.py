@@ -118,8 +118,8 @@ RESTART_STABLE_S = 60.0
 
 def fast_trial_config() -> TrialConfig:
     """The `fast` profile: the section 6 protocol with its phases about 3x shorter in simulated
-    time (1.1 s instead of 3.6 s of a successful trial). Real physics, real contacts; for tests
-    and benchmarks only, never for metrics (see the module docstring)."""
+    time (about 1.1 s instead of 3.2 s for a successful trial). Real physics, real contacts;
+    for tests and benchmarks only, never for metrics (see the module docstring)."""
     from sim_worker.trial import default_trial_config
 
     return replace(
@@ -221,18 +221,27 @@ class PoolSettings(BaseSettings):
 
 
 class StopFlag:
-    """Stop requested for this process (its own signal) or for the whole pool (the shared
-    event the supervisor sets). `wait` sleeps until either, in short slices."""
+    """Stop requested for this process (its own signal), for the whole pool (the shared event
+    the supervisor sets), or the supervisor is gone (`parent_pid` is no longer the parent: it
+    was killed outright, and nobody would stop or replace this worker). `wait` sleeps until
+    one of them, in short slices."""
 
-    def __init__(self, shared: ProcessEvent | None = None) -> None:
+    def __init__(self, shared: ProcessEvent | None = None, parent_pid: int | None = None) -> None:
         self.local = threading.Event()
         self.shared = shared
+        self.parent_pid = parent_pid
 
     def set(self) -> None:
         self.local.set()
 
     def is_set(self) -> bool:
-        return self.local.is_set() or (self.shared is not None and self.shared.is_set())
+        if self.local.is_set() or (self.shared is not None and self.shared.is_set()):
+            return True
+        if self.parent_pid is not None and os.getppid() != self.parent_pid:
+            log.warning("the pool supervisor (pid %d) is gone; stopping", self.parent_pid)
+            self.local.set()
+            return True
+        return False
 
     def wait(self, seconds: float) -> bool:
         deadline = time.monotonic() + max(seconds, 0.0)
@@ -347,23 +356,38 @@ class BatchState:
     """The ids of one claim, shared with the heartbeat thread (under `lock`)."""
 
     held: set[str]
-    """Claimed and not yet written (run or not)."""
+    """Claimed and not yet written (run or not): the leases to extend."""
+    unrun: set[str]
+    """Claimed and not started: the ones to skip if another worker takes them over."""
     lost: set[str] = field(default_factory=set)
-    """Taken over by another worker after this one's lease expired."""
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @classmethod
+    def of(cls, ids: Iterable[str]) -> BatchState:
+        ids = set(ids)
+        return cls(held=set(ids), unrun=set(ids))
 
     def snapshot(self) -> set[str]:
         with self.lock:
             return set(self.held)
 
+    def start(self, candidate_id: str) -> bool:
+        """Mark a candidate as started; False when it was taken over (skip it)."""
+        with self.lock:
+            self.unrun.discard(candidate_id)
+            return candidate_id not in self.lost
+
     def mark_written(self, candidate_id: str) -> None:
         with self.lock:
             self.held.discard(candidate_id)
 
-    def mark_lost(self, ids: set[str]) -> None:
+    def mark_lost(self, ids: set[str]) -> int:
+        """Record ids the heartbeat no longer holds; returns how many of them were not
+        started (a started one is written anyway: the first outcome wins)."""
         with self.lock:
-            gone = ids & self.held
+            gone = ids & self.unrun
             self.lost |= gone
+            return len(gone)
 
     def is_lost(self, candidate_id: str) -> bool:
         with self.lock:
@@ -404,13 +428,12 @@ class Heartbeat(threading.Thread):
                 log.warning("%s: heartbeat failed: %s", self.worker_id, describe_error(exc))
                 continue
             self.beats += 1
-            lost = ids - held
+            lost = self.state.mark_lost(ids - held)
             if lost:
-                self.state.mark_lost(lost)
                 log.warning(
                     "%s: %d candidate(s) of the batch were taken over by another worker",
                     self.worker_id,
-                    len(lost),
+                    lost,
                 )
 
     def stop(self) -> None:
@@ -519,7 +542,7 @@ class SimWorker:
     def run_batch(self, claimed: list[ClaimedCandidate]) -> BatchReport:
         started = time.perf_counter()
         report = BatchReport(size=len(claimed))
-        state = BatchState(held={c.id for c in claimed})
+        state = BatchState.of(c.id for c in claimed)
         beat = Heartbeat(
             self.sessions, self.worker_id, state, self.settings.lease_s, self.settings.heartbeat_s
         )
@@ -531,12 +554,11 @@ class SimWorker:
             for candidate in claimed:
                 if self.stop.is_set():
                     break
-                if state.is_lost(candidate.id):
+                ran.add(candidate.id)
+                if not state.start(candidate.id):
                     report.skipped += 1
-                    ran.add(candidate.id)
                     continue
                 write = self._trial(candidate, runners, report)
-                ran.add(candidate.id)
                 pending.append(write)
                 self._flush(pending, state, block=False)
             self._flush(pending, state, block=True)
@@ -751,11 +773,13 @@ def configure_logging(level: str) -> None:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # imported by mujoco's renderer
 
 
-def worker_process(settings_data: dict[str, Any], index: int, shared: ProcessEvent) -> None:
+def worker_process(
+    settings_data: dict[str, Any], index: int, shared: ProcessEvent, parent_pid: int
+) -> None:
     """Entry point of a spawned worker process."""
     settings = PoolSettings(**settings_data)
     configure_logging(settings.log_level)
-    stop = StopFlag(shared)
+    stop = StopFlag(shared, parent_pid)
     _install_stop_handlers(stop)
     code = SimWorker(settings, index, stop).run()
     raise SystemExit(code)
@@ -787,7 +811,7 @@ def run_pool(settings: PoolSettings) -> int:
     def start(slot: _Slot) -> None:
         process = context.Process(
             target=worker_process,
-            args=(data, slot.index, shared),
+            args=(data, slot.index, shared, os.getpid()),
             name=f"sim-worker-{slot.index}",
         )
         process.start()

@@ -12,14 +12,20 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import re
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from grasp.objects import PRIMITIVES_DIR
+
+if TYPE_CHECKING:
+    from grasp.objects import ObjectModel
+    from training.evaluate import OnnxDecoder
+    from training.outcomes import LabelledSet
 
 OBJECT_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 """Object ids (design.md section 9)."""
@@ -269,6 +275,577 @@ def _run_kpca(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---- worker ------------------------------------------------------------------------------
+
+
+def _configure_worker(parser: argparse.ArgumentParser) -> None:
+    from training.worker import add_worker_arguments
+
+    add_worker_arguments(parser)
+
+
+def _run_worker(args: argparse.Namespace) -> int:
+    from training.worker import run_worker_command
+
+    return run_worker_command(args)
+
+
+# ---- evaluate ----------------------------------------------------------------------------
+
+
+def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
+    add_object_arguments(parser)
+    parser.add_argument(
+        "--model",
+        type=Path,
+        metavar="FILE.onnx",
+        help="decoder to evaluate (default models_onnx/NAME.onnx)",
+    )
+    parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        metavar="FILE.pt",
+        help="recompute the training metrics from this checkpoint (train --checkpoint) "
+        "instead of reading them from the ONNX metadata",
+    )
+    parser.add_argument(
+        "--samples",
+        type=_int_at_least(1),
+        default=200,
+        metavar="N",
+        help="grasps decoded from z ~ N(0, I) and tried (default 200)",
+    )
+    parser.add_argument(
+        "--seed", type=_int_at_least(0), default=0, metavar="S", help="latent seed (default 0)"
+    )
+    parser.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=2,
+        metavar="W",
+        help="trial processes (default 2)",
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON line")
+    parser.add_argument(
+        "--update-card",
+        action="store_true",
+        help="also store the figures under 'evaluation' in the model card (FILE.json)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def model_path(args: argparse.Namespace) -> Path:
+    """`--model`, or the committed decoder `models_onnx/NAME.onnx`; it must exist."""
+    path = args.model if args.model is not None else MODELS_DIR / f"{args.object}.onnx"
+    if not Path(path).is_file():
+        hint = "" if args.model is not None else " (train one, or give --model FILE.onnx)"
+        raise CommandError(f"decoder {path} does not exist{hint}")
+    return Path(path)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from grasp.objects import load_asset
+    from training.dataset import load_primitives
+    from training.evaluate import (
+        EvaluationError,
+        OnnxDecoder,
+        evaluate_decoder,
+        update_model_card,
+    )
+
+    source = primitives_path(args)
+    onnx_path = model_path(args)
+    if args.checkpoint is not None and not args.checkpoint.is_file():
+        raise CommandError(f"checkpoint {args.checkpoint} does not exist")
+    card = onnx_path.with_suffix(".json")
+    if args.update_card and not card.is_file():
+        raise CommandError(f"--update-card: no model card {card} beside the decoder")
+    obj = load_asset(args.object)
+    primitives = load_primitives(source)
+    try:
+        decoder = OnnxDecoder.load(onnx_path)
+        trained_for = decoder.metadata.get("object_id")
+        if trained_for and trained_for != args.object:
+            raise CommandError(f"{onnx_path} is a decoder for {trained_for!r}, not {args.object!r}")
+        evaluation = evaluate_decoder(
+            obj,
+            decoder,
+            primitives,
+            samples=args.samples,
+            seed=args.seed,
+            workers=args.workers,
+            progress=not args.quiet,
+            checkpoint=args.checkpoint,
+        )
+        if args.update_card:
+            update_model_card(card, evaluation)
+    except EvaluationError as exc:
+        raise CommandError(str(exc)) from exc
+    line = evaluation.line()
+    if args.json:
+        print(json.dumps(line))
+    else:
+        novelty = line["novelty_mm"]
+        print(
+            f"{args.object} {line['model_version']}: raw success share "
+            f"{line['raw_success_share']:.3f} of {line['n_trials']} trials, coverage "
+            f"{line['coverage']:.3f}, novelty "
+            f"{'n/a' if novelty is None else f'{novelty:.1f} mm'}; training pos err "
+            f"{line['pos_err_m'] * 1000:.2f} mm, ori err {line['ori_err_deg']:.2f} deg, "
+            f"{line['used_latents']} used latents, KL {line['kl']:.3f} "
+            f"({line['seconds']:.0f} s)" + (f"; card {card} updated" if args.update_card else "")
+        )
+    return 0
+
+
+# ---- fit-evaluator -----------------------------------------------------------------------
+
+DEFAULT_EVALUATOR_TRIALS = 2000
+"""Offline labelled trials for one evaluator: about 3-4 minutes on two processes."""
+
+
+def _share(text: str) -> float:
+    value = _non_negative_float(text)
+    if value > 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
+
+
+def _configure_fit_evaluator(parser: argparse.ArgumentParser) -> None:
+    add_object_arguments(parser)
+    parser.add_argument(
+        "--model",
+        type=Path,
+        metavar="DECODER.onnx",
+        help="decoder whose samples are labelled (default models_onnx/NAME.onnx when it "
+        "exists; without one, primitives and near-misses only)",
+    )
+    parser.add_argument(
+        "--samples",
+        type=_int_at_least(0),
+        metavar="N",
+        help=f"labelled trials to simulate: the primitives, decoder samples and near-misses "
+        f"(default {DEFAULT_EVALUATOR_TRIALS}; 0 with --database-url)",
+    )
+    parser.add_argument(
+        "--sample-share",
+        type=_share,
+        default=0.5,
+        metavar="SHARE",
+        help="share of the non-primitive trials decoded by the model, the rest near-misses "
+        "(default 0.5)",
+    )
+    parser.add_argument(
+        "--trials",
+        type=Path,
+        metavar="CSV",
+        action="append",
+        help="labelled trials to use as well (a --save-trials file); repeatable",
+    )
+    parser.add_argument(
+        "--save-trials", type=Path, metavar="CSV", help="write the labelled trials used here"
+    )
+    parser.add_argument(
+        "--out",
+        type=Path,
+        metavar="FILE.onnx",
+        help="evaluator file (default models_onnx/NAME.evaluator.onnx); the model card goes "
+        "beside it as FILE.json",
+    )
+    parser.add_argument(
+        "--database-url",
+        metavar="URL",
+        default=os.environ.get("HGG_DATABASE_URL") or None,
+        help="take the object and its stored outcomes from this database (default "
+        "HGG_DATABASE_URL when set, else the bundled asset and offline trials)",
+    )
+    parser.add_argument(
+        "--register",
+        action="store_true",
+        help="with --database-url: store the evaluator as the object's next evaluator "
+        "version, activated if it passes its gates (AUC >= 0.7, Brier below the base rate's)",
+    )
+    parser.add_argument(
+        "--processes", type=_int_at_least(1), default=2, metavar="P", help="trial processes"
+    )
+    parser.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="seed")
+    parser.add_argument(
+        "--epochs", type=_int_at_least(1), metavar="E", help="maximum epochs (default 400)"
+    )
+    parser.add_argument(
+        "--model-version", metavar="V", help="model version (default: UTC time and data hash)"
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _run_fit_evaluator(args: argparse.Namespace) -> int:
+    import time
+
+    from grasp.objects import load_asset
+    from training.evaluator import (
+        EvaluatorError,
+        default_evaluator_config,
+        evaluator_gates,
+        export_evaluator,
+        fit_evaluator,
+    )
+    from training.export import read_metadata
+    from training.outcomes import (
+        LabelledSetError,
+        combine,
+        generate_labelled_set,
+        load_labelled_csv,
+        write_labelled_csv,
+    )
+
+    out = args.out if args.out is not None else MODELS_DIR / f"{args.object}.evaluator.onnx"
+    if out.suffix != ".onnx":
+        raise CommandError(f"--out {out}: the evaluator file must end in .onnx")
+    if args.register and not args.database_url:
+        raise CommandError("--register needs --database-url (or HGG_DATABASE_URL)")
+    from_database = bool(args.database_url)
+    samples = args.samples
+    if samples is None:
+        samples = 0 if from_database else DEFAULT_EVALUATOR_TRIALS
+    decoder: Path | None = args.model
+    if decoder is not None and not decoder.is_file():
+        raise CommandError(f"decoder file {decoder} does not exist")
+    if decoder is None and samples > 0:
+        default = MODELS_DIR / f"{args.object}.onnx"
+        decoder = default if default.is_file() else None
+    progress = not args.quiet and sys.stderr.isatty()
+
+    parts = []
+    try:
+        for path in args.trials or []:
+            parts.append(load_labelled_csv(path))
+    except LabelledSetError as exc:
+        raise CommandError(str(exc)) from exc
+
+    outcome_total: int | None = None
+    if from_database:
+        obj, stored, outcome_total = _database_outcomes(args.database_url, args.object)
+        parts.append(stored)
+    else:
+        obj = load_asset(args.object)
+
+    simulate_s = 0.0
+    if samples > 0:
+        from training.dataset import load_primitives
+
+        primitives = load_primitives(primitives_path(args))
+        if decoder is None:
+            logging.getLogger(__name__).warning(
+                "no decoder for %s: labelling primitives and near-misses only", args.object
+            )
+        started = time.perf_counter()
+        try:
+            parts.append(
+                generate_labelled_set(
+                    obj,
+                    primitives,
+                    samples,
+                    decoder=decoder,
+                    sample_share=args.sample_share,
+                    seed=args.seed,
+                    processes=args.processes,
+                    progress=progress,
+                )
+            )
+        except LabelledSetError as exc:
+            raise CommandError(str(exc)) from exc
+        simulate_s = time.perf_counter() - started
+    if not parts:
+        raise CommandError("nothing to learn from: give --samples N > 0 or --trials CSV")
+    labelled = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    if args.save_trials is not None:
+        write_labelled_csv(args.save_trials, labelled)
+
+    config = default_evaluator_config()
+    if args.epochs is not None:
+        config = replace(config, max_epochs=args.epochs)
+    config = replace(config, seed=args.seed)
+    decoder_version = read_metadata(decoder).get("model_version") if decoder else None
+    try:
+        result = fit_evaluator(labelled, config, centre=obj.center_of_mass, progress=progress)
+        exported = export_evaluator(
+            result,
+            out,
+            args.object,
+            model_version=args.model_version,
+            decoder_model_version=decoder_version,
+            card_extra={
+                "decoder": None if decoder is None else str(decoder),
+                "decoder_model_version": decoder_version,
+                "simulate_seconds": round(simulate_s, 1),
+                "source": "database" if from_database else "offline",
+            },
+        )
+    except EvaluatorError as exc:
+        raise RunError(str(exc)) from exc
+    passed, reasons = evaluator_gates(result.metrics)
+    line: dict[str, object] = {
+        "object": args.object,
+        "onnx": str(exported.path),
+        "card": str(exported.card_path),
+        "model_version": exported.metadata["model_version"],
+        "trials": len(labelled),
+        "by_origin": result.data["all"]["by_origin"],
+        "test_by_origin": result.test_by_origin,
+        **result.metrics,
+        "gates_passed": passed,
+        "gate_reasons": reasons,
+        "param_count": result.param_count,
+        "epochs": result.epochs,
+        "simulate_seconds": round(simulate_s, 1),
+        "train_seconds": round(result.train_seconds, 1),
+    }
+    if args.register:
+        assert outcome_total is not None
+        line["registered_version"], line["activated"] = _register_evaluator(
+            args.database_url,
+            args.object,
+            exported.path.read_bytes(),
+            result.metrics,
+            outcome_total,
+        )
+    print(json.dumps(line))
+    return 0
+
+
+def _database_outcomes(url: str, object_id: str) -> tuple[ObjectModel, LabelledSet, int]:
+    """The object and its stored full-profile outcomes, from the database at `url`."""
+    from db.engine import DatabaseURLError, make_engine, session_factory
+    from db.models import ObjectRecord
+    from training.outcomes import labelled_from_database, outcome_count
+
+    try:
+        engine = make_engine(url)
+    except DatabaseURLError as exc:
+        raise CommandError(str(exc)) from exc
+    try:
+        with session_factory(engine, read_only=True)() as session:
+            row = session.get(ObjectRecord, object_id)
+            if row is None:
+                raise CommandError(f"object {object_id!r} is not in the database")
+            return (
+                row.to_model(),
+                labelled_from_database(session, object_id),
+                outcome_count(session, object_id),
+            )
+    finally:
+        engine.dispose()
+
+
+def _register_evaluator(
+    url: str, object_id: str, onnx: bytes, metrics: dict[str, object], outcome_total: int
+) -> tuple[int, bool]:
+    from db.engine import make_engine, session_factory
+    from training.evaluator import register_evaluator
+
+    engine = make_engine(url)
+    try:
+        with session_factory(engine).begin() as session:
+            row = register_evaluator(
+                session, object_id, onnx, dict(metrics), outcome_count=outcome_total
+            )
+            return row.version, bool(row.active)
+    finally:
+        engine.dispose()
+
+
+# ---- sweep -------------------------------------------------------------------------------
+
+SWEEP_DIR = Path("data") / "sweep"
+
+
+def _configure_sweep(parser: argparse.ArgumentParser) -> None:
+    add_object_arguments(parser)
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="a handful of configurations, few epochs and trials (seconds; for CI)",
+    )
+    parser.add_argument(
+        "--configs",
+        type=_int_at_least(3),
+        metavar="N",
+        help="configurations in the Latin hypercube (default 20; 5 with --quick)",
+    )
+    parser.add_argument(
+        "--trials",
+        type=_int_at_least(1),
+        metavar="N",
+        help="trials per configuration (default 48; 6 with --quick)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        metavar="W",
+        help="processes training configurations in parallel (default 2; 1 with --quick)",
+    )
+    parser.add_argument("--seed", type=_int_at_least(0), metavar="S", help="seed (default 0)")
+    parser.add_argument(
+        "--out", type=Path, metavar="FILE.json", help="result file (default data/sweep/NAME.json)"
+    )
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
+    from grasp.objects import load_asset
+    from training.dataset import load_primitives
+    from training.evaluate import EvaluationError
+    from training.sweep import default_sweep_config, format_table, quick_sweep_config, run_sweep
+
+    source = primitives_path(args)
+    out = args.out if args.out is not None else SWEEP_DIR / f"{args.object}.json"
+    obj = load_asset(args.object)
+    primitives = load_primitives(source)
+    base = quick_sweep_config() if args.quick else default_sweep_config()
+    overrides = {
+        "n_configs": args.configs,
+        "trial_samples": args.trials,
+        "workers": args.workers,
+        "seed": args.seed,
+    }
+    config = replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    try:
+        result = run_sweep(obj, primitives, config, progress=not args.quiet)
+    except EvaluationError as exc:
+        raise CommandError(str(exc)) from exc
+    result["primitives"] = str(source)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print(json.dumps({**result, "result_file": str(out)}))
+    else:
+        title = (
+            f"Spearman correlation, {result['n_configs']} HGG configurations on {args.object} "
+            f"({config.trial_samples} trials each, {result['seconds']:.0f} s)"
+        )
+        print(format_table(result["spearman"], title))
+        print(f"written to {out}")
+    return 0
+
+
+# ---- latent-grid -------------------------------------------------------------------------
+
+
+def _configure_latent_grid(parser: argparse.ArgumentParser) -> None:
+    add_object_arguments(parser)
+    parser.add_argument(
+        "--stable-pose",
+        type=_int_at_least(0),
+        default=0,
+        metavar="K",
+        help="stable pose whose table conditions the decoder (default 0)",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="FILE.png", help="image")
+    parser.add_argument(
+        "--model",
+        type=Path,
+        metavar="FILE.onnx",
+        help="a 2-latent decoder (default models_onnx/NAME.onnx when it has 2 latents; "
+        "otherwise one is trained on the fly with --latent 2)",
+    )
+    parser.add_argument(
+        "--outer",
+        type=int,
+        choices=(8, 16),
+        default=16,
+        help="points on the outer ring (default 16)",
+    )
+    parser.add_argument(
+        "--epochs",
+        type=_int_at_least(1),
+        metavar="E",
+        help="maximum epochs when a 2-latent model is trained on the fly (default 3000)",
+    )
+    parser.add_argument(
+        "--save-model",
+        type=Path,
+        metavar="FILE.onnx",
+        help="keep the decoder trained on the fly here (with its model card)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
+    """The decoder of `--model` (or the committed one) when it has 2 latents, else one trained
+    now on the primitives with 2 latents and the other defaults."""
+    from training.evaluate import EvaluationError, OnnxDecoder
+
+    log = logging.getLogger("training.latent_grid")
+    candidate = args.model if args.model is not None else MODELS_DIR / f"{args.object}.onnx"
+    if args.model is not None and not args.model.is_file():
+        raise CommandError(f"decoder {args.model} does not exist")
+    if candidate.is_file():
+        try:
+            decoder = OnnxDecoder.load(candidate)
+        except EvaluationError as exc:
+            raise CommandError(str(exc)) from exc
+        if decoder.latent_size == 2:
+            return decoder
+        log.info("%s has %d latents: training a 2-latent decoder", candidate, decoder.latent_size)
+    else:
+        log.info("no decoder at %s: training a 2-latent decoder", candidate)
+
+    from training.dataset import load_primitives
+    from training.export import decoder_metadata, decoder_onnx_bytes, export_decoder
+    from training.train import default_train_config, train
+
+    primitives = load_primitives(primitives_path(args))
+    config = replace(default_train_config(), latent_size=2)
+    if args.epochs is not None:
+        config = replace(config, max_epochs=args.epochs)
+    progress = not args.quiet and sys.stderr.isatty()
+    result = train(primitives, config, progress=progress)
+    if args.save_model is not None:
+        if args.save_model.suffix != ".onnx":
+            raise CommandError(f"--save-model {args.save_model}: must end in .onnx")
+        exported = export_decoder(result, args.save_model, args.object)
+        return OnnxDecoder.load(exported.path)
+    from datetime import UTC, datetime
+
+    created = datetime.now(UTC).replace(microsecond=0)
+    version = f"latent-grid-{created.strftime('%Y%m%dT%H%M%SZ')}"
+    metadata = decoder_metadata(result, args.object, version, created)
+    return OnnxDecoder.load(decoder_onnx_bytes(result.model, result.normalizer, metadata))
+
+
+def _run_latent_grid(args: argparse.Namespace) -> int:
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
+    from grasp.objects import UnknownStablePoseError, load_asset
+
+    if args.out.suffix.lower() != ".png":
+        raise CommandError(f"--out {args.out}: the image must end in .png")
+    if not args.out.parent.is_dir():
+        raise CommandError(f"--out {args.out}: directory {args.out.parent} does not exist")
+    obj = load_asset(args.object)
+    try:
+        obj.stable_pose(args.stable_pose)
+    except UnknownStablePoseError as exc:
+        raise CommandError(str(exc)) from exc
+    decoder = _two_latent_decoder(args)
+    from sim_worker.render import RenderError
+    from training.latent_grid import render_latent_grid
+
+    try:
+        grid = render_latent_grid(obj, args.stable_pose, decoder, args.out, outer=args.outer)
+    except RenderError as exc:
+        raise RunError(str(exc)) from exc
+    width, height = grid.size_px
+    print(
+        f"{args.object} stable pose {args.stable_pose}: {len(grid.points)} pre-grasp "
+        f"configurations of model {decoder.model_version} on the latent grid, "
+        f"{width}x{height} px, written to {args.out}"
+    )
+    return 0
+
+
 COMMANDS: list[Command] = [
     Command(
         "train",
@@ -285,6 +862,60 @@ COMMANDS: list[Command] = [
         _run_kpca,
         "Kernel-PCA (RBF) on the normalised primitives: the number of eigenvalues of the "
         "centred kernel matrix that explain 90%% of the variance, beside the paper's figure.",
+    ),
+    Command(
+        "evaluate",
+        "evaluate a decoder through the real trial (design.md section 8 metrics)",
+        _configure_evaluate,
+        _run_evaluate,
+        "Decode SAMPLES grasps from z ~ N(0, I), spread evenly over the object's stable "
+        "poses, run every one through the MuJoCo trial (no filtering), and report the "
+        "raw success share, coverage (primitives with a successful grasp of the same stable "
+        "pose within 2 cm and 20 deg) and novelty (median position distance, mm, from a "
+        "successful grasp to its nearest primitive of the same pose), beside the training "
+        "metrics (from the ONNX metadata, or recomputed with --checkpoint).",
+    ),
+    Command(
+        "sweep",
+        "the paper's hyper-parameter study: Spearman correlations of size, n, beta",
+        _configure_sweep,
+        _run_sweep,
+        "Train the HGG over a Latin hypercube of network size (12 000-30 000 parameters), "
+        "latent size (2-6) and KL coefficient (2e-4 - 1e-2), measure used latents, "
+        "reconstruction error, KL and raw success share (trials of grasps decoded from the "
+        "prior), and print the Spearman correlations next to the paper's table.",
+    ),
+    Command(
+        "latent-grid",
+        "render decoded pre-grasps over a 2-D latent grid (the paper's latent-space figure)",
+        _configure_latent_grid,
+        _run_latent_grid,
+        "Decode the latent centre, 8 points on the circle of diameter 0.5 and 16 (or 8) on "
+        "the circle of diameter 1 of a 2-latent decoder for one stable pose, render each "
+        "pre-grasp configuration (hand moved back along its approach, fingers open at the "
+        "decoded spread, collisions disabled) with the object on the table, and compose them "
+        "as in the paper's figure: the centre in the middle, the rings around it.",
+    ),
+    Command(
+        "worker",
+        "the trainer: train queued jobs from the database, gate and activate new versions",
+        _configure_worker,
+        _run_worker,
+        "Claim train jobs from the database queue, train each object's HGG on its stored "
+        "primitives, evaluate it (reconstruction and a quick sim check against the active "
+        "version), store the new model version and activate it only when it passes the gates "
+        "(training/gates.py). Runs until SIGTERM/SIGINT; --once handles one job.",
+    ),
+    Command(
+        "fit-evaluator",
+        "fit an object's success evaluator on labelled trials and export it to ONNX",
+        _configure_fit_evaluator,
+        _run_fit_evaluator,
+        "Label grasps of an object by simulated trials (its primitives, samples of its decoder "
+        "and near-misses of the primitives) and/or take its stored outcomes from the database, "
+        "train a small calibrated classifier of success from the grasp and the table plane, "
+        "export it to ONNX (grasp [N, 8], plane [N, 4] -> score [N]) with a model card "
+        "(reliability curve, Brier score, AUC, positive rate), and print one JSON line.",
     ),
 ]
 

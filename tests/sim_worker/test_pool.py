@@ -37,7 +37,7 @@ from tests.faults.factories import (
     demo_object,
     demo_variants,
 )
-from tests.faults.processes import pool, wait_until
+from tests.faults.processes import child_pids, pool, wait_until
 
 
 def settings(url: str, **overrides: object) -> PoolSettings:
@@ -250,3 +250,47 @@ def test_demo_grasp_constant_matches_the_cli() -> None:
 
     demo = Grasp.parse(DEMO_GRASPS[OBJECT_ID].grasp).as_vector()
     assert np.allclose(demo, DEMO_GRASP, atol=1e-6)
+
+
+def _gone(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return True
+    return state in ("Z", "X")  # exited; its reaper may not have collected it yet
+
+
+def test_workers_stop_and_release_when_the_supervisor_is_killed(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    engine = make_engine(sqlite_database_url)
+    obj = demo_object()
+    with session_factory(engine).begin() as session:
+        add_demo_object(session, obj)
+        rows = np.column_stack(
+            [demo_variants(80, seed=2), np.tile(obj.stable_pose(0).plane, (80, 1))]
+        )
+        add_candidates(session, OBJECT_ID, rows, origin="sample", stable_poses=[0] * 80)
+
+    def running() -> int:
+        with session_factory(engine)() as session:
+            return int(
+                session.scalar(
+                    sa.select(sa.func.count())
+                    .select_from(Candidate)
+                    .where(Candidate.status == "running")
+                )
+                or 0
+            )
+
+    command = pool(sqlite_database_url, tmp_path / "pool.log", "--workers", "2", "--batch", "20")
+    with command:
+        wait_until(lambda: running() > 0, 60, what="a claim")
+        workers = child_pids(command.pid)  # the workers and multiprocessing's resource tracker
+        assert len(workers) >= 2
+        command.signal(signal.SIGKILL)  # the supervisor only
+        command.wait(10)
+        wait_until(lambda: all(_gone(pid) for pid in workers), 30, what="orphaned workers")
+    assert running() == 0  # they released what they held before going
+    assert "supervisor" in command.log() and "is gone; stopping" in command.log()
+    engine.dispose()

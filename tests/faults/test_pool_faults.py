@@ -1,0 +1,106 @@
+"""The worker pool under load and faults, as real processes on SQLite and Postgres.
+
+The pool runs with `--trial-profile fast`: the design.md section 6 trial with shorter phases
+(about 1.1 s simulated instead of 3.2 s for a success), every trial a real MuJoCo run, its
+outcomes tagged `+fast`. The full profile would take ~3x longer for the same coverage of the
+queue's behaviour, which is what these tests are about.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+from datetime import datetime
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.orm import selectinload
+
+from db.models import Candidate
+from tests.faults.conftest import QueueDatabase
+from tests.faults.processes import child_pids, pool, wait_until
+
+FAST = ("--trial-profile", "fast")
+BATCH_LINE = re.compile(r"(\S+:\d+:sim-\d+): batch of (\d+): (\d+) trials, (\d+) succeeded")
+
+
+def assert_exactly_one_outcome_each(db: QueueDatabase, ids: list[str]) -> None:
+    counts = db.outcome_counts()
+    assert set(counts) == set(ids), f"{len(set(ids) - set(counts))} candidates have no outcome"
+    assert set(counts.values()) == {1}
+    assert db.status_counts() == {"done": len(ids)}
+
+
+@pytest.mark.slow
+def test_a_thousand_candidates_four_workers_one_outcome_each(
+    queue_db: QueueDatabase, tmp_path: Path
+) -> None:
+    ids = queue_db.add_candidates(1000, seed=11)
+    command = pool(
+        queue_db.url, tmp_path / "pool.log", "--workers", "4", "--batch", "8", "--exit-when-idle",
+        *FAST,
+    )  # fmt: skip
+    started = time.monotonic()
+    with command:
+        assert command.wait(180) == 0
+    elapsed = time.monotonic() - started
+    assert_exactly_one_outcome_each(queue_db, ids)
+    batches = BATCH_LINE.findall(command.log())
+    workers = {b[0] for b in batches}
+    assert len(workers) == 4, workers  # all four took part
+    assert sum(int(b[2]) for b in batches) == 1000  # each trial ran once
+    print(f"{queue_db.backend}: 1000 candidates, 4 workers: {elapsed:.1f} s")
+
+
+def test_kill_9_mid_batch_loses_nothing_and_duplicates_nothing(
+    queue_db: QueueDatabase, tmp_path: Path
+) -> None:
+    ids = queue_db.add_candidates(160, seed=5)
+    command = pool(
+        queue_db.url, tmp_path / "pool.log", "--workers", "2", "--batch", "10",
+        "--lease-s", "3", *FAST,
+    )  # fmt: skip
+    with command:
+
+        def victim() -> str | None:
+            """A worker in the middle of a batch: some of it done, some still held."""
+            done, running = queue_db.done_by_worker(), queue_db.running_by_worker()
+            for worker, held in running.items():
+                if held >= 3 and done.get(worker, 0) >= 1:
+                    return worker
+            return None
+
+        worker = wait_until(victim, 90, interval_s=0.02, what="a worker mid-batch")
+        pid = int(worker.split(":")[1])
+        assert pid in child_pids(command.pid)  # one of this test's processes
+        os.kill(pid, signal.SIGKILL)
+        orphans = held_rows(queue_db, worker)  # held when it died: {id: lease_until}
+        assert orphans
+        wait_until(lambda: queue_db.all_done(len(ids)), 120, interval_s=0.5, what="the queue")
+        assert command.alive()  # the pool itself survived
+    assert_exactly_one_outcome_each(queue_db, ids)
+    with queue_db.sessions() as session:
+        rows = session.scalars(
+            sa.select(Candidate)
+            .where(Candidate.id.in_(list(orphans)))
+            .options(selectinload(Candidate.outcome))
+        ).all()
+        assert len(rows) == len(orphans)
+        for row in rows:
+            assert row.claimed_by != worker and row.attempts == 2
+            # Taken over only once the dead worker's lease had expired.
+            assert row.outcome is not None and row.outcome.created_at >= orphans[row.id]
+    assert "exited with code -9; restarting" in command.log()
+
+
+def held_rows(db: QueueDatabase, worker: str) -> dict[str, datetime]:
+    with db.sessions() as session:
+        rows = session.execute(
+            sa.select(Candidate.id, Candidate.lease_until).where(
+                Candidate.status == "running", Candidate.claimed_by == worker
+            )
+        )
+        return {cid: lease for cid, lease in rows if lease is not None}

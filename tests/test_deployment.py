@@ -1,0 +1,162 @@
+"""The deployment files (Docker cannot run here): docker-compose.yml and the Dockerfile name
+real commands, real settings and real health checks, and the worker pool can be scaled."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from db.engine import normalize_url
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = ROOT / "docker-compose.yml"
+DOCKERFILE = ROOT / "Dockerfile"
+PROCESS_SERVICES = ("migrate", "api", "sim-worker", "trainer")
+
+_VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
+
+
+def interpolate(value: Any) -> Any:
+    """Compose's `${VAR:-default}` with an empty environment: the defaults."""
+    if isinstance(value, str):
+        return _VARIABLE.sub(lambda m: m.group(2) or "", value)
+    if isinstance(value, list):
+        return [interpolate(v) for v in value]
+    if isinstance(value, dict):
+        return {k: interpolate(v) for k, v in value.items()}
+    return value
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict[str, Any]:
+    data = interpolate(yaml.safe_load(COMPOSE.read_text()))
+    assert isinstance(data, dict)
+    return data
+
+
+@pytest.fixture(scope="module")
+def services(compose: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return compose["services"]
+
+
+def run(argv: list[str], env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        argv, cwd=ROOT, capture_output=True, text=True, timeout=120,
+        env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
+    )  # fmt: skip
+
+
+def test_compose_has_the_database_the_api_the_pool_and_the_trainer(
+    compose: dict[str, Any], services: dict[str, dict[str, Any]]
+) -> None:
+    assert {"postgres", *PROCESS_SERVICES} <= set(services)
+    postgres = services["postgres"]
+    assert postgres["image"].startswith("postgres:")
+    volume = postgres["volumes"][0].split(":")[0]
+    assert volume in compose["volumes"]  # a named volume: the data outlives the container
+    assert postgres["healthcheck"]["test"][:2] == ["CMD", "pg_isready"]
+
+
+@pytest.mark.parametrize("name", PROCESS_SERVICES)
+def test_every_process_command_is_a_real_command(
+    name: str, services: dict[str, dict[str, Any]]
+) -> None:
+    command = services[name]["command"]
+    assert command[:2] == ["python", "-m"]
+    done = run([sys.executable, *command[1:], "--help"])
+    assert done.returncode == 0, done.stderr
+    assert "usage: python -m" in done.stdout
+
+
+@pytest.mark.parametrize("name", PROCESS_SERVICES)
+def test_every_process_gets_the_database_url_of_the_compose_postgres(
+    name: str, services: dict[str, dict[str, Any]]
+) -> None:
+    url = normalize_url(services[name]["environment"]["HGG_DATABASE_URL"])
+    assert url.drivername == "postgresql+psycopg"
+    assert url.host == "postgres" and url.database == services["postgres"]["environment"][
+        "POSTGRES_DB"
+    ]
+    assert url.username == services["postgres"]["environment"]["POSTGRES_USER"]
+
+
+def test_processes_start_after_the_migration_and_the_migration_after_postgres(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    assert services["migrate"]["depends_on"] == {"postgres": {"condition": "service_healthy"}}
+    for name in ("api", "sim-worker", "trainer"):
+        assert services[name]["depends_on"] == {
+            "migrate": {"condition": "service_completed_successfully"}
+        }
+
+
+def test_api_healthcheck_asks_the_readiness_route(services: dict[str, dict[str, Any]]) -> None:
+    from service.routes.health import router
+
+    test = services["api"]["healthcheck"]["test"]
+    assert test[:3] == ["CMD", "python", "-c"]
+    compile(test[3], "<healthcheck>", "exec")
+    (path,) = re.findall(r"http://127\.0\.0\.1:8000(/\w+)", test[3])
+    assert path in {route.path for route in router.routes}  # type: ignore[attr-defined]
+    env = services["api"]["environment"]
+    assert env["HGG_PORT"] == "8000" and env["HGG_HOST"] == "0.0.0.0"
+    assert services["api"]["ports"] == ["8000-8003:8000"]
+
+
+@pytest.mark.parametrize("name", ("sim-worker", "trainer"))
+def test_worker_healthcheck_is_the_schema_check_and_it_tells_a_migrated_database(
+    name: str, services: dict[str, dict[str, Any]], tmp_path: Path
+) -> None:
+    test = services[name]["healthcheck"]["test"]
+    assert test[0] == "CMD"
+    argv = [sys.executable, *test[2:]]
+    empty = run(argv, {"HGG_DATABASE_URL": f"sqlite:///{tmp_path / 'empty.db'}"})
+    assert empty.returncode == 1, empty.stdout + empty.stderr
+    migrated = f"sqlite:///{tmp_path / 'migrated.db'}"
+    assert run([sys.executable, "-m", "db.migrate", "upgrade", "--url", migrated]).returncode == 0
+    ok = run(argv, {"HGG_DATABASE_URL": migrated})
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+def test_sim_workers_scale_and_stop_gracefully(services: dict[str, dict[str, Any]]) -> None:
+    worker = services["sim-worker"]
+    # `--scale sim-worker=N` needs no fixed container name and no host port.
+    assert "container_name" not in worker and "ports" not in worker
+    assert worker["stop_signal"] == "SIGTERM"
+    grace = int(worker["stop_grace_period"].rstrip("s"))
+    lease = int(worker["environment"]["HGG_SIM_LEASE_S"])
+    assert grace >= lease  # a stopping worker can always finish its trial and release
+    settings_env = {k: v for k, v in worker["environment"].items() if k.startswith("HGG_SIM_")}
+    from sim_worker.pool import PoolSettings
+
+    fields = {f"HGG_SIM_{name.upper()}" for name in PoolSettings.model_fields}
+    assert set(settings_env) <= fields  # no variable the pool would silently ignore
+
+
+def test_dockerfile_targets_and_commands_match_compose(
+    services: dict[str, dict[str, Any]],
+) -> None:
+    text = DOCKERFILE.read_text()
+    targets = set(re.findall(r"^FROM \S+ AS (\w+)$", text, re.MULTILINE))
+    for name in PROCESS_SERVICES:
+        assert services[name]["build"]["target"] in targets
+    stages = re.split(r"^FROM ", text, flags=re.MULTILINE)
+    cmds = {
+        re.match(r"\S+ AS (\w+)", stage).group(1): shlex.split(  # type: ignore[union-attr]
+            "".join(re.findall(r"^CMD \[(.*)\]$", stage, re.MULTILINE)).replace(",", " ")
+        )
+        for stage in stages[1:]
+    }
+    assert cmds["api"] == ["python", "-m", "service"] == services["api"]["command"]
+    assert cmds["worker"] == ["python", "-m", "sim_worker"]
+    pyproject = (ROOT / "pyproject.toml").read_text()
+    (torch_pin,) = re.findall(r"torch==[\d.]+", text)
+    assert f'"{torch_pin}"' in pyproject  # the image installs the project's torch

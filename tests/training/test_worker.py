@@ -1,0 +1,242 @@
+"""The trainer (`python -m training worker`): train jobs from the database become model
+versions, activated only through the gates; bad data fails for good; SIGTERM gives the job
+back. Training runs for real (a short configuration), and so do the quick sim checks."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session, sessionmaker
+
+from db.engine import make_engine, session_factory
+from db.model_versions import active_version, list_versions
+from db.models import Job, ModelVersion, Primitive, utcnow
+from db.queue import enqueue_job
+from tests.faults.factories import OBJECT_ID, add_demo_object, add_demo_primitives, demo_object
+from tests.faults.processes import Command, wait_until
+from training.export import read_metadata
+from training.gates import QUICK_SIM_METRIC, GateConfig, decide
+from training.worker import Trainer, TrainerSettings
+
+SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
+LENIENT = {"max_pos_err_m": 0.05, "max_ori_err_deg": 45.0}
+
+
+@dataclass
+class TrainerDatabase:
+    url: str
+    engine: Engine
+    sessions: sessionmaker[Session]
+
+    def job(self, job_id: str) -> Job:
+        with self.sessions() as session:
+            row = session.get(Job, job_id)
+            assert row is not None
+            return row
+
+    def enqueue(self, payload: dict[str, object] | None = None) -> str:
+        with self.sessions.begin() as session:
+            return enqueue_job(
+                session, "train", OBJECT_ID, {"train_config": SHORT_TRAINING, **(payload or {})}
+            ).id
+
+    def versions(self) -> list[ModelVersion]:
+        with self.sessions() as session:
+            return list_versions(session, OBJECT_ID, with_onnx=True)
+
+
+def make_db(url: str, primitives: int = 48) -> TrainerDatabase:
+    engine = make_engine(url)
+    sessions = session_factory(engine)
+    obj = demo_object()
+    with sessions.begin() as session:
+        add_demo_object(session, obj)
+        if primitives:
+            add_demo_primitives(session, obj, primitives)
+    return TrainerDatabase(url, engine, sessions)
+
+
+@pytest.fixture
+def trainer_db(database_url: str) -> Iterator[TrainerDatabase]:
+    db = make_db(database_url)
+    yield db
+    db.engine.dispose()
+
+
+def run_once(db: TrainerDatabase, **overrides: object) -> int:
+    values: dict[str, object] = dict(
+        database_url=db.url, quick_sim_grasps=8, trial_profile="fast", poll_s=0.1, **LENIENT
+    )
+    values.update(overrides)
+    trainer = Trainer(TrainerSettings(**values))  # type: ignore[arg-type]
+    return trainer.run(once=True)
+
+
+# ---- gates (pure) ------------------------------------------------------------------------
+
+
+def test_gates_pass_a_good_model_and_say_why() -> None:
+    metrics = {"pos_err_m": 0.003, "ori_err_deg": 1.2, QUICK_SIM_METRIC: 0.70}
+    decision = decide(metrics, active_sim_share=0.75)
+    assert decision.passed and decision.reasons == []
+    assert decision.notes().startswith("activated: pos_err_m 0.003 <= 0.004 m")
+
+
+@pytest.mark.parametrize(
+    ("metrics", "active", "reason"),
+    [
+        ({"pos_err_m": 0.0041, "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.9}, 0.5, "pos_err_m"),
+        ({"pos_err_m": 0.002, "ori_err_deg": 1.6, QUICK_SIM_METRIC: 0.9}, 0.5, "ori_err_deg"),
+        ({"pos_err_m": 0.002, "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.6}, 0.75, "active 0.750"),
+        ({"pos_err_m": float("nan"), "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.9}, None, "finite"),
+        ({"pos_err_m": 0.002, "ori_err_deg": 1.0}, 0.5, "missing"),
+    ],
+)
+def test_gates_refuse_with_the_reason(
+    metrics: dict[str, float], active: float | None, reason: str
+) -> None:
+    decision = decide(metrics, active)
+    assert not decision.passed
+    assert len(decision.reasons) == 1 and reason in decision.reasons[0]
+    assert decision.notes().startswith("not activated")
+
+
+def test_first_version_needs_only_the_reconstruction_gates() -> None:
+    metrics = {"pos_err_m": 0.002, "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.0}
+    assert decide(metrics, None).passed
+    assert not decide(metrics, 0.5, GateConfig(sim_tolerance=0.1)).passed
+
+
+# ---- the trainer against a database ------------------------------------------------------
+
+
+def test_train_job_becomes_an_active_version(trainer_db: TrainerDatabase) -> None:
+    job_id = trainer_db.enqueue()
+    assert run_once(trainer_db) == 0
+
+    job = trainer_db.job(job_id)
+    assert job.status == "done" and job.progress == 1.0 and job.result is not None
+    assert job.result["activated"] is True and job.result["model_version"] == 1
+    (version,) = trainer_db.versions()
+    assert version.active and version.training_job_id == job_id
+    assert version.notes.startswith("activated:")
+    metadata = read_metadata(version.onnx)
+    assert metadata["object_id"] == OBJECT_ID and metadata["model_version"] == "1"
+    assert json.loads(metadata["metrics"])["pos_err_m"] == version.metrics["pos_err_m"]
+    assert version.metrics["quick_sim_trials"] == 8
+    assert version.metrics["n_primitives"] == 48
+    # The demo primitives are good grasps: a model of them decodes grasps that work.
+    assert version.metrics[QUICK_SIM_METRIC] >= 0.5
+
+
+def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> None:
+    db = make_db(sqlite_database_url)
+    db.enqueue()
+    assert run_once(db) == 0
+    first = db.versions()[0]
+    assert first.active and first.metrics[QUICK_SIM_METRIC] >= 0.5
+
+    # New primitives: valid rows, 20 cm off the object. The model reconstructs them well
+    # but its grasps miss, so the quick sim check against version 1 refuses it.
+    with db.sessions.begin() as session:
+        session.execute(sa.delete(Primitive))
+        add_demo_primitives(session, demo_object(), 48, shift_m=0.2)
+    job_id = db.enqueue()
+    assert run_once(db) == 0
+
+    job = db.job(job_id)
+    assert job.status == "done" and job.result is not None
+    assert job.result["activated"] is False
+    assert any(QUICK_SIM_METRIC in r for r in job.result["reasons"])
+    newest, oldest = db.versions()
+    assert (newest.version, newest.active) == (2, False)
+    assert oldest.active  # version 1 keeps serving
+    assert newest.notes.startswith("not activated") and "quick_sim_success_share" in newest.notes
+    assert newest.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
+    db.engine.dispose()
+
+
+def test_strict_reconstruction_gate_keeps_the_object_without_a_model(
+    sqlite_database_url: str,
+) -> None:
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue()
+    assert run_once(db, max_pos_err_m=1e-6) == 0
+    job = db.job(job_id)
+    assert job.result is not None and job.result["activated"] is False
+    assert "pos_err_m" in job.result["reasons"][0]
+    with db.sessions() as session:
+        assert active_version(session, OBJECT_ID) is None
+    db.engine.dispose()
+
+
+def test_object_without_primitives_fails_for_good(sqlite_database_url: str) -> None:
+    db = make_db(sqlite_database_url, primitives=0)
+    job_id = db.enqueue()
+    assert run_once(db) == 1  # --once reports the failed job
+    job = db.job(job_id)
+    assert job.status == "failed" and job.attempts == 1
+    assert job.error is not None and "no primitives" in job.error
+    assert db.versions() == []
+    db.engine.dispose()
+
+
+def test_unknown_train_config_field_fails_for_good(sqlite_database_url: str) -> None:
+    db = make_db(sqlite_database_url)
+    with db.sessions.begin() as session:
+        job_id = enqueue_job(session, "train", OBJECT_ID, {"train_config": {"epochz": 3}}).id
+    assert run_once(db) == 1
+    job = db.job(job_id)
+    assert job.status == "failed" and job.error is not None and "epochz" in job.error
+    db.engine.dispose()
+
+
+def test_sigterm_releases_the_job_and_exits_0(sqlite_database_url: str, tmp_path: Path) -> None:
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue({"train_config": {"max_epochs": 3000, "patience": 3000}})
+    trainer = Command(
+        "training",
+        ["worker", "--quick-sim-grasps", "8"],
+        tmp_path / "trainer.log",
+        {"HGG_DATABASE_URL": db.url, "HGG_TRAINER_LEASE_S": "2"},
+    )
+    with trainer:
+        wait_until(lambda: db.job(job_id).status == "running", 60, what="the claim")
+        time.sleep(2.5)  # longer than the lease: only heartbeats keep it
+        job = db.job(job_id)
+        assert job.status == "running" and job.lease_until is not None
+        assert job.lease_until > utcnow()
+        trainer.signal(signal.SIGTERM)
+        assert trainer.wait(30) == 0
+    job = db.job(job_id)
+    assert job.status == "pending" and job.attempts == 0  # released, attempt given back
+    assert db.versions() == []
+    assert "released (stopping)" in trainer.log()
+    db.engine.dispose()
+
+
+def test_once_on_an_empty_queue_exits_0_and_bad_settings_exit_2(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    empty = Command(
+        "training", ["worker", "--once", "--database-url", sqlite_database_url],
+        tmp_path / "empty.log",
+    )  # fmt: skip
+    with empty:
+        assert empty.wait(60) == 0
+    bad = Command(
+        "training", ["worker", "--quick-sim-grasps", "1"], tmp_path / "bad.log",
+        {"HGG_DATABASE_URL": sqlite_database_url},
+    )  # fmt: skip
+    with bad:
+        assert bad.wait(60) == 2
+    lines = bad.log().strip().splitlines()
+    assert len(lines) == 1 and "quick_sim_grasps" in lines[0], lines

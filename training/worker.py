@@ -1,0 +1,769 @@
+"""The trainer: `python -m training worker [--once] [--database-url URL]` (design.md 10-11).
+
+It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for each:
+
+1. loads the object and ALL its primitives from the database (a primitive stored with a free
+   table plane and no stable pose is assigned the stable pose with the closest plane);
+2. trains the HGG (`training.train.train`, the defaults of `default_train_config()`, then the
+   `HGG_TRAINER_TRAIN_OVERRIDES` setting, then the job payload's `train_config`; a retry after
+   a diverged run uses the next seed) and exports the decoder's ONNX bytes
+   (`training.export.decoder_onnx_bytes`, checked in onnxruntime against torch);
+3. evaluates it: the reconstruction metrics of training (`pos_err_m`, `ori_err_deg`, ...) and
+   a QUICK sim check: `quick_sim_grasps` grasps decoded from z ~ N(0, I) (a fixed seed),
+   spread evenly over the object's stable poses, each run once through the trial
+   (`quick_sim_success_share`); the active version is run on the very same latents and poses,
+   so the comparison is paired;
+4. stores the new `model_versions` row (ONNX bytes, sha256, metrics, notes) and marks the
+   job done, in one transaction that also checks the trainer still holds the job; the
+   version is activated in that transaction only if it passes `training.gates`. Otherwise the
+   active version keeps serving and the reasons go to the job result and the version notes.
+
+Progress goes to the job (`set_progress`) at each stage; a heartbeat thread extends the lease
+every `lease_s / 4`. SIGTERM / SIGINT abandon the job in progress (it is released at once
+for another trainer) and exit 0. The database being unavailable is logged and retried with a
+capped back-off, forever. Bad data (unknown object, too few or invalid primitives) fails the
+job for good with the reason; other errors retry with the queue's backoff.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from datetime import UTC, datetime
+from types import FrameType
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import numpy as np
+import sqlalchemy as sa
+from pydantic import AliasChoices, Field, ValidationError, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+from sqlalchemy.orm import Session
+
+from db import queue
+from db.engine import (
+    DEFAULT_DATABASE_URL,
+    SQLITE_BUSY_TIMEOUT_S,
+    DatabaseURLError,
+    make_engine,
+    normalize_url,
+    redact,
+    session_factory,
+)
+from db.model_versions import active_version, add_model_version
+from db.models import Job, JobKind, ModelKind, ModelVersion, ObjectRecord, Primitive
+from grasp.objects import ObjectModel
+from grasp.plane import closest_plane
+from grasp.vector import Grasp, GraspError
+from sim_worker.pool import (
+    DATABASE_ERRORS,
+    TRIAL_PROFILES,
+    Backoff,
+    StopFlag,
+    TrialProfile,
+    configure_logging,
+    describe_error,
+    trial_config,
+)
+from training.dataset import DatasetError, PrimitiveSet, primitives_from_arrays
+from training.gates import QUICK_SIM_METRIC, GateConfig, GateDecision, decide
+
+if TYPE_CHECKING:
+    from sim_worker.trial import TrialRunner
+    from training.train import TrainConfig, TrainResult
+
+log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+UNSPECIFIED_GRASP_TYPE = "unspecified"
+"""Grasp type of primitives stored without one (training stratifies by type)."""
+
+QUICK_SIM_SEED = 0
+TRIAL_SEED = 0
+
+
+class TrainerSettings(BaseSettings):
+    """Every knob of the trainer. Environment: `HGG_DATABASE_URL`, `HGG_LOG_LEVEL`,
+    `HGG_SQLITE_BUSY_TIMEOUT_S` and `HGG_TRAINER_<FIELD>`."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="HGG_TRAINER_", extra="ignore", frozen=True, populate_by_name=True
+    )
+
+    database_url: str = Field(
+        DEFAULT_DATABASE_URL, validation_alias=AliasChoices("database_url", "HGG_DATABASE_URL")
+    )
+    log_level: str = Field("info", validation_alias=AliasChoices("log_level", "HGG_LOG_LEVEL"))
+    sqlite_busy_timeout_s: float = Field(
+        SQLITE_BUSY_TIMEOUT_S,
+        gt=0.0,
+        le=600.0,
+        validation_alias=AliasChoices("sqlite_busy_timeout_s", "HGG_SQLITE_BUSY_TIMEOUT_S"),
+    )
+    lease_s: float = Field(120.0, ge=2.0, le=3600.0, description="job lease; heartbeat / 4")
+    poll_s: float = Field(2.0, gt=0.0, le=300.0, description="sleep when no job is waiting")
+    db_retry_max_s: float = Field(10.0, gt=0.0, le=300.0)
+    quick_sim_grasps: int = Field(48, ge=4, le=1024, description="trials of the quick check")
+    trial_profile: TrialProfile = Field("full", description="trial of the quick check")
+    train_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description='TrainConfig fields to change, JSON: {"max_epochs": 500}',
+    )
+    max_pos_err_m: float = Field(GateConfig.max_pos_err_m, gt=0.0)
+    max_ori_err_deg: float = Field(GateConfig.max_ori_err_deg, gt=0.0)
+    sim_tolerance: float = Field(GateConfig.sim_tolerance, ge=0.0, le=1.0)
+
+    @field_validator("database_url", mode="before")
+    @classmethod
+    def _normalise_url(cls, value: object) -> str:
+        text = DEFAULT_DATABASE_URL if value is None or value == "" else str(value)
+        try:
+            return normalize_url(text).render_as_string(hide_password=False)
+        except DatabaseURLError as exc:
+            raise ValueError(str(exc)) from None
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _normalise_level(cls, value: object) -> str:
+        text = str(value).strip().lower()
+        if text.upper() not in logging.getLevelNamesMapping():
+            raise ValueError(f"unknown log level {value!r}")
+        return text
+
+    @field_validator("train_overrides")
+    @classmethod
+    def _known_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
+        train_config_overrides(value)
+        return value
+
+    @property
+    def gates(self) -> GateConfig:
+        return GateConfig(
+            max_pos_err_m=self.max_pos_err_m,
+            max_ori_err_deg=self.max_ori_err_deg,
+            sim_tolerance=self.sim_tolerance,
+        )
+
+
+def train_config_overrides(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Check `values` names `TrainConfig` fields with values of their type; `ValueError`."""
+    from training.train import TrainConfig
+
+    known = {f.name: f.type for f in fields(TrainConfig)}
+    out: dict[str, Any] = {}
+    for name, value in values.items():
+        if name not in known:
+            raise ValueError(f"unknown train_config field {name!r} (known: {', '.join(known)})")
+        kind = known[name]
+        if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
+            raise ValueError(f"train_config {name} must be an integer, got {value!r}")
+        if kind == "float" and not (
+            isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        ):
+            raise ValueError(f"train_config {name} must be a number, got {value!r}")
+        out[name] = float(value) if kind == "float" else value
+    return out
+
+
+# --------------------------------------------------------------------------- data
+
+
+class JobDataError(ValueError):
+    """The job's object or primitives cannot be trained on; no retry will help."""
+
+
+def stable_pose_of(obj: ObjectModel, stable_pose: int | None, plane: np.ndarray) -> int:
+    """A primitive's stable pose, or for a free table plane the one with the closest plane."""
+    if stable_pose is not None:
+        return int(stable_pose)
+    planes = np.array([p.plane for p in obj.stable_poses], dtype=np.float64)
+    return obj.stable_poses[closest_plane(planes, plane)].index
+
+
+@dataclass(frozen=True)
+class TrainingData:
+    obj: ObjectModel
+    primitives: PrimitiveSet
+    active_version: int | None
+    active_onnx: bytes | None
+    latest_version: int
+
+
+def load_training_data(session: Session, object_id: str) -> TrainingData:
+    """The object, its primitives (`JobDataError` when unusable) and its active version."""
+    row = session.get(ObjectRecord, object_id)
+    if row is None:
+        raise JobDataError(f"object {object_id!r} does not exist (deleted?)")
+    obj = row.to_model()
+    prims = list(
+        session.scalars(
+            sa.select(Primitive).where(Primitive.object_id == object_id).order_by(Primitive.id)
+        )
+    )
+    if not prims:
+        raise JobDataError(f"object {object_id!r} has no primitives to train on")
+    vectors = np.array([p.vector() for p in prims], dtype=np.float64).reshape(-1, 12)
+    poses = [stable_pose_of(obj, p.stable_pose, v[8:]) for p, v in zip(prims, vectors, strict=True)]
+    types = [p.grasp_type or UNSPECIFIED_GRASP_TYPE for p in prims]
+    try:
+        primitives = primitives_from_arrays(vectors, poses, types, source=f"{object_id} (database)")
+    except DatasetError as exc:
+        raise JobDataError(str(exc)) from None
+    active = active_version(session, object_id, ModelKind.DECODER)
+    latest = session.scalar(
+        sa.select(sa.func.max(ModelVersion.version)).where(
+            ModelVersion.object_id == object_id, ModelVersion.kind == ModelKind.DECODER.value
+        )
+    )
+    return TrainingData(
+        obj=obj,
+        primitives=primitives,
+        active_version=None if active is None else active.version,
+        active_onnx=None if active is None else active.onnx,
+        latest_version=int(latest or 0),
+    )
+
+
+# ---------------------------------------------------------------------- quick sim
+
+
+@dataclass(frozen=True)
+class QuickSim:
+    """A decoder's quick sim check: one trial per decoded grasp."""
+
+    share: float
+    successes: int
+    trials: int
+    reasons: dict[str, int]
+    seconds: float
+
+
+def quick_sim(
+    runner: TrialRunner,
+    onnx: bytes,
+    n: int,
+    seed: int = QUICK_SIM_SEED,
+    should_stop: Callable[[], None] | None = None,
+) -> QuickSim:
+    """`n` grasps decoded from z ~ N(0, I) (seeded), the stable poses taken in turn
+    (`training.evaluate.decode_samples`), each run once through the trial. A grasp that is
+    not a valid grasp vector counts as a failure (`invalid_grasp`)."""
+    from training.evaluate import OnnxDecoder, decode_samples
+
+    started = time.perf_counter()
+    poses, grasps = decode_samples(OnnxDecoder.load(onnx), runner.obj, n, seed)
+    reasons: Counter[str] = Counter()
+    for pose, vector in zip(poses, grasps, strict=True):
+        if should_stop is not None:
+            should_stop()
+        try:
+            grasp = Grasp.from_vector(vector)
+        except GraspError:
+            reasons["invalid_grasp"] += 1
+            continue
+        reasons[runner.run(int(pose), grasp, seed=TRIAL_SEED).reason] += 1
+    successes = reasons.get("success", 0)
+    return QuickSim(
+        share=successes / n,
+        successes=successes,
+        trials=n,
+        reasons=dict(reasons),
+        seconds=time.perf_counter() - started,
+    )
+
+
+# ------------------------------------------------------------------------ the job
+
+
+class Shutdown(BaseException):
+    """SIGTERM / SIGINT during a job: abandon it (a BaseException, so that no library's
+    `except Exception` swallows it)."""
+
+
+class JobLost(Exception):
+    """Another trainer took the job over (this one's lease expired)."""
+
+
+class _VersionTaken(Exception):
+    """The version number the ONNX metadata names was taken meanwhile; export again."""
+
+    def __init__(self, version: int) -> None:
+        super().__init__(version)
+        self.version = version
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    id: str
+    object_id: str
+    payload: dict[str, Any]
+    attempts: int
+    max_attempts: int
+
+    @classmethod
+    def from_row(cls, row: Job) -> ClaimedJob:
+        return cls(row.id, row.object_id, dict(row.payload or {}), row.attempts, row.max_attempts)
+
+
+@dataclass
+class JobReport:
+    job_id: str
+    object_id: str
+    status: str
+    """`done`, `failed`, `retry`, `released` or `lost`."""
+    version: int | None = None
+    activated: bool = False
+    reasons: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+class JobHeartbeat(threading.Thread):
+    def __init__(self, trainer: Trainer, job_id: str) -> None:
+        super().__init__(name=f"heartbeat-{job_id}", daemon=True)
+        self.trainer = trainer
+        self.job_id = job_id
+        self.done = threading.Event()
+        self.lost = threading.Event()
+
+    def run(self) -> None:
+        t = self.trainer
+        while not self.done.wait(t.settings.lease_s / 4.0):
+            try:
+                with t.sessions.begin() as session:
+                    held = queue.heartbeat(
+                        session, Job, [self.job_id], t.worker_id, lease_s=t.settings.lease_s
+                    )
+            except Exception as exc:
+                log.warning("%s: heartbeat failed: %s", t.worker_id, describe_error(exc))
+                continue
+            if self.job_id not in held:
+                log.warning(
+                    "%s: job %s was taken over by another trainer", t.worker_id, self.job_id
+                )
+                self.lost.set()
+                return
+
+    def stop(self) -> None:
+        self.done.set()
+        self.join(timeout=40.0)
+
+
+class Trainer:
+    """The trainer process's loop (see the module docstring)."""
+
+    def __init__(self, settings: TrainerSettings, stop: StopFlag | None = None) -> None:
+        self.settings = settings
+        self.stop = stop or StopFlag()
+        self.worker_id = f"{socket.gethostname()}:{os.getpid()}:trainer"
+        self.engine = make_engine(
+            settings.database_url, sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s
+        )
+        self.sessions = session_factory(self.engine)
+        self.read_sessions = session_factory(self.engine, read_only=True)
+        self.backoff = Backoff(cap_s=settings.db_retry_max_s)
+        self.interruptible = False
+        self._runners: dict[str, tuple[str, TrialRunner]] = {}
+
+    # --- signals -------------------------------------------------------------------------
+
+    def install_signal_handlers(self) -> None:
+        def handler(signum: int, _frame: FrameType | None) -> None:
+            log.info("%s: %s received; stopping", self.worker_id, signal.Signals(signum).name)
+            self.stop.set()
+            if self.interruptible:
+                self.interruptible = False
+                raise Shutdown(signal.Signals(signum).name)
+
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
+
+    def _check(self, beat: JobHeartbeat | None = None) -> None:
+        if self.stop.is_set():
+            raise Shutdown("stop requested")
+        if beat is not None and beat.lost.is_set():
+            raise JobLost()
+
+    # --- the loop ------------------------------------------------------------------------
+
+    def run(self, *, once: bool = False) -> int:
+        """Work until stopped (or, with `once`, for at most one job). 0, or 1 if the one job
+        of `once` failed."""
+        log.info("%s: started on %s", self.worker_id, redact(self.settings.database_url))
+        code = 0
+        try:
+            while not self.stop.is_set():
+                try:
+                    report = self.step()
+                except DATABASE_ERRORS as exc:
+                    self._database_down("claim", exc)
+                    continue
+                except Exception:
+                    log.exception("%s: unexpected error; retrying", self.worker_id)
+                    self.stop.wait(self.backoff.next_delay())
+                    continue
+                self.backoff.reset()
+                if once:
+                    if report is not None and report.status in ("failed", "retry"):
+                        code = 1
+                    break
+                if report is None:
+                    self.stop.wait(self.settings.poll_s)
+        finally:
+            self.engine.dispose()
+        return code
+
+    def step(self) -> JobReport | None:
+        with self.sessions.begin() as session:
+            rows = queue.claim_jobs(
+                session, self.worker_id, kinds=[JobKind.TRAIN], lease_s=self.settings.lease_s
+            )
+            claimed = [ClaimedJob.from_row(r) for r in rows]
+        if not claimed:
+            return None
+        return self.run_job(claimed[0])
+
+    def _database_down(self, doing: str, exc: BaseException) -> None:
+        delay = self.backoff.next_delay()
+        log.warning(
+            "%s: database unavailable (%s: %s); retrying in %.1f s",
+            self.worker_id,
+            doing,
+            describe_error(exc),
+            delay,
+        )
+        self.stop.wait(delay)
+
+    def _with_database(self, doing: str, fn: Callable[[Session], T], *, read: bool = False) -> T:
+        """`fn(session)` in a transaction, retried while the database is unavailable; raises
+        `Shutdown` if the trainer stops first."""
+        sessions = self.read_sessions if read else self.sessions
+        while True:
+            try:
+                with sessions.begin() as session:
+                    result = fn(session)
+                self.backoff.reset()
+                return result
+            except DATABASE_ERRORS as exc:
+                if self.stop.is_set():
+                    raise Shutdown(doing) from exc
+                self._database_down(doing, exc)
+
+    def _progress(self, job: ClaimedJob, value: float) -> None:
+        try:
+            with self.sessions.begin() as session:
+                queue.set_progress(
+                    session, job.id, self.worker_id, value, lease_s=self.settings.lease_s
+                )
+        except DATABASE_ERRORS as exc:  # progress is advisory; the heartbeat keeps the lease
+            log.warning("%s: progress not recorded: %s", self.worker_id, describe_error(exc))
+
+    # --- one job -------------------------------------------------------------------------
+
+    def run_job(self, job: ClaimedJob) -> JobReport:
+        started = time.perf_counter()
+        report = JobReport(job.id, job.object_id, "done")
+        beat = JobHeartbeat(self, job.id)
+        beat.start()
+        try:
+            self._run_job(job, beat, report)
+        except Shutdown:
+            self.interruptible = False
+            report.status = "released"
+            self._settle(job, "release")
+        except JobLost:
+            self.interruptible = False
+            report.status = "lost"
+        except JobDataError as exc:
+            self.interruptible = False
+            report.status, report.reasons = "failed", [str(exc)]
+            self._settle(job, "fail", str(exc), retry=False)
+        except Exception as exc:
+            self.interruptible = False
+            log.exception("%s: job %s failed", self.worker_id, job.id)
+            report.status, report.reasons = "retry", [describe_error(exc)]
+            self._settle(job, "fail", describe_error(exc), retry=True)
+        finally:
+            beat.stop()
+        report.seconds = time.perf_counter() - started
+        verdict = {
+            "done": "activated" if report.activated else "not activated",
+            "failed": "failed for good",
+            "retry": "failed (will retry)",
+            "released": "released (stopping)",
+            "lost": "taken over by another trainer",
+        }[report.status]
+        version = f" version {report.version}" if report.version is not None else ""
+        why = f" ({'; '.join(report.reasons)})" if report.reasons else ""
+        log.info(
+            "%s: train job %s of %s:%s %s%s, %.1f s",
+            self.worker_id,
+            job.id,
+            job.object_id,
+            version,
+            verdict,
+            why,
+            report.seconds,
+        )
+        return report
+
+    def _settle(self, job: ClaimedJob, action: str, error: str = "", retry: bool = True) -> None:
+        def apply(session: Session) -> None:
+            if action == "release":
+                queue.release(session, Job, [job.id], self.worker_id)
+            else:
+                queue.fail_job(session, job.id, self.worker_id, error, retry=retry)
+
+        try:
+            if self.stop.is_set():  # one try: the lease expiring does the same, later
+                with self.sessions.begin() as session:
+                    apply(session)
+            else:
+                self._with_database(f"{action} job", apply)
+        except Shutdown as exc:
+            log.error("%s: stopped before job %s was settled (%s)", self.worker_id, job.id, exc)
+        except DATABASE_ERRORS as exc:
+            log.error(
+                "%s: could not %s job %s (%s); it runs again after its lease",
+                self.worker_id,
+                action,
+                job.id,
+                describe_error(exc),
+            )
+
+    def _train_config(self, job: ClaimedJob) -> TrainConfig:
+        from training.train import default_train_config
+
+        payload = job.payload.get("train_config") or {}
+        if not isinstance(payload, Mapping):
+            raise JobDataError("payload train_config must be an object")
+        try:
+            overrides = {
+                **train_config_overrides(self.settings.train_overrides),
+                **train_config_overrides(payload),
+            }
+        except ValueError as exc:
+            raise JobDataError(str(exc)) from None
+        config = replace(default_train_config(), **overrides)
+        # A retry of a diverged run would diverge again with the same seed.
+        return replace(config, seed=config.seed + max(job.attempts - 1, 0))
+
+    def _runner(self, obj: ObjectModel) -> TrialRunner:
+        from sim_worker.trial import TrialRunner
+
+        hit = self._runners.get(obj.name)
+        if hit is not None and hit[0] == obj.sha256:
+            return hit[1]
+        runner = TrialRunner(obj, trial_config(self.settings.trial_profile))
+        self._runners = {obj.name: (obj.sha256, runner)}  # one object at a time
+        return runner
+
+    def _run_job(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
+        from training.export import decoder_metadata, decoder_onnx_bytes
+        from training.train import train
+
+        self._progress(job, 0.02)
+        data = self._with_database(
+            "load primitives", lambda s: load_training_data(s, job.object_id), read=True
+        )
+        config = self._train_config(job)
+        self._check(beat)
+        self._progress(job, 0.05)
+
+        self.interruptible = True
+        self._check(beat)
+        result = train(data.primitives, config)
+        self.interruptible = False
+        self._check(beat)
+        self._progress(job, 0.6)
+
+        version = data.latest_version + 1
+        created_at = datetime.now(UTC).replace(microsecond=0)
+
+        def export(version: int) -> bytes:
+            metadata = decoder_metadata(result, job.object_id, str(version), created_at)
+            return decoder_onnx_bytes(result.model, result.normalizer, metadata)
+
+        onnx = export(version)
+        self._progress(job, 0.65)
+
+        self.interruptible = True
+        runner = self._runner(data.obj)
+        n = self.settings.quick_sim_grasps
+        new_sim = quick_sim(runner, onnx, n, should_stop=lambda: self._check(beat))
+        self._progress(job, 0.8)
+        active_sim: QuickSim | None = None
+        if data.active_onnx is not None:
+            try:
+                active_sim = quick_sim(
+                    runner, data.active_onnx, n, should_stop=lambda: self._check(beat)
+                )
+            except (Shutdown, JobLost):
+                raise
+            except Exception as exc:  # a broken active model must not block its replacement
+                log.warning(
+                    "%s: active version %s of %s cannot be checked: %s",
+                    self.worker_id,
+                    data.active_version,
+                    job.object_id,
+                    describe_error(exc),
+                )
+        self.interruptible = False
+        self._check(beat)
+        self._progress(job, 0.95)
+
+        metrics = dict(result.metrics)
+        metrics.update(
+            {
+                QUICK_SIM_METRIC: new_sim.share,
+                "quick_sim_trials": new_sim.trials,
+                "quick_sim_reasons": new_sim.reasons,
+                "quick_sim_profile": self.settings.trial_profile,
+                "active_version": data.active_version,
+                "active_quick_sim_success_share": None if active_sim is None else active_sim.share,
+                "n_primitives": len(data.primitives),
+                "epochs": result.epochs,
+                "best_epoch": int(result.checkpoint["epoch"]),
+                "train_seconds": round(result.train_seconds, 2),
+                "param_count": result.param_count,
+                "seed": config.seed,
+            }
+        )
+        active_share = None if active_sim is None else active_sim.share
+        decision = decide(metrics, active_share, self.settings.gates)
+        metrics["gates"] = decision.to_json()
+
+        for _ in range(5):
+
+            def store(session: Session, onnx: bytes = onnx, version: int = version) -> int:
+                return self._store(session, job, onnx, version, metrics, decision, result)
+
+            try:
+                stored = self._with_database("store model version", store)
+            except _VersionTaken as taken:
+                version = taken.version
+                onnx = export(version)
+                continue
+            report.version, report.activated = stored, decision.passed
+            report.reasons = decision.reasons
+            return
+        raise RuntimeError("model version numbers kept moving; giving up this attempt")
+
+    def _store(
+        self,
+        session: Session,
+        job: ClaimedJob,
+        onnx: bytes,
+        version: int,
+        metrics: dict[str, Any],
+        decision: GateDecision,
+        result: TrainResult,
+    ) -> int:
+        """The version row and the job's completion, atomically, if this trainer still holds
+        the job (the heartbeat's UPDATE also locks the job row on Postgres)."""
+        held = queue.heartbeat(session, Job, [job.id], self.worker_id, self.settings.lease_s)
+        if job.id not in held:
+            raise JobLost()
+        row = add_model_version(
+            session,
+            job.object_id,
+            onnx,
+            kind=ModelKind.DECODER,
+            metrics=json.loads(json.dumps(metrics, allow_nan=False)),
+            notes=decision.notes(),
+            primitives_sha256=result.primitives_sha256,
+            training_job_id=job.id,
+            activate_it=decision.passed,
+        )
+        if row.version != version:
+            raise _VersionTaken(row.version)  # rolls the transaction back
+        queue.complete_job(
+            session,
+            job.id,
+            self.worker_id,
+            {
+                "model_version": row.version,
+                "activated": decision.passed,
+                "reasons": decision.reasons,
+                "notes": row.notes,
+                "metrics": {
+                    k: metrics[k]
+                    for k in (
+                        "pos_err_m",
+                        "ori_err_deg",
+                        "used_latents",
+                        QUICK_SIM_METRIC,
+                        "active_quick_sim_success_share",
+                        "n_primitives",
+                    )
+                    if k in metrics
+                },
+                "onnx_sha256": row.sha256,
+            },
+        )
+        return row.version
+
+
+# --------------------------------------------------------------------------------- CLI
+
+
+def add_worker_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--once",
+        action="store_true",
+        help="run at most one waiting train job, then exit (1 if it failed)",
+    )
+    parser.add_argument(
+        "--database-url",
+        metavar="URL",
+        help=f"database (HGG_DATABASE_URL; default {DEFAULT_DATABASE_URL})",
+    )
+    parser.add_argument(
+        "--trial-profile",
+        choices=TRIAL_PROFILES,
+        help="trial of the quick sim check (HGG_TRAINER_TRIAL_PROFILE; default full)",
+    )
+    parser.add_argument(
+        "--quick-sim-grasps",
+        type=int,
+        metavar="N",
+        help="decoded grasps in the quick sim check (HGG_TRAINER_QUICK_SIM_GRASPS; default 48)",
+    )
+    parser.add_argument("--log-level", metavar="LEVEL", help="HGG_LOG_LEVEL (default info)")
+
+
+def settings_from_args(args: argparse.Namespace) -> TrainerSettings:
+    overrides = {
+        name: getattr(args, name, None)
+        for name in ("database_url", "trial_profile", "quick_sim_grasps", "log_level")
+    }
+    try:
+        return TrainerSettings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first.get("loc", ())) or "settings"
+        raise ValueError(f"bad trainer setting {where}: {first.get('msg', exc)}") from None
+
+
+def run_worker_command(args: argparse.Namespace) -> int:
+    """`python -m training worker`: the trainer loop."""
+    from training.cli import CommandError
+
+    try:
+        settings = settings_from_args(args)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from None
+    configure_logging(settings.log_level)
+    trainer = Trainer(settings)
+    trainer.install_signal_handlers()
+    return trainer.run(once=args.once)
+
