@@ -137,10 +137,14 @@ def _describe(problems: list[tuple[int, str]], where: str, source: str) -> Primi
     )
 
 
-def read_primitives(path: str | Path, min_rows: int = 1) -> PrimitiveSet:
+def read_primitives(
+    path: str | Path, min_rows: int = 1, obj: ObjectModel | None = None
+) -> PrimitiveSet:
     """Read and validate a primitives CSV; `PrimitivesError` names the bad lines.
 
-    A file with fewer than `min_rows` primitives is rejected too (training asks for more)."""
+    A file with fewer than `min_rows` primitives is rejected too (training asks for more);
+    with `obj`, so is a row whose stable pose or table plane is not one of `obj`'s
+    (`check_object`)."""
     path = Path(path)
     source = path.name
     try:
@@ -208,6 +212,7 @@ def read_primitives(path: str | Path, min_rows: int = 1) -> PrimitiveSet:
         source=source,
         line_numbers=lines,
         min_rows=min_rows,
+        obj=obj,
     )
 
 
@@ -219,8 +224,10 @@ def primitives_from_arrays(
     source: str = "<arrays>",
     line_numbers: Sequence[int] | None = None,
     min_rows: int = 1,
+    obj: ObjectModel | None = None,
 ) -> PrimitiveSet:
-    """Validate `(N, 12)` primitives (grasp then plane) and return them canonical.
+    """Validate `(N, 12)` primitives (grasp then plane) and return them canonical; with
+    `obj`, also against its stable poses (`check_object`).
 
     Problems name `line_numbers[i]` when given (CSV lines), else the 0-based row index.
     """
@@ -297,13 +304,16 @@ def primitives_from_arrays(
     grasps = arr[:, :8].copy()
     grasps[:, 3:7] = canonical_quaternions(grasps[:, 3:7] / q_norm[:, None])
     grasps[:, 7] = np.clip(theta, low, high)
-    return PrimitiveSet(
+    primitives = PrimitiveSet(
         grasps=grasps,
         planes=planes,
         stable_poses=poses,
         grasp_types=tuple(str(t) for t in grasp_types),
         source=source,
     )
+    if obj is not None:
+        check_object(primitives, obj, line_numbers)
+    return primitives
 
 
 def check_object(
@@ -311,8 +321,8 @@ def check_object(
 ) -> None:
     """Check primitives against the object they are for: each row's stable pose exists and
     its plane is that pose's table (`grasp.plane.planes_close`). `PrimitivesError` names the
-    rows (CSV lines when `line_numbers` is given; a file read by `read_primitives` has its
-    rows on lines 2, 3, ... when it holds no blank lines)."""
+    rows (`line_numbers[i]` when given, else 0-based row indices; `read_primitives(path,
+    obj=...)` checks with the CSV's line numbers)."""
     where = "line" if line_numbers is not None else "row"
     label = list(line_numbers) if line_numbers is not None else list(range(len(primitives)))
     known = {p.index: p.plane_array() for p in obj.stable_poses}
@@ -332,11 +342,6 @@ def check_object(
             )
     if problems:
         raise _describe(problems, where, primitives.source)
-
-
-def csv_line_numbers(primitives: PrimitiveSet) -> list[int]:
-    """The CSV lines of the rows of a file written by `write_primitives` (header on line 1)."""
-    return list(range(2, len(primitives) + 2))
 
 
 def write_primitives(path: str | Path, primitives: PrimitiveSet) -> None:

@@ -5,6 +5,7 @@
     python -m service token create --role cell|operator|admin [--name N]
     python -m service token list
     python -m service token revoke ID
+    python -m service onboard --mesh FILE [--name NAME] [--url URL] [--token T]
 
 Configuration comes from `HGG_*` environment variables (`service.settings.Settings`); the
 flags override host and port. Errors the user can fix print one line on stderr and exit 2;
@@ -15,13 +16,18 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import os
 import sys
 from collections.abc import Sequence
-from typing import NoReturn
+from pathlib import Path
+from typing import Any, NoReturn
 
 import sqlalchemy as sa
 from pydantic import ValidationError
 
+from service.client import DEFAULT_URL
+from service.onboard import default_onboard_config
 from service.settings import Settings
 
 EXIT_USAGE = 2
@@ -73,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     actions.add_parser("list", help="list live tokens", description="List live tokens.")
     revoke = actions.add_parser("revoke", help="revoke a token", description="Revoke a token.")
     revoke.add_argument("id", type=int, help="token id (see `token list`)")
+    add_onboard_parser(commands)
     return parser
 
 
@@ -170,11 +177,138 @@ def token_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_onboard_parser(commands: Any) -> None:
+    """The `onboard` subcommand (`service.onboard`): a client of a running service."""
+    onboard = commands.add_parser(
+        "onboard", help="a new object end to end over HTTP: upload, seed, train, sample, "
+        "validate; one JSON line of metrics",
+        description="Drive a running service as an operator would: upload the mesh, seed "
+        "primitives on the sim workers, wait for the trainer's model, sample grasps for every "
+        "stable pose with validation, wait for their trial outcomes, and print one JSON line "
+        "(raw_success_share, served_success_share, coverage, novelty_mm, minutes, the stages' "
+        "seconds). Needs `python -m service`, `python -m sim_worker` and `python -m training "
+        "worker` running on one database. Progress goes to stderr.",
+    )
+    onboard.add_argument("--mesh", required=True, type=Path, metavar="FILE",
+                         help="STL, OBJ or PLY file")
+    onboard.add_argument("--name", help="display name (default: the file's stem)")
+    onboard.add_argument("--url", default=os.environ.get("HGG_URL", DEFAULT_URL),
+                         help=f"the service (default $HGG_URL or {DEFAULT_URL})")
+    onboard.add_argument("--token", default=os.environ.get("HGG_TOKEN"),
+                         help="an operator token (default $HGG_TOKEN; none for an open service)")
+    onboard.add_argument("--id", dest="object_id", help="object id (default: generated)")
+    onboard.add_argument("--density-kg-m3", type=_positive_float, metavar="D",
+                         help="material density (default: the service's plastic default)")
+    onboard.add_argument("--friction", type=_positive_float, metavar="MU",
+                         help="friction coefficient against the finger pads")
+    onboard.add_argument("--units", choices=("m", "cm", "mm"), help="the mesh's length unit")
+    defaults = default_onboard_config()
+    onboard.add_argument("--count", type=_positive_int, default=defaults.count, metavar="N",
+                         help=f"primitives to seed (default {defaults.count})")
+    onboard.add_argument("--per-pose", type=_positive_int, default=defaults.per_pose,
+                         metavar="N", help="served grasps validated per stable pose "
+                         f"(default {defaults.per_pose})")
+    onboard.add_argument("--request-n", type=_positive_int, default=defaults.request_n,
+                         metavar="N", help=f"grasps per sample request (default "
+                         f"{defaults.request_n}, at most 1024)")
+    onboard.add_argument("--seed", type=int, default=defaults.seed, metavar="S",
+                         help="seed of the first sample request, +1 per request (default 0)")
+    onboard.add_argument("--unseeded", action="store_true",
+                         help="send the sample requests without a seed")
+    onboard.add_argument("--min-score", type=float, metavar="X",
+                         help="min_score of the sample requests (ranked objects only)")
+    onboard.add_argument("--timeout-min", type=_positive_float, default=30.0, metavar="M",
+                         help="give up after this many minutes (default 30)")
+    onboard.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value > 0.0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def onboard_command(args: argparse.Namespace) -> int:
+    import json
+
+    from service.client import GraspClient, ProblemError, ServiceUnreachable
+    from service.onboard import MeshUpload, OnboardConfig, OnboardError, OnboardInputError, onboard
+
+    mesh: Path = args.mesh
+    if not mesh.is_file():
+        raise UsageError(f"--mesh {mesh}: no such file")
+    if mesh.suffix.lower() not in (".stl", ".obj", ".ply"):
+        raise UsageError(f"--mesh {mesh}: not an STL, OBJ or PLY file")
+    if args.request_n > 1024:
+        raise UsageError(f"--request-n is {args.request_n}; a request returns at most 1024")
+    if args.seed is not None and args.seed < 0:
+        raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.min_score is not None and not 0.0 <= args.min_score <= 1.0:
+        raise UsageError(f"--min-score must be in [0, 1], got {args.min_score}")
+    _configure_logging(logging.WARNING if args.quiet else logging.INFO)
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per poll otherwise
+    config = OnboardConfig(
+        count=args.count,
+        per_pose=args.per_pose,
+        request_n=args.request_n,
+        seed=None if args.unseeded else args.seed,
+        min_score=args.min_score,
+        timeout_s=60.0 * args.timeout_min,
+    )
+    upload = MeshUpload(
+        path=mesh,
+        name=args.name or mesh.stem,
+        object_id=args.object_id,
+        density_kg_m3=args.density_kg_m3,
+        friction=args.friction,
+        units=args.units,
+    )
+    try:
+        with GraspClient(args.url, token=args.token) as client:
+            report = onboard(client, upload, config, progress=not args.quiet)
+    except OnboardInputError as exc:
+        raise UsageError(str(exc)) from None
+    except ProblemError as exc:
+        if exc.status in (401, 403):
+            raise UsageError(f"{args.url}: {exc.detail} (give an operator --token)") from None
+        raise OnboardError(f"the service answered {exc}") from None
+    except ServiceUnreachable as exc:
+        raise OnboardError(f"cannot reach the service: {exc}") from None
+    print(json.dumps(report.line()), flush=True)
+    return 0
+
+
+def _onboard(args: argparse.Namespace) -> int:
+    from service.onboard import OnboardError
+
+    try:
+        return onboard_command(args)
+    except OnboardError as exc:
+        print(f"python -m service onboard: failed: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command == "token":
             return token_command(args)
+        if args.command == "onboard":
+            return _onboard(args)
         return serve(getattr(args, "host", None), getattr(args, "port", None))
     except UsageError as exc:
         print(f"python -m service: error: {exc}", file=sys.stderr)

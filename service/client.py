@@ -25,12 +25,14 @@ from pydantic import BaseModel
 
 from service.schemas import (
     GraspRecord,
+    GraspRecordList,
     JobOut,
     ModelList,
     ModelOut,
     ObjectList,
     ObjectOut,
     PrimitiveIn,
+    PrimitiveList,
     PrimitivesAccepted,
     Readiness,
     SampleResponse,
@@ -196,6 +198,21 @@ class GraspClient:
                 )
             time.sleep(poll_s)
 
+    def grasps(
+        self,
+        object_id: str,
+        status: str | None = None,
+        cursor: str | None = None,
+        limit: int = 100,
+    ) -> GraspRecordList:
+        """`GET /objects/{id}/grasps`: one page of the object's queued or validated grasps."""
+        params: dict[str, Any] = {"limit": limit}
+        if status:
+            params["status"] = status
+        if cursor:
+            params["cursor"] = cursor
+        return self._call(GraspRecordList, "GET", f"/objects/{object_id}/grasps", params=params)
+
     # ------------------------------------------------------------- objects, primitives
 
     def objects(self, cursor: str | None = None, limit: int = 100) -> ObjectList:
@@ -258,6 +275,15 @@ class GraspClient:
             json={"primitives": items},
             idempotent=False,
         )
+
+    def primitives(
+        self, object_id: str, cursor: str | None = None, limit: int = 500
+    ) -> PrimitiveList:
+        """`GET /objects/{id}/primitives`: one page of the object's primitives, oldest first."""
+        params: dict[str, Any] = {"limit": limit}
+        if cursor:
+            params["cursor"] = cursor
+        return self._call(PrimitiveList, "GET", f"/objects/{object_id}/primitives", params=params)
 
     def seed(self, object_id: str, count: int = 150) -> SeedAccepted:
         return self._call(

@@ -1,14 +1,15 @@
-"""The model registry: one onnxruntime session per ACTIVE model of each object, kept in step
-with the database without a restart.
+"""The model registry: the onnxruntime sessions of the ACTIVE model of each object, kept in
+step with the database without a restart.
 
 `refresh()` runs one cheap query, the active `(object_id, kind, version, sha256)` rows, and
 compares it with what is loaded. A new or changed entry is loaded (ONNX bytes from the
-database, a session with one intra-op thread, one warm-up inference) BEFORE the old one is
-dropped, and then swapped in by replacing the whole mapping at once: a request takes one
-`LoadedModel` from the mapping it read and decodes with it to the end, so it never sees half
-a swap. A load that fails leaves the old version serving (MLServer's `_reload_model`) and is
-not retried until the database names another version or bytes. An entry whose object no
-longer has an active model is dropped.
+database; two sessions with one intra-op thread each: the decoder as it is, and the whole
+sampling pipeline composed around it, `service.pipeline`; a warm-up inference of both, which
+also checks that they agree) BEFORE the old one is dropped, and then swapped in by replacing
+the whole mapping at once: a request takes one `LoadedModel` from the mapping it read and
+decodes with it to the end, so it never sees half a swap. A load that fails leaves the old
+version serving (MLServer's `_reload_model`) and is not retried until the database names
+another version or bytes. An entry whose object no longer has an active model is dropped.
 
 The app's background task calls `refresh()` every `HGG_MODEL_REFRESH_S` seconds (in a
 thread); an activation through this process's API calls it at once, so its response
@@ -25,7 +26,7 @@ import logging
 import threading
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Any
 
@@ -36,6 +37,7 @@ from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
 from db.models import ModelKind, ModelVersion, ObjectRecord, utcnow
+from service import pipeline
 
 log = logging.getLogger(__name__)
 
@@ -45,9 +47,14 @@ SERVED_KINDS = (ModelKind.DECODER.value,)
 """Kinds this process loads. Ranking (a later issue) adds the evaluator here and a scorer
 in `service.sampler`."""
 
-DECODER_INPUTS = ("z", "plane")
-DECODER_OUTPUT = "grasp"
+DECODER_INPUTS = pipeline.DECODER_INPUTS
+DECODER_OUTPUT = pipeline.DECODER_OUTPUT
 WARMUP_BATCH = 8
+MAX_CACHED_TABLES = 256
+"""Table planes whose pipeline terms a model keeps (a few hundred bytes each)."""
+PIPELINE_AGREEMENT = 1e-5
+"""Largest difference (m, or unit quaternion components) accepted at warm-up between the
+pipeline's grasps and the decoder's own: the same float32 graph, composed."""
 
 
 class ModelLoadError(RuntimeError):
@@ -63,17 +70,40 @@ class LoadedModel:
     version: int
     sha256: str
     session: Any = field(repr=False)
-    """`onnxruntime.InferenceSession` (its `run` is thread-safe)."""
+    """`onnxruntime.InferenceSession` of the decoder (its `run` is thread-safe)."""
+    pipeline: Any = field(repr=False)
+    """`onnxruntime.InferenceSession` of the sampling pipeline around it (`service.pipeline`)."""
     latent_size: int
     planes: Mapping[int, FloatArray] = field(repr=False)
     """Stable pose index -> its table plane `[a, b, c, d]` (unit normal), F_obj."""
     loaded_at: datetime
     load_seconds: float
+    _terms: dict[bytes, pipeline.TableTerms] = field(default_factory=dict, repr=False)
+    """Table plane bytes -> its terms (`table_terms`), filled as planes are used."""
 
     def decode(self, z: NDArray[np.float32], planes: NDArray[np.float32]) -> FloatArray:
         """`(N, n)` latents and `(N, 4)` planes -> `(N, 8)` grasps (float64)."""
         (out,) = self.session.run([DECODER_OUTPUT], {"z": z, "plane": planes})
         return np.asarray(out, dtype=np.float64)
+
+    def table_terms(self, plane: FloatArray) -> pipeline.TableTerms:
+        """The pipeline's terms of a table `[a, b, c, d]` (unit normal), kept for the next
+        request on the same table: a stable pose's, or a cell's own plane."""
+        key = np.asarray(plane, dtype=np.float64).tobytes()
+        terms = self._terms.get(key)
+        if terms is None:
+            if len(self._terms) >= MAX_CACHED_TABLES:
+                self._terms.clear()  # rare: that many distinct planes are not a working set
+            terms = self._terms[key] = pipeline.table_terms(plane)
+        return terms
+
+    def sample_rows(
+        self, z: NDArray[np.float32], terms: pipeline.TableTerms
+    ) -> tuple[FloatArray, NDArray[np.bool_]]:
+        """`(N, n)` latents on one table (`table_terms`) -> canonical grasps with pre-grasp
+        positions and approach axes `(N, 14)`, and which of them are usable and clear the
+        table `(N,)` (`service.pipeline`)."""
+        return pipeline.run(self.pipeline, z, terms)
 
 
 @dataclass(frozen=True)
@@ -131,12 +161,23 @@ def load_decoder(
     latent_size = inputs["z"][-1]
     if not isinstance(latent_size, int) or latent_size < 1:
         raise ModelLoadError(f"the decoder's latent size is not fixed: z has shape {inputs['z']}")
+    try:
+        composed = pipeline.compose(onnx)
+        sampling = ort.InferenceSession(
+            composed, session_options(), providers=["CPUExecutionProvider"]
+        )
+    except Exception as exc:  # PipelineError, onnx's checker, onnxruntime
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelLoadError(
+            f"the sampling pipeline cannot be built on this decoder: {first}"
+        ) from None
     model = LoadedModel(
         object_id=object_id,
         kind=ModelKind.DECODER.value,
         version=version,
         sha256=sha256,
         session=session,
+        pipeline=sampling,
         latent_size=latent_size,
         planes=planes,
         loaded_at=utcnow(),
@@ -148,7 +189,8 @@ def load_decoder(
 
 def _warm(model: LoadedModel) -> None:
     """One inference on every stable plane, so the first request pays no lazy set-up, and
-    a check that the output is a batch of grasps."""
+    a check that the output is a batch of grasps; then the pipeline on each plane, checked
+    against the decoder's own grasps made canonical."""
     planes = list(model.planes.values()) or [np.array([0.0, 0.0, 1.0, 0.0])]
     table = np.asarray([planes[i % len(planes)] for i in range(WARMUP_BATCH)], dtype=np.float32)
     z = np.zeros((WARMUP_BATCH, model.latent_size), dtype=np.float32)
@@ -161,20 +203,30 @@ def _warm(model: LoadedModel) -> None:
             f"the warm-up inference gave {out.shape} (finite: {bool(np.isfinite(out).all())}); "
             "a decoder must give (N, 8) finite grasps"
         )
+    z = np.random.default_rng(0).standard_normal((WARMUP_BATCH, model.latent_size)).astype(
+        np.float32
+    )
+    for plane in planes:
+        unit = np.asarray(plane, dtype=np.float64)
+        try:
+            rows, clear = model.sample_rows(z, model.table_terms(unit))
+        except Exception as exc:
+            raise ModelLoadError(f"the sampling pipeline's warm-up failed: {exc}") from None
+        decoded = model.decode(z, np.tile(unit.astype(np.float32), (WARMUP_BATCH, 1)))
+        expected, _ = pipeline.canonical_grasps(decoded)
+        if (
+            rows.shape != (WARMUP_BATCH, pipeline.COLUMNS)
+            or clear.shape != (WARMUP_BATCH,)
+            or not np.all(np.abs(rows[:, :8] - expected) <= PIPELINE_AGREEMENT)
+        ):
+            raise ModelLoadError(
+                "the sampling pipeline does not reproduce the decoder's grasps at warm-up"
+            )
 
 
 def _with_load_time(model: LoadedModel, seconds: float) -> LoadedModel:
-    return LoadedModel(
-        object_id=model.object_id,
-        kind=model.kind,
-        version=model.version,
-        sha256=model.sha256,
-        session=model.session,
-        latent_size=model.latent_size,
-        planes=model.planes,
-        loaded_at=model.loaded_at,
-        load_seconds=round(seconds, 4),
-    )
+    """`model` with its load time (its table terms, warmed for every stable plane, kept)."""
+    return replace(model, load_seconds=round(seconds, 4))
 
 
 def stable_planes(metadata: Mapping[str, Any]) -> dict[int, FloatArray]:

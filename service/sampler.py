@@ -4,11 +4,14 @@
    by `grasp.plane` (a zero or non-finite normal is a 422); a given plane that matches a
    stable pose is reported as that pose, and both may be given when they agree.
 2. `z ~ N(0, I)` from `numpy.random.default_rng(seed)`: the same seed, model and request
-   give the same grasps.
+   give the same grasps. Without a seed, the latents come from this thread's pool of
+   standard normals (`_LatentPool`): fresh draws for every request, drawn in bulk.
 3. Decode, then make every grasp canonical (unit quaternion, `qw >= 0`, spread clamped to
-   [0, pi/2]).
-4. Drop grasps whose open hand goes through the table at the grasp or pre-grasp pose
-   (`grasp.clearance`). The first round decodes `oversample * n`; later rounds size
+   [0, pi/2]), and
+4. drop grasps whose open hand goes through the table at the grasp or pre-grasp pose
+   (`grasp.clearance`): steps 3 and 4, with the pre-grasp positions and approach axes, are
+   ONE onnxruntime call of the model's pipeline graph (`service.pipeline`); numpy only
+   keeps the rows that passed. The first round decodes `oversample * n`; later rounds size
    themselves on the pass rate seen so far, up to `max_rounds`; then whatever passed is
    returned, and the result says how many were asked for and why fewer came back.
 5. Ranking: with a `scorer` (the object's evaluator, `service.ranking.evaluator_scorer`)
@@ -28,10 +31,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from grasp.clearance import approach_axes, clears_table
-from grasp.gripper import PRE_GRASP_DISTANCE_M, SPREAD_RANGE_RAD
 from grasp.plane import PlaneError, normalize_plane, planes_close
 from service.errors import BadPlane, InvalidInput, UnknownStablePose
+from service.pipeline import APPROACH_COLUMNS, PRE_GRASP_COLUMNS
 from service.ranking import DEFAULT_MIN_ANGLE_DEG, DEFAULT_MIN_DISTANCE_M, select
 from service.registry import LoadedModel
 
@@ -49,6 +51,10 @@ ROUND_MARGIN = 1.25
 
 MAX_DECODE_BATCH = 8192
 """The largest batch decoded in one round (about 0.3 MB of latents and planes)."""
+
+LATENT_POOL_SIZE = 1 << 16
+"""Standard normals drawn at once for unseeded requests, per thread (256 kB of float32):
+one draw serves about 900 requests of n = 32 with 3 latents."""
 
 
 @dataclass(frozen=True)
@@ -75,16 +81,30 @@ class TablePlane:
 
 @dataclass(frozen=True)
 class SampleResult:
-    grasps: FloatArray
-    """`(k, 8)` canonical grasps, k <= requested."""
-    pre_grasp_positions: FloatArray
-    approaches: FloatArray
+    rows: FloatArray
+    """`(k, 14)`, k <= requested: the canonical grasp (8 columns), its pre-grasp position
+    (3) and approach axis (3), as `service.pipeline` lays them out."""
     scores: FloatArray | None
     table: TablePlane
     requested: int
     decoded: int
     rounds: int
     detail: str | None
+
+    @property
+    def grasps(self) -> FloatArray:
+        """`(k, 8)` canonical grasps `x y z qx qy qz qw theta`."""
+        return self.rows[:, :8]
+
+    @property
+    def pre_grasp_positions(self) -> FloatArray:
+        """`(k, 3)`: each grasp's origin PRE_GRASP_DISTANCE_M back along its approach axis."""
+        return self.rows[:, PRE_GRASP_COLUMNS]
+
+    @property
+    def approaches(self) -> FloatArray:
+        """`(k, 3)` unit approach axes (+z of F_grip in F_obj)."""
+        return self.rows[:, APPROACH_COLUMNS]
 
     @property
     def ranked(self) -> bool:
@@ -140,35 +160,37 @@ def resolve_table(
     return TablePlane(plane=np.asarray(stored, dtype=np.float64), stable_pose=stable_pose)
 
 
-_RNGS = threading.local()
+class _LatentPool:
+    """Standard normals for requests without a seed, drawn LATENT_POOL_SIZE at a time from
+    a generator seeded by the OS, and handed out in order: every request gets values no
+    other request got. Seeding a generator costs more than drawing a request's latents, and
+    one draw per request costs more than a slice; a Generator is not thread-safe, hence one
+    pool per thread (`_unseeded_latents`)."""
+
+    def __init__(self) -> None:
+        self._rng = np.random.default_rng()
+        self._values = np.empty(0, dtype=np.float32)
+        self._next = 0
+
+    def take(self, rows: int, columns: int) -> NDArray[np.float32]:
+        count = rows * columns
+        if count > LATENT_POOL_SIZE:
+            return self._rng.standard_normal((rows, columns), dtype=np.float32)
+        if self._next + count > self._values.shape[0]:
+            self._values = self._rng.standard_normal(LATENT_POOL_SIZE, dtype=np.float32)
+            self._next = 0
+        start, self._next = self._next, self._next + count
+        return self._values[start : self._next].reshape(rows, columns)
 
 
-def _unseeded_rng() -> np.random.Generator:
-    """This thread's generator for requests without a seed: seeding a new one from the OS
-    on every request costs more than drawing the latents (a Generator is not thread-safe,
-    hence one per thread)."""
-    rng: np.random.Generator | None = getattr(_RNGS, "rng", None)
-    if rng is None:
-        rng = _RNGS.rng = np.random.default_rng()
-    return rng
+_POOLS = threading.local()
 
 
-def canonical_grasps(raw: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Decoded rows made canonical, and which rows are usable (finite, non-zero quaternion).
-
-    The decoder already normalises its quaternions in float32; doing it again in float64
-    makes them unit to 1e-15 and fixes the sign convention whatever the graph does.
-    """
-    grasps = np.array(raw, dtype=np.float64)
-    q = grasps[:, 3:7]
-    norms = np.sqrt(np.einsum("ij,ij->i", q, q))
-    # A row sum is finite exactly when every entry is (finite grasps do not overflow).
-    usable = np.isfinite(grasps.sum(axis=1)) & (norms > 1e-6)
-    # One multiply: normalise and flip to qw >= 0 (`grasp.quaternion.canonical`).
-    scale = np.where(q[:, 3] < 0.0, -1.0, 1.0) / np.where(usable, norms, 1.0)
-    q *= scale[:, None]
-    np.clip(grasps[:, 7], *SPREAD_RANGE_RAD, out=grasps[:, 7])
-    return grasps, usable
+def _unseeded_latents(rows: int, columns: int) -> NDArray[np.float32]:
+    pool: _LatentPool | None = getattr(_POOLS, "pool", None)
+    if pool is None:
+        pool = _POOLS.pool = _LatentPool()
+    return pool.take(rows, columns)
 
 
 def sample(
@@ -185,8 +207,8 @@ def sample(
     config = config or default_sampler_config()
     if n < 1:
         raise InvalidInput(f"n must be at least 1, got {n}", field="n")
-    rng = np.random.default_rng(seed) if seed is not None else _unseeded_rng()
-    plane32 = table.plane.astype(np.float32)
+    rng = np.random.default_rng(seed) if seed is not None else None
+    terms = model.table_terms(table.plane)
     kept: list[FloatArray] = []
     n_kept = decoded = passed = rounds = 0
     target = n if scorer is None else max(n, math.ceil(n * config.rank_oversample))
@@ -198,24 +220,29 @@ def sample(
             rate = max(passed / decoded, MIN_PASS_RATE)
             batch = math.ceil(missing / rate * ROUND_MARGIN)
         batch = min(max(batch, missing), MAX_DECODE_BATCH)
-        z = rng.standard_normal((batch, model.latent_size), dtype=np.float32)
-        grasps, usable = canonical_grasps(model.decode(z, np.tile(plane32, (batch, 1))))
-        good = grasps[usable & clears_table(grasps, table.plane)]
+        z = (
+            rng.standard_normal((batch, model.latent_size), dtype=np.float32)
+            if rng is not None
+            else _unseeded_latents(batch, model.latent_size)
+        )
+        rows, clear = model.sample_rows(z, terms)
+        good = rows[clear]
         kept.append(good)
         n_kept += good.shape[0]
         decoded += batch
         passed += good.shape[0]
         rounds += 1
-    grasps = (kept[0] if len(kept) == 1 else np.concatenate(kept))[:target]
+    rows = (kept[0] if len(kept) == 1 else np.concatenate(kept))[:target]
     notes: list[str] = []
-    if grasps.shape[0] < n:
+    if rows.shape[0] < n:
         notes.append(
-            f"only {grasps.shape[0]} of {n} grasps cleared the table after {rounds} rounds "
+            f"only {rows.shape[0]} of {n} grasps cleared the table after {rounds} rounds "
             f"({decoded} decoded, {passed / max(decoded, 1):.0%} passed)"
         )
 
     scores: FloatArray | None = None
     if scorer is not None:
+        grasps = rows[:, :8]
         candidate_scores = (
             np.asarray(scorer(grasps, table.plane), dtype=np.float64)
             if grasps.shape[0]
@@ -229,16 +256,13 @@ def sample(
             min_distance_m=config.min_distance_m,
             min_angle_deg=config.min_angle_deg,
         )
-        grasps, scores = grasps[chosen.indices], candidate_scores[chosen.indices]
+        rows, scores = rows[chosen.indices], candidate_scores[chosen.indices]
         notes.extend(chosen.notes(min_score))
     elif min_score is not None:
         notes.append("min_score ignored: this object has no evaluator yet, grasps are unranked")
 
-    approaches = approach_axes(grasps[:, 3:7])
     return SampleResult(
-        grasps=grasps,
-        pre_grasp_positions=grasps[:, :3] - PRE_GRASP_DISTANCE_M * approaches,
-        approaches=approaches,
+        rows=rows,
         scores=scores,
         table=table,
         requested=n,

@@ -192,7 +192,47 @@ POOL = Command(
     run=_run_pool,
 )
 
-COMMANDS: list[Command] = [TRIAL, POOL]
+def _add_seed_arguments(p: argparse.ArgumentParser) -> None:
+    from sim_worker.seed import add_seed_arguments
+
+    add_seed_arguments(p)
+
+
+def _run_seed(args: argparse.Namespace) -> int:
+    from sim_worker.seed import run_seed_command
+
+    return run_seed_command(args)
+
+
+SEED = Command(
+    name="seed",
+    help="find successful, diverse primitives for an object without a human; write them as CSV",
+    add_arguments=_add_seed_arguments,
+    run=_run_seed,
+)
+
+
+def _add_report_arguments(p: argparse.ArgumentParser) -> None:
+    from sim_worker.report import add_report_arguments
+
+    add_report_arguments(p)
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from sim_worker.report import run_report_command
+
+    return run_report_command(args)
+
+
+PRIMITIVES_REPORT = Command(
+    name="primitives-report",
+    help="counts and trial success share of a primitive set per stable pose and grasp type, "
+    "and a PNG contact sheet",
+    add_arguments=_add_report_arguments,
+    run=_run_report,
+)
+
+COMMANDS: list[Command] = [TRIAL, POOL, SEED, PRIMITIVES_REPORT]
 DEFAULT_COMMAND: str | None = "pool"
 """`python -m sim_worker --workers 4` runs the pool (design.md section 11)."""
 

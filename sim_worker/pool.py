@@ -194,6 +194,16 @@ class PoolSettings(BaseSettings):
         le=3600.0,
         description="at shutdown, how long to keep retrying writes to an unreachable database",
     )
+    seed_processes: int = Field(
+        default_factory=lambda: os.cpu_count() or 1,
+        ge=1,
+        le=256,
+        description="trial processes of a seeding job (sim_worker.seed_job; default: CPU count)",
+    )
+    seed_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description='SeedConfig fields to change for seeding jobs, JSON: {"time_budget_s": 300}',
+    )
 
     @field_validator("database_url", mode="before")
     @classmethod
@@ -211,6 +221,14 @@ class PoolSettings(BaseSettings):
         if text.upper() not in logging.getLevelNamesMapping():
             raise ValueError(f"unknown log level {value!r}")
         return text
+
+    @field_validator("seed_overrides")
+    @classmethod
+    def _known_seed_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
+        from sim_worker.seed_job import seed_config_overrides
+
+        seed_config_overrides(value)
+        return value
 
     @property
     def heartbeat_s(self) -> float:
@@ -473,6 +491,9 @@ class SimWorker:
         self.cache = RunnerCache(self.config)
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.batches = 0
+        from sim_worker.seed_job import SeedJobs  # local: it imports this module
+
+        self.seed_jobs = SeedJobs(settings, self.worker_id, self.sessions, stop)
 
     # --- the loop ------------------------------------------------------------------------
 
@@ -515,16 +536,19 @@ class SimWorker:
                 session, self.worker_id, limit=self.settings.batch, lease_s=self.settings.lease_s
             )
             claimed = [ClaimedCandidate.from_row(r) for r in rows]
-        if not claimed:
-            return False
+        if not claimed:  # no trial waiting: a seeding job, if one is queued
+            return self.seed_jobs.step()
         self.run_batch(claimed)
         self.batches += 1
         return True
 
     def _idle(self) -> bool:
+        from sim_worker.seed_job import seed_jobs_waiting
+
         with self.read_sessions.begin() as session:
             counts = queue.queue_counts(session, Candidate)
-        return counts[QueueStatus.PENDING] == 0 and counts[QueueStatus.RUNNING] == 0
+            seeding = seed_jobs_waiting(session)
+        return counts[QueueStatus.PENDING] == 0 and counts[QueueStatus.RUNNING] == 0 and not seeding
 
     def _database_down(self, doing: str, exc: BaseException) -> None:
         delay = self.backoff.next_delay()

@@ -332,6 +332,9 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
         help="also store the figures under 'evaluation' in the model card (FILE.json)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+    from training.served import add_served_arguments
+
+    add_served_arguments(parser)
 
 
 def model_path(args: argparse.Namespace) -> Path:
@@ -344,6 +347,10 @@ def model_path(args: argparse.Namespace) -> Path:
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
+    if args.served:
+        from training.served import run_served_command
+
+        return run_served_command(args)
     from grasp.objects import load_asset
     from training.dataset import load_primitives
     from training.evaluate import (
@@ -530,6 +537,7 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
         obj = load_asset(args.object)
 
     simulate_s = 0.0
+    simulated = 0
     if samples > 0:
         from training.dataset import load_primitives
 
@@ -555,6 +563,7 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
         except LabelledSetError as exc:
             raise CommandError(str(exc)) from exc
         simulate_s = time.perf_counter() - started
+        simulated = len(parts[-1])
     if not parts:
         raise CommandError("nothing to learn from: give --samples N > 0 or --trials CSV")
     labelled = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
@@ -565,7 +574,8 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     if args.epochs is not None:
         config = replace(config, max_epochs=args.epochs)
     config = replace(config, seed=args.seed)
-    decoder_version = read_metadata(decoder).get("model_version") if decoder else None
+    decoder_meta = read_metadata(decoder) if decoder else {}
+    decoder_version = decoder_meta.get("model_version")
     try:
         result = fit_evaluator(labelled, config, centre=obj.center_of_mass, progress=progress)
         exported = export_evaluator(
@@ -577,7 +587,10 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
             card_extra={
                 "decoder": None if decoder is None else str(decoder),
                 "decoder_model_version": decoder_version,
+                "decoder_primitives_sha256": decoder_meta.get("primitives_sha256"),
                 "simulate_seconds": round(simulate_s, 1),
+                "simulated_trials": simulated,
+                "trials_files": [str(p) for p in args.trials or []],
                 "source": "database" if from_database else "offline",
             },
         )

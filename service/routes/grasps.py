@@ -64,28 +64,24 @@ def _body(
     ids: list[str] | None,
     batch_id: str | None,
 ) -> dict[str, Any]:
-    scores = result.scores.tolist() if result.scores is not None else [None] * len(result.grasps)
-    grasps = []
-    for i, (g, pre, approach, score) in enumerate(
-        zip(
-            result.grasps.tolist(),
-            result.pre_grasp_positions.tolist(),
-            result.approaches.tolist(),
-            scores,
-            strict=True,
-        )
-    ):
-        item: dict[str, Any] = {
-            "position": g[:3],
-            "quaternion": g[3:7],
-            "spread": g[7],
-            "pre_grasp_position": pre,
-            "approach": approach,
+    """The `SampleResponse` document, built from plain lists: one `tolist()` of the result's
+    rows, then slices (each numpy slice or scalar would cost more than the float it holds)."""
+    rows = result.rows.tolist()
+    scores = result.scores.tolist() if result.scores is not None else [None] * len(rows)
+    grasps = [
+        {
+            "position": row[0:3],
+            "quaternion": row[3:7],
+            "spread": row[7],
+            "pre_grasp_position": row[8:11],
+            "approach": row[11:14],
             "score": score,
         }
-        if ids is not None:
-            item["id"] = ids[i]
-        grasps.append(item)
+        for row, score in zip(rows, scores, strict=True)
+    ]
+    if ids is not None:
+        for item, grasp_id in zip(grasps, ids, strict=True):
+            item["id"] = grasp_id
     return {
         "object_id": object_id,
         "model_version": model.version,

@@ -1,0 +1,493 @@
+"""A new object end to end over HTTP, as an operator would do it (`python -m service onboard`).
+
+Everything goes through the public API with `service.client.GraspClient`; nothing here
+touches the database, torch or MuJoCo, so it runs from any machine that can reach the
+service. The stages, each timed:
+
+1. `upload`: `POST /objects` (multipart): the mesh is checked, repaired, its stable poses and
+   collision hulls computed.
+2. `seed`: `POST /objects/{id}/seed {"count": N}`: a sim worker proposes grasps from the
+   geometry, tries them in the trial and keeps a diverse set of the successes as the object's
+   primitives; the seeding job queues the object's training.
+3. `train`: the trainer trains the HGG on those primitives, checks it (reconstruction and a
+   quick sim check) and activates it if it passes its gates; then onboarding waits until the
+   API serves that version.
+4. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
+   stable pose, `request_n` per request (seeded `seed`, `seed + 1`, ... or unseeded), with
+   `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
+5. `validate`: wait until every served grasp's trial outcome is in (`GET /grasps/{id}`).
+
+The report (one JSON line, `OnboardReport.line()`):
+
+- `served_success_share`: of all grasps the service RETURNED in stage 4 (after its table
+  clearance filter, and ranked when the object has an evaluator: `ranked` says which), the
+  share whose trial outcome on the sim workers is a success. A grasp whose validation ended
+  `failed` (the trial raised on every attempt) counts as not successful. The requests are
+  spread evenly over the stable poses.
+- `raw_success_share`: the share of the decoder's RAW samples that succeed: the serving
+  version's `quick_sim_success_share`, measured by the trainer before activation on
+  `raw_trials` grasps decoded from z ~ N(0, I) (a fixed seed), spread evenly over the stable
+  poses, with no filter and no ranking, one trial each (the trainer's trial profile). The
+  API never hands out unfiltered samples, so this is the one place they are measured.
+- `coverage`: the share of the object's primitives (the seeded ones, `GET
+  /objects/{id}/primitives`) with a SUCCESSFUL served grasp of the same stable pose within
+  2 cm and 20 deg; `novelty_mm`: the median distance from a successful served grasp to the
+  nearest primitive of its stable pose (`training.evaluate.coverage_and_novelty`, pure
+  numpy; null without a success).
+- `minutes`: wall time of the whole onboarding; `stages`: seconds of each stage.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from service.client import GraspClient, ProblemError
+from service.schemas import GraspRecord, JobOut, ModelOut, ObjectOut
+
+log = logging.getLogger(__name__)
+
+STAGES = ("upload", "seed", "train", "sample", "validate")
+
+REPORT_KEYS = (
+    "object_id",
+    "name",
+    "model_version",
+    "raw_success_share",
+    "raw_trials",
+    "served_success_share",
+    "served_trials",
+    "coverage",
+    "novelty_mm",
+    "minutes",
+    "stages",
+    "primitives",
+    "stable_poses",
+    "ranked",
+    "min_score",
+    "reasons",
+    "sim_versions",
+)
+"""The keys of the JSON line, in order."""
+
+POLL_WINDOW = 64
+"""Pending grasps polled per round while waiting for outcomes: the pool finishes them about
+in the order they were queued, so the oldest few are the ones worth asking about."""
+
+SERVING_GRACE_S = 120.0
+"""How long an activated version may take to be served (the registry polls for it)."""
+
+
+class OnboardError(Exception):
+    """Onboarding stopped: a stage failed or timed out (the message says which and why)."""
+
+
+class OnboardInputError(OnboardError):
+    """The service refused the input (the mesh or a parameter); the user can fix it."""
+
+
+@dataclass(frozen=True)
+class OnboardConfig:
+    count: int = 150
+    """Primitives to seed (the paper's expert sets have 118-145)."""
+    per_pose: int = 100
+    """Served grasps validated per stable pose."""
+    request_n: int = 50
+    """Grasps per sample request."""
+    seed: int | None = 0
+    """Sampling seed of the first request, +1 for each next one; None: unseeded requests."""
+    min_score: float | None = None
+    """Passed to every sample request (the service drops lower-scored grasps when ranked)."""
+    timeout_s: float = 1800.0
+    """The whole onboarding must end within this."""
+    poll_s: float = 1.0
+
+
+def default_onboard_config() -> OnboardConfig:
+    return OnboardConfig()
+
+
+@dataclass(frozen=True)
+class MeshUpload:
+    path: Path
+    name: str
+    object_id: str | None = None
+    density_kg_m3: float | None = None
+    friction: float | None = None
+    units: str | None = None
+
+
+@dataclass
+class OnboardReport:
+    object_id: str = ""
+    name: str = ""
+    model_version: int | None = None
+    raw_success_share: float | None = None
+    raw_trials: int | None = None
+    served_success_share: float | None = None
+    served_trials: int = 0
+    coverage: float | None = None
+    novelty_mm: float | None = None
+    seconds: float = 0.0
+    stages: dict[str, float] = field(default_factory=dict)
+    primitives: int = 0
+    stable_poses: int = 0
+    ranked: bool = False
+    min_score: float | None = None
+    reasons: dict[str, int] = field(default_factory=dict)
+    """Trial outcome reasons of the served grasps (`failed` for validations that errored)."""
+    sim_versions: list[str] = field(default_factory=list)
+
+    def line(self) -> dict[str, Any]:
+        out = {
+            "object_id": self.object_id,
+            "name": self.name,
+            "model_version": self.model_version,
+            "raw_success_share": _round(self.raw_success_share),
+            "raw_trials": self.raw_trials,
+            "served_success_share": _round(self.served_success_share),
+            "served_trials": self.served_trials,
+            "coverage": _round(self.coverage),
+            "novelty_mm": _round(self.novelty_mm, 2),
+            "minutes": round(self.seconds / 60.0, 2),
+            "stages": {k: round(v, 1) for k, v in self.stages.items()},
+            "primitives": self.primitives,
+            "stable_poses": self.stable_poses,
+            "ranked": self.ranked,
+            "min_score": self.min_score,
+            "reasons": dict(sorted(self.reasons.items())),
+            "sim_versions": self.sim_versions,
+        }
+        assert tuple(out) == REPORT_KEYS
+        return out
+
+
+def _round(value: float | None, digits: int = 4) -> float | None:
+    return None if value is None else round(float(value), digits)
+
+
+# ----------------------------------------------------------------------------- stages
+
+
+class Onboarding:
+    """One onboarding run; `run()` goes through the stages and returns the report."""
+
+    def __init__(
+        self,
+        client: GraspClient,
+        upload: MeshUpload,
+        config: OnboardConfig | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.client = client
+        self.upload = upload
+        self.config = config or default_onboard_config()
+        self.progress = progress
+        self.report = OnboardReport(name=upload.name, min_score=self.config.min_score)
+        self.started = time.monotonic()
+        self.deadline = self.started + self.config.timeout_s
+
+    def run(self) -> OnboardReport:
+        with self._stage("upload"):
+            obj = self._upload()
+        with self._stage("seed"):
+            training_job = self._seed(obj.id)
+        with self._stage("train"):
+            version = self._train(obj.id, training_job)
+        with self._stage("sample"):
+            served = self._sample(obj)
+        with self._stage("validate"):
+            records = self._validate([g for g, _ in served])
+        self._measure(obj.id, served, records)
+        self.report.seconds = time.monotonic() - self.started
+        log.info(
+            "onboarded %s (version %s) in %.1f min: served success %.3f over %d grasps",
+            obj.id, version, self.report.seconds / 60.0,
+            self.report.served_success_share or 0.0, self.report.served_trials,
+        )
+        return self.report
+
+    @contextmanager
+    def _stage(self, name: str) -> Iterator[None]:
+        started = time.monotonic()
+        log.info("stage %s ...", name)
+        try:
+            yield
+        finally:
+            self.report.stages[f"{name}_s"] = time.monotonic() - started
+        log.info("stage %s done in %.1f s", name, self.report.stages[f"{name}_s"])
+
+    # --- 1. upload ------------------------------------------------------------------------
+
+    def _upload(self) -> ObjectOut:
+        u = self.upload
+        try:
+            obj = self.client.upload_mesh(
+                u.path,
+                u.name,
+                object_id=u.object_id,
+                density_kg_m3=u.density_kg_m3,
+                friction=u.friction,
+                units=u.units,
+            )
+        except ProblemError as exc:
+            if exc.status in (400, 404, 409, 413, 415, 422):
+                raise OnboardInputError(f"upload of {u.path.name} refused: {exc.detail}") from exc
+            raise
+        self.report.object_id = obj.id
+        self.report.stable_poses = len(obj.stable_poses)
+        log.info(
+            "uploaded %s as %s: %d stable poses (%s), %.3f kg, %s hulls",
+            u.path.name, obj.id, len(obj.stable_poses),
+            ", ".join(f"{p.probability:.2f}" for p in obj.stable_poses), obj.mass_kg,
+            obj.properties.get("hull_count", "?"),
+        )
+        return obj
+
+    # --- 2. seed --------------------------------------------------------------------------
+
+    def _seed(self, object_id: str) -> str:
+        accepted = self.client.seed(object_id, self.config.count)
+        job = self._follow(accepted.seeding_job, "seed")
+        if job.status != "done":
+            raise OnboardError(f"seeding job {job.id} failed: {job.error or job.last_error}")
+        result = job.result or {}
+        self.report.primitives = int(result.get("primitives", 0))
+        log.info(
+            "seeded %d primitives (%s trials, %s succeeded, %s s)",
+            self.report.primitives, result.get("trials"), result.get("successes"),
+            result.get("wall_seconds"),
+        )
+        training = result.get("training_job")
+        if not isinstance(training, str):
+            raise OnboardError(f"seeding job {job.id} queued no training job: {result}")
+        return training
+
+    # --- 3. train -------------------------------------------------------------------------
+
+    def _train(self, object_id: str, training_job: str) -> int:
+        job = self._follow(training_job, "train")
+        if job.status != "done":
+            raise OnboardError(f"training job {job.id} failed: {job.error or job.last_error}")
+        result = job.result or {}
+        version = result.get("model_version")
+        if not result.get("activated"):
+            reasons = "; ".join(str(r) for r in result.get("reasons", [])) or "no reason given"
+            raise OnboardError(f"model version {version} was not activated: {reasons}")
+        assert isinstance(version, int)
+        self.report.model_version = version
+        serving = self._wait_serving(object_id, version)
+        metrics = serving.metrics
+        raw = metrics.get("quick_sim_success_share")
+        self.report.raw_success_share = None if raw is None else float(raw)
+        trials = metrics.get("quick_sim_trials")
+        self.report.raw_trials = None if trials is None else int(trials)
+        log.info(
+            "version %d active and served: pos err %.2f mm, ori err %.2f deg, raw success "
+            "%s of %s quick-sim trials",
+            version, 1000 * float(metrics.get("pos_err_m", math.nan)),
+            float(metrics.get("ori_err_deg", math.nan)), raw, trials,
+        )
+        return version
+
+    def _wait_serving(self, object_id: str, version: int) -> ModelOut:
+        """The model entry of `version` once this API process serves it."""
+        deadline = min(self.deadline, time.monotonic() + SERVING_GRACE_S)
+        while True:
+            models = self.client.models(object_id).models
+            entry = next((m for m in models if m.version == version), None)
+            if entry is None:
+                raise OnboardError(f"model version {version} of {object_id} is not listed")
+            if entry.serving:
+                return entry
+            if not entry.active:
+                raise OnboardError(
+                    f"model version {version} of {object_id} is no longer active "
+                    "(another version was activated meanwhile)"
+                )
+            if time.monotonic() >= deadline:
+                raise OnboardError(f"model version {version} is active but not served yet")
+            time.sleep(self.config.poll_s)
+
+    # --- 4. sample ------------------------------------------------------------------------
+
+    def _sample(self, obj: ObjectOut) -> list[tuple[str, int]]:
+        """Served grasps queued for validation: `(grasp id, stable pose)` each."""
+        cfg = self.config
+        served: list[tuple[str, int]] = []
+        request = 0
+        ranked: set[bool] = set()
+        short = 0
+        for pose in obj.stable_poses:
+            left = cfg.per_pose
+            while left > 0:
+                n = min(cfg.request_n, left)
+                seed = None if cfg.seed is None else cfg.seed + request
+                answer = self.client.sample(
+                    obj.id, stable_pose=pose.index, n=n, validate=True, seed=seed,
+                    min_score=cfg.min_score,
+                )
+                request += 1
+                left -= n
+                ranked.add(answer.ranked)
+                short += n - len(answer.grasps)
+                served += [(g.id, pose.index) for g in answer.grasps if g.id is not None]
+        self.report.ranked = any(ranked)
+        log.info(
+            "%d grasps served and queued for validation in %d requests%s",
+            len(served), request,
+            f" ({short} fewer than requested: the table-clearance filter or min_score left "
+            "fewer)" if short else "",
+        )
+        if not served:
+            raise OnboardError("the service returned no grasp to validate")
+        return served
+
+    # --- 5. validate ----------------------------------------------------------------------
+
+    def _validate(self, ids: list[str]) -> dict[str, GraspRecord]:
+        from tqdm import tqdm
+
+        pending = list(ids)
+        done: dict[str, GraspRecord] = {}
+        with tqdm(
+            total=len(ids), desc="validate", unit="grasp", disable=not self.progress
+        ) as bar:
+            while pending:
+                for grasp_id in pending[:POLL_WINDOW]:
+                    record = self.client.grasp(grasp_id)
+                    if record.status in ("done", "failed"):
+                        done[grasp_id] = record
+                if done:
+                    finished = [g for g in pending if g in done]
+                    pending = [g for g in pending if g not in done]
+                    bar.update(len(finished))
+                    bar.set_postfix(
+                        success=sum(1 for r in done.values() if r.outcome and r.outcome.success)
+                    )
+                if not pending:
+                    break
+                left = self.deadline - time.monotonic()
+                if left <= 0:
+                    raise OnboardError(
+                        f"validate: {len(pending)} of {len(ids)} served grasps have no outcome "
+                        f"after the onboarding timeout of {self.config.timeout_s:.0f} s (is "
+                        "`python -m sim_worker` running?)"
+                    )
+                time.sleep(min(self.config.poll_s, left))
+        return done
+
+    # --- metrics --------------------------------------------------------------------------
+
+    def _measure(
+        self, object_id: str, served: list[tuple[str, int]], records: dict[str, GraspRecord]
+    ) -> None:
+        import numpy as np
+
+        from training.evaluate import coverage_and_novelty
+
+        reasons: Counter[str] = Counter()
+        versions: set[str] = set()
+        good: list[list[float]] = []
+        good_poses: list[int] = []
+        for grasp_id, pose in served:
+            record = records[grasp_id]
+            if record.outcome is None:
+                reasons["failed"] += 1
+                continue
+            reasons[record.outcome.reason] += 1
+            versions.add(record.outcome.sim_version)
+            if record.outcome.success:
+                good.append([*record.position, *record.quaternion, record.spread])
+                good_poses.append(pose)
+        self.report.served_trials = len(served)
+        self.report.served_success_share = len(good) / len(served)
+        self.report.reasons = dict(reasons)
+        self.report.sim_versions = sorted(versions)
+        prims = primitive_set(self.client, object_id)
+        if len(prims) == 0:
+            raise OnboardError(f"object {object_id} has no primitives to measure coverage on")
+        coverage, novelty = coverage_and_novelty(
+            np.asarray(good, dtype=np.float64).reshape(-1, 8),
+            np.asarray(good_poses, dtype=np.int64),
+            prims,
+        )
+        self.report.coverage, self.report.novelty_mm = coverage, novelty
+
+    # --- jobs -----------------------------------------------------------------------------
+
+    def _follow(self, job_id: str, label: str) -> JobOut:
+        """Poll a job until it ends, with a progress bar of its `progress`."""
+        from tqdm import tqdm
+
+        with tqdm(
+            total=100, desc=label, unit="%", disable=not self.progress,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} {postfix}",
+        ) as bar:
+            shown = 0
+            while True:
+                job = self.client.get_job(job_id)
+                now = int(round(100 * job.progress))
+                if now > shown:
+                    bar.update(now - shown)
+                    shown = now
+                bar.set_postfix_str(job.status, refresh=True)
+                if job.status in ("done", "failed"):
+                    return job
+                left = self.deadline - time.monotonic()
+                if left <= 0:
+                    raise OnboardError(
+                        f"{label}: job {job_id} is still {job.status} ({job.progress:.0%}) after "
+                        f"the onboarding timeout of {self.config.timeout_s:.0f} s (are "
+                        "`python -m sim_worker` and `python -m training worker` running?)"
+                    )
+                time.sleep(min(self.config.poll_s, left))
+
+
+def primitive_set(client: GraspClient, object_id: str) -> Any:
+    """The object's primitives from the API as a `grasp.primitives.PrimitiveSet` (pure
+    numpy); primitives stored with a free table plane get stable pose -1 (matched by none)."""
+    import numpy as np
+
+    from grasp.primitives import PrimitiveSet
+
+    grasps: list[list[float]] = []
+    planes: list[list[float]] = []
+    poses: list[int] = []
+    kinds: list[str] = []
+    cursor: str | None = None
+    while True:
+        page = client.primitives(object_id, cursor=cursor)
+        for p in page.primitives:
+            grasps.append([*p.position, *p.quaternion, p.spread])
+            planes.append(list(p.table_plane))
+            poses.append(-1 if p.stable_pose is None else p.stable_pose)
+            kinds.append(p.grasp_type or "unspecified")
+        cursor = page.next_cursor
+        if cursor is None:
+            break
+    return PrimitiveSet(
+        grasps=np.asarray(grasps, dtype=np.float64).reshape(-1, 8),
+        planes=np.asarray(planes, dtype=np.float64).reshape(-1, 4),
+        stable_poses=np.asarray(poses, dtype=np.int64),
+        grasp_types=tuple(kinds),
+        source=f"{object_id} (API)",
+    )
+
+
+def onboard(
+    client: GraspClient,
+    upload: MeshUpload,
+    config: OnboardConfig | None = None,
+    progress: bool = True,
+) -> OnboardReport:
+    """Onboard one mesh through the API (module docstring); raises `OnboardError`."""
+    return Onboarding(client, upload, config, progress).run()
+

@@ -1,0 +1,337 @@
+"""What a primitive set holds and whether it still works: `python -m sim_worker
+primitives-report --object NAME [--csv CSV] [--out PNG] [--rerun | --sample K]`.
+
+- A table per stable pose and grasp type: the rows, the spreads they use and, when the trials
+  are re-run (all rows with `--rerun`, or `--sample K` rows spread over the groups), the share
+  that succeeds and the failure reasons.
+- A PNG contact sheet (default `assets/images/primitives_<name>.png`): one row per grasp type,
+  labelled with its name and row count, a few of its variants side by side (spread over its
+  stable poses and over the variants by farthest-point sampling), each rendered at the end of
+  closing with its pose, spread and trial outcome.
+
+The trials are the real ones (`sim_worker.trial.run_trials`, in parallel over `--workers`);
+each picture runs its trial again while it renders (`sim_worker.render.FrameRecorder`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from grasp.objects import ASSETS_DIR, PRIMITIVES_DIR, ObjectModel
+from grasp.primitives import PrimitivesError, PrimitiveSet, read_primitives
+from grasp.vector import Grasp
+
+IMAGES_DIR = ASSETS_DIR / "images"
+
+TILE_SIZE_PX = (240, 180)
+"""One rendered primitive (width, height)."""
+
+LABEL_WIDTH_PX = 190
+"""The row labels' column."""
+
+CAPTION_HEIGHT_PX = 16
+TITLE_HEIGHT_PX = 24
+DEFAULT_COLUMNS = 4
+"""Variants shown per grasp type."""
+
+REPORT_PHASE = "closed"
+"""The trial phase each tile shows: the hand closed on the part, before the lift."""
+
+BACKGROUND_RGB = (255, 255, 255)
+TEXT_RGB = (20, 20, 20)
+FAIL_RGB = (170, 20, 20)
+
+SPREAD_NAMES = {0.0: "0", math.pi / 6: "pi/6", math.pi / 4: "pi/4", math.pi / 2: "pi/2"}
+
+
+def spread_name(theta: float) -> str:
+    """`pi/4` for the paper's four values, else degrees."""
+    for value, name in SPREAD_NAMES.items():
+        if abs(theta - value) < 1e-6:
+            return name
+    return f"{math.degrees(theta):.0f}deg"
+
+
+@dataclass(frozen=True)
+class GroupReport:
+    stable_pose: int
+    grasp_type: str
+    rows: int
+    spreads: tuple[str, ...]
+    trials: int
+    successes: int
+    failures: dict[str, int]
+
+    @property
+    def success_share(self) -> float | None:
+        return self.successes / self.trials if self.trials else None
+
+
+def sample_rows(primitives: PrimitiveSet, k: int) -> list[int]:
+    """`k` row indices spread over the set: each pick comes from a stable pose not sampled
+    yet if there is one, then from a grasp type not sampled yet, then from the group
+    (stable pose, grasp type) sampled least; each group's rows in farthest-point order
+    (all rows when k >= the count)."""
+    from sim_worker.seed import diverse_subset
+
+    n = len(primitives)
+    if k >= n:
+        return list(range(n))
+    groups = sorted(primitives.groups().items())
+    queues = []
+    for _, members in groups:
+        order = diverse_subset(primitives.grasps[members], len(members))
+        queues.append([members[i] for i in order])
+    picks = [0] * len(groups)
+    seen_poses: set[int] = set()
+    seen_types: set[str] = set()
+    picked: list[int] = []
+    while len(picked) < k:
+        best = max(
+            (g for g in range(len(groups)) if queues[g]),
+            key=lambda g: (
+                groups[g][0][0] not in seen_poses,
+                groups[g][0][1] not in seen_types,
+                -picks[g],
+                -g,
+            ),
+        )
+        picked.append(queues[best].pop(0))
+        picks[best] += 1
+        seen_poses.add(groups[best][0][0])
+        seen_types.add(groups[best][0][1])
+    return sorted(picked)
+
+
+def group_reports(
+    primitives: PrimitiveSet, outcomes: dict[int, tuple[bool, str]]
+) -> list[GroupReport]:
+    """One `GroupReport` per (stable pose, grasp type); `outcomes` maps re-run rows to
+    (success, reason)."""
+    out = []
+    for (pose, kind), members in sorted(primitives.groups().items()):
+        ran = [outcomes[i] for i in members if i in outcomes]
+        spreads = sorted({spread_name(float(primitives.grasps[i, 7])) for i in members})
+        out.append(
+            GroupReport(
+                stable_pose=pose,
+                grasp_type=kind,
+                rows=len(members),
+                spreads=tuple(spreads),
+                trials=len(ran),
+                successes=sum(ok for ok, _ in ran),
+                failures=dict(Counter(reason for ok, reason in ran if not ok)),
+            )
+        )
+    return out
+
+
+def format_table(obj: ObjectModel, primitives: PrimitiveSet, groups: list[GroupReport]) -> str:
+    """The report's text table (one line per group, then the totals)."""
+    lines = [
+        f"{obj.name}: {len(primitives)} primitives from {primitives.source}, "
+        f"{len({g.grasp_type for g in groups})} grasp types, "
+        f"stable poses {sorted({g.stable_pose for g in groups})} of "
+        f"{[p.index for p in obj.stable_poses]}",
+        f"{'pose':>4}  {'grasp type':<22} {'rows':>4}  {'spreads':<20} {'re-run':>6}  "
+        f"{'success':>7}  failures",
+    ]
+    for g in groups:
+        share = "-" if g.success_share is None else f"{100 * g.success_share:.0f} %"
+        failures = ", ".join(f"{r} {n}" for r, n in sorted(g.failures.items())) or "-"
+        lines.append(
+            f"{g.stable_pose:>4}  {g.grasp_type:<22} {g.rows:>4}  {' '.join(g.spreads):<20} "
+            f"{g.trials:>6}  {share:>7}  {failures}"
+        )
+    trials = sum(g.trials for g in groups)
+    wins = sum(g.successes for g in groups)
+    total = "-" if not trials else f"{100 * wins / trials:.1f} %"
+    lines.append(
+        f"{'all':>4}  {'':<22} {len(primitives):>4}  {'':<20} {trials:>6}  {total:>7}"
+        + ("" if trials else "  (no trials re-run: use --rerun or --sample K)")
+    )
+    return "\n".join(lines)
+
+
+def contact_sheet_rows(primitives: PrimitiveSet, columns: int) -> dict[str, list[int]]:
+    """Per grasp type (in order of first appearance), up to `columns` row indices: spread
+    over its stable poses (round-robin), farthest-point order within each pose."""
+    from sim_worker.seed import diverse_subset
+
+    by_type: dict[str, dict[int, list[int]]] = {}
+    for (pose, kind), members in primitives.groups().items():
+        by_type.setdefault(kind, {})[pose] = members
+    order = list(dict.fromkeys(primitives.grasp_types))
+    out: dict[str, list[int]] = {}
+    for kind in order:
+        queues = []
+        for pose in sorted(by_type[kind]):
+            members = by_type[kind][pose]
+            ranked = diverse_subset(primitives.grasps[members], len(members))
+            queues.append([members[i] for i in ranked])
+        picked: list[int] = []
+        while len(picked) < columns and any(queues):
+            for queue in queues:
+                if queue and len(picked) < columns:
+                    picked.append(queue.pop(0))
+        out[kind] = picked
+    return out
+
+
+def render_contact_sheet(
+    obj: ObjectModel, primitives: PrimitiveSet, path: Path, columns: int = DEFAULT_COLUMNS
+) -> dict[int, tuple[bool, str]]:
+    """Write the contact sheet PNG to `path` (atomically); return the outcomes of the
+    rendered trials by row index."""
+    from PIL import Image, ImageDraw
+
+    from sim_worker.render import FrameRecorder
+    from sim_worker.trial import TrialRunner
+
+    rows = contact_sheet_rows(primitives, columns)
+    width, height = TILE_SIZE_PX
+    tile_h = height + CAPTION_HEIGHT_PX
+    sheet = Image.new(
+        "RGB",
+        (LABEL_WIDTH_PX + columns * width, TITLE_HEIGHT_PX + len(rows) * tile_h),
+        BACKGROUND_RGB,
+    )
+    draw = ImageDraw.Draw(sheet)
+    draw.text(
+        (6, 6),
+        f"{obj.name}: {len(primitives)} primitives ({primitives.source}), {len(rows)} grasp "
+        f"types; each tile at the end of closing",
+        fill=TEXT_RGB,
+    )
+    runner = TrialRunner(obj)
+    recorder = FrameRecorder(runner, size=TILE_SIZE_PX)
+    outcomes: dict[int, tuple[bool, str]] = {}
+    try:
+        for r, (kind, indices) in enumerate(rows.items()):
+            top = TITLE_HEIGHT_PX + r * tile_h
+            count = sum(1 for t in primitives.grasp_types if t == kind)
+            draw.text((6, top + height // 2 - 14), kind, fill=TEXT_RGB)
+            draw.text((6, top + height // 2 + 2), f"{count} rows", fill=TEXT_RGB)
+            for c, i in enumerate(indices):
+                recorder.frames.clear()
+                pose = int(primitives.stable_poses[i])
+                grasp = Grasp.from_vector(primitives.grasps[i])
+                outcome = runner.run(pose, grasp, observer=recorder)
+                outcomes[i] = (outcome.success, outcome.reason)
+                frames = dict(recorder.frames)
+                pixels = frames.get(REPORT_PHASE)
+                if pixels is None:  # ended before closing: show where it stopped
+                    pixels = recorder.frames[-1][1]
+                left = LABEL_WIDTH_PX + c * width
+                sheet.paste(Image.fromarray(pixels), (left, top))
+                draw.text(
+                    (left + 4, top + height + 2),
+                    f"pose {pose}, spread {spread_name(grasp.spread)}, {outcome.reason}",
+                    fill=TEXT_RGB if outcome.success else FAIL_RGB,
+                )
+    finally:
+        recorder.close()
+    _save_png(sheet, path)
+    return outcomes
+
+
+def _save_png(image: object, path: Path) -> None:
+    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        image.save(temp, format="PNG")  # type: ignore[attr-defined]
+        os.chmod(temp, 0o644)
+        os.replace(temp, path)
+    except BaseException:
+        Path(temp).unlink(missing_ok=True)
+        raise
+
+
+def rerun(
+    obj: ObjectModel, primitives: PrimitiveSet, indices: Sequence[int], workers: int
+) -> dict[int, tuple[bool, str]]:
+    """Re-run the trials of the given rows over `workers` processes."""
+    from sim_worker.trial import run_trials
+
+    items = [
+        (int(primitives.stable_poses[i]), Grasp.from_vector(primitives.grasps[i])) for i in indices
+    ]
+    outcomes = run_trials(obj, items, processes=workers, progress=True)
+    return {i: (o.success, o.reason) for i, o in zip(indices, outcomes, strict=True)}
+
+
+# ------------------------------------------------------------------------------------ CLI
+
+
+def add_report_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--object", required=True, metavar="NAME", help="bundled object name")
+    parser.add_argument(
+        "--csv", type=Path, metavar="CSV",
+        help="primitives to report on (default assets/primitives/NAME.csv)",
+    )
+    parser.add_argument(
+        "--out", type=Path, metavar="PNG",
+        help="contact sheet (default assets/images/primitives_NAME.png)",
+    )
+    runs = parser.add_mutually_exclusive_group()
+    runs.add_argument("--rerun", action="store_true", help="re-run every row's trial")
+    runs.add_argument(
+        "--sample", type=int, metavar="K", help="re-run K rows spread over poses and types"
+    )
+    parser.add_argument(
+        "--columns", type=int, default=DEFAULT_COLUMNS, metavar="C",
+        help=f"variants per grasp type on the contact sheet (default {DEFAULT_COLUMNS})",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=2, metavar="W", help="trial processes (default 2)"
+    )
+
+
+def _png_out(path: Path) -> Path:
+    from sim_worker.cli import CliError
+
+    if path.suffix.lower() != ".png":
+        raise CliError(f"--out must end in .png: {str(path)!r}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise CliError(f"--out directory does not exist: {str(parent)!r}")
+    if not os.access(parent, os.W_OK):
+        raise CliError(f"--out directory is not writable: {str(parent)!r}")
+    return path
+
+
+def run_report_command(args: argparse.Namespace) -> int:
+    """`python -m sim_worker primitives-report ...`: print the table, write the PNG."""
+    from sim_worker.cli import CliError, load_object
+
+    if args.sample is not None and args.sample < 1:
+        raise CliError(f"--sample must be at least 1, got {args.sample}")
+    if args.columns < 1:
+        raise CliError(f"--columns must be at least 1, got {args.columns}")
+    if args.workers < 1:
+        raise CliError(f"--workers must be at least 1, got {args.workers}")
+    obj = load_object(args.object)
+    csv_path = args.csv or PRIMITIVES_DIR / f"{obj.name}.csv"
+    out = _png_out(args.out or IMAGES_DIR / f"primitives_{obj.name}.png")
+    try:
+        primitives = read_primitives(csv_path, obj=obj)
+    except PrimitivesError as exc:
+        raise CliError(str(exc)) from None
+    indices: list[int] = []
+    if args.rerun:
+        indices = list(range(len(primitives)))
+    elif args.sample is not None:
+        indices = sample_rows(primitives, args.sample)
+    outcomes = rerun(obj, primitives, indices, args.workers) if indices else {}
+    render_contact_sheet(obj, primitives, out, columns=args.columns)
+    print(format_table(obj, primitives, group_reports(primitives, outcomes)))
+    print(f"contact sheet: {out}", flush=True)
+    return 0
+

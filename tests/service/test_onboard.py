@@ -1,0 +1,192 @@
+"""`python -m service onboard`: a new mesh end to end over HTTP, against the real processes.
+
+The slow test starts `python -m service`, `python -m sim_worker --workers 2` and `python -m
+training worker` on one fresh SQLite database, writes a mug the project has never seen
+(`assets/unseen.py`), and onboards it through the CLI with small counts; the others check the
+command's refusals without a pool.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from service.client import GraspClient
+from service.onboard import REPORT_KEYS, MeshUpload, OnboardInputError, onboard
+from tests.faults.processes import ROOT, Command, wait_until
+
+UNSEEN = ROOT / "assets" / "unseen.py"
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def _write_unseen(out_dir: Path, shape: str) -> Path:
+    done = subprocess.run(
+        [sys.executable, str(UNSEEN), str(out_dir), "--shape", shape],
+        capture_output=True, text=True, timeout=60, check=True,
+    )
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    assert line["watertight"], line
+    return Path(line["path"])
+
+
+def _onboard_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service", "onboard", *args],
+        cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+    )
+
+
+@pytest.fixture
+def service_url(sqlite_database_url: str, tmp_path: Path) -> Iterator[str]:
+    """`python -m service` on a fresh database, no demo objects."""
+    port = _free_port()
+    env = {
+        "HGG_DATABASE_URL": sqlite_database_url,
+        "HGG_PORT": str(port),
+        "HGG_BOOTSTRAP_DEMO": "false",
+        "HGG_LOG_LEVEL": "warning",
+    }
+    url = f"http://127.0.0.1:{port}"
+    with Command("service", [], tmp_path / "service.log", env) as api:
+        with GraspClient(url, retries=0) as client:
+            wait_until(
+                lambda: api.alive() and client.healthy(), 90.0, 0.25,
+                f"the service to answer (log: {api.log()[-500:]})",
+            )
+        yield url
+
+
+# ------------------------------------------------------------------------- refusals
+
+
+def test_missing_mesh_is_a_one_line_usage_error(tmp_path: Path) -> None:
+    done = _onboard_cli("--mesh", str(tmp_path / "nothing.stl"))
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0
+    assert "no such file" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
+    mesh = tmp_path / "part.stl"
+    mesh.write_bytes(b"solid x\nendsolid x\n")
+    done = _onboard_cli("--mesh", str(mesh), "--url", f"http://127.0.0.1:{_free_port()}",
+                        "--quiet")
+    assert done.returncode == 1
+    assert "cannot reach the service" in done.stderr and "Traceback" not in done.stderr
+    assert done.stdout == ""
+
+
+def test_a_mesh_without_stable_pose_is_refused_at_upload(
+    service_url: str, tmp_path: Path
+) -> None:
+    """A round bottle rolls off every facet of its side and is too tall to count upright:
+    the service refuses it and onboarding stops there with the service's reason."""
+    mesh = _write_unseen(tmp_path, "bottle")
+    with GraspClient(service_url) as client:
+        with pytest.raises(OnboardInputError, match="stable resting pose"):
+            onboard(client, MeshUpload(mesh, "bottle"), progress=False)
+        assert client.objects().objects == []
+    done = _onboard_cli("--mesh", str(mesh), "--url", service_url, "--quiet")
+    assert done.returncode == 2, done.stderr
+    assert "upload of bottle.stl refused" in done.stderr
+    assert done.stderr.strip().count("\n") == 0
+
+
+def test_onboarding_imports_neither_torch_nor_mujoco() -> None:
+    probe = (
+        "import sys, service.cli, service.onboard\n"
+        "from training.evaluate import coverage_and_novelty\n"
+        "heavy = {'torch', 'mujoco', 'trimesh'} & set(sys.modules)\n"
+        "assert not heavy, heavy\n"
+    )
+    subprocess.run([sys.executable, "-c", probe], cwd=ROOT, check=True, timeout=60)
+
+
+# ------------------------------------------------------------------------- end to end
+
+SEED_OVERRIDES = {"batch_size": 120, "max_trials": 1200, "time_budget_s": 240.0}
+"""Small seeding batches (progress shows), capped so a slow machine still ends in minutes."""
+
+TRAIN_OVERRIDES = {"max_epochs": 1500}
+"""A short training (about 10 s here)."""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(420)
+def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None:
+    mesh = _write_unseen(tmp_path / "meshes", "mug")
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    db = {"HGG_DATABASE_URL": sqlite_database_url, "HGG_LOG_LEVEL": "info"}
+    api = Command("service", [], tmp_path / "service.log",
+                  {**db, "HGG_PORT": str(port), "HGG_BOOTSTRAP_DEMO": "false"})
+    pool = Command("sim_worker", ["--workers", "2"], tmp_path / "pool.log",
+                   {**db, "HGG_SIM_SEED_OVERRIDES": json.dumps(SEED_OVERRIDES)})
+    trainer = Command("training", ["worker"], tmp_path / "trainer.log",
+                      {**db, "HGG_TRAINER_TRAIN_OVERRIDES": json.dumps(TRAIN_OVERRIDES),
+                       "HGG_TRAINER_QUICK_SIM_GRASPS": "16"})
+    with api, pool, trainer:
+        with GraspClient(url, retries=0) as probe:
+            wait_until(lambda: probe.healthy(), 90.0, 0.25, "the service to answer")
+        started = time.monotonic()
+        done = _onboard_cli(
+            "--mesh", str(mesh), "--url", url, "--count", "40", "--per-pose", "10",
+            "--request-n", "5", "--density-kg-m3", "2300", "--friction", "0.5",
+            "--timeout-min", "6", timeout_s=400.0,
+        )
+        elapsed = time.monotonic() - started
+        logs = "\n".join(c.log()[-1500:] for c in (api, pool, trainer))
+        assert done.returncode == 0, f"{done.stderr[-3000:]}\n{logs}"
+        lines = done.stdout.strip().splitlines()
+        assert len(lines) == 1, done.stdout
+        report = json.loads(lines[0])
+        assert tuple(report) == REPORT_KEYS
+        # Progress was shown: the stages and the bars went to stderr.
+        for stage in ("upload", "seed", "train", "sample", "validate"):
+            assert f"stage {stage} done" in done.stderr
+        assert "validate:" in done.stderr and "seed:" in done.stderr
+
+        with GraspClient(url) as client:
+            obj = client.get_object(report["object_id"])
+            assert obj.name == "mug"
+            assert report["model_version"] is not None
+            assert obj.active_model_version == report["model_version"]
+            models = client.models(obj.id).models
+            active = [m for m in models if m.active]
+            assert [m.version for m in active] == [report["model_version"]]
+            assert active[0].metrics["quick_sim_trials"] == report["raw_trials"] == 16
+            assert report["raw_success_share"] == round(
+                active[0].metrics["quick_sim_success_share"], 4
+            )
+            prims = client.primitives(obj.id).primitives
+            assert len(prims) == report["primitives"] > 0
+            assert {p.source for p in prims} == {"seeded"}
+            assert {p.stable_pose for p in prims} == {p.index for p in obj.stable_poses}
+            # Validated outcomes exist for every served grasp, and the reported share is
+            # theirs: 10 per stable pose, each with its full-profile trial record.
+            records = client.grasps(obj.id, limit=500).grasps
+            assert len(records) == report["served_trials"] == 10 * len(obj.stable_poses)
+            assert all(r.status == "done" and r.outcome is not None for r in records)
+            successes = sum(1 for r in records if r.outcome and r.outcome.success)
+            assert report["served_success_share"] == round(successes / len(records), 4)
+            assert sum(report["reasons"].values()) == len(records)
+            assert report["sim_versions"] and not any(
+                v.endswith("+fast") for v in report["sim_versions"]
+            )
+    assert 0.0 <= report["coverage"] <= 1.0
+    assert (report["novelty_mm"] is None) == (successes == 0)
+    stages = report["stages"]
+    assert set(stages) == {f"{s}_s" for s in ("upload", "seed", "train", "sample", "validate")}
+    assert sum(stages.values()) <= 60.0 * report["minutes"] + 1.0 <= elapsed + 1.0

@@ -1,0 +1,87 @@
+"""`python -m sim_worker primitives-report`: the table an operator reads and the contact sheet."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from PIL import Image
+
+from grasp.objects import PRIMITIVES_DIR, load_asset
+from grasp.primitives import read_primitives
+from sim_worker.cli import main
+from sim_worker.report import (
+    CAPTION_HEIGHT_PX,
+    LABEL_WIDTH_PX,
+    TILE_SIZE_PX,
+    TITLE_HEIGHT_PX,
+)
+from tests.sim_worker.conftest import require_asset
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYTHONPATH": str(ROOT)}
+    return subprocess.run(
+        [sys.executable, "-m", "sim_worker", *args],
+        capture_output=True, text=True, timeout=180, cwd=ROOT, env=env,
+    )  # fmt: skip
+
+
+def test_report_prints_the_table_and_writes_the_contact_sheet(tmp_path: Path) -> None:
+    require_asset("pulley")
+    csv = PRIMITIVES_DIR / "pulley.csv"
+    prims = read_primitives(csv, obj=load_asset("pulley"))
+    out = tmp_path / "sheet.png"
+    done = cli(
+        "primitives-report", "--object", "pulley", "--sample", "4", "--columns", "1",
+        "--out", str(out),
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    groups = prims.groups()
+    # One line per (stable pose, grasp type) with its row count, then the totals.
+    for (pose, kind), members in groups.items():
+        row = next(line for line in lines if line.split()[:2] == [str(pose), kind])
+        assert int(row.split()[2]) == len(members)
+    total = next(line for line in lines if line.split()[0] == "all")
+    assert total.split()[1:4] == [str(len(prims)), "4", "100.0"]
+    # The 4 sampled rows come from 4 different groups, each re-run at 100 %; the other
+    # groups show no share.
+    group_lines = [line for line in lines if line.split()[0].isdigit()]
+    assert len(group_lines) == len(groups)
+    assert sum("100 %" in line for line in group_lines) == 4
+    assert f"contact sheet: {out}" in done.stdout
+    # One row of tiles per grasp type, one column.
+    with Image.open(out) as image:
+        types = len(set(prims.grasp_types))
+        assert image.size == (
+            LABEL_WIDTH_PX + TILE_SIZE_PX[0],
+            TITLE_HEIGHT_PX + types * (TILE_SIZE_PX[1] + CAPTION_HEIGHT_PX),
+        )
+        # The tiles hold renders (many colours), not a blank canvas.
+        tile = image.crop((LABEL_WIDTH_PX, TITLE_HEIGHT_PX, image.width, image.height))
+        assert len(tile.getcolors(maxcolors=1 << 20) or []) > 500
+
+
+def test_a_bad_csv_exits_2_naming_the_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    require_asset("pulley")
+    lines = (PRIMITIVES_DIR / "pulley.csv").read_text().splitlines()
+    fields = lines[3].split(",")  # CSV line 4
+    fields[7] = "2.5"  # spread beyond pi/2
+    lines[3] = ",".join(fields)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "never.png"
+    code = main(["primitives-report", "--object", "pulley", "--csv", str(bad), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "line 4: theta 2.5000 rad outside [0, pi/2]" in err
+    assert len(err.strip().splitlines()) == 1
+    assert not out.exists()

@@ -1,0 +1,105 @@
+"""Seeding jobs on the pool (`sim_worker.seed_job`): the successes become the object's
+primitives and queue its training in one transaction; bad jobs fail for good with the reason;
+a stopping worker gives the job back. Real database, real trials (small budgets)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from db.engine import make_engine, session_factory
+from db.models import Job, JobKind, Primitive
+from db.queue import enqueue_job
+from sim_worker.pool import PoolSettings, SimWorker, StopFlag
+from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
+from tests.faults.factories import OBJECT_ID, add_demo_object
+
+SMALL_SEEDING = {"batch_size": 16, "max_trials": 32, "time_budget_s": 120.0}
+
+
+def settings(url: str, **overrides: Any) -> PoolSettings:
+    values: dict[str, Any] = dict(
+        database_url=url, workers=1, lease_s=10.0, poll_s=0.1, seed_processes=1,
+        seed_overrides=SMALL_SEEDING,
+    )
+    values.update(overrides)
+    return PoolSettings(**values)
+
+
+@pytest.fixture
+def sessions(sqlite_database_url: str) -> Iterator[Any]:
+    engine = make_engine(sqlite_database_url)
+    factory = session_factory(engine)
+    with factory.begin() as session:
+        add_demo_object(session)
+    yield factory
+    engine.dispose()
+
+
+def _queue(sessions: Any, payload: dict[str, Any]) -> str:
+    with sessions.begin() as session:
+        return str(enqueue_job(session, JobKind.SEED, OBJECT_ID, payload).id)
+
+
+def _job(session: Session, job_id: str) -> Job:
+    job = session.get(Job, job_id)
+    assert job is not None
+    return job
+
+
+def test_a_seeding_job_stores_primitives_and_queues_training(
+    sqlite_database_url: str, sessions: Any
+) -> None:
+    job_id = _queue(sessions, {"count": 6})
+    worker = SimWorker(settings(sqlite_database_url), 0, StopFlag())
+    assert worker.step() is True  # no candidate waiting: the worker ran the seeding job
+    assert worker.step() is False  # and nothing is left
+    with sessions() as session:
+        job = _job(session, job_id)
+        assert job.status == "done", job.last_error
+        result = job.result or {}
+        prims = list(session.scalars(sa.select(Primitive).where(Primitive.object_id == OBJECT_ID)))
+        assert result["primitives"] == len(prims) > 0
+        assert result["trials"] <= SMALL_SEEDING["max_trials"] and result["seed"] == 0
+        assert {p.source for p in prims} == {"seeded"}
+        assert all(p.stable_pose is not None and p.grasp_type.startswith("seed_c") for p in prims)
+        train = _job(session, result["training_job"])
+        assert train.kind == "train" and train.status == "pending"
+        assert train.payload["train_config"] == dict(SEEDED_TRAIN_CONFIG)
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [({"count": 0}, "payload count must be an integer"), ({"seed": -1}, "payload seed")],
+)
+def test_a_bad_payload_fails_for_good_without_trials(
+    sqlite_database_url: str, sessions: Any, payload: dict[str, Any], reason: str
+) -> None:
+    job_id = _queue(sessions, payload)
+    assert SimWorker(settings(sqlite_database_url), 0, StopFlag()).step() is True
+    with sessions() as session:
+        job = _job(session, job_id)
+        assert job.status == "failed" and job.attempts == 1
+        assert reason in (job.error or "")
+        assert session.scalar(sa.select(sa.func.count()).select_from(Primitive)) == 0
+
+
+def test_a_stopping_worker_gives_the_job_back(sqlite_database_url: str, sessions: Any) -> None:
+    job_id = _queue(sessions, {"count": 6})
+    stop = StopFlag()
+    worker = SimWorker(settings(sqlite_database_url), 0, stop)
+    stop.set()  # takes effect after the first batch of trials
+    assert worker.seed_jobs.step() is True
+    with sessions() as session:
+        job = _job(session, job_id)
+        assert job.status == "pending" and job.attempts == 0  # the attempt given back
+        assert session.scalar(sa.select(sa.func.count()).select_from(Primitive)) == 0
+
+
+def test_unknown_seed_overrides_are_refused_at_start() -> None:
+    with pytest.raises(ValueError, match="unknown seed config field 'budget'"):
+        settings("sqlite://", seed_overrides={"budget": 3})
