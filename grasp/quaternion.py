@@ -36,12 +36,13 @@ def canonical(q: ArrayLike) -> FloatArray:
     """The representative with `qw >= 0` (q and -q are the same rotation).
 
     For half-turns (`qw == 0`) both signs have `qw >= 0`; the tie is broken by the first
-    non-zero of `qz`, `qy`, `qx` being positive, so that every rotation has one representative.
+    non-zero of `qx`, `qy`, `qz` being positive, so that every rotation has one representative
+    (the same rule as `grasp.primitives.canonical_quaternions`, which hashes datasets).
     """
     arr = as_array(q)
     sign = np.ones(arr.shape[:-1] + (1,))
     undecided = np.ones(arr.shape[:-1] + (1,), dtype=bool)
-    for axis in (3, 2, 1, 0):
+    for axis in (3, 0, 1, 2):
         component = arr[..., axis : axis + 1]
         decisive = undecided & (np.abs(component) > CANONICAL_TIE_EPS)
         sign = np.where(decisive & (component < 0.0), -1.0, sign)
