@@ -7,9 +7,13 @@ SQLite database holding the demo objects. Its pulley decoder is the committed
 through training's API (on `assets/primitives/pulley.csv`, or on synthetic top-down
 primitives when that file is missing too), and the JSON says which. The load comes from wrk
 when it is installed (`apt-get install -y wrk`), else from a Python load generator in a
-separate process; either keeps `--connections` requests in flight. The two endpoints are
-measured in alternating rounds (this machine is shared and noisy: the ratios matter, not the
-absolute figures), and the medians over rounds are reported as ONE JSON line.
+separate process; either keeps `--connections` requests in flight. With two CPUs or more
+the service is pinned to one and the load generator to another (`taskset`, both routes the
+same way), so that they do not take turns on one core. The two endpoints are measured in
+alternating rounds (this machine is shared and noisy: the ratios matter, not the absolute
+figures), and the medians over rounds are reported as ONE JSON line, with the service's
+own CPU time per request (`cpu_us_per_request`, from /proc: what the route costs, whatever
+else runs on the machine) and its ratio.
 
 Targets (service brief): the grasp endpoint reaches at least 0.8 of the bare route's
 throughput, and its p99 latency stays under 10 ms.
@@ -169,7 +173,24 @@ def free_port() -> int:
         return int(sock.getsockname()[1])
 
 
-def start_service(url: str, port: int, log: Path) -> subprocess.Popen[bytes]:
+def cpu_sets() -> tuple[list[str], list[str]]:
+    """`taskset` prefixes for the service and the load generator: two different CPUs of
+    this process's own set when there are two and taskset exists, else none."""
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if len(allowed) < 2 or shutil.which("taskset") is None:
+        return [], []
+    return ["taskset", "-c", str(allowed[0])], ["taskset", "-c", str(allowed[1])]
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process `pid` (all its threads), from /proc."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def start_service(
+    url: str, port: int, log: Path, pin: list[str] | None = None
+) -> subprocess.Popen[bytes]:
     env = dict(
         os.environ,
         HGG_DATABASE_URL=url,
@@ -180,7 +201,7 @@ def start_service(url: str, port: int, log: Path) -> subprocess.Popen[bytes]:
     )
     with log.open("wb") as out:
         process = subprocess.Popen(
-            [sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
+            [*(pin or []), sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
             stderr=subprocess.STDOUT,
         )
     import httpx
@@ -220,10 +241,15 @@ def _wrk_ms(text: str) -> float:
 
 
 def run_wrk(
-    url: str, body: bytes | None, connections: int, duration_s: float, folder: Path
+    url: str,
+    body: bytes | None,
+    connections: int,
+    duration_s: float,
+    folder: Path,
+    pin: list[str] | None = None,
 ) -> dict[str, float]:
     seconds = max(1, round(duration_s))  # wrk takes whole seconds
-    command = ["wrk", "-t1", f"-c{connections}", f"-d{seconds}s", "--latency"]
+    command = [*(pin or []), "wrk", "-t1", f"-c{connections}", f"-d{seconds}s", "--latency"]
     if body is not None:
         script = folder / "post.lua"
         script.write_text(
@@ -234,11 +260,13 @@ def run_wrk(
         command += ["-s", str(script)]
     out = subprocess.run(command + [url], capture_output=True, text=True, check=True).stdout
     rps = float(re.search(r"Requests/sec:\s+([\d.]+)", out).group(1))  # type: ignore[union-attr]
+    requests = float(re.search(r"(\d+) requests in", out).group(1))  # type: ignore[union-attr]
     latency = dict(re.findall(r"^\s+(50|99)%\s+(\S+)$", out, flags=re.MULTILINE))
     errors = re.search(r"Non-2xx or 3xx responses:\s+(\d+)", out)
     sockets = re.search(r"Socket errors:.*timeout (\d+)", out)
     return {
         "rps": rps,
+        "requests": requests,
         "p50_ms": _wrk_ms(latency["50"]),
         "p99_ms": _wrk_ms(latency["99"]),
         "errors": float(errors.group(1) if errors else 0)
@@ -287,6 +315,7 @@ def _python_load(
     out.put(
         {
             "rps": len(ordered) / elapsed,
+            "requests": float(len(ordered)),
             "p50_ms": 1e3 * ordered[len(ordered) // 2],
             "p99_ms": 1e3 * ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))],
             "errors": float(len(errors)),
@@ -295,7 +324,12 @@ def _python_load(
 
 
 def run_python_load(
-    port: int, path: str, body: bytes | None, connections: int, duration_s: float
+    port: int,
+    path: str,
+    body: bytes | None,
+    connections: int,
+    duration_s: float,
+    cpu: int | None = None,
 ) -> dict[str, float]:
     method = "POST" if body is not None else "GET"
     head = f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
@@ -308,6 +342,8 @@ def run_python_load(
         target=_python_load, args=(port, request, connections, duration_s, queue)
     )
     worker.start()
+    if cpu is not None and worker.pid is not None:
+        os.sched_setaffinity(worker.pid, {cpu})
     result: dict[str, float] = queue.get(timeout=duration_s + 60)
     worker.join()
     return result
@@ -324,7 +360,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         url = f"sqlite:///{folder / 'hgg.db'}"
         decoder = prepare_database(url)
         port = free_port()
-        process = start_service(url, port, folder / "service.log")
+        pin_service, pin_load = cpu_sets()
+        process = start_service(url, port, folder / "service.log", pin_service)
         try:
             base = f"http://127.0.0.1:{port}"
             targets = {
@@ -336,10 +373,19 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             for round_index in range(args.rounds + 1):
                 duration = 1.0 if round_index == 0 else args.duration
                 for name, (path, payload) in targets.items():
+                    used = cpu_seconds(process.pid)
                     if generator is not None:
-                        result = run_wrk(base + path, payload, args.connections, duration, folder)
+                        result = run_wrk(
+                            base + path, payload, args.connections, duration, folder, pin_load
+                        )
                     else:
-                        result = run_python_load(port, path, payload, args.connections, duration)
+                        result = run_python_load(
+                            port, path, payload, args.connections, duration,
+                            int(pin_load[-1]) if pin_load else None,
+                        )
+                    result["cpu_us_per_request"] = (
+                        1e6 * (cpu_seconds(process.pid) - used) / max(result["requests"], 1.0)
+                    )
                     if round_index:
                         samples[name].append(result)
         finally:
@@ -357,6 +403,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
             "rps": median(name, "rps"),
             "p50_ms": median(name, "p50_ms"),
             "p99_ms": median(name, "p99_ms"),
+            "cpu_us_per_request": median(name, "cpu_us_per_request"),
             "errors": int(sum(s["errors"] for s in samples[name])),
         }
         for name in samples
@@ -371,12 +418,16 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "duration_s": args.duration,
         "rounds": args.rounds,
         "load_generator": generator or "python asyncio (separate process)",
+        "pinned": " / ".join(" ".join(p) for p in (pin_service, pin_load)) or "no",
         "decoder": decoder,
         "healthz": summary["healthz"],
         "grasps": summary["grasps"],
         "throughput_ratio": round(ratio, 3),
         "p50_ratio": round(summary["grasps"]["p50_ms"] / summary["healthz"]["p50_ms"], 3),
         "p99_ratio": round(summary["grasps"]["p99_ms"] / summary["healthz"]["p99_ms"], 3),
+        "cpu_ratio": round(
+            summary["healthz"]["cpu_us_per_request"] / summary["grasps"]["cpu_us_per_request"], 3
+        ),
         "targets": {"throughput_ratio_min": TARGET_THROUGHPUT_RATIO, "p99_ms_max": TARGET_P99_MS},
         "meets_targets": {
             "throughput_ratio": ratio >= TARGET_THROUGHPUT_RATIO,

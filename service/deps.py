@@ -105,6 +105,8 @@ async def authorize(request: Request, role: str) -> Principal:
         principal = auth.authenticate(None)  # no database access in open mode
     else:
         principal = await run_in_threadpool(auth.authenticate, header)
+    if principal.allows(role):  # the usual case: no need to build the message's URL
+        return principal
     return require(principal, role, f"{request.method} {request.url.path}")
 
 

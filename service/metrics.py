@@ -82,6 +82,7 @@ class Metrics:
             ["object_id"],
             registry=self.registry,
         )
+        self._sample_children: dict[tuple[str, bool], tuple[Any, Any, Any]] = {}
 
     def add_callback(self, produce: Callable[[], Iterator[Metric]]) -> None:
         self.registry.register(_Callback(produce))
@@ -89,9 +90,19 @@ class Metrics:
     def observe_sample(
         self, object_id: str, requested: int, returned: int, decoded: int, queued: int
     ) -> None:
-        self.sample_requests.labels(object_id, str(returned == requested).lower()).inc()
-        self.grasps_returned.labels(object_id).inc(returned)
-        self.grasps_decoded.labels(object_id).inc(decoded)
+        # The hot path: `labels()` costs a few microseconds, so each object's children are
+        # looked up once (as `MetricsMiddleware` does for routes).
+        complete = returned == requested
+        children = self._sample_children.get((object_id, complete))
+        if children is None:
+            children = self._sample_children[(object_id, complete)] = (
+                self.sample_requests.labels(object_id, str(complete).lower()),
+                self.grasps_returned.labels(object_id),
+                self.grasps_decoded.labels(object_id),
+            )
+        children[0].inc()
+        children[1].inc(returned)
+        children[2].inc(decoded)
         self.sample_size.observe(requested)
         if queued:
             self.grasps_queued.labels(object_id).inc(queued)

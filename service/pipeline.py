@@ -2,35 +2,37 @@
 
 The sampler's per-request work on a few dozen rows used to be a decoder call and a dozen
 numpy calls (canonical quaternions, the hand-point clearance test of `grasp.clearance`,
-approach axes, pre-grasp positions), each costing a few microseconds of call overhead for
+approach axes, pre-grasp positions), each costing microseconds of call overhead for
 nanoseconds of arithmetic. At model load the registry composes the object's decoder with
 the same post-processing written as ONNX nodes (`compose`), so one `session.run` answers:
 
-    inputs   z      float32 (N, n)   latents
-             table  float64 (4,)     [a, b, c, d], unit normal, F_obj (one plane a request)
-    outputs  grasps float64 (N, 14)  x y z qx qy qz qw theta | pre-grasp x y z | approach
-             clear  bool    (N,)     usable (finite, non-zero quaternion) and clear of the
-                                     table at the grasp and the pre-grasp pose
+    inputs   z        float32 (N, n)    latents
+             plane    float32 (N, 4)    the table, once per row (the decoder's own input)
+             frame, heights, offset     float64 terms of the table (`table_terms`)
+    outputs  grasps   float64 (N, 14)   x y z qx qy qz qw theta | pre-grasp x y z | approach
+             clear    bool    (N,)      usable (finite, quaternion of some length) and clear
+                                        of the table at the grasp and the pre-grasp pose
 
-and numpy only selects rows. The decoder's plane input is the table broadcast to N rows
-inside the graph. Everything after the decoder runs in float64, as the numpy path did, and
-in as few nodes as the arithmetic allows (onnxruntime spends about half a microsecond on
-each node, whatever its size):
+and numpy only selects rows. Everything after the decoder runs in float64, as the numpy
+path did, in as few nodes as the arithmetic allows: onnxruntime spends some 5 000
+instructions on each node whatever its size, several times the arithmetic of 50 rows.
 
-- canonical grasps (`canonical_grasps` below): quaternion normalised, sign flipped to
-  `qw >= 0`, spread clipped to [0, pi/2]; a row with a non-finite entry or a quaternion of
-  no length is not `clear`;
-- the rotation's columns as matrix products: each entry of the rotation of a unit
-  quaternion is a quadratic form of it, so `q (x) q` (N, 16) times a (16, 6) matrix gives
-  the approach axis (+z of F_grip, `grasp.clearance.approach_axes`) and `m`, the table
-  normal in F_grip (`R^T n`; that half of the matrix is linear in the normal and is built
-  per request inside the graph);
-- the clearance test (`grasp.clearance.table_clearance_m`: same points, same closed form of
-  the palm rims): a point `p` of F_grip is `m . p + n . position + d` above the table, and
-  the points' coordinates are linear in `cos theta` and `sin theta`, so the heights of all
-  of them, at the grasp and at the pre-grasp pose, are ONE product of the features
-  `[m0 cos theta, m1 sin theta, m0, m1, m2, hypot(m0, m1)]` with a constant (6, 16) matrix
-  (`HEIGHT_COEFFICIENTS`) plus the centre's height, then a row minimum.
+- Canonical grasps (`canonical_grasps` is the numpy form): quaternion normalised and its
+  sign flipped to `qw >= 0`, spread clipped to [0, pi/2].
+- The rotation's columns as matrix products: each entry of the rotation of a unit
+  quaternion is a quadratic form of it, so `q (x) q` (N, 16) times the (16, 6) `frame`
+  gives the approach axis (+z of F_grip, `grasp.clearance.approach_axes`) and `m = R^T n`,
+  the table normal in F_grip (that half of the frame is linear in the normal).
+- The clearance (`grasp.clearance.table_clearance_m`: the same points, the same closed form
+  for the palm rims): a point `p` of F_grip is `m . p + n . position + d` above the table,
+  and the points' coordinates are linear in `cos theta` and `sin theta`, so the heights of
+  all of them at the grasp and at the pre-grasp pose are ONE product of the features
+  `[m0 cos theta, m1 sin theta, m0, m1, m2, hypot(m0, m1), |q|^2, position, raw row]`
+  with `heights` (plus `offset`), then a row minimum that must be positive. Two checks
+  ride along: a column `|q|^2 - MIN_QUATERNION_NORM^2` fails rows whose quaternion has no
+  direction, and the raw row's all-zero coefficients make every column NaN when a decoded
+  entry is not finite (0 * inf is NaN; the row minimum may skip a NaN, not all of them),
+  which fails the comparison.
 
 `tests/service/test_pipeline.py` holds the graph to the numpy functions it replaces.
 """
@@ -59,7 +61,7 @@ FloatArray = NDArray[np.float64]
 
 DECODER_INPUTS = ("z", "plane")
 DECODER_OUTPUT = "grasp"
-INPUTS = ("z", "plane", "to_m", "heights", "offset")
+INPUTS = ("z", "plane", "frame", "heights", "offset")
 OUTPUTS = ("grasps", "clear")
 COLUMNS = 14
 """Columns of `grasps`: the 8 of the grasp, then pre-grasp position (3), approach (3)."""
@@ -76,6 +78,10 @@ since 13; the Reduce ops' axes move from attribute to input at 18, handled below
 
 PREFIX = "decoder/"
 """The decoder's own names are prefixed so that they cannot collide with the pipeline's."""
+
+SIGN_NUDGE = 1e-300
+"""Added to qw before taking its sign, so that qw = 0 counts as positive: a float32
+decoder output has no value strictly between -1.4e-45 and 0 for it to misjudge."""
 
 
 def _rotation_coefficients() -> NDArray[np.float64]:
@@ -145,30 +151,16 @@ OUTER_LEFT = np.repeat(np.eye(4), 4, axis=1)
 OUTER_RIGHT = np.tile(np.eye(4), (1, 4))
 """... and `q @ OUTER_RIGHT` is `q_l`: their product is `q (x) q`, flattened."""
 
+BACK_OFF_MATRIX = -PRE_GRASP_DISTANCE_M * APPROACH_MATRIX
+"""(16, 3): position + `(q (x) q) @ BACK_OFF_MATRIX` is the pre-grasp position."""
 
-def _columns(rows: list[int], width: int = 8, repeat: int = 1) -> FloatArray:
-    """(width, len(rows) * repeat): a row vector times it picks those entries (each
-    `repeat` times, side by side)."""
-    out = np.zeros((width, len(rows)))
-    out[rows, range(len(rows))] = 1.0
-    return np.tile(out, (1, repeat))
-
-
-PICK_POSITION = _columns([0, 1, 2])
-PICK_QUATERNION = _columns([3, 4, 5, 6])
-PICK_SPREAD = _columns([7])
-PICK_QW4 = _columns([6], repeat=4)
-"""qw in four columns, beside the quaternion: no broadcasting (a slow path in onnxruntime)."""
-SUM_Q4 = np.zeros((8, 4))
-SUM_Q4[3:7, :] = 1.0
-"""The squared row times it: the quaternion's squared norm, in four columns."""
-SUM_Q1 = SUM_Q4[:, :1].copy()
-PICK_M01 = _columns([0, 1], width=3)
 SPREAD_PHASE = np.array([[math.pi / 2, 0.0]])
 """`sin(theta + SPREAD_PHASE)` is `[cos theta, sin theta]`."""
 
-FEATURES = HEIGHT_COEFFICIENTS.shape[0] + 8
-"""The features of the heights' product: the six above, then the raw decoded row."""
+HEIGHT_COLUMNS = HEIGHT_COEFFICIENTS.shape[1] + 1
+"""The 16 points' heights, then the quaternion's length check."""
+FEATURES = HEIGHT_COEFFICIENTS.shape[0] + 1 + 3 + 8
+"""The six features of `HEIGHT_COEFFICIENTS`, `|q|^2`, the position, the raw decoded row."""
 
 
 @dataclass(frozen=True)
@@ -177,25 +169,24 @@ class TableTerms:
 
     plane32: NDArray[np.float32]
     """(1, 4) the plane as the decoder takes it."""
-    to_m: FloatArray
-    """(16, 3): `(q (x) q) @ to_m` is `m = R^T n`, the normal in F_grip."""
+    frame: FloatArray
+    """(16, 6): `(q (x) q) @ frame` is `[approach | m]`, m the normal in F_grip."""
     heights: FloatArray
-    """(FEATURES, 16): the features times this, plus `offset`, are the test points' heights;
-    the rows for the raw decoded row hold `n` against the position (the centre's height) and
-    zeros, which turn any non-finite entry into a NaN height."""
+    """(FEATURES, HEIGHT_COLUMNS): the features times this, plus `offset`, are the points'
+    heights and the length check (module docstring)."""
     offset: FloatArray
-    """(1, 16): the plane's `d` in every column."""
+    """(1, HEIGHT_COLUMNS): the plane's `d` for every point, `-MIN_QUATERNION_NORM^2`."""
     _planes: list[NDArray[np.float32]] = field(default_factory=list, repr=False, compare=False)
 
     def planes(self, count: int) -> NDArray[np.float32]:
-        """The decoder's `plane` input: `count` rows of `plane32`, a view of a buffer kept
-        for the next call (filling rows costs more than the graph's own broadcast)."""
+        """The decoder's `plane` input: `count` rows of `plane32`, a view of a read-only
+        buffer kept for the next call (filling rows per call costs more than a node)."""
         held = self._planes[0] if self._planes else None
         if held is None or held.shape[0] < count:
             rows = max(count, 2 * held.shape[0] if held is not None else 64)
             held = np.ascontiguousarray(np.broadcast_to(self.plane32, (rows, 4)))
             held.setflags(write=False)
-            self._planes[:] = [held]
+            self._planes[:] = [held]  # one assignment: a concurrent caller sees old or new
         return held[:count]
 
 
@@ -203,17 +194,25 @@ def table_terms(plane: FloatArray) -> TableTerms:
     """The `TableTerms` of `[a, b, c, d]` (unit normal, F_obj)."""
     table = np.asarray(plane, dtype=np.float64).reshape(4)
     normal = table[:3]
-    on_raw = np.zeros((8, 16))
-    on_raw[:3, :] = normal[:, None]
+    to_m = (normal @ NORMAL_MATRIX).reshape(16, 3)
+    points = HEIGHT_COEFFICIENTS.shape[1]
+    heights = np.zeros((FEATURES, HEIGHT_COLUMNS))
+    heights[: HEIGHT_COEFFICIENTS.shape[0], :points] = HEIGHT_COEFFICIENTS
+    heights[HEIGHT_COEFFICIENTS.shape[0], points] = 1.0  # |q|^2 in the length check
+    position = HEIGHT_COEFFICIENTS.shape[0] + 1
+    heights[position : position + 3, :points] = normal[:, None]  # the centre's height
+    # The raw row's rows stay zero: 0 * inf is NaN, in every column.
+    offset = np.full((1, HEIGHT_COLUMNS), table[3])
+    offset[0, points] = -(MIN_QUATERNION_NORM**2)
     return TableTerms(
         plane32=table.astype(np.float32).reshape(1, 4),
-        to_m=(normal @ NORMAL_MATRIX).reshape(16, 3),
-        heights=np.concatenate([HEIGHT_COEFFICIENTS, on_raw]),
-        offset=np.full((1, 16), table[3]),
+        frame=np.concatenate([APPROACH_MATRIX, to_m], axis=1),
+        heights=heights,
+        offset=offset,
     )
 
 
-def canonical_grasps(raw: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
+def canonical_grasps(raw: NDArray[np.floating]) -> tuple[FloatArray, NDArray[np.bool_]]:
     """The numpy form of the graph's first step: decoded rows made canonical (unit
     quaternion with `qw >= 0`, spread in [0, pi/2]), and which rows are usable (finite,
     quaternion at least MIN_QUATERNION_NORM long). The registry checks the graph against it
@@ -254,17 +253,22 @@ def compose(decoder: bytes | Any) -> bytes:
     latent = _latent_dim(z_info)
     batch = z_info.type.tensor_type.shape.dim[0].dim_param or "N"
     decoder_graph = onnx_compose.add_prefix(model, PREFIX).graph
-
     nodes: list[Any] = []
-    constants: list[Any] = []
+    for decoder_node in decoder_graph.node:  # the decoder reads the pipeline's own inputs
+        for i, name in enumerate(decoder_node.input):
+            if name in (f"{PREFIX}z", f"{PREFIX}plane"):
+                decoder_node.input[i] = name.removeprefix(PREFIX)
+        nodes.append(decoder_node)
+    constants: list[Any] = list(decoder_graph.initializer)
 
     def const(name: str, value: Any, dtype: Any = np.float64) -> str:
         constants.append(numpy_helper.from_array(np.asarray(value, dtype=dtype), f"c/{name}"))
         return f"c/{name}"
 
-    def node(op: str, inputs: list[str], output: str, **attributes: Any) -> str:
-        nodes.append(helper.make_node(op, inputs, [output], name=output, **attributes))
-        return output
+    def node(op: str, inputs: list[str], output: str | list[str], **attributes: Any) -> str:
+        names = [output] if isinstance(output, str) else output
+        nodes.append(helper.make_node(op, inputs, names, name=names[0], **attributes))
+        return names[0]
 
     axis1 = const("axis1", [1], np.int64)
 
@@ -274,56 +278,39 @@ def compose(decoder: bytes | Any) -> bytes:
             return node(op, [x, axis1], name, keepdims=keepdims)
         return node(op, [x], name, axes=[1], keepdims=keepdims)
 
-    # The decoder, on the caller's z and plane rows.
-    node("Identity", ["z"], f"{PREFIX}z")
-    node("Identity", ["plane"], f"{PREFIX}plane")
-    nodes.extend(decoder_graph.node)
-    constants.extend(decoder_graph.initializer)
-
-    # Canonical grasps (`canonical_grasps`), in float64. Columns are picked by products
-    # with constant selections, and per-row factors come in as many columns as they scale:
-    # in onnxruntime a small matrix product costs less than a Split or a broadcast.
+    # Canonical grasps (`canonical_grasps`), in float64.
     raw = node("Cast", [f"{PREFIX}{DECODER_OUTPUT}"], "raw", to=TensorProto.DOUBLE)
-    squared = node("Mul", [raw, raw], "raw_squared")
-    position = node("MatMul", [raw, const("pick_position", PICK_POSITION)], "position")
-    q_raw = node("MatMul", [raw, const("pick_quaternion", PICK_QUATERNION)], "q_raw")
-    norm4 = node("Sqrt", [node("MatMul", [squared, const("sum_q4", SUM_Q4)], "q_norm2_4")],
-                 "q_norm_4")
-    # sign(sign(qw) + 1/2) is -1 for qw < 0 and 1 otherwise (qw = 0 included).
-    qw4 = node("MatMul", [raw, const("pick_qw4", PICK_QW4)], "qw_4")
-    sign = node("Sign", [node("Add", [node("Sign", [qw4], "qw_sign"), const("half", 0.5)],
-                              "qw_sign_shifted")], "sign")
-    q = node("Mul", [q_raw, node("Div", [sign, norm4], "q_scale")], "q")
-    spread = node("Clip", [node("MatMul", [raw, const("pick_spread", PICK_SPREAD)],
-                                "spread_raw"),
-                           const("spread/low", SPREAD_RANGE_RAD[0]),
+    position, q_raw, spread_raw = "position", "q_raw", "spread_raw"
+    node("Split", [raw, const("split/grasp", [3, 4, 1], np.int64)], [position, q_raw, spread_raw],
+         axis=1)
+    norm2 = reduce("ReduceSumSquare", q_raw, "q_norm2")
+    qw = node("Slice", [q_raw, const("qw/start", [3], np.int64), const("qw/end", [4], np.int64),
+                        axis1], "qw")
+    sign = node("Sign", [node("Add", [qw, const("sign_nudge", SIGN_NUDGE)], "qw_nudged")],
+                "sign")
+    q = node("Mul", [q_raw, node("Div", [sign, node("Sqrt", [norm2], "q_norm")], "q_scale")],
+             "q")
+    spread = node("Clip", [spread_raw, const("spread/low", SPREAD_RANGE_RAD[0]),
                            const("spread/high", SPREAD_RANGE_RAD[1])], "spread")
-    # 0, or NaN when the quaternion is shorter than MIN_QUATERNION_NORM: added to the spread
-    # that the clearance reads, it fails the row there.
-    norm2 = node("MatMul", [squared, const("sum_q1", SUM_Q1)], "q_norm2")
-    too_short = node("Mul", [node("Sqrt", [node("Sub", [norm2, const(
-        "min_norm2", MIN_QUATERNION_NORM**2)], "q_norm2_margin")], "q_norm_margin"),
-                             const("zero", 0.0)], "too_short")
-    spread_checked = node("Add", [spread, too_short], "spread_checked")
 
-    # The approach axis and m = R^T n from q (x) q, the outer product as two selections.
+    # [approach | m] = (q (x) q) @ frame, the outer product as two selections of q; the
+    # pre-grasp position is the position plus another product of it (one Gemm).
     outer = node("Mul", [node("MatMul", [q, const("outer_k", OUTER_LEFT)], "q_k"),
                          node("MatMul", [q, const("outer_l", OUTER_RIGHT)], "q_l")], "q_outer")
-    approach = node("MatMul", [outer, const("approach_matrix", APPROACH_MATRIX)], "approach")
-    m = node("MatMul", [outer, "to_m"], "m")
-    m01 = node("MatMul", [m, const("pick_m01", PICK_M01)], "m01")
-    back = node("Mul", [approach, const("pre_grasp", PRE_GRASP_DISTANCE_M)], "back_off")
-    pre_grasp = node("Sub", [position, back], "pre_grasp")
+    approach, m01, m2 = "approach", "m01", "m2"
+    node("Split", [node("MatMul", [outer, "frame"], "approach_and_m"),
+                   const("split/frame", [3, 2, 1], np.int64)], [approach, m01, m2], axis=1)
+    pre_grasp = node("Gemm", [outer, const("back_off", BACK_OFF_MATRIX), position], "pre_grasp")
 
-    # The clearance (`grasp.clearance.table_clearance_m`): every point's height, lowest.
-    trig = node("Sin", [node("Gemm", [spread_checked, const("ones_1x2", [[1.0, 1.0]]),
-                                      const("phase", SPREAD_PHASE)], "phased")], "cos_sin")
+    # The clearance: every point's height (and the length check), lowest, positive.
+    trig = node("Sin", [node("Add", [spread, const("phase", SPREAD_PHASE)], "phased")],
+                "cos_sin")
     tilt = node("Sqrt", [reduce("ReduceSumSquare", m01, "m01_norm2")], "m01_norm")
-    features = node("Concat", [node("Mul", [m01, trig], "m01_trig"), m, tilt, raw],
-                    "features", axis=1)
+    features = node("Concat", [node("Mul", [m01, trig], "m01_trig"), m01, m2, tilt, norm2,
+                               position, raw], "features", axis=1)
     heights = node("Gemm", [features, "heights", "offset"], "point_heights")
-    lowest = reduce("ReduceMin", heights, "lowest", keepdims=0)
-    node("Greater", [lowest, const("margin", 0.0)], "clear")
+    node("Greater", [reduce("ReduceMin", heights, "lowest", keepdims=0), const("margin", 0.0)],
+         "clear")
     node("Concat", [position, q, spread, pre_grasp, approach], "grasps", axis=1)
 
     graph = helper.make_graph(
@@ -332,9 +319,10 @@ def compose(decoder: bytes | Any) -> bytes:
         [
             helper.make_tensor_value_info("z", TensorProto.FLOAT, [batch, latent]),
             helper.make_tensor_value_info("plane", TensorProto.FLOAT, [batch, 4]),
-            helper.make_tensor_value_info("to_m", TensorProto.DOUBLE, [16, 3]),
-            helper.make_tensor_value_info("heights", TensorProto.DOUBLE, [FEATURES, 16]),
-            helper.make_tensor_value_info("offset", TensorProto.DOUBLE, [1, 16]),
+            helper.make_tensor_value_info("frame", TensorProto.DOUBLE, [16, 6]),
+            helper.make_tensor_value_info("heights", TensorProto.DOUBLE,
+                                          [FEATURES, HEIGHT_COLUMNS]),
+            helper.make_tensor_value_info("offset", TensorProto.DOUBLE, [1, HEIGHT_COLUMNS]),
         ],
         [
             helper.make_tensor_value_info("grasps", TensorProto.DOUBLE, [batch, COLUMNS]),
@@ -369,7 +357,7 @@ def run(
         {
             "z": z,
             "plane": terms.planes(z.shape[0]),
-            "to_m": terms.to_m,
+            "frame": terms.frame,
             "heights": terms.heights,
             "offset": terms.offset,
         },

@@ -167,8 +167,8 @@ class _LatentPool:
     one draw per request costs more than a slice; a Generator is not thread-safe, hence one
     pool per thread (`_unseeded_latents`)."""
 
-    def __init__(self) -> None:
-        self._rng = np.random.default_rng()
+    def __init__(self, rng: np.random.Generator | None = None) -> None:
+        self._rng = rng or np.random.default_rng()
         self._values = np.empty(0, dtype=np.float32)
         self._next = 0
 
