@@ -96,7 +96,7 @@ class SeedConfig:
 
     max_trials: int = 3000
     """Trial budget: at most this many candidates (after the cheap checks) are simulated."""
-    time_budget_s: float = 480.0
+    time_budget_s: float = 420.0
     """No new batch starts after this long (wall clock), so a seeding finishes in about
     this time plus one batch."""
     batch_size: int = 240

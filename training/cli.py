@@ -159,6 +159,19 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="maximum epochs (default 3000; early stopping usually ends sooner)",
     )
     parser.add_argument(
+        "--val-fraction",
+        type=_non_negative_float,
+        metavar="F",
+        help="share of each (stable pose, grasp type) group held out for early stopping "
+        "(default 0.15; 0 selects the checkpoint on the training loss)",
+    )
+    parser.add_argument(
+        "--patience",
+        type=_int_at_least(1),
+        metavar="E",
+        help="epochs without a better held-out loss before stopping (default 600)",
+    )
+    parser.add_argument(
         "--checkpoint",
         type=Path,
         metavar="FILE.pt",
@@ -188,7 +201,11 @@ def _run_train(args: argparse.Namespace) -> int:
         "target_params": args.params,
         "seed": args.seed,
         "max_epochs": args.epochs,
+        "val_fraction": args.val_fraction,
+        "patience": args.patience,
     }
+    if args.val_fraction is not None and not args.val_fraction < 1.0:
+        raise CommandError(f"--val-fraction must be in [0, 1), got {args.val_fraction}")
     config = replace(
         default_train_config(), **{k: v for k, v in overrides.items() if v is not None}
     )
@@ -477,7 +494,10 @@ def _configure_fit_evaluator(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="seed")
     parser.add_argument(
-        "--epochs", type=_int_at_least(1), metavar="E", help="maximum epochs (default 400)"
+        "--epochs",
+        type=_int_at_least(1),
+        metavar="E",
+        help="maximum epochs per ensemble member (default 600)",
     )
     parser.add_argument(
         "--model-version", metavar="V", help="model version (default: UTC time and data hash)"

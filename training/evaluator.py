@@ -17,7 +17,7 @@ split's mean and standard deviation (constants of the graph).
 
 Training (`fit_evaluator`): a stratified split by (label, origin) into train / validation /
 test; binary cross-entropy with the classes balanced (`pos_weight = negatives / positives`,
-so a rare outcome still shapes the boundary), AdamW, early stopping on the validation loss.
+so a rare outcome still shapes the boundary), AdamW, early stopping on the validation AUC.
 Balancing the classes trades calibration for ranking, so the scores are then calibrated:
 Platt scaling (`sigmoid(a * logit + b)`) fitted with Platt's smoothed targets on the
 validation split's decoder samples (what the service scores; all of the validation split
@@ -87,6 +87,8 @@ FEATURE_STD_FLOOR = 0.02
 data, such as the normal of an object's only stable pose, is not blown up at inference."""
 DISTANCE_EPS_M = 1e-6
 SPREAD_SCALE_RAD = math.pi / 2
+AUC_IMPROVEMENT = 1e-4
+"""A validation AUC must beat the best so far by this much to count as better."""
 
 
 class EvaluatorError(RuntimeError):
@@ -143,7 +145,7 @@ class EvaluatorArgs:
     n_features: int = len(FEATURE_NAMES)
     hidden_width: int = 64
     hidden_layers: int = 2
-    members: int = 5
+    members: int = 3
     """MLPs in the ensemble; their logits are averaged."""
     activation: str = "relu"
 
@@ -361,14 +363,14 @@ class EvaluatorConfig:
     seed: int = 0
     hidden_width: int = 64
     hidden_layers: int = 2
-    members: int = 5
+    members: int = 3
     activation: str = "relu"
-    max_epochs: int = 400
+    max_epochs: int = 600
     batch_size: int = 128
     learning_rate: float = 3e-3
     weight_decay: float = 1e-3
-    patience: int = 40
-    """Epochs without a better validation loss before training stops."""
+    patience: int = 100
+    """Epochs without a better validation AUC before a member's training stops."""
     val_fraction: float = 0.2
     """Share of each (label, origin) group for early stopping and calibration."""
     test_fraction: float = 0.2
@@ -496,7 +498,9 @@ def _train_member(
     progress: bool,
 ) -> tuple[int, int, list[dict[str, float]]]:
     """Train one member on standardised features with early stopping on the validation
-    loss; it ends holding its best weights. Returns (epochs run, best epoch, history)."""
+    AUC (ranking is the member's job; Platt scaling sets the scale afterwards, and the
+    validation loss turns up long before the ranking stops improving); it ends holding its
+    best weights. Returns (epochs run, best epoch, history)."""
     torch.manual_seed(seed)
     for layer in mlp.modules():
         if isinstance(layer, nn.Linear):
@@ -507,7 +511,8 @@ def _train_member(
     )
     n = f_train.shape[0]
     batch = min(config.batch_size, n)
-    best_loss, best_epoch, best_state = math.inf, 0, copy.deepcopy(mlp.state_dict())
+    best_auc, best_epoch, best_state = -math.inf, 0, copy.deepcopy(mlp.state_dict())
+    val_labels = y_val.numpy().astype(bool)
     history: list[dict[str, float]] = []
     epoch = 0
     bar = tqdm(
@@ -524,15 +529,19 @@ def _train_member(
             optimizer.step()
         with torch.no_grad():
             mlp.eval()
-            val_loss = float(loss_fn(mlp(f_val)[:, 0], y_val))
+            val_logits = mlp(f_val)[:, 0]
+            val_loss = float(loss_fn(val_logits, y_val))
             train_loss = float(loss_fn(mlp(f_train)[:, 0], y_train))
-        history.append({"epoch": epoch + 1, "train": train_loss, "val": val_loss})
-        if not math.isfinite(val_loss):
+        if not math.isfinite(val_loss) or not math.isfinite(train_loss):
             raise EvaluatorError(f"evaluator training diverged at epoch {epoch + 1}")
-        if val_loss < best_loss - 1e-6:
-            best_loss, best_epoch = val_loss, epoch + 1
+        val_auc = roc_auc(val_logits.double().numpy(), val_labels)
+        history.append(
+            {"epoch": epoch + 1, "train": train_loss, "val": val_loss, "val_auc": val_auc}
+        )
+        if val_auc > best_auc + AUC_IMPROVEMENT:
+            best_auc, best_epoch = val_auc, epoch + 1
             best_state = copy.deepcopy(mlp.state_dict())
-        bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}", best=best_epoch)
+        bar.set_postfix(train=f"{train_loss:.4f}", val_auc=f"{val_auc:.4f}", best=best_epoch)
         if epoch + 1 - best_epoch >= config.patience:
             break
     bar.close()

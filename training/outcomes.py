@@ -476,11 +476,12 @@ def plan_generation(
     seed: int = 0,
     near_miss: NearMissConfig | None = None,
 ) -> GenerationPlan:
-    """About `total` grasps to label: every primitive, then of the rest `sample_share` decoded
-    by `decoder` (when given) and near-misses of the primitives for the remainder. Samples
-    whose open hand goes through the table (`grasp.clearance`) are left out, as the service
-    never scores those, and so are near-misses that do while their primitive does not; the
-    set may come out a little smaller than `total`."""
+    """About `total` grasps to label: every primitive (an even subset when `total` is
+    smaller), then of the rest `sample_share` decoded by `decoder` (when given) and
+    near-misses of the primitives for the remainder. Samples whose open hand goes through
+    the table (`grasp.clearance`) are left out, as the service never scores those, and so
+    are near-misses that do while their primitive does not; the set may come out a little
+    smaller than `total`."""
     if not 0.0 <= sample_share <= 1.0:
         raise ValueError("sample_share must be in [0, 1]")
     plane_of = {p.index: np.asarray(p.plane, dtype=np.float64) for p in obj.stable_poses}
@@ -490,6 +491,8 @@ def plan_generation(
             f"{primitives.source}: stable pose {missing[0]} is not one of {obj.name}'s "
             f"({', '.join(str(k) for k in sorted(plane_of))})"
         )
+    if total < len(primitives):  # a budget below the primitives: an even subset of them
+        primitives = primitives.subset(np.linspace(0, len(primitives) - 1, total).astype(int))
     rest = max(0, total - len(primitives))
     n_samples = round(rest * sample_share) if decoder is not None else 0
     n_near = rest - n_samples

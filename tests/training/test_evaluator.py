@@ -68,10 +68,12 @@ TABLE = (0.0, 0.0, 1.0, 0.02)
 """The synthetic object's table: 2 cm below its origin."""
 
 
-def rule_set(n: int = 1200, seed: int = 0) -> LabelledSet:
+def rule_set(n: int = 1200, seed: int = 0, noise: bool = False) -> LabelledSet:
     """Random grasps above the table labelled by an easy rule: success when the approach
     points down (within 60 degrees of -normal) and the grip origin is 6-14 cm above the
-    table. About one in nine succeeds: imbalanced, like real trials of random grasps."""
+    table. About one in nine succeeds: imbalanced, like real trials of random grasps.
+    With `noise`, like real trials near the edge of a grasp's basin, the rule only sets the
+    odds: a grasp inside succeeds with probability 0.8, one outside with 0.04."""
     rng = np.random.default_rng(seed)
     position = np.column_stack(
         [rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.0, 0.18, n)]
@@ -82,6 +84,8 @@ def rule_set(n: int = 1200, seed: int = 0) -> LabelledSet:
     planes = np.tile(TABLE, (n, 1))
     height = signed_distance(TABLE, position)
     success = (approach_vectors(q)[:, 2] < -0.5) & (height > 0.06) & (height < 0.14)
+    if noise:
+        success = rng.random(n) < np.where(success, 0.8, 0.04)
     origins = [SAMPLE if i % 3 else NEAR_MISS for i in range(n)]
     return labelled_from_arrays(grasps, planes, success, origins=origins, source="rule")
 
@@ -89,6 +93,11 @@ def rule_set(n: int = 1200, seed: int = 0) -> LabelledSet:
 @pytest.fixture(scope="module")
 def rule_result() -> EvaluatorResult:
     return fit_evaluator(rule_set())
+
+
+@pytest.fixture(scope="module")
+def noisy_result() -> EvaluatorResult:
+    return fit_evaluator(rule_set(noise=True))
 
 
 # ------------------------------------------------------------------------- features
@@ -131,16 +140,18 @@ def test_evaluator_separates_an_easy_rule(rule_result: EvaluatorResult) -> None:
     assert np.all((scores >= 0.0) & (scores <= 1.0))
 
 
-def test_calibration_improves_brier_on_the_held_out_split(rule_result: EvaluatorResult) -> None:
-    m = rule_result.metrics
+def test_calibration_improves_brier_on_the_held_out_split(noisy_result: EvaluatorResult) -> None:
+    m = noisy_result.metrics
     # Balanced-class training inflates the raw scores of the rare successes; Platt scaling
     # fitted on the validation split corrects it on the untouched test split.
+    assert noisy_result.calibration.method == "platt"
     assert m["brier"] < m["brier_uncalibrated"]
+    assert m["log_loss"] < m["log_loss_uncalibrated"]
     assert m["brier"] < m["brier_reference"]  # better than always answering the base rate
-    assert m["ece"] < m["ece_uncalibrated"]
-    curve = rule_result.reliability["calibrated"]
+    curve = noisy_result.reliability["calibrated"]
     assert len(curve) == 10 and sum(b["count"] for b in curve) == m["n_test"]
-    assert abs(m["positive_rate_all"] - rule_set().positive_rate) < 1e-6
+    assert abs(m["positive_rate_all"] - rule_set(noise=True).positive_rate) < 1e-6
+    assert m["ece"] < 0.5 * m["ece_uncalibrated"]  # the reliability curve near the diagonal
 
 
 def test_platt_scaling_recovers_a_known_logistic_model() -> None:
@@ -276,6 +287,8 @@ def test_plan_mixes_primitives_decoder_samples_and_near_misses() -> None:
         )
     no_decoder = plan_generation(pulley, primitives, 200)
     assert SAMPLE not in no_decoder.origins and len(no_decoder) >= 180
+    small = plan_generation(pulley, primitives, 10, decoder=decoder)  # the budget holds
+    assert len(small) == 10 and set(small.stable_poses.tolist()) == {0, 1}
 
 
 def test_simulated_labels_are_the_trial_outcomes() -> None:
