@@ -4,7 +4,9 @@ On an EMPTY database (no object at all), `bootstrap_demo` registers every bundle
 `assets/objects/` through the same path as `POST /objects {"asset": name}`, its primitives
 from `assets/primitives/<name>.csv` when the file exists, and its committed decoder
 `models_onnx/<name>.onnx` when that exists (as active version 1, with the metrics in the
-ONNX metadata). An object with primitives but no decoder gets a training job, so the
+ONNX metadata), and its committed success evaluator `models_onnx/<name>.evaluator.onnx`
+when that exists (active evaluator version 1: the service ranks the object's samples from
+the first request). An object with primitives but no decoder gets a training job, so the
 trainer builds one. Whatever is missing is logged, not fatal.
 
 Everything is read and checked first (an asset that cannot be loaded is logged and left
@@ -27,12 +29,12 @@ from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
 from db.model_versions import add_model_version
-from db.models import JobKind, ObjectRecord, PrimitiveSource
+from db.models import JobKind, ModelKind, ObjectRecord, PrimitiveSource
 from db.queue import enqueue_job
 from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from service import catalog
 from service.errors import ServiceError
-from service.registry import ModelLoadError, load_decoder, stable_planes
+from service.registry import ModelLoadError, load_decoder, load_evaluator, stable_planes
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +48,11 @@ class DemoObject:
     primitives: catalog.PrimitiveRows | None = None
     onnx: bytes | None = None
     onnx_metadata: dict[str, str] = field(default_factory=dict)
+    evaluator: bytes | None = None
+    evaluator_metadata: dict[str, str] = field(default_factory=dict)
+    evaluator_trials: int = 0
+    """Trials the bundled evaluator was fit on (its card, `<name>.evaluator.json`): the
+    trainer refits it once the database holds that many outcomes and more."""
 
 
 @dataclass
@@ -53,6 +60,7 @@ class BootstrapReport:
     objects: list[str] = field(default_factory=list)
     primitives: dict[str, int] = field(default_factory=dict)
     models: dict[str, int] = field(default_factory=dict)
+    evaluators: dict[str, int] = field(default_factory=dict)
     training_jobs: dict[str, str] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
 
@@ -107,7 +115,34 @@ def _prepare(
                         meta_object, name)
     else:
         report.missing.append(f"{name}: no decoder ({onnx_path} does not exist)")
+    evaluator_path = models_dir / f"{name}.evaluator.onnx"
+    if demo.onnx is not None and evaluator_path.is_file():
+        data = evaluator_path.read_bytes()
+        try:
+            load_evaluator(
+                data,
+                object_id=name,
+                version=1,
+                sha256=hashlib.sha256(data).hexdigest(),
+                planes=planes,
+            )
+            demo.evaluator, demo.evaluator_metadata = data, onnx_metadata(data)
+            demo.evaluator_trials = _card_trials(models_dir / f"{name}.evaluator.json")
+        except ModelLoadError as exc:
+            report.missing.append(f"{name}: evaluator {evaluator_path} rejected: {exc}")
+    elif demo.onnx is not None:
+        log.info("demo bootstrap: %s has no evaluator (%s): its grasps are unranked until the "
+                 "trainer fits one", name, evaluator_path)
     return demo
+
+
+def _card_trials(path: Path) -> int:
+    """The trials an evaluator's model card says it was fit on (0 when it does not say)."""
+    try:
+        trials = json.loads(path.read_text())["data"]["all"]["trials"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return 0
+    return int(trials) if isinstance(trials, int) and trials > 0 else 0
 
 
 def _metrics(metadata: dict[str, str]) -> dict[str, Any]:
@@ -159,19 +194,37 @@ def bootstrap_demo(
             elif demo.primitives is not None:
                 job = enqueue_job(session, JobKind.TRAIN, name, {"reason": "demo bootstrap"})
                 report.training_jobs[name] = job.id
+            if demo.evaluator is not None:
+                row = add_model_version(
+                    session,
+                    name,
+                    demo.evaluator,
+                    kind=ModelKind.EVALUATOR,
+                    metrics={
+                        **_metrics(demo.evaluator_metadata),
+                        "outcome_count": demo.evaluator_trials,
+                    },
+                    notes=f"bundled models_onnx/{name}.evaluator.onnx (training version "
+                    f"{demo.evaluator_metadata.get('model_version', 'unknown')})",
+                    activate_it=True,
+                )
+                report.evaluators[name] = row.version
     for line in report.missing:
         log.warning("demo bootstrap: %s", line)
     log.info(
-        "demo bootstrap: %d objects (%s), primitives %s, decoders %s, training queued for %s",
+        "demo bootstrap: %d objects (%s), primitives %s, decoders %s, evaluators %s, "
+        "training queued for %s",
         len(report.objects),
         ", ".join(report.objects) or "none",
         report.primitives or "none",
         report.models or "none",
+        report.evaluators or "none",
         ", ".join(report.training_jobs) or "none",
         extra={
             "objects": report.objects,
             "primitives": report.primitives,
             "models": report.models,
+            "evaluators": report.evaluators,
             "training_jobs": list(report.training_jobs),
         },
     )

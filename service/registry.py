@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from datetime import datetime
 from typing import Any
@@ -38,14 +38,15 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.models import ModelKind, ModelVersion, ObjectRecord, utcnow
 from service import pipeline
+from service.ranking import check_evaluator, evaluator_scorer
 
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
 
-SERVED_KINDS = (ModelKind.DECODER.value,)
-"""Kinds this process loads. Ranking (a later issue) adds the evaluator here and a scorer
-in `service.sampler`."""
+SERVED_KINDS = (ModelKind.DECODER.value, ModelKind.EVALUATOR.value)
+"""Kinds this process loads: the decoder samples, the evaluator (when the object has an
+active one) scores the samples for ranking (`service.ranking`)."""
 
 DECODER_INPUTS = pipeline.DECODER_INPUTS
 DECODER_OUTPUT = pipeline.DECODER_OUTPUT
@@ -58,26 +59,34 @@ pipeline's grasps and the decoder's own: the same float32 graph, composed."""
 
 
 class ModelLoadError(RuntimeError):
-    """ONNX bytes that do not make a working decoder (bad graph, wrong inputs, bad output)."""
+    """ONNX bytes that do not make a working model of their kind (bad graph, wrong inputs,
+    bad output)."""
 
 
 @dataclass(frozen=True)
 class LoadedModel:
-    """One loaded, warmed model version and what the sampler needs to use it."""
+    """One loaded, warmed model version and what the sampler needs to use it: a decoder
+    (`session`, `pipeline`, `latent_size`) or an evaluator (`session`, `scorer`)."""
 
     object_id: str
     kind: str
     version: int
     sha256: str
     session: Any = field(repr=False)
-    """`onnxruntime.InferenceSession` of the decoder (its `run` is thread-safe)."""
+    """`onnxruntime.InferenceSession` of the model (its `run` is thread-safe)."""
     pipeline: Any = field(repr=False)
-    """`onnxruntime.InferenceSession` of the sampling pipeline around it (`service.pipeline`)."""
+    """Decoders: the `onnxruntime.InferenceSession` of the sampling pipeline around it
+    (`service.pipeline`); None for an evaluator."""
     latent_size: int
+    """Decoders: the latent size n; 0 for an evaluator."""
     planes: Mapping[int, FloatArray] = field(repr=False)
     """Stable pose index -> its table plane `[a, b, c, d]` (unit normal), F_obj."""
     loaded_at: datetime
     load_seconds: float
+    scorer: Callable[[FloatArray, FloatArray], FloatArray] | None = field(
+        default=None, repr=False
+    )
+    """Evaluators: `(grasps (N, 8), plane (4,)) -> P(success) (N,)` for the sampler."""
     _terms: dict[bytes, pipeline.TableTerms] = field(default_factory=dict, repr=False)
     """Table plane bytes -> its terms (`table_terms`), filled as planes are used."""
 
@@ -229,6 +238,45 @@ def _with_load_time(model: LoadedModel, seconds: float) -> LoadedModel:
     return replace(model, load_seconds=round(seconds, 4))
 
 
+def load_evaluator(
+    onnx: bytes,
+    *,
+    object_id: str,
+    version: int,
+    sha256: str,
+    planes: Mapping[int, FloatArray],
+) -> LoadedModel:
+    """Build an evaluator session and warm it on every stable plane (`check_evaluator`:
+    the graph's inputs and outputs, finite scores in [0, 1]); `ModelLoadError` says what is
+    wrong with it."""
+    import onnxruntime as ort
+
+    started = time.perf_counter()
+    try:
+        session = ort.InferenceSession(onnx, session_options(), providers=["CPUExecutionProvider"])
+        check_evaluator(session, list(planes.values()))
+    except Exception as exc:  # onnxruntime's own exception types, or check_evaluator's
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ModelLoadError(f"not a working evaluator: {first}") from None
+    model = LoadedModel(
+        object_id=object_id,
+        kind=ModelKind.EVALUATOR.value,
+        version=version,
+        sha256=sha256,
+        session=session,
+        pipeline=None,
+        latent_size=0,
+        planes=planes,
+        loaded_at=utcnow(),
+        load_seconds=0.0,
+        scorer=evaluator_scorer(session),
+    )
+    return _with_load_time(model, time.perf_counter() - started)
+
+
+LOADERS = {ModelKind.DECODER.value: load_decoder, ModelKind.EVALUATOR.value: load_evaluator}
+
+
 def stable_planes(metadata: Mapping[str, Any]) -> dict[int, FloatArray]:
     """Stable pose index -> table plane, from an object's `metadata_json`."""
     out: dict[int, FloatArray] = {}
@@ -378,7 +426,7 @@ class ModelRegistry:
             )
         if onnx is None or metadata is None:
             raise ModelLoadError("the version or its object vanished while loading")
-        return load_decoder(
+        return LOADERS[row.kind](
             onnx,
             object_id=row.object_id,
             version=row.version,

@@ -269,6 +269,9 @@ class SampleResponse(BaseModel):
 
     object_id: str
     model_version: int
+    evaluator_version: int | None = Field(
+        default=None, description="the evaluator version that ranked the grasps, when ranked"
+    )
     ranked: bool
     stable_pose: int | None
     table_plane: Vec4 = Field(description="the plane used, normalised")

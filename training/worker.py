@@ -18,6 +18,14 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    version is activated in that transaction only if it passes `training.gates`. Otherwise the
    active version keeps serving and the reasons go to the job result and the version notes.
 
+It also claims `fit_evaluator` jobs: the object's success evaluator is fit on its stored
+full-profile outcomes (`training.evaluator.fit_from_database`: primitives, seeding trials,
+validated samples) and stored as its next evaluator version, activated when it passes
+`evaluator_gates`. When idle, every `evaluator_check_s`, it queues such a job for every
+object with `evaluator_refit_outcomes` (default 200) outcomes more than its evaluator was
+fit on (`enqueue_due_evaluator_jobs`), so evaluators follow the outcomes the sim workers
+store.
+
 Progress goes to the job (`set_progress`) at each stage; a heartbeat thread extends the lease
 every `lease_s / 4`. SIGTERM / SIGINT abandon the job in progress (it is released at once
 for another trainer) and exit 0. The database being unavailable is logged and retried with a
@@ -75,6 +83,15 @@ from sim_worker.pool import (
     trial_config,
 )
 from training.dataset import DatasetError, PrimitiveSet, primitives_from_arrays
+from training.evaluator import (
+    DEFAULT_REFIT_NEW_OUTCOMES,
+    DatabaseFit,
+    EvaluatorError,
+    enqueue_due_evaluator_jobs,
+    evaluator_gates,
+    fit_from_database,
+    register_evaluator,
+)
 from training.gates import QUICK_SIM_METRIC, GateConfig, GateDecision, decide
 
 if TYPE_CHECKING:
@@ -115,6 +132,14 @@ class TrainerSettings(BaseSettings):
     db_retry_max_s: float = Field(10.0, gt=0.0, le=300.0)
     quick_sim_grasps: int = Field(48, ge=4, le=1024, description="trials of the quick check")
     trial_profile: TrialProfile = Field("full", description="trial of the quick check")
+    evaluator_refit_outcomes: int = Field(
+        DEFAULT_REFIT_NEW_OUTCOMES,
+        ge=1,
+        description="new full-profile outcomes of an object that queue a refit of its evaluator",
+    )
+    evaluator_check_s: float = Field(
+        30.0, gt=0.0, le=3600.0, description="how often an idle trainer looks for due refits"
+    )
     train_overrides: dict[str, Any] = Field(
         default_factory=dict,
         description='TrainConfig fields to change, JSON: {"max_epochs": 500}',
@@ -309,10 +334,14 @@ class ClaimedJob:
     payload: dict[str, Any]
     attempts: int
     max_attempts: int
+    kind: str = JobKind.TRAIN.value
 
     @classmethod
     def from_row(cls, row: Job) -> ClaimedJob:
-        return cls(row.id, row.object_id, dict(row.payload or {}), row.attempts, row.max_attempts)
+        return cls(
+            row.id, row.object_id, dict(row.payload or {}), row.attempts, row.max_attempts,
+            str(row.kind),
+        )
 
 
 @dataclass
@@ -373,6 +402,7 @@ class Trainer:
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.interruptible = False
         self._runners: dict[str, tuple[str, TrialRunner]] = {}
+        self._next_refit_check = 0.0
 
     # --- signals -------------------------------------------------------------------------
 
@@ -425,12 +455,30 @@ class Trainer:
     def step(self) -> JobReport | None:
         with self.sessions.begin() as session:
             rows = queue.claim_jobs(
-                session, self.worker_id, kinds=[JobKind.TRAIN], lease_s=self.settings.lease_s
+                session,
+                self.worker_id,
+                kinds=[JobKind.TRAIN, JobKind.FIT_EVALUATOR],
+                lease_s=self.settings.lease_s,
             )
             claimed = [ClaimedJob.from_row(r) for r in rows]
         if not claimed:
+            self._queue_due_refits()
             return None
         return self.run_job(claimed[0])
+
+    def _queue_due_refits(self) -> None:
+        """When idle, every `evaluator_check_s`: queue a `fit_evaluator` job for each object
+        with `evaluator_refit_outcomes` new outcomes since its evaluator was fit."""
+        now = time.monotonic()
+        if now < self._next_refit_check:
+            return
+        self._next_refit_check = now + self.settings.evaluator_check_s
+        with self.sessions.begin() as session:
+            queued = enqueue_due_evaluator_jobs(
+                session, min_new=self.settings.evaluator_refit_outcomes
+            )
+        for object_id in queued:
+            log.info("%s: evaluator refit of %s queued (new outcomes)", self.worker_id, object_id)
 
     def _database_down(self, doing: str, exc: BaseException) -> None:
         delay = self.backoff.next_delay()
@@ -475,7 +523,10 @@ class Trainer:
         beat = JobHeartbeat(self, job.id)
         beat.start()
         try:
-            self._run_job(job, beat, report)
+            if job.kind == JobKind.FIT_EVALUATOR.value:
+                self._run_fit_evaluator(job, beat, report)
+            else:
+                self._run_job(job, beat, report)
         except Shutdown:
             self.interruptible = False
             report.status = "released"
@@ -505,8 +556,9 @@ class Trainer:
         version = f" version {report.version}" if report.version is not None else ""
         why = f" ({'; '.join(report.reasons)})" if report.reasons else ""
         log.info(
-            "%s: train job %s of %s:%s %s%s, %.1f s",
+            "%s: %s job %s of %s:%s %s%s, %.1f s",
             self.worker_id,
+            job.kind,
             job.id,
             job.object_id,
             version,
@@ -657,6 +709,61 @@ class Trainer:
             report.reasons = decision.reasons
             return
         raise RuntimeError("model version numbers kept moving; giving up this attempt")
+
+    def _run_fit_evaluator(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
+        """Fit the object's success evaluator on its stored outcomes (`fit_from_database`,
+        read-only), then store it as the next evaluator version, activated if it passes
+        `evaluator_gates`, and complete the job, in one transaction."""
+        self._progress(job, 0.05)
+        self.interruptible = True
+        self._check(beat)
+
+        def fit(session: Session) -> DatabaseFit:
+            try:
+                return fit_from_database(session, job.object_id)
+            except (EvaluatorError, LookupError) as exc:
+                raise JobDataError(str(exc)) from None
+
+        fitted = self._with_database("fit evaluator", fit, read=True)
+        self.interruptible = False
+        self._check(beat)
+        self._progress(job, 0.9)
+        passed, reasons = evaluator_gates(fitted.metrics)
+
+        def store(session: Session) -> int:
+            held = queue.heartbeat(session, Job, [job.id], self.worker_id, self.settings.lease_s)
+            if job.id not in held:
+                raise JobLost()
+            row = register_evaluator(
+                session,
+                job.object_id,
+                fitted.onnx,
+                fitted.metrics,
+                outcome_count=fitted.outcome_count,
+                training_job_id=job.id,
+            )
+            queue.complete_job(
+                session,
+                job.id,
+                self.worker_id,
+                {
+                    "evaluator_version": row.version,
+                    "activated": row.active,
+                    "reasons": reasons,
+                    "notes": row.notes,
+                    "metrics": {
+                        k: fitted.metrics[k]
+                        for k in ("auc", "brier", "brier_reference", "n_train")
+                        if k in fitted.metrics
+                    },
+                    "outcome_count": fitted.outcome_count,
+                    "onnx_sha256": row.sha256,
+                },
+            )
+            return row.version
+
+        report.version = self._with_database("store evaluator version", store)
+        report.activated, report.reasons = passed, reasons
 
     def _store(
         self,

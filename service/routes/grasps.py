@@ -9,7 +9,7 @@ import orjson
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
-from db.models import Role
+from db.models import ModelKind, Role
 from service import candidates, catalog
 from service.deps import (
     DEFAULT_LIMIT,
@@ -42,6 +42,7 @@ from service.schemas import (
 )
 
 router = APIRouter(tags=["grasps"])
+EVALUATOR = ModelKind.EVALUATOR.value
 
 
 def _missing_model(db: Database, object_id: str) -> NoActiveModel:
@@ -60,6 +61,7 @@ def _missing_model(db: Database, object_id: str) -> NoActiveModel:
 def _body(
     object_id: str,
     model: LoadedModel,
+    evaluator: LoadedModel | None,
     result: SampleResult,
     ids: list[str] | None,
     batch_id: str | None,
@@ -85,6 +87,7 @@ def _body(
     return {
         "object_id": object_id,
         "model_version": model.version,
+        "evaluator_version": evaluator.version if result.ranked and evaluator else None,
         "ranked": result.ranked,
         "stable_pose": result.table.stable_pose,
         "table_plane": result.table.plane.tolist(),
@@ -123,8 +126,15 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
             field="n",
         )
     table = resolve_table(object_id, model.planes, body.stable_pose, body.table_plane)
+    evaluator = service.registry.get(object_id, EVALUATOR)
     result = sample(
-        model, table, body.n, seed=body.seed, config=config, min_score=body.min_score
+        model,
+        table,
+        body.n,
+        seed=body.seed,
+        config=config,
+        scorer=evaluator.scorer if evaluator is not None else None,
+        min_score=body.min_score,
     )
     ids: list[str] | None = None
     batch_id: str | None = None
@@ -139,7 +149,7 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
         object_id, body.n, len(result.grasps), result.decoded, len(ids or ())
     )
     # orjson: the standard encoder spends ~0.5 us on each float's repr, 300 us for n = 32.
-    content = orjson.dumps(_body(object_id, model, result, ids, batch_id))
+    content = orjson.dumps(_body(object_id, model, evaluator, result, ids, batch_id))
     return Response(content, media_type="application/json")
 
 

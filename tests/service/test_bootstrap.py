@@ -117,3 +117,40 @@ def test_broken_assets_are_skipped_and_a_failed_write_leaves_nothing(
     assert row_counts(other) == before and database_is_empty(other)
     engine.dispose()
     other.dispose()
+
+
+def test_bootstrap_serves_the_bundled_evaluators_and_rejects_a_broken_one(
+    sqlite_database_url: str, tmp_path: Path, decoders: tuple[bytes, bytes]
+) -> None:
+    from db.engine import make_engine
+    from db.models import ModelKind
+    from service.bootstrap import MODELS_DIR
+
+    engine: Engine = make_engine(sqlite_database_url)
+    primitives_dir, models_dir = tmp_path / "primitives", tmp_path / "models"
+    primitives_dir.mkdir()
+    models_dir.mkdir()
+    for name in ("pulley", "cinder_block"):
+        write_csv(primitives_dir / f"{name}.csv", name)
+        (models_dir / f"{name}.onnx").write_bytes((MODELS_DIR / f"{name}.onnx").read_bytes())
+    for suffix in ("evaluator.onnx", "evaluator.json"):
+        shipped = MODELS_DIR / f"pulley.{suffix}"
+        (models_dir / f"pulley.{suffix}").write_bytes(shipped.read_bytes())
+    (models_dir / "cinder_block.evaluator.onnx").write_bytes(decoders[0])  # not an evaluator
+
+    report = bootstrap_demo(engine, primitives_dir=primitives_dir, models_dir=models_dir)
+    assert report.evaluators == {"pulley": 1}
+    assert any("cinder_block: evaluator" in m and "not a working evaluator" in m
+               for m in report.missing)
+    card = json.loads((MODELS_DIR / "pulley.evaluator.json").read_text())
+    with session_factory(engine, read_only=True)() as session:
+        row = active_version(session, "pulley", ModelKind.EVALUATOR)
+        assert row is not None and row.version == 1
+        assert row.metrics["auc"] == card["metrics"]["auc"]
+        assert row.metrics["outcome_count"] == card["data"]["all"]["trials"]
+        assert active_version(session, "cinder_block", ModelKind.EVALUATOR) is None
+    registry = ModelRegistry(engine)
+    registry.refresh()
+    assert registry.get("pulley", ModelKind.EVALUATOR.value) is not None
+    assert registry.get("cinder_block", ModelKind.EVALUATOR.value) is None
+    assert registry.get("cinder_block") is not None  # its decoder serves, unranked

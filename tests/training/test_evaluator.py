@@ -8,12 +8,14 @@ import math
 import os
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import pytest
+import sqlalchemy as sa
 import torch
 
 from db.engine import make_engine, session_factory
@@ -362,6 +364,57 @@ def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str
         with sessions() as session:
             assert evaluator_due(session, "box", min_new=5)
             assert labelled_from_database(session, "box").origins[-5:] == ("seed",) * 5
+    finally:
+        engine.dispose()
+
+
+def test_the_trainer_queues_a_refit_and_serves_the_evaluator_it_fits(database_url: str) -> None:
+    from db.models import Job, ModelVersion
+    from training.worker import Trainer, TrainerSettings
+
+    engine = make_engine(database_url)
+    sessions = session_factory(engine)
+    labelled = rule_set(300)
+    rows = np.concatenate([labelled.grasps, labelled.planes], axis=1)
+    try:
+        with sessions.begin() as session:
+            add_box(session, "box")
+            ids = add_candidates(session, "box", rows, origin="sample", stable_poses=[0] * 300)
+            for i, cid in enumerate(ids):
+                record = {**trial_record(bool(labelled.success[i])), "trial_profile": "full"}
+                complete_candidate(session, cid, "w", record)
+        trainer = Trainer(
+            TrainerSettings(
+                database_url=database_url, evaluator_refit_outcomes=200, evaluator_check_s=0.01
+            )
+        )
+        assert trainer.step() is None  # idle: it finds 300 new outcomes and queues a refit
+        report = trainer.step()
+        assert report is not None and report.status == "done", report
+        assert report.version == 1 and report.activated and report.reasons == []
+        with sessions() as session:
+            job = session.scalars(sa.select(Job)).one()
+            assert job.kind == "fit_evaluator" and job.status == "done"
+            assert job.result["evaluator_version"] == 1 and job.result["outcome_count"] == 300
+            row = active_version(session, "box", ModelKind.EVALUATOR)
+            assert row is not None and row.version == 1 and row.metrics["outcome_count"] == 300
+            assert row.training_job_id == job.id
+            onnx = row.onnx
+        session_ = ort.InferenceSession(onnx, providers=["CPUExecutionProvider"])
+        scores = session_.run(
+            ["score"],
+            {
+                "grasp": labelled.grasps[:64].astype(np.float32),
+                "plane": labelled.planes[:64].astype(np.float32),
+            },
+        )[0]
+        assert np.all((scores >= 0) & (scores <= 1))
+        time.sleep(0.02)
+        assert trainer.step() is None  # no new outcomes: nothing queued
+        with sessions() as session:
+            assert session.scalar(sa.select(sa.func.count()).select_from(Job)) == 1
+            assert session.scalar(sa.select(sa.func.count()).select_from(ModelVersion)) == 1
+        trainer.engine.dispose()
     finally:
         engine.dispose()
 
