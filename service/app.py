@@ -109,7 +109,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.metrics = metrics
     app.state.sampler_config = SamplerConfig(
-        oversample=settings.oversample, max_rounds=settings.max_sample_rounds
+        oversample=settings.oversample,
+        max_rounds=settings.max_sample_rounds,
+        rank_oversample=settings.rank_oversample,
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)

@@ -217,6 +217,15 @@ def add_onboard_parser(commands: Any) -> None:
                          help="send the sample requests without a seed")
     onboard.add_argument("--min-score", type=float, metavar="X",
                          help="min_score of the sample requests (ranked objects only)")
+    onboard.add_argument("--calibrate", type=int, default=defaults.calibrate_trials,
+                         metavar="N", dest="calibrate_trials",
+                         help="validated samples to fit the evaluator on before the measured "
+                         f"ones (default {defaults.calibrate_trials}; 0: no calibration, "
+                         "unranked unless the object has an evaluator)")
+    onboard.add_argument("--evaluator-wait-s", type=_positive_float,
+                         default=defaults.evaluator_wait_s, metavar="S",
+                         help="how long calibration waits for the evaluator before sampling "
+                         f"unranked (default {defaults.evaluator_wait_s:.0f})")
     onboard.add_argument("--timeout-min", type=_positive_float, default=30.0, metavar="M",
                          help="give up after this many minutes (default 30)")
     onboard.add_argument("--quiet", action="store_true", help="no progress on stderr")
@@ -257,6 +266,8 @@ def onboard_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--request-n is {args.request_n}; a request returns at most 1024")
     if args.seed is not None and args.seed < 0:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
+    if args.calibrate_trials < 0:
+        raise UsageError(f"--calibrate must be >= 0, got {args.calibrate_trials}")
     if args.min_score is not None and not 0.0 <= args.min_score <= 1.0:
         raise UsageError(f"--min-score must be in [0, 1], got {args.min_score}")
     _configure_logging(logging.WARNING if args.quiet else logging.INFO)
@@ -267,6 +278,8 @@ def onboard_command(args: argparse.Namespace) -> int:
         request_n=args.request_n,
         seed=None if args.unseeded else args.seed,
         min_score=args.min_score,
+        calibrate_trials=args.calibrate_trials,
+        evaluator_wait_s=args.evaluator_wait_s,
         timeout_s=60.0 * args.timeout_min,
     )
     upload = MeshUpload(

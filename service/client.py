@@ -293,8 +293,11 @@ class GraspClient:
 
     # ------------------------------------------------------------------- models, jobs
 
-    def models(self, object_id: str) -> ModelList:
-        return self._call(ModelList, "GET", f"/objects/{object_id}/models")
+    def models(self, object_id: str, kind: str = "decoder") -> ModelList:
+        """The object's versions of `kind` (`decoder` or `evaluator`), oldest first."""
+        return self._call(
+            ModelList, "GET", f"/objects/{object_id}/models", params={"kind": kind}
+        )
 
     def activate(self, object_id: str, version: int) -> ModelOut:
         # Activating the same version twice is harmless: safe to retry.

@@ -12,10 +12,17 @@ service. The stages, each timed:
 3. `train`: the trainer trains the HGG on those primitives, checks it (reconstruction and a
    quick sim check) and activates it if it passes its gates; then onboarding waits until the
    API serves that version.
-4. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
+4. `calibrate`: `calibrate_trials` grasps sampled with `validate: true` (spread over the
+   stable poses, seeds of their own) and tried by the sim workers; those outcomes are what
+   the trainer fits the object's success evaluator on (it queues the fit itself once an
+   object has `HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES`, default 200, new outcomes). The stage
+   ends when the API serves the evaluator, or, if the fit fails or is refused by its gates,
+   after `evaluator_wait_s` with sampling left unranked (the report's `ranked` says so).
+   With `calibrate_trials` 0 the stage is skipped.
+5. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
    stable pose, `request_n` per request (seeded `seed`, `seed + 1`, ... or unseeded), with
    `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
-5. `validate`: wait until every served grasp's trial outcome is in (`GET /grasps/{id}`).
+6. `validate`: wait until every served grasp's trial outcome is in (`GET /grasps/{id}`).
 
 The report (one JSON line, `OnboardReport.line()`):
 
@@ -54,7 +61,7 @@ from service.schemas import GraspRecord, JobOut, ModelOut, ObjectOut
 
 log = logging.getLogger(__name__)
 
-STAGES = ("upload", "seed", "train", "sample", "validate")
+STAGES = ("upload", "seed", "train", "calibrate", "sample", "validate")
 
 REPORT_KEYS = (
     "object_id",
@@ -71,6 +78,7 @@ REPORT_KEYS = (
     "primitives",
     "stable_poses",
     "ranked",
+    "evaluator_version",
     "min_score",
     "reasons",
     "sim_versions",
@@ -105,6 +113,14 @@ class OnboardConfig:
     """Sampling seed of the first request, +1 for each next one; None: unseeded requests."""
     min_score: float | None = None
     """Passed to every sample request (the service drops lower-scored grasps when ranked)."""
+    calibrate_trials: int = 300
+    """Validated samples whose outcomes the evaluator is fit on (0: no calibrate stage)."""
+    calibrate_seed: int = 1_000_000
+    """Seed of the first calibration request (+1 for each next one): apart from `seed`, so
+    the measured grasps are not the calibration grasps again."""
+    evaluator_wait_s: float = 300.0
+    """How long the calibrate stage waits for an evaluator to serve before going on
+    unranked."""
     timeout_s: float = 1800.0
     """The whole onboarding must end within this."""
     poll_s: float = 1.0
@@ -140,6 +156,7 @@ class OnboardReport:
     primitives: int = 0
     stable_poses: int = 0
     ranked: bool = False
+    evaluator_version: int | None = None
     min_score: float | None = None
     reasons: dict[str, int] = field(default_factory=dict)
     """Trial outcome reasons of the served grasps (`failed` for validations that errored)."""
@@ -161,6 +178,7 @@ class OnboardReport:
             "primitives": self.primitives,
             "stable_poses": self.stable_poses,
             "ranked": self.ranked,
+            "evaluator_version": self.evaluator_version,
             "min_score": self.min_score,
             "reasons": dict(sorted(self.reasons.items())),
             "sim_versions": self.sim_versions,
@@ -201,6 +219,8 @@ class Onboarding:
             training_job = self._seed(obj.id)
         with self._stage("train"):
             version = self._train(obj.id, training_job)
+        with self._stage("calibrate"):
+            self._calibrate(obj)
         with self._stage("sample"):
             served = self._sample(obj)
         with self._stage("validate"):
@@ -316,30 +336,94 @@ class Onboarding:
                 raise OnboardError(f"model version {version} is active but not served yet")
             time.sleep(self.config.poll_s)
 
-    # --- 4. sample ------------------------------------------------------------------------
+    # --- 4. calibrate ---------------------------------------------------------------------
+
+    def _calibrate(self, obj: ObjectOut) -> None:
+        cfg = self.config
+        if cfg.calibrate_trials <= 0:
+            log.info("calibrate: skipped (calibrate_trials 0)")
+            return
+        poses = len(obj.stable_poses)
+        per_pose = [cfg.calibrate_trials // poses + (i < cfg.calibrate_trials % poses)
+                    for i in range(poses)]
+        queued, _ranked, _short = self._request_validated(
+            obj, per_pose, None if cfg.seed is None else cfg.calibrate_seed, min_score=None
+        )
+        log.info("calibrate: %d sampled grasps queued for validation", len(queued))
+        records = self._validate([g for g, _ in queued], label="calibrate")
+        wins = sum(1 for r in records.values() if r.outcome and r.outcome.success)
+        log.info("calibrate: %d of %d succeeded; waiting for the evaluator", wins, len(records))
+        evaluator = self._wait_evaluator(obj.id)
+        if evaluator is None:
+            return
+        self.report.evaluator_version = evaluator.version
+        log.info(
+            "evaluator version %d served: auc %s, brier %s (fit on %s outcomes)",
+            evaluator.version, evaluator.metrics.get("auc"), evaluator.metrics.get("brier"),
+            evaluator.metrics.get("outcome_count"),
+        )
+
+    def _wait_evaluator(self, object_id: str) -> ModelOut | None:
+        """The object's served evaluator, waiting up to `evaluator_wait_s`; None (logged)
+        when none serves by then or the newest one was refused by its gates."""
+        deadline = min(self.deadline, time.monotonic() + self.config.evaluator_wait_s)
+        while True:
+            models = self.client.models(object_id, kind="evaluator").models
+            serving = next((m for m in reversed(models) if m.serving), None)
+            if serving is not None:
+                return serving
+            refused = [m for m in models if not m.active]
+            if refused and not any(m.active for m in models):
+                log.warning(
+                    "evaluator version %d was not activated (%s): sampling stays unranked",
+                    refused[-1].version, refused[-1].notes,
+                )
+                return None
+            if time.monotonic() >= deadline:
+                log.warning(
+                    "no evaluator served after %.0f s (is `python -m training worker` "
+                    "running?): sampling stays unranked", self.config.evaluator_wait_s,
+                )
+                return None
+            time.sleep(self.config.poll_s)
+
+    # --- 5. sample ------------------------------------------------------------------------
+
+    def _request_validated(
+        self, obj: ObjectOut, per_pose: list[int], first_seed: int | None,
+        min_score: float | None,
+    ) -> tuple[list[tuple[str, int]], bool, int]:
+        """Sample `per_pose[i]` grasps of the i-th stable pose with `validate: true`, in
+        requests of `request_n`; returns `(grasp id, stable pose)` of the returned grasps,
+        whether any answer was ranked, and how many fewer came back than were asked."""
+        served: list[tuple[str, int]] = []
+        request = 0
+        ranked = False
+        short = 0
+        for pose, count in zip(obj.stable_poses, per_pose, strict=True):
+            left = count
+            while left > 0:
+                n = min(self.config.request_n, left)
+                seed = None if first_seed is None else first_seed + request
+                answer = self.client.sample(
+                    obj.id, stable_pose=pose.index, n=n, validate=True, seed=seed,
+                    min_score=min_score,
+                )
+                request += 1
+                left -= n
+                ranked = ranked or answer.ranked
+                short += n - len(answer.grasps)
+                served += [(g.id, pose.index) for g in answer.grasps if g.id is not None]
+        return served, ranked, short
 
     def _sample(self, obj: ObjectOut) -> list[tuple[str, int]]:
         """Served grasps queued for validation: `(grasp id, stable pose)` each."""
         cfg = self.config
-        served: list[tuple[str, int]] = []
-        request = 0
-        ranked: set[bool] = set()
-        short = 0
-        for pose in obj.stable_poses:
-            left = cfg.per_pose
-            while left > 0:
-                n = min(cfg.request_n, left)
-                seed = None if cfg.seed is None else cfg.seed + request
-                answer = self.client.sample(
-                    obj.id, stable_pose=pose.index, n=n, validate=True, seed=seed,
-                    min_score=cfg.min_score,
-                )
-                request += 1
-                left -= n
-                ranked.add(answer.ranked)
-                short += n - len(answer.grasps)
-                served += [(g.id, pose.index) for g in answer.grasps if g.id is not None]
-        self.report.ranked = any(ranked)
+        served, ranked, short = self._request_validated(
+            obj, [cfg.per_pose] * len(obj.stable_poses), cfg.seed, cfg.min_score
+        )
+        request = sum(math.ceil(cfg.per_pose / cfg.request_n) for _ in obj.stable_poses)
+        self.report.ranked = ranked
         log.info(
             "%d grasps served and queued for validation in %d requests%s",
             len(served), request,
@@ -350,15 +434,15 @@ class Onboarding:
             raise OnboardError("the service returned no grasp to validate")
         return served
 
-    # --- 5. validate ----------------------------------------------------------------------
+    # --- 6. validate ----------------------------------------------------------------------
 
-    def _validate(self, ids: list[str]) -> dict[str, GraspRecord]:
+    def _validate(self, ids: list[str], label: str = "validate") -> dict[str, GraspRecord]:
         from tqdm import tqdm
 
         pending = list(ids)
         done: dict[str, GraspRecord] = {}
         with tqdm(
-            total=len(ids), desc="validate", unit="grasp", disable=not self.progress
+            total=len(ids), desc=label, unit="grasp", disable=not self.progress
         ) as bar:
             while pending:
                 for grasp_id in pending[:POLL_WINDOW]:
@@ -377,7 +461,7 @@ class Onboarding:
                 left = self.deadline - time.monotonic()
                 if left <= 0:
                     raise OnboardError(
-                        f"validate: {len(pending)} of {len(ids)} served grasps have no outcome "
+                        f"{label}: {len(pending)} of {len(ids)} served grasps have no outcome "
                         f"after the onboarding timeout of {self.config.timeout_s:.0f} s (is "
                         "`python -m sim_worker` running?)"
                     )

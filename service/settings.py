@@ -45,6 +45,13 @@ class Settings(BaseSettings):
         description="decode this many times n in the first round, since the clearance "
         "filter drops some",
     )
+    rank_oversample: float = Field(
+        default=4.0,
+        ge=1.0,
+        le=64.0,
+        description="with an evaluator, candidates scored per grasp returned: the ranking "
+        "keeps the best n of about this many times n",
+    )
     max_sample_rounds: int = Field(
         default=4, ge=1, le=64, description="decode rounds before returning fewer grasps than asked"
     )

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 from service.client import GraspClient
-from service.onboard import REPORT_KEYS, MeshUpload, OnboardInputError, onboard
+from service.onboard import REPORT_KEYS, STAGES, MeshUpload, OnboardInputError, onboard
 from tests.faults.processes import ROOT, Command, wait_until
 
 UNSEEN = ROOT / "assets" / "unseen.py"
@@ -124,7 +124,7 @@ TRAIN_OVERRIDES = {"max_epochs": 1500}
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(480)
 def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None:
     mesh = _write_unseen(tmp_path / "meshes", "mug")
     port = _free_port()
@@ -136,7 +136,9 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
                    {**db, "HGG_SIM_SEED_OVERRIDES": json.dumps(SEED_OVERRIDES)})
     trainer = Command("training", ["worker"], tmp_path / "trainer.log",
                       {**db, "HGG_TRAINER_TRAIN_OVERRIDES": json.dumps(TRAIN_OVERRIDES),
-                       "HGG_TRAINER_QUICK_SIM_GRASPS": "16"})
+                       "HGG_TRAINER_QUICK_SIM_GRASPS": "16",
+                       "HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES": "60",
+                       "HGG_TRAINER_EVALUATOR_CHECK_S": "1"})
     with api, pool, trainer:
         with GraspClient(url, retries=0) as probe:
             wait_until(lambda: probe.healthy(), 90.0, 0.25, "the service to answer")
@@ -144,7 +146,8 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         done = _onboard_cli(
             "--mesh", str(mesh), "--url", url, "--count", "40", "--per-pose", "10",
             "--request-n", "5", "--density-kg-m3", "2300", "--friction", "0.5",
-            "--timeout-min", "6", timeout_s=400.0,
+            "--calibrate", "90", "--evaluator-wait-s", "60",
+            "--timeout-min", "7", timeout_s=460.0,
         )
         elapsed = time.monotonic() - started
         logs = "\n".join(c.log()[-1500:] for c in (api, pool, trainer))
@@ -154,8 +157,9 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         report = json.loads(lines[0])
         assert tuple(report) == REPORT_KEYS
         # Progress was shown: the stages and the bars went to stderr.
-        for stage in ("upload", "seed", "train", "sample", "validate"):
+        for stage in STAGES:
             assert f"stage {stage} done" in done.stderr
+        assert "calibrate: 90 sampled grasps queued for validation" in done.stderr
         assert "validate:" in done.stderr and "seed:" in done.stderr
 
         with GraspClient(url) as client:
@@ -170,14 +174,26 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             assert report["raw_success_share"] == round(
                 active[0].metrics["quick_sim_success_share"], 4
             )
+            # The evaluator fit on the calibration outcomes ranks the measured grasps (or,
+            # if the fit was refused, the report says they were not ranked).
+            evaluators = client.models(obj.id, kind="evaluator").models
+            serving = [m.version for m in evaluators if m.serving]
+            if report["evaluator_version"] is not None:
+                assert serving == [report["evaluator_version"]] and report["ranked"] is True
+                assert evaluators[-1].metrics["outcome_count"] >= 60
+            else:
+                assert report["ranked"] is False and not serving
             prims = client.primitives(obj.id).primitives
             assert len(prims) == report["primitives"] > 0
             assert {p.source for p in prims} == {"seeded"}
             assert {p.stable_pose for p in prims} == {p.index for p in obj.stable_poses}
             # Validated outcomes exist for every served grasp, and the reported share is
             # theirs: 10 per stable pose, each with its full-profile trial record.
+            # The calibration's 90 validated samples, then the measured ones.
             records = client.grasps(obj.id, limit=500).grasps
-            assert len(records) == report["served_trials"] == 10 * len(obj.stable_poses)
+            assert len(records) >= 90 + report["served_trials"]
+            records = records[-report["served_trials"]:]
+            assert report["served_trials"] == 10 * len(obj.stable_poses)
             assert all(r.status == "done" and r.outcome is not None for r in records)
             successes = sum(1 for r in records if r.outcome and r.outcome.success)
             assert report["served_success_share"] == round(successes / len(records), 4)
@@ -188,5 +204,5 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
     assert 0.0 <= report["coverage"] <= 1.0
     assert (report["novelty_mm"] is None) == (successes == 0)
     stages = report["stages"]
-    assert set(stages) == {f"{s}_s" for s in ("upload", "seed", "train", "sample", "validate")}
+    assert set(stages) == {f"{s}_s" for s in STAGES}
     assert sum(stages.values()) <= 60.0 * report["minutes"] + 1.0 <= elapsed + 1.0
