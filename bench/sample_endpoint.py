@@ -13,7 +13,10 @@ same way), so that they do not take turns on one core. The two endpoints are mea
 alternating rounds (this machine is shared and noisy: the ratios matter, not the absolute
 figures), and the medians over rounds are reported as ONE JSON line, with the service's
 own CPU time per request (`cpu_us_per_request`, from /proc: what the route costs, whatever
-else runs on the machine) and its ratio.
+else runs on the machine) and its ratio. The line also says whether the measured endpoint
+ranks its grasps (`ranked`, `evaluator_version`: with the object's evaluator active it
+over-samples and scores, as served) and what uvicorn runs on (`server`: httptools and
+uvloop when installed, else h11 and asyncio).
 
 Targets (service brief): the grasp endpoint reaches at least 0.8 of the bare route's
 throughput, and its p99 latency stays under 10 ms.
@@ -221,6 +224,37 @@ def start_service(
     raise RuntimeError(f"the service did not become ready: {log.read_text()[-2000:]}")
 
 
+def server_stack() -> str:
+    """What `python -m service` runs on in this interpreter: uvicorn picks httptools and
+    uvloop when they are importable (its `auto` HTTP and loop), else h11 and asyncio."""
+    from importlib.metadata import version
+    from importlib.util import find_spec
+
+    http = "httptools" if find_spec("httptools") else "h11"
+    loop = "uvloop" if find_spec("uvloop") else "asyncio"
+    return f"uvicorn {version('uvicorn')}, {http}, {loop}"
+
+
+def probe_sample(port: int, body: bytes) -> dict[str, Any]:
+    """One grasp request before the load: whether the endpoint measured ranks its grasps."""
+    import httpx
+
+    try:
+        response = httpx.post(
+            f"http://127.0.0.1:{port}/objects/{OBJECT_ID}/grasps", content=body,
+            headers={"content-type": "application/json"}, timeout=10.0,
+        )
+        response.raise_for_status()
+    except httpx.HTTPError as exc:
+        raise RuntimeError(f"the first grasp request failed: {exc}") from None
+    answer = response.json()
+    return {
+        "ranked": answer["ranked"],
+        "evaluator_version": answer.get("evaluator_version"),
+        "grasps_returned": len(answer["grasps"]),
+    }
+
+
 # ------------------------------------------------------------------------ load: wrk
 
 
@@ -363,6 +397,7 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         pin_service, pin_load = cpu_sets()
         process = start_service(url, port, folder / "service.log", pin_service)
         try:
+            probe = probe_sample(port, body)
             base = f"http://127.0.0.1:{port}"
             targets = {
                 "healthz": ("/healthz", None),
@@ -420,6 +455,8 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
         "load_generator": generator or "python asyncio (separate process)",
         "pinned": " / ".join(" ".join(p) for p in (pin_service, pin_load)) or "no",
         "decoder": decoder,
+        **probe,
+        "server": server_stack(),
         "healthz": summary["healthz"],
         "grasps": summary["grasps"],
         "throughput_ratio": round(ratio, 3),

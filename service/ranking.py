@@ -25,6 +25,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.distance import cdist
+
+from grasp.gripper import PRE_GRASP_DISTANCE_M
+from service.pipeline import APPROACH_MATRIX, OUTER_LEFT, OUTER_RIGHT, ROTATION_COEFFICIENTS
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -102,33 +106,72 @@ def select(
         below = int((~passing).sum())
         order = order[passing]
 
-    position = arr[order, :3]
-    q = arr[order, 3:7]
-    spread = arr[order, 7]
-    cos_half = math.cos(math.radians(min_angle_deg) / 2.0)
-    max_spread = math.radians(min_angle_deg)
-    taken: list[int] = []
-    skipped = np.zeros(order.size, dtype=bool)
-    alive = np.arange(order.size)
-    while alive.size and len(taken) < n:
-        i, rest = int(alive[0]), alive[1:]
-        taken.append(i)
-        near = (
-            (np.linalg.norm(position[rest] - position[i], axis=1) < min_distance_m)
-            & (np.abs(q[rest] @ q[i]) > cos_half)
-            & (np.abs(spread[rest] - spread[i]) < max_spread)
-        )
-        skipped[rest[near]] = True
-        alive = rest[~near]
-    picks = list(taken)
+    picks, passed_over = _greedy_distinct(
+        arr[order], n, min_distance_m=min_distance_m, min_angle_deg=min_angle_deg
+    )
     near_copies = 0
-    if fill and len(picks) < n:
-        extra = np.flatnonzero(skipped)[: n - len(picks)]
-        picks += extra.tolist()
+    if fill and picks.size < n:
+        extra = passed_over[: n - picks.size]
+        picks = np.concatenate([picks, extra])
         near_copies = int(extra.size)
-    indices = order[np.asarray(picks, dtype=np.int64)] if picks else np.empty(0, np.int64)
+    indices = order[picks] if picks.size else np.empty(0, np.int64)
     return Selection(indices.astype(np.int64), n, total, below, near_copies, True)
 
+
+NEAR_BLOCK_ENTRIES = 1 << 16
+"""Candidate pairs `_greedy_distinct` compares in one block (about 1 MB of float64): the
+whole matrix for the few hundred candidates of a usual request, row blocks for thousands."""
+
+
+def _greedy_distinct(
+    ranked: FloatArray, n: int, *, min_distance_m: float, min_angle_deg: float
+) -> tuple[IntArray, IntArray]:
+    """Greedy selection over `(M, 8)` grasps in rank order: `(taken, passed_over)` row
+    indices, each ascending. A row is taken unless it is a near-copy (`select`) of a row
+    taken before it, until n are taken; `passed_over` are the rows skipped as near-copies
+    so far (when fewer than n were taken: every row not taken).
+
+    The near-copy relation is computed a block of rows at a time against the rows ranked
+    after them, in a few numpy calls per block, and packed into one Python int per row:
+    finding the next unmarked row is then a few int operations, and a pick one `|=` (a
+    numpy call per row or per pick costs more than the whole block)."""
+    total = ranked.shape[0]
+    position = np.ascontiguousarray(ranked[:, :3])
+    q = np.ascontiguousarray(ranked[:, 3:7])
+    spread = ranked[:, 7]
+    min_distance2 = min_distance_m * min_distance_m
+    cos_half = math.cos(math.radians(min_angle_deg) / 2.0)
+    max_spread = math.radians(min_angle_deg)
+    marked = 0  # bit i: row i is a near-copy of a taken row (a taken row marks itself too)
+    taken: list[int] = []
+    start = 0
+    while start < total and len(taken) < n:
+        stop = min(total, start + max(1, NEAR_BLOCK_ENTRIES // (total - start)))
+        near = (
+            (cdist(position[start:stop], position[start:], "sqeuclidean") < min_distance2)
+            & (np.abs(q[start:stop] @ q[start:].T) > cos_half)
+            & (np.abs(spread[start:stop, None] - spread[None, start:]) < max_spread)
+        )
+        packed = np.packbits(near, axis=1, bitorder="little")
+        width, rows = packed.shape[1], packed.tobytes()
+        row = start
+        while len(taken) < n:
+            unmarked = ~marked >> row  # its lowest set bit is the next row not marked
+            row += (unmarked & -unmarked).bit_length() - 1
+            if row >= stop:
+                break
+            taken.append(row)
+            j = row - start
+            marked |= int.from_bytes(rows[j * width : (j + 1) * width], "little") << start
+            row += 1
+        start = stop
+    chosen = np.asarray(taken, dtype=np.int64)
+    bits = np.frombuffer(marked.to_bytes(total // 8 + 1, "little"), dtype=np.uint8)
+    passed = np.unpackbits(bits, bitorder="little")[:total].astype(bool)
+    # A row reached unmarked is taken, so when fewer than n were taken every other row was
+    # marked: passed over.
+    passed[chosen] = False
+    return chosen, np.flatnonzero(passed).astype(np.int64)
 
 def rank(
     grasps: ArrayLike,
@@ -189,3 +232,289 @@ def check_evaluator(session: Any, planes: list[FloatArray]) -> None:
         got = scores(grasps[i : i + 1], np.asarray(plane, dtype=np.float64))
         if got.shape != (1,) or not np.all(np.isfinite(got)) or not 0.0 <= got[0] <= 1.0:
             raise ValueError(f"the warm-up inference gave {got!r}; scores must be in [0, 1]")
+
+
+# ------------------------------------------------------------- the served evaluator graph
+
+FEATURE_NAMES = (
+    "rel_x", "rel_y", "rel_z",
+    "x_axis_x", "x_axis_y", "x_axis_z",
+    "approach_x", "approach_y", "approach_z",
+    "spread",
+    "normal_a", "normal_b", "normal_c", "offset_d",
+    "height_m", "pre_grasp_height_m", "approach_dot_normal", "x_axis_dot_normal",
+    "distance_m", "distance_along_table_m", "approach_towards_centre",
+)  # fmt: skip
+"""The features `training.evaluator.grasp_features` computes, in its order: what
+`compile_evaluator` rewrites (an evaluator whose metadata lists other features is served as
+it is)."""
+SPREAD_SCALE_RAD = math.pi / 2
+DISTANCE_EPS_M = 1e-6
+QUATERNION_EPS = 1e-9
+AGREEMENT = 1e-5
+"""Largest score difference accepted between the rewritten graph and the evaluator's own,
+on probe grasps of every table plane (`serving_scorer`)."""
+ACTIVATION_OPS = {"relu": "Relu", "tanh": "Tanh"}
+INPUTS_AFTER = 23
+"""Columns of the rewritten graph's first product: `q (x) q` (16), position (3), spread,
+distance to the centre, distance along the table, `approach . (position - centre)` over the
+distance."""
+
+
+@dataclass(frozen=True)
+class _EvaluatorWeights:
+    centre: FloatArray
+    mean: FloatArray
+    std: FloatArray
+    first: tuple[FloatArray, FloatArray]
+    """Every member's first layer stacked: `(M h, 21)` weights and `(M h,)` biases."""
+    hidden: list[list[tuple[FloatArray, FloatArray]]]
+    """Per member, its later hidden layers."""
+    out: list[tuple[FloatArray, FloatArray]]
+    """Per member, `(1, h)` and `(1,)`."""
+    slope: float
+    intercept: float
+    activation: str
+
+
+def _evaluator_weights(model: Any) -> _EvaluatorWeights:
+    """The constants of a `training.evaluator` export, by their torch names; ValueError when
+    the graph is not one (other features, activation or layout)."""
+    import json
+
+    from onnx import numpy_helper
+
+    meta = {p.key: p.value for p in model.metadata_props}
+    try:
+        features = tuple(json.loads(meta["features"]))
+        args = json.loads(meta["model_args"])
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"no features or model_args in the metadata ({exc})") from None
+    if features != FEATURE_NAMES:
+        raise ValueError(f"features {features} are not the ones this service rewrites")
+    activation = str(args.get("activation"))
+    if activation not in ACTIVATION_OPS:
+        raise ValueError(f"activation {activation!r}")
+    tensors = {t.name: numpy_helper.to_array(t).astype(np.float64) for t in model.graph.initializer}
+    for node in model.graph.node:  # torch exports some constants as Constant nodes
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].HasField("t"):
+            tensors.setdefault(node.output[0], numpy_helper.to_array(node.attribute[0].t))
+    members, layers = int(args["members"]), int(args["hidden_layers"])
+    try:
+        first_w, first_b, hidden, out = [], [], [], []
+        for m in range(members):
+            prefix = f"net.members.{m}."
+            first_w.append(tensors[f"{prefix}0.weight"])
+            first_b.append(tensors[f"{prefix}0.bias"])
+            hidden.append(
+                [(tensors[f"{prefix}{2 * k}.weight"], tensors[f"{prefix}{2 * k}.bias"])
+                 for k in range(1, layers)]
+            )
+            out.append((tensors[f"{prefix}{2 * layers}.weight"],
+                        tensors[f"{prefix}{2 * layers}.bias"]))
+        weights = _EvaluatorWeights(
+            centre=tensors["net.centre"].reshape(3),
+            mean=tensors["net.feature_mean"].reshape(-1),
+            std=tensors["net.feature_std"].reshape(-1),
+            first=(np.concatenate(first_w), np.concatenate(first_b)),
+            hidden=hidden,
+            out=out,
+            slope=float(tensors["slope"]),
+            intercept=float(tensors["intercept"]),
+            activation=activation,
+        )
+    except KeyError as exc:
+        raise ValueError(f"no constant {exc} in the graph") from None
+    if weights.first[0].shape[1] != len(FEATURE_NAMES) or weights.std.shape != (21,):
+        raise ValueError(f"first layers of shape {weights.first[0].shape}")
+    return weights
+
+
+def compile_evaluator(onnx_bytes: bytes) -> tuple[bytes, _EvaluatorWeights]:
+    """The served form of a `training.evaluator` export: the same scores in about a third
+    of the graph nodes (onnxruntime spends microseconds on every node, whatever its size).
+
+    The features that are linear in `q (x) q`, the position and the spread (all but three)
+    and their standardisation fold into the first layers of the members, stacked into one
+    product whose matrix depends on the table (`ServedEvaluator.terms`); the members' outputs,
+    their mean and the Platt calibration fold into the last product. Returns the graph
+    (inputs `grasp (N, 8)` float64, `weights (23, M h)`, `bias (1, M h)`, `along (3, 3)`
+    float64; output `score (N,)` float32) and the evaluator's constants, for
+    `ServedEvaluator`. ValueError when the graph is not an export of `training.evaluator`
+    as this service knows it."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = _evaluator_weights(onnx.load_from_string(onnx_bytes))
+    op = ACTIVATION_OPS[w.activation]
+    constants: list[Any] = []
+    nodes: list[Any] = []
+
+    def const(name: str, value: Any, dtype: Any = np.float64) -> str:
+        constants.append(numpy_helper.from_array(np.asarray(value, dtype=dtype), f"c/{name}"))
+        return f"c/{name}"
+
+    def node(kind: str, inputs: list[str], output: str | list[str], **attributes: Any) -> str:
+        names = [output] if isinstance(output, str) else output
+        nodes.append(helper.make_node(kind, inputs, names, name=names[0], **attributes))
+        return names[0]
+
+    position, q_raw, spread = "position", "q_raw", "spread"
+    node("Split", ["grasp", const("split", [3, 4, 1], np.int64)], [position, q_raw, spread],
+         axis=1)
+    length = node("Max", [node("ReduceL2", [q_raw], "q_len", axes=[1], keepdims=1),
+                          const("q_eps", QUATERNION_EPS)], "q_len_floor")
+    q = node("Div", [q_raw, length], "q")
+    outer = node("Mul", [node("MatMul", [q, const("outer_k", OUTER_LEFT)], "q_k"),
+                         node("MatMul", [q, const("outer_l", OUTER_RIGHT)], "q_l")], "q_outer")
+    rel = node("Sub", [position, const("centre", w.centre.reshape(1, 3))], "rel")
+    distance = node("ReduceL2", [rel], "distance", axes=[1], keepdims=1)
+    along = node("ReduceL2", [node("MatMul", [rel, "along"], "rel_along")], "along_len",
+                 axes=[1], keepdims=1)
+    approach = node("MatMul", [outer, const("approach", APPROACH_MATRIX)], "approach")
+    towards = node("Div", [
+        node("ReduceSum", [node("Mul", [approach, rel], "approach_rel"), const("axis1", [1],
+                                                                               np.int64)],
+             "approach_dot_rel", keepdims=1),
+        node("Max", [distance, const("distance_eps", DISTANCE_EPS_M)], "distance_floor"),
+    ], "towards_neg")
+    inputs = node("Concat", [outer, position, spread, distance, along, towards], "inputs",
+                  axis=1)
+    hidden = node(op, [node("Gemm", [inputs, "weights", "bias"], "first_pre")], "first")
+    hidden32 = node("Cast", [hidden], "first32", to=TensorProto.FLOAT)
+    width = w.first[0].shape[0] // len(w.out)
+    parts = [f"first32/{m}" for m in range(len(w.out))]
+    node("Split", [hidden32, const("split/members", [width] * len(w.out), np.int64)], parts,
+         axis=1)
+    finals: list[str] = []
+    for m, part in enumerate(parts):
+        x = part
+        for k, (weight, bias) in enumerate(w.hidden[m]):
+            x = node(op, [node("Gemm", [x, const(f"w/{m}/{k}", weight, np.float32),
+                                        const(f"b/{m}/{k}", bias, np.float32)],
+                               f"pre/{m}/{k}", transB=1)], f"h/{m}/{k}")
+        finals.append(x)
+    last = node("Concat", finals, "last", axis=1) if len(finals) > 1 else finals[0]
+    scale = w.slope / len(w.out)
+    out_weight = np.concatenate([weight.reshape(-1) for weight, _ in w.out]) * scale
+    out_bias = scale * sum(float(bias.reshape(-1)[0]) for _, bias in w.out) + w.intercept
+    logit = node("Gemm", [last, const("out_w", out_weight.reshape(1, -1), np.float32),
+                          const("out_b", [out_bias], np.float32)], "logit", transB=1)
+    node("Reshape", [node("Sigmoid", [logit], "sigmoid"), const("flat", [-1], np.int64)],
+         "score")
+    graph = helper.make_graph(
+        nodes,
+        "hgg_served_evaluator",
+        [
+            helper.make_tensor_value_info("grasp", TensorProto.DOUBLE, ["N", 8]),
+            helper.make_tensor_value_info("weights", TensorProto.DOUBLE,
+                                          [INPUTS_AFTER, w.first[0].shape[0]]),
+            helper.make_tensor_value_info("bias", TensorProto.DOUBLE, [1, w.first[0].shape[0]]),
+            helper.make_tensor_value_info("along", TensorProto.DOUBLE, [3, 3]),
+        ],
+        [helper.make_tensor_value_info("score", TensorProto.FLOAT, ["N"])],
+        initializer=constants,
+    )
+    served = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)],
+                               producer_name="hgg-grasp-service ranking")
+    onnx.checker.check_model(served)
+
+    return bytes(served.SerializeToString()), w
+
+
+class ServedEvaluator:
+    """A `Scorer` running `compile_evaluator`'s graph: the per-table matrices of its first
+    product are computed once per plane and kept (a stable pose's, or a cell's own)."""
+
+    def __init__(self, session: Any, weights: _EvaluatorWeights) -> None:
+        self._session = session
+        self._w = weights
+        self._approach = APPROACH_MATRIX
+        self._x_axis = ROTATION_COEFFICIENTS[:, 0, :].T.copy()
+        linear = np.zeros((INPUTS_AFTER, len(FEATURE_NAMES)))
+        linear[16:19, 0:3] = np.eye(3)  # rel = position - centre
+        linear[:16, 3:6] = self._x_axis
+        linear[:16, 6:9] = APPROACH_MATRIX
+        linear[19, 9] = 1.0 / SPREAD_SCALE_RAD
+        linear[20, 18] = linear[21, 19] = 1.0  # distance, distance along the table
+        linear[22, 20] = -1.0  # towards the centre: -(approach . rel) / distance
+        self._linear = linear
+        self._terms: dict[bytes, dict[str, FloatArray]] = {}
+
+    def terms(self, plane: FloatArray) -> dict[str, FloatArray]:
+        """The graph's table inputs for `[a, b, c, d]`."""
+        table = np.asarray(plane, dtype=np.float64).reshape(4)
+        key = table.tobytes()
+        found = self._terms.get(key)
+        if found is not None:
+            return found
+        scale = max(float(np.linalg.norm(table[:3])), QUATERNION_EPS)
+        normal, offset = table[:3] / scale, table[3] / scale
+        w = self._w
+        linear, constant = self._linear.copy(), np.zeros(len(FEATURE_NAMES))
+        constant[0:3] = -w.centre
+        constant[10:13], constant[13] = normal, offset
+        linear[16:19, 14] = normal  # height: position . normal + offset
+        constant[14] = offset
+        linear[16:19, 15] = normal  # the pre-grasp's: height - PRE approach . normal
+        linear[:16, 15] = -PRE_GRASP_DISTANCE_M * (self._approach @ normal)
+        constant[15] = offset
+        linear[:16, 16] = self._approach @ normal
+        linear[:16, 17] = self._x_axis @ normal
+        weight, bias = w.first
+        found = {
+            "weights": np.ascontiguousarray((linear / w.std) @ weight.T),
+            "bias": (((constant - w.mean) / w.std) @ weight.T + bias).reshape(1, -1),
+            "along": np.eye(3) - np.outer(normal, normal),
+        }
+        if len(self._terms) >= MAX_CACHED_TABLES:
+            self._terms.clear()  # rare: that many distinct planes are not a working set
+        self._terms[key] = found
+        return found
+
+    def __call__(self, grasps: FloatArray, plane: FloatArray) -> FloatArray:
+        if grasps.shape[0] == 0:
+            return np.empty(0)
+        feeds = {"grasp": np.ascontiguousarray(grasps, dtype=np.float64), **self.terms(plane)}
+        (out,) = self._session.run([EVALUATOR_OUTPUT], feeds)
+        return np.asarray(out, dtype=np.float64)
+
+
+MAX_CACHED_TABLES = 256
+
+
+def serving_scorer(
+    onnx_bytes: bytes,
+    session: Any,
+    make_session: Callable[[bytes], Any],
+    planes: list[FloatArray],
+) -> tuple[Callable[[FloatArray, FloatArray], FloatArray], str | None]:
+    """The scorer to serve an evaluator with: `ServedEvaluator` on `compile_evaluator`'s
+    graph when it agrees with the evaluator's own `session` within AGREEMENT on probe
+    grasps of every plane (and of a tilted table), else `evaluator_scorer(session)`; and
+    why not, when not."""
+    own = evaluator_scorer(session)
+    try:
+        graph, weights = compile_evaluator(onnx_bytes)
+        served = ServedEvaluator(make_session(graph), weights)
+        rng = np.random.default_rng(0)
+        probe = np.empty((PROBE_GRASPS, 8))
+        probe[:, :3] = rng.normal(0.0, 0.08, (PROBE_GRASPS, 3))
+        q = rng.normal(size=(PROBE_GRASPS, 4))
+        q *= np.where(q[:, 3:] < 0.0, -1.0, 1.0) / np.linalg.norm(q, axis=1, keepdims=True)
+        probe[:, 3:7] = q
+        probe[:, 7] = rng.uniform(0.0, math.pi / 2, PROBE_GRASPS)
+        tilted = np.array([0.3, -0.2, 0.9, 0.02]) / np.linalg.norm([0.3, -0.2, 0.9])
+        for plane in [*planes, tilted]:
+            table = np.asarray(plane, dtype=np.float64)
+            worst = float(np.max(np.abs(served(probe, table) - own(probe, table))))
+            if not worst <= AGREEMENT:
+                raise ValueError(f"its scores differ from the evaluator's by {worst:.2g}")
+            served.terms(table)  # warm, and kept for the first request on this plane
+    except Exception as exc:  # ValueError, onnx's checker, onnxruntime
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        return own, f"served as exported (no rewrite: {first})"
+    return served, None
+
+
+PROBE_GRASPS = 256

@@ -38,7 +38,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.models import ModelKind, ModelVersion, ObjectRecord, utcnow
 from service import pipeline
-from service.ranking import check_evaluator, evaluator_scorer
+from service.ranking import check_evaluator, serving_scorer
 
 log = logging.getLogger(__name__)
 
@@ -255,6 +255,16 @@ def load_evaluator(
     try:
         session = ort.InferenceSession(onnx, session_options(), providers=["CPUExecutionProvider"])
         check_evaluator(session, list(planes.values()))
+        scorer, note = serving_scorer(
+            onnx,
+            session,
+            lambda graph: ort.InferenceSession(
+                graph, session_options(), providers=["CPUExecutionProvider"]
+            ),
+            list(planes.values()),
+        )
+        if note:
+            log.warning("%s evaluator version %d: %s", object_id, version, note)
     except Exception as exc:  # onnxruntime's own exception types, or check_evaluator's
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ModelLoadError(f"not a working evaluator: {first}") from None
@@ -269,7 +279,7 @@ def load_evaluator(
         planes=planes,
         loaded_at=utcnow(),
         load_seconds=0.0,
-        scorer=evaluator_scorer(session),
+        scorer=scorer,
     )
     return _with_load_time(model, time.perf_counter() - started)
 

@@ -8,16 +8,27 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 import pytest
 
 from grasp import quaternion as quat
-from service.ranking import check_evaluator, evaluator_scorer, rank, select
-from service.registry import load_decoder, stable_planes
+from service.ranking import (
+    NEAR_BLOCK_ENTRIES,
+    ServedEvaluator,
+    check_evaluator,
+    evaluator_scorer,
+    rank,
+    select,
+    serving_scorer,
+)
+from service.registry import load_decoder, session_options, stable_planes
 from service.sampler import TablePlane, default_sampler_config, sample
 from tests.service.factories import pulley_model, pulley_planes, tiny_decoder_onnx
 from training.evaluator import default_evaluator_config, export_evaluator, fit_evaluator
 from training.outcomes import labelled_from_arrays
+
+EVALUATOR_ONNX = Path(__file__).resolve().parents[2] / "models_onnx" / "pulley.evaluator.onnx"
 
 DOWN = quat.from_axis_angle([1.0, 0.0, 0.0], math.pi)
 """Approach straight down (-z of F_obj)."""
@@ -128,6 +139,11 @@ def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="an evaluator takes inputs"):
         check_evaluator(decoder.session, pulley_planes())
     scorer = evaluator_scorer(session)
+    served, note = serving_scorer(path.read_bytes(), session, new_session, pulley_planes())
+    assert isinstance(served, ServedEvaluator) and note is None
+    assert sample(decoder, table, 16, seed=5, scorer=served).grasps.tolist() == sample(
+        decoder, table, 16, seed=5, scorer=scorer
+    ).grasps.tolist()
 
     unranked = sample(decoder, table, 16, seed=5)
     ranked = sample(decoder, table, 16, seed=5, scorer=scorer)
@@ -154,3 +170,111 @@ def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
     assert strict.scores is not None and 1 <= strict.grasps.shape[0] <= 5
     assert np.all(strict.scores >= threshold) and not strict.complete
     assert "59 of 64 scored candidates were below min_score" in (strict.detail or "")
+
+
+def greedy_reference(
+    grasps: np.ndarray, scores: np.ndarray, n: int, min_score: float | None, fill: bool
+) -> list[int]:
+    """The selection rule of `service.ranking`, one candidate at a time, in plain Python."""
+    cos_half, max_spread = math.cos(math.radians(15.0) / 2.0), math.radians(15.0)
+    keyed = [(-s if math.isfinite(s) else math.inf, i) for i, s in enumerate(scores)]
+    order = [i for _, i in sorted(keyed) if min_score is None or scores[i] >= min_score]
+
+    def near(i: int, j: int) -> bool:
+        a, b = grasps[i], grasps[j]
+        return bool(
+            math.dist(a[:3], b[:3]) < 0.01
+            and abs(float(np.dot(a[3:7], b[3:7]))) > cos_half
+            and abs(a[7] - b[7]) < max_spread
+        )
+
+    taken: list[int] = []
+    passed_over: list[int] = []
+    for i in order:
+        if len(taken) == n:
+            break
+        if any(near(t, i) for t in taken):
+            passed_over.append(i)
+        else:
+            taken.append(i)
+    if fill:
+        taken += passed_over[: n - len(taken)]
+    return taken
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_select_is_the_greedy_rule_on_crowded_candidates(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    # Up to several hundred candidates in a few cm (many near-copies), some NaN scores.
+    count = (40, 160, 700)[seed % 3]
+    assert 700 * 700 > 2 * NEAR_BLOCK_ENTRIES  # 700 take several blocks of comparisons
+    grasps = np.empty((count, 8))
+    crowded = seed % 2 == 0
+    grasps[:, :3] = rng.normal(0.0, 0.004 if crowded else 0.02, (count, 3))
+    q = rng.normal(size=(count, 4))
+    q[:, :3] *= 0.05 if crowded else 0.2  # orientations close to one another
+    grasps[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    grasps[:, 7] = rng.uniform(0.0, 0.5, count)
+    scores = rng.uniform(size=count)
+    scores[rng.integers(0, count, 3)] = np.nan
+    for n, min_score, fill in ((count // 4, None, True), (count, 0.3, True), (count, None, False)):
+        chosen = select(grasps, scores, n, min_score=min_score, fill=fill)
+        assert chosen.indices.tolist() == greedy_reference(grasps, scores, n, min_score, fill)
+    if crowded:  # the fill of near-copies is exercised too
+        assert 0 < select(grasps, scores, count).near_copies < count
+
+
+def new_session(graph: bytes) -> ort.InferenceSession:
+    return ort.InferenceSession(graph, session_options(), providers=["CPUExecutionProvider"])
+
+
+def random_grasps(count: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    grasps = np.empty((count, 8))
+    grasps[:, :3] = rng.normal(0.0, 0.06, (count, 3))
+    q = rng.normal(size=(count, 4))
+    grasps[:, 3:7] = q / np.linalg.norm(q, axis=1, keepdims=True) * np.sign(q[:, 3:])
+    grasps[:, 7] = rng.uniform(0.0, math.pi / 2, count)
+    return grasps
+
+
+def test_the_served_evaluator_gives_the_exported_scores() -> None:
+    onnx_bytes = EVALUATOR_ONNX.read_bytes()
+    session = new_session(onnx_bytes)
+    served, note = serving_scorer(onnx_bytes, session, new_session, pulley_planes())
+    assert isinstance(served, ServedEvaluator) and note is None
+    exported = evaluator_scorer(session)
+    decoder = load_decoder(
+        EVALUATOR_ONNX.with_name("pulley.onnx").read_bytes(),
+        object_id="pulley",
+        version=1,
+        sha256="x",
+        planes=stable_planes(pulley_model().metadata_json()),
+    )
+    table = TablePlane(plane=np.asarray(pulley_planes()[0]), stable_pose=0)
+    # Random grasps (mostly poor) and the shipped decoder's (mostly good).
+    grasps = np.concatenate([random_grasps(300, 1), sample(decoder, table, 200, seed=3).grasps])
+    # The stable planes, and planes it has not seen: tilted, and a normal not of unit length.
+    planes = [*map(np.asarray, pulley_planes()), np.array([-0.2, 0.5, 0.8, -0.01]) / 0.9644,
+              np.array([0.0, 0.0, 2.0, 0.04])]
+    every = []
+    for plane in planes:
+        got, expected = served(grasps, plane), exported(grasps, plane)
+        np.testing.assert_allclose(got, expected, atol=1e-5)
+        every.append(expected)
+    assert np.ptp(np.concatenate(every)) > 0.5  # graded scores, not one value everywhere
+    assert served(grasps[:0], planes[0]).shape == (0,)
+
+
+def test_an_evaluator_the_rewrite_does_not_know_is_served_as_exported() -> None:
+    model = onnx.load(str(EVALUATOR_ONNX))
+    for prop in model.metadata_props:
+        if prop.key == "features":
+            prop.value = prop.value.replace("spread", "finger_spread")
+    renamed = model.SerializeToString()
+    session = new_session(renamed)
+    scorer, note = serving_scorer(renamed, session, new_session, pulley_planes())
+    assert not isinstance(scorer, ServedEvaluator)
+    assert note is not None and "finger_spread" in note
+    grasps, plane = random_grasps(20, 2), np.asarray(pulley_planes()[0])
+    np.testing.assert_array_equal(scorer(grasps, plane), evaluator_scorer(session)(grasps, plane))
