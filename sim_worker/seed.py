@@ -144,6 +144,17 @@ class PoseFigures:
 
 
 @dataclass(frozen=True)
+class TriedGrasp:
+    """One seeding trial: the stable pose, the canonical grasp and its outcome record."""
+
+    stable_pose: int
+    grasp: FloatArray
+    """(8,) x y z qx qy qz qw theta, canonical."""
+    outcome: dict[str, Any]
+    """`TrialOutcome.to_json()` (full trial)."""
+
+
+@dataclass(frozen=True)
 class SeedResult:
     """What seeding found: the primitives and the figures behind them."""
 
@@ -162,6 +173,10 @@ class SeedResult:
     stopped: str
     """Why trials stopped: `enough` successes, `trial budget` or `time budget`."""
     per_pose: dict[int, PoseFigures] = field(default_factory=dict)
+    tried: list[TriedGrasp] = field(default_factory=list, repr=False)
+    """Every simulated candidate with its trial record, successes and failures alike: the
+    seeding job stores them as the object's first outcomes (origin `seed`), which is what
+    its success evaluator is first fit on."""
 
     @property
     def success_rate(self) -> float:
@@ -474,6 +489,7 @@ def seed_primitives(
     rejected_inside = 0
     grasps: list[FloatArray] = []
     poses: list[int] = []
+    tried: list[TriedGrasp] = []
     stopped = "enough"
     bar = tqdm(
         total=cfg.max_trials, desc=f"seed {obj.name}", unit="trial",
@@ -518,9 +534,11 @@ def seed_primitives(
             )
             for (pose, g), outcome in zip(batch, outcomes, strict=True):
                 ran[pose] += 1
+                canonical = Grasp.from_vector(g).as_vector()
+                tried.append(TriedGrasp(pose, canonical, outcome.to_json()))
                 if outcome.success:
                     won[pose] += 1
-                    grasps.append(Grasp.from_vector(g).as_vector())
+                    grasps.append(canonical)
                     poses.append(pose)
             bar.update(len(batch))
             bar.set_postfix(successes=sum(won.values()))
@@ -563,6 +581,7 @@ def seed_primitives(
         per_pose={
             p: PoseFigures(proposed[p], ran[p], won[p], kept[p]) for p in pose_ids
         },
+        tried=tried,
     )
     log.info("seeded %s: %s", obj.name, result.summary())
     return result

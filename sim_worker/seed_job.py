@@ -14,7 +14,10 @@ it (`db.queue.claim_jobs`, kind `seed`) and:
 3. in ONE transaction that first checks the worker still holds the job: stores the selected
    primitives (`source = seeded`, each with its stable pose and its cluster as `grasp_type`),
    queues the object's training (`db.queue.enqueue_job`: at most one pending train job per
-   object; its `train_config` is `SEEDED_TRAIN_CONFIG`) and completes the job with
+   object; its `train_config` is `SEEDED_TRAIN_CONFIG`), stores every trial of the seeding,
+   successes and failures, as a `done` candidate of origin `seed` with its outcome (the
+   object's first labelled trials: the trainer fits its success evaluator on them and on
+   what validation adds; `store_seeding_trials`) and completes the job with
    `{"primitives", "training_job", "seed", ...}` and the seeding figures
    (`SeedResult.summary()`). So the primitives and the job's completion
    appear together or not at all, and a worker that lost the job writes nothing.
@@ -39,6 +42,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, TypeVar
 
+import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -306,12 +310,18 @@ class SeedJobs:
             raise SeedJobDataError(str(exc)) from None
         self._check(beat)
         stored, train_id = self._database(
-            "store primitives", lambda s: self._store(s, job_id, object_id, result, seed)
+            "store primitives", lambda s: self._store(s, job_id, obj, object_id, result, seed)
         )
         return f"{stored} primitives, training job {train_id}"
 
     def _store(
-        self, session: Session, job_id: str, object_id: str, result: SeedResult, seed: int
+        self,
+        session: Session,
+        job_id: str,
+        obj: ObjectModel,
+        object_id: str,
+        result: SeedResult,
+        seed: int,
     ) -> tuple[int, str]:
         held = queue.heartbeat(session, Job, [job_id], self.worker_id, self.settings.lease_s)
         if job_id not in held:
@@ -330,6 +340,7 @@ class SeedJobs:
             )
         ]
         session.execute(sa.insert(Primitive), rows)
+        outcomes = store_seeding_trials(session, obj, object_id, result, self.worker_id)
         train = queue.enqueue_job(
             session,
             JobKind.TRAIN,
@@ -345,6 +356,7 @@ class SeedJobs:
             self.worker_id,
             {
                 "primitives": len(rows),
+                "outcomes": outcomes,
                 "training_job": train.id,
                 "seed": seed,
                 **result.summary(),
@@ -414,3 +426,26 @@ def _load(session: Session, object_id: str) -> tuple[ObjectModel, int]:
         .where(Primitive.object_id == object_id, Primitive.source == PrimitiveSource.SEEDED.value)
     )
     return row.to_model(), int(seeded or 0)
+
+
+def store_seeding_trials(
+    session: Session, obj: ObjectModel, object_id: str, result: SeedResult, worker_id: str
+) -> int:
+    """Every trial of `result` as a candidate of origin `seed` with its outcome (full
+    trial profile), in the caller's transaction; returns how many."""
+    tried = result.tried
+    if not tried:
+        return 0
+    planes = {p.index: p.plane_array() for p in obj.stable_poses}
+    rows = np.asarray([np.concatenate([t.grasp, planes[t.stable_pose]]) for t in tried])
+    ids = queue.add_candidates(
+        session, object_id, rows, origin="seed", stable_poses=[t.stable_pose for t in tried]
+    )
+    for candidate_id, t in zip(ids, tried, strict=True):
+        queue.complete_candidate(
+            session,
+            candidate_id,
+            worker_id,
+            {**t.outcome, "stable_pose": t.stable_pose, "trial_profile": "full"},
+        )
+    return len(ids)

@@ -7,16 +7,18 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
 from db.engine import make_engine, session_factory
-from db.models import Job, JobKind, Primitive
+from db.models import Candidate, Job, JobKind, Primitive
 from db.queue import enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
 from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
 from tests.faults.factories import OBJECT_ID, add_demo_object
+from training.outcomes import labelled_from_database
 
 SMALL_SEEDING = {"batch_size": 16, "max_trials": 32, "time_budget_s": 120.0}
 
@@ -70,6 +72,20 @@ def test_a_seeding_job_stores_primitives_and_queues_training(
         train = _job(session, result["training_job"])
         assert train.kind == "train" and train.status == "pending"
         assert train.payload["train_config"] == dict(SEEDED_TRAIN_CONFIG)
+        # Every trial, failures included, is stored as a labelled outcome of origin `seed`:
+        # done at once (the pool never claims them), full profile, the successes holding
+        # the primitives.
+        seeded = labelled_from_database(session, OBJECT_ID)
+        assert result["outcomes"] == result["trials"] == len(seeded) > result["successes"]
+        assert set(seeded.origins) == {"seed"}
+        assert int(seeded.success.sum()) == result["successes"]
+        statuses = set(session.scalars(sa.select(Candidate.status)))
+        assert statuses == {"done"}
+        for p in prims:
+            grasp = np.array([p.x, p.y, p.z, p.qx, p.qy, p.qz, p.qw, p.theta])
+            nearest = np.abs(seeded.grasps - grasp).max(axis=1).argmin()
+            np.testing.assert_allclose(seeded.grasps[nearest], grasp, atol=1e-9)
+            assert seeded.success[nearest]
 
 
 @pytest.mark.parametrize(
