@@ -13,12 +13,14 @@ service. The stages, each timed:
    quick sim check) and activates it if it passes its gates; then onboarding waits until the
    API serves that version.
 4. `calibrate`: `calibrate_trials` grasps sampled with `validate: true` (spread over the
-   stable poses, seeds of their own) and tried by the sim workers; those outcomes are what
-   the trainer fits the object's success evaluator on (it queues the fit itself once an
-   object has `HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES`, default 200, new outcomes). The stage
-   ends when the API serves the evaluator, or, if the fit fails or is refused by its gates,
-   after `evaluator_wait_s` with sampling left unranked (the report's `ranked` says so).
-   With `calibrate_trials` 0 the stage is skipped.
+   stable poses, seeds of their own) and tried by the sim workers. The seeding's own trials
+   (stored as outcomes of origin `seed`) and these are what the trainer fits the object's
+   success evaluator on: it queues a fit itself whenever an object has
+   `HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES` (default 200) new outcomes. The stage ends when
+   the API serves an evaluator fit on all of them; if that fit is refused by its gates or
+   does not come within `evaluator_wait_s`, the evaluator served before (of the seeding
+   trials) ranks, or sampling stays unranked (the report's `ranked` and
+   `evaluator_version` say which). With `calibrate_trials` 0 the stage is skipped.
 5. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
    stable pose, `request_n` per request (seeded `seed`, `seed + 1`, ... or unseeded), with
    `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
@@ -211,6 +213,8 @@ class Onboarding:
         self.report = OnboardReport(name=upload.name, min_score=self.config.min_score)
         self.started = time.monotonic()
         self.deadline = self.started + self.config.timeout_s
+        self.seed_outcomes = 0
+        """Labelled trials the seeding stored (its job result's `outcomes`)."""
 
     def run(self) -> OnboardReport:
         with self._stage("upload"):
@@ -280,6 +284,7 @@ class Onboarding:
             raise OnboardError(f"seeding job {job.id} failed: {job.error or job.last_error}")
         result = job.result or {}
         self.report.primitives = int(result.get("primitives", 0))
+        self.seed_outcomes = int(result.get("outcomes", 0))
         log.info(
             "seeded %d primitives (%s trials, %s succeeded, %s s)",
             self.report.primitives, result.get("trials"), result.get("successes"),
@@ -353,7 +358,7 @@ class Onboarding:
         records = self._validate([g for g, _ in queued], label="calibrate")
         wins = sum(1 for r in records.values() if r.outcome and r.outcome.success)
         log.info("calibrate: %d of %d succeeded; waiting for the evaluator", wins, len(records))
-        evaluator = self._wait_evaluator(obj.id)
+        evaluator = self._wait_evaluator(obj.id, self.seed_outcomes + len(records))
         if evaluator is None:
             return
         self.report.evaluator_version = evaluator.version
@@ -363,28 +368,32 @@ class Onboarding:
             evaluator.metrics.get("outcome_count"),
         )
 
-    def _wait_evaluator(self, object_id: str) -> ModelOut | None:
-        """The object's served evaluator, waiting up to `evaluator_wait_s`; None (logged)
-        when none serves by then or the newest one was refused by its gates."""
+    def _wait_evaluator(self, object_id: str, outcomes: int) -> ModelOut | None:
+        """The evaluator fit on at least `outcomes` outcomes (the seeding's and the
+        calibration's), once served, waiting up to `evaluator_wait_s`. When the newest such
+        version was refused by its gates, or none comes in time, the one served before (an
+        evaluator of the seeding trials alone), or None: logged either way."""
         deadline = min(self.deadline, time.monotonic() + self.config.evaluator_wait_s)
         while True:
             models = self.client.models(object_id, kind="evaluator").models
+            fresh = [m for m in models if int(m.metrics.get("outcome_count", 0)) >= outcomes]
             serving = next((m for m in reversed(models) if m.serving), None)
-            if serving is not None:
+            if fresh and fresh[-1].serving:
+                return fresh[-1]
+            refused = fresh and not fresh[-1].active
+            if refused or time.monotonic() >= deadline:
+                why = (
+                    f"evaluator version {fresh[-1].version} was not activated "
+                    f"({fresh[-1].notes})" if refused else
+                    f"no evaluator of {outcomes} outcomes served after "
+                    f"{self.config.evaluator_wait_s:.0f} s (is `python -m training worker` "
+                    "running?)"
+                )
+                log.warning(
+                    "%s: %s", why,
+                    f"version {serving.version} ranks" if serving else "sampling stays unranked",
+                )
                 return serving
-            refused = [m for m in models if not m.active]
-            if refused and not any(m.active for m in models):
-                log.warning(
-                    "evaluator version %d was not activated (%s): sampling stays unranked",
-                    refused[-1].version, refused[-1].notes,
-                )
-                return None
-            if time.monotonic() >= deadline:
-                log.warning(
-                    "no evaluator served after %.0f s (is `python -m training worker` "
-                    "running?): sampling stays unranked", self.config.evaluator_wait_s,
-                )
-                return None
             time.sleep(self.config.poll_s)
 
     # --- 5. sample ------------------------------------------------------------------------

@@ -189,9 +189,19 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             assert {p.stable_pose for p in prims} == {p.index for p in obj.stable_poses}
             # Validated outcomes exist for every served grasp, and the reported share is
             # theirs: 10 per stable pose, each with its full-profile trial record.
-            # The calibration's 90 validated samples, then the measured ones.
-            records = client.grasps(obj.id, limit=500).grasps
-            assert len(records) >= 90 + report["served_trials"]
+            # The seeding's trials (origin `seed`), the calibration's 90 validated samples,
+            # then the measured ones, oldest first.
+            records, cursor = [], None
+            while True:
+                page = client.grasps(obj.id, cursor=cursor, limit=500)
+                records += page.grasps
+                cursor = page.next_cursor
+                if cursor is None:
+                    break
+            seeded = [r for r in records if r.origin == "seed"]
+            assert seeded and all(r.status == "done" for r in seeded)
+            records = [r for r in records if r.origin != "seed"]
+            assert len(records) == 90 + report["served_trials"]
             records = records[-report["served_trials"]:]
             assert report["served_trials"] == 10 * len(obj.stable_poses)
             assert all(r.status == "done" and r.outcome is not None for r in records)
