@@ -112,6 +112,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         oversample=settings.oversample,
         max_rounds=settings.max_sample_rounds,
         rank_oversample=settings.rank_oversample,
+        min_distance_m=settings.rank_min_distance_m,
+        min_angle_deg=settings.rank_min_angle_deg,
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)

@@ -52,6 +52,16 @@ class Settings(BaseSettings):
         description="with an evaluator, candidates scored per grasp returned: the ranking "
         "keeps the best n of about this many times n",
     )
+    rank_min_distance_m: float = Field(
+        default=0.01,
+        gt=0.0,
+        le=0.2,
+        description="ranked answers: grasps closer than this (and within rank_min_angle_deg) "
+        "are near-copies, passed over while distinct ones remain",
+    )
+    rank_min_angle_deg: float = Field(
+        default=15.0, gt=0.0, le=180.0, description="see rank_min_distance_m"
+    )
     max_sample_rounds: int = Field(
         default=4, ge=1, le=64, description="decode rounds before returning fewer grasps than asked"
     )
