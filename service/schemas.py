@@ -406,4 +406,7 @@ class Readiness(BaseModel):
     status: Literal["ready"]
     database: Literal["ok"]
     models: dict[str, int] = Field(description="object id -> active decoder version serving")
+    evaluators: dict[str, int] = Field(
+        default_factory=dict, description="object id -> active evaluator version serving"
+    )
     auth: Literal["open", "tokens"]

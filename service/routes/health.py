@@ -10,10 +10,13 @@ from fastapi import APIRouter, Path, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST
 
 from db.engine import ping
+from db.models import ModelKind
 from service.auth import AuthState
 from service.deps import DatabaseDep, MetricsDep, RegistryDep
 from service.errors import NotFound, NotReady, ServiceError, problem_responses, problem_types
 from service.schemas import Health, ProblemType, Readiness
+
+DECODER, EVALUATOR = ModelKind.DECODER.value, ModelKind.EVALUATOR.value
 
 router = APIRouter(tags=["health"])
 
@@ -41,10 +44,12 @@ def readyz(request: Request, db: DatabaseDep, registry: RegistryDep) -> Readines
         )
         raise NotReady(f"models are not all loaded: {why}", field="models")
     auth: AuthState = request.app.state.auth
+    serving = registry.serving()
     return Readiness(
         status="ready",
         database="ok",
-        models={obj: m.version for (obj, kind), m in registry.serving().items()},
+        models={obj: m.version for (obj, kind), m in serving.items() if kind == DECODER},
+        evaluators={obj: m.version for (obj, kind), m in serving.items() if kind == EVALUATOR},
         auth="open" if auth.open_mode else "tokens",
     )
 

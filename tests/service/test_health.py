@@ -29,7 +29,10 @@ def metric(text: str, name: str, **labels: str) -> float:
 def test_probes(api: TestClient) -> None:
     assert api.get("/healthz").json() == {"status": "ok"}
     ready = api.get("/readyz").json()
-    assert ready == {"status": "ready", "database": "ok", "models": {"pulley": 1}, "auth": "open"}
+    assert ready == {
+        "status": "ready", "database": "ok", "models": {"pulley": 1}, "evaluators": {},
+        "auth": "open",
+    }
 
 
 def test_readyz_and_routes_answer_503_when_the_database_is_gone(

@@ -127,3 +127,5 @@ def test_an_activated_evaluator_is_picked_up_without_a_restart(
     assert ("pulley", "evaluator", 1) in report.loaded
     body = api.post(PULLEY, json={"stable_pose": 0, "n": 4}).json()
     assert body["ranked"] is True and all(g["score"] is not None for g in body["grasps"])
+    ready = api.get("/readyz").json()
+    assert ready["models"] == {"pulley": 1} and ready["evaluators"] == {"pulley": 1}
