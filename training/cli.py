@@ -137,7 +137,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "as FILE.json",
     )
     parser.add_argument(
-        "--latent", type=_int_at_least(1), metavar="N", help="latent variables n (default 3)"
+        "--latent", type=_int_at_least(1), metavar="N", help="latent variables n (default 2)"
     )
     parser.add_argument(
         "--beta",
@@ -156,20 +156,21 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "--epochs",
         type=_int_at_least(1),
         metavar="E",
-        help="maximum epochs (default 3000; early stopping usually ends sooner)",
+        help="maximum epochs (default 1500; early stopping may end sooner)",
     )
     parser.add_argument(
         "--val-fraction",
         type=_non_negative_float,
         metavar="F",
         help="share of each (stable pose, grasp type) group held out for early stopping "
-        "(default 0.15; 0 selects the checkpoint on the training loss)",
+        "(default 0: every primitive trains and the checkpoint is selected on the training "
+        "loss)",
     )
     parser.add_argument(
         "--patience",
         type=_int_at_least(1),
         metavar="E",
-        help="epochs without a better held-out loss before stopping (default 600)",
+        help="epochs without a better held-out (or training) loss before stopping (default 600)",
     )
     parser.add_argument(
         "--checkpoint",
@@ -793,7 +794,7 @@ def _configure_latent_grid(parser: argparse.ArgumentParser) -> None:
         "--epochs",
         type=_int_at_least(1),
         metavar="E",
-        help="maximum epochs when a 2-latent model is trained on the fly (default 3000)",
+        help="maximum epochs when a 2-latent model is trained on the fly (default 1500)",
     )
     parser.add_argument(
         "--save-model",
@@ -894,7 +895,7 @@ COMMANDS: list[Command] = [
         _configure_kpca,
         _run_kpca,
         "Kernel-PCA (RBF) on the normalised primitives: the number of eigenvalues of the "
-        "centred kernel matrix that explain 90%% of the variance, beside the paper's figure.",
+        "centred kernel matrix that explain 90 % of the variance, beside the paper's figure.",
     ),
     Command(
         "evaluate",

@@ -49,20 +49,37 @@ USED_LATENT_KL_NATS = 0.1
 @dataclass(frozen=True)
 class TrainConfig:
     latent_size: int = DEFAULT_LATENT_SIZE
+    """The design's n = 3. The shipped demo decoders use n = 2 (`--latent 2`): measured on
+    the bundled (robust) primitive sets, 200 prior samples each, the same config otherwise,
+    n = 2 decodes more successful grasps (pulley 0.45 and 0.52 over seeds 0 and 1 against
+    0.36 and 0.27; bent pipe 0.53 against 0.34; cinder block 0.50 against 0.46) at
+    1.5-3.9 mm and 0.6-0.8 deg: with 135 primitives a 3-D N(0, I) leaves more of its mass
+    between them, and those samples decode between grasp types. The trainer keeps the
+    active version's latent size when it retrains an object."""
     beta: float = DEFAULT_BETA
     target_params: int = DEFAULT_PARAM_COUNT
     seed: int = 0
-    max_epochs: int = 3000
-    batch_size: int = 32
-    learning_rate: float = 3e-3
+    max_epochs: int = 1500
+    """The cost of training is optimiser steps (about 5 ms each on one core whatever the
+    batch: per-operation overhead), so epochs x steps per epoch is the time budget: 1500 x 3
+    steps is about 25 s for a 135-row set."""
+    batch_size: int = 45
+    """At most this many rows a step; an epoch is ceil(n / batch_size) near-equal batches
+    (135 primitives, the bundled sets: 3 batches of 45)."""
+    learning_rate: float = 1e-2
+    """Measured on the pulley at 3000 steps: 1e-2 reaches 5.0 mm / 1.1 deg, 3e-3 9.4 mm / 2.1."""
     min_learning_rate: float = 1e-4
     warmup_epochs: int = 30
     grad_clip: float = 1.0
-    val_fraction: float = 0.15
-    """Share of each (stable pose, grasp type) group held out for early stopping."""
+    val_fraction: float = 0.0
+    """Share of each (stable pose, grasp type) group held out for early stopping. 0: every
+    primitive trains and the checkpoint is chosen, and stopped, on the training loss. With
+    135 primitives of which many groups have only a few variants, holding 15 % out stopped
+    the bundled sets near epoch 370 at 8-10 mm; the held-out split stays for larger sets."""
     eval_interval: int = 10
     patience: int = 600
-    """Epochs without a better held-out loss before training stops."""
+    """Epochs without a better held-out (or, with no held-out split, training) loss before
+    training stops."""
     log_interval: int = 250
     threads: int = 1
 
@@ -183,9 +200,10 @@ def _train(
     generator = torch.Generator().manual_seed(config.seed)
     model_args = args_for_param_count(config.target_params, config.latent_size)
     model = HGG(model_args)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    # foreach: one fused update for all tensors, about 15 % less time per step on CPU.
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, foreach=True)
     n = x_train.shape[0]
-    batch_size = min(config.batch_size, n)
+    n_batches = math.ceil(n / config.batch_size)
     logger.info(
         "training HGG: %d train / %d held-out primitives, %d parameters, n=%d, beta=%g",
         n,
@@ -209,8 +227,9 @@ def _train(
             group["lr"] = lr
         model.train()
         order = torch.randperm(n, generator=generator)
-        for start in range(0, n - batch_size + 1, batch_size):  # drop the ragged batch
-            batch = order[start : start + batch_size]
+        # Near-equal batches of at most batch_size: every row trains each epoch and no
+        # batch is a ragged remainder of a few rows.
+        for batch in torch.tensor_split(order, n_batches):
             x, p = x_train[batch], p_train[batch]
             noise = torch.randn(x.shape[0], model_args.latent_size, generator=generator)
             pred, mean, logvar = model(x, p, noise)

@@ -180,6 +180,20 @@ class TrainerSettings(BaseSettings):
         )
 
 
+def active_architecture(onnx: bytes | None) -> dict[str, Any]:
+    """`{"latent_size": n}` of an active decoder's metadata (empty without a decoder, or
+    when its metadata does not say): what a retrain keeps unless told otherwise."""
+    if onnx is None:
+        return {}
+    from training.export import read_metadata
+
+    try:
+        latent = int(read_metadata(onnx).get("latent_size", ""))
+    except (ValueError, RuntimeError, OSError):  # unreadable metadata: the defaults
+        return {}
+    return {"latent_size": latent} if latent >= 1 else {}
+
+
 def train_config_overrides(values: Mapping[str, Any]) -> dict[str, Any]:
     """Check `values` names `TrainConfig` fields with values of their type; `ValueError`."""
     from training.train import TrainConfig
@@ -592,7 +606,10 @@ class Trainer:
                 describe_error(exc),
             )
 
-    def _train_config(self, job: ClaimedJob) -> TrainConfig:
+    def _train_config(self, job: ClaimedJob, active_onnx: bytes | None = None) -> TrainConfig:
+        """`default_train_config()`, with the active version's latent size (a retrain keeps
+        the architecture that serves), then `HGG_TRAINER_TRAIN_OVERRIDES`, then the job's
+        `train_config`."""
         from training.train import default_train_config
 
         payload = job.payload.get("train_config") or {}
@@ -600,6 +617,7 @@ class Trainer:
             raise JobDataError("payload train_config must be an object")
         try:
             overrides = {
+                **active_architecture(active_onnx),
                 **train_config_overrides(self.settings.train_overrides),
                 **train_config_overrides(payload),
             }
@@ -627,7 +645,7 @@ class Trainer:
         data = self._with_database(
             "load primitives", lambda s: load_training_data(s, job.object_id), read=True
         )
-        config = self._train_config(job)
+        config = self._train_config(job, data.active_onnx)
         self._check(beat)
         self._progress(job, 0.05)
 

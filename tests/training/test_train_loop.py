@@ -48,7 +48,8 @@ def test_metrics_checkpoint_and_early_stop(
 ) -> None:
     prims = load_primitives(primitives_csv)
     ckpt = tmp_path / "run" / "hgg.pt"
-    result = train(prims, config_factory(max_epochs=400, patience=10), checkpoint_path=ckpt)
+    config = config_factory(max_epochs=400, patience=10, val_fraction=0.15)
+    result = train(prims, config, checkpoint_path=ckpt)
     assert result.epochs < 400  # stopped early: the held-out loss stopped improving
     m = result.metrics
     for name in ("pos_err_m", "ori_err_deg", "used_latents", "kl", "val_pos_err_m"):
@@ -88,3 +89,17 @@ def test_reconstructs_an_easy_set_within_millimetres(
     assert result.metrics["ori_err_deg"] < 5.0
     assert result.metrics["used_latents"] >= 1
     assert result.train_seconds < 60.0
+
+
+def test_without_a_held_out_split_every_primitive_trains_and_the_training_loss_selects(
+    primitives_csv: Path, config_factory: Callable[..., TrainConfig]
+) -> None:
+    prims = load_primitives(primitives_csv)
+    config = config_factory(max_epochs=60, val_fraction=0.0)
+    result = train(prims, config)
+    assert result.n_train == len(prims) and result.n_val == 0
+    assert "val_pos_err_m" not in result.metrics
+    train_losses = [h["train"] for h in result.history]
+    assert result.checkpoint["best_val_loss"] == min(train_losses)
+    best = train_losses.index(min(train_losses))
+    assert result.checkpoint["epoch"] == result.history[best]["epoch"]

@@ -137,6 +137,16 @@ def test_train_job_becomes_an_active_version(trainer_db: TrainerDatabase) -> Non
     assert version.metrics[QUICK_SIM_METRIC] >= 0.5
 
 
+def test_a_retrain_keeps_the_active_versions_latent_size(trainer_db: TrainerDatabase) -> None:
+    trainer_db.enqueue({"train_config": {**SHORT_TRAINING, "latent_size": 2}})
+    assert run_once(trainer_db) == 0
+    trainer_db.enqueue()  # no latent size given: the active version's, not the default 3
+    assert run_once(trainer_db, sim_tolerance=1.0) == 0
+    first, second = trainer_db.versions()
+    assert read_metadata(first.onnx)["latent_size"] == "2"
+    assert read_metadata(second.onnx)["latent_size"] == "2"
+
+
 def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> None:
     db = make_db(sqlite_database_url)
     db.enqueue()
