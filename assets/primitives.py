@@ -1,6 +1,10 @@
 """Build the expert primitive sets `assets/primitives/<object>.csv` (design.md section 7).
 
     .venv/bin/python assets/primitives.py [--object NAME ...] [--processes 2] [--target 135]
+        [--robustness-trials 4] [--min-robustness 0.75]
+
+(about 34 min for the three objects with 2 processes: 4224 trials, then 4 perturbed trials
+for each of the 2139 successes)
 
 This is what an operator does in the paper's "one hour of expert work", written down as data:
 for each object, a table of NAMED grasp types (`GRASP_TYPES`), each placed in the stable poses
@@ -8,9 +12,12 @@ it suits (`Placement`: where F_grip's origin goes, the approach direction, which
 finger faces) with the variants an operator would try (`Variants`: offsets along the part,
 turns about the approach axis, depths along it, spreads from the paper's four values). Every
 variant runs in the real trial (`sim_worker.trial.run_trials`); only successes are kept, and
-of those a spread-out subset (farthest-point sampling over position, orientation and spread,
-`sim_worker.seed.diverse_subset`) of about `--target` rows per object, shared evenly between
-the (stable pose, grasp type) groups, is written.
+only the robust ones among them (`sim_worker.quality`: at least `MIN_ROBUSTNESS` of
+`ROBUSTNESS_TRIALS` perturbed trials succeed; a group short of `MIN_GROUP_ROWS` robust ones
+is topped up with its most robust successes). Of those, a spread-out subset (farthest-point
+sampling over position, orientation and spread, `sim_worker.seed.diverse_subset`) of about
+`--target` rows per object, shared evenly between the (stable pose, grasp type) groups, is
+written.
 
 Requirements checked on every run (and by `tests/assets/test_primitives.py` on the committed
 files): every stable pose present, at least 4 grasp types, at least 3 of the 4 spread values,
@@ -70,6 +77,20 @@ TARGET_ROWS = 135
 ROWS_RANGE = (120, 150)
 MIN_GRASP_TYPES = 4
 MIN_SPREAD_VALUES = 3
+
+ROBUSTNESS_TRIALS = 4
+"""Perturbed trials per successful variant (`sim_worker.quality`: friction and mass x0.8-1.2,
+the object +-3 mm and +-2 deg off its pose, a different shake direction each)."""
+
+MIN_ROBUSTNESS = 0.75
+"""A success is kept only when at least this share of its perturbed trials also succeed: a
+grasp that works only at its exact pose is one an operator would not teach, and a decoder
+that lands a few millimetres off it fails (measured: 8 mm / 3 deg off the old pulley
+primitives, 55 of 135 still succeeded)."""
+
+MIN_GROUP_ROWS = 4
+"""A (stable pose, grasp type) group with fewer robust successes than this is topped up with
+its most robust remaining successes, so that every pose and type stays in the set."""
 
 
 @dataclass(frozen=True)
@@ -503,9 +524,59 @@ class ExpertSet:
     trials: int
     """Candidates that cleared the table check and ran in the trial."""
     successes: int
-    per_group: dict[tuple[int, str], tuple[int, int, int, int]]
-    """(stable pose, grasp type) -> (candidates, trials, successes, kept)."""
+    per_group: dict[tuple[int, str], tuple[int, int, int, int, int]]
+    """(stable pose, grasp type) -> (candidates, trials, successes, robust, kept)."""
     wall_seconds: float
+    robust: int = 0
+    """Successes whose robustness reached `MIN_ROBUSTNESS`."""
+
+
+_robustness_runner = None
+
+
+def _init_robustness_worker(obj: ObjectModel) -> None:
+    from sim_worker.trial import TrialRunner
+
+    global _robustness_runner
+    _robustness_runner = TrialRunner(obj)
+
+
+def _robustness_of(item: tuple[int, Grasp, int]) -> float:
+    from sim_worker.quality import robustness_with
+
+    if _robustness_runner is None:
+        raise RuntimeError("robustness worker process was not initialised")
+    return robustness_with(_robustness_runner, item[0], item[1], k=item[2])
+
+
+def robustness_scores(
+    obj: ObjectModel,
+    items: Sequence[tuple[int, Grasp]],
+    k: int = ROBUSTNESS_TRIALS,
+    processes: int = 2,
+    progress: bool = True,
+) -> list[float]:
+    """`sim_worker.quality` robustness (share of `k` perturbed trials that succeed) of each
+    `(stable pose, grasp)`, in order, over `processes` spawned worker processes."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    work = [(pose, grasp, k) for pose, grasp in items]
+    if processes <= 1 or len(work) <= 1:
+        _init_robustness_worker(obj)
+        serial = tqdm(work, desc=f"robustness {obj.name}", disable=not progress)
+        return [_robustness_of(item) for item in serial]
+    with ProcessPoolExecutor(
+        max_workers=processes,
+        mp_context=get_context("spawn"),
+        initializer=_init_robustness_worker,
+        initargs=(obj,),
+    ) as pool:
+        results = pool.map(_robustness_of, work, chunksize=max(1, len(work) // (processes * 8)))
+        bar = tqdm(results, total=len(work), desc=f"robustness {obj.name}", disable=not progress)
+        return list(bar)
 
 
 def build_expert_set(
@@ -515,9 +586,13 @@ def build_expert_set(
     target: int = TARGET_ROWS,
     processes: int = 2,
     progress: bool = True,
+    robustness_trials: int = ROBUSTNESS_TRIALS,
+    min_robustness: float = MIN_ROBUSTNESS,
 ) -> ExpertSet:
-    """Run every variant of every grasp type, keep the successes, pick `target` spread out
-    over the groups, and return them as primitives (rows ordered by pose, type, variant)."""
+    """Run every variant of every grasp type, keep the successes that are robust (at least
+    `min_robustness` of `robustness_trials` perturbed trials succeed; 0 trials keeps every
+    success), pick `target` spread out over the groups, and return them as primitives (rows
+    ordered by pose, type, variant)."""
     from sim_worker.seed import allocate, diverse_subset
     from sim_worker.trial import run_trials
 
@@ -534,9 +609,28 @@ def build_expert_set(
         obj, [(c.stable_pose, c.grasp) for c in tried_list], processes=processes, progress=progress
     )
     winners = [c for c, o in zip(tried_list, outcomes, strict=True) if o.success]
+    if robustness_trials > 0:
+        scores = robustness_scores(
+            obj,
+            [(c.stable_pose, c.grasp) for c in winners],
+            k=robustness_trials,
+            processes=processes,
+            progress=progress,
+        )
+    else:
+        scores = [1.0] * len(winners)
+    successes: dict[tuple[int, str], list[tuple[float, int, Candidate]]] = {}
+    for i, (c, score) in enumerate(zip(winners, scores, strict=True)):
+        successes.setdefault((c.stable_pose, c.grasp_type), []).append((score, i, c))
     groups: dict[tuple[int, str], list[Candidate]] = {}
-    for c in winners:
-        groups.setdefault((c.stable_pose, c.grasp_type), []).append(c)
+    robust_count: Counter[tuple[int, str]] = Counter()
+    for key, scored in successes.items():
+        robust = [c for score, _, c in scored if score >= min_robustness]
+        robust_count[key] = len(robust)
+        if len(robust) < MIN_GROUP_ROWS:
+            ranked = sorted(scored, key=lambda t: (-t[0], t[1]))[:MIN_GROUP_ROWS]
+            robust = [c for _, _, c in sorted(ranked, key=lambda t: t[1])]  # trial order
+        groups[key] = robust
     tried = Counter((c.stable_pose, c.grasp_type) for c in candidates)
     run = Counter((c.stable_pose, c.grasp_type) for c in tried_list)
     quota = allocate({k: len(v) for k, v in groups.items()}, target)
@@ -560,7 +654,10 @@ def build_expert_set(
     )
     kept = Counter((c.stable_pose, c.grasp_type) for c in chosen)
     per_group = {
-        key: (tried[key], run[key], len(groups.get(key, [])), kept[key]) for key in sorted(tried)
+        key: (
+            tried[key], run[key], len(successes.get(key, [])), robust_count[key], kept[key]
+        )
+        for key in sorted(tried)
     }
     return ExpertSet(
         primitives=primitives,
@@ -569,6 +666,7 @@ def build_expert_set(
         successes=len(winners),
         per_group=per_group,
         wall_seconds=time.perf_counter() - started,
+        robust=sum(robust_count.values()),
     )
 
 
@@ -608,6 +706,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--target", type=int, default=TARGET_ROWS, help=f"rows per object (default {TARGET_ROWS})"
     )
     parser.add_argument(
+        "--robustness-trials", type=int, default=ROBUSTNESS_TRIALS, metavar="K",
+        help=f"perturbed trials per success (default {ROBUSTNESS_TRIALS}; 0 keeps every success)",
+    )
+    parser.add_argument(
+        "--min-robustness", type=float, default=MIN_ROBUSTNESS, metavar="Q",
+        help=f"share of them that must succeed (default {MIN_ROBUSTNESS})",
+    )
+    parser.add_argument(
         "--out-dir", type=Path, default=PRIMITIVES_DIR,
         help="where the CSVs go (default %(default)s)",
     )
@@ -625,19 +731,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in args.object or sorted(GRASP_TYPES):
         obj = load_asset(name)
         result = build_expert_set(
-            obj, GRASP_TYPES[name], target=args.target, processes=args.processes
+            obj,
+            GRASP_TYPES[name],
+            target=args.target,
+            processes=args.processes,
+            robustness_trials=args.robustness_trials,
+            min_robustness=args.min_robustness,
         )
         path = args.out_dir / f"{name}.csv"
         write_primitives(path, replace(result.primitives, source=path.name))
         print(
             f"{name}: {result.candidates} candidates, {result.trials} clear of the table and "
-            f"run, {result.successes} succeeded, {len(result.primitives)} kept -> {path} "
-            f"({result.wall_seconds:.0f} s)"
+            f"run, {result.successes} succeeded, {result.robust} robust, "
+            f"{len(result.primitives)} kept -> {path} ({result.wall_seconds:.0f} s)"
         )
-        for (pose, kind), (made, ran, won, kept) in result.per_group.items():
+        for (pose, kind), (made, ran, won, robust, kept) in result.per_group.items():
             print(
                 f"  pose {pose} {kind:<20} {made:4d} candidates {ran:4d} run "
-                f"{won:4d} succeeded {kept:4d} kept"
+                f"{won:4d} succeeded {robust:4d} robust {kept:4d} kept"
             )
         problems = requirement_problems(obj, result.primitives)
         for problem in problems:
