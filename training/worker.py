@@ -236,6 +236,7 @@ class TrainingData:
     active_version: int | None
     active_onnx: bytes | None
     latest_version: int
+    active_metrics: Mapping[str, Any] = field(default_factory=dict)
 
 
 def load_training_data(session: Session, object_id: str) -> TrainingData:
@@ -270,6 +271,7 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
         active_version=None if active is None else active.version,
         active_onnx=None if active is None else active.onnx,
         latest_version=int(latest or 0),
+        active_metrics={} if active is None else dict(active.metrics or {}),
     )
 
 
@@ -318,6 +320,32 @@ def quick_sim(
         trials=n,
         reasons=dict(reasons),
         seconds=time.perf_counter() - started,
+    )
+
+
+def stored_quick_sim(
+    metrics: Mapping[str, Any], n: int, profile: str, sim_version: str
+) -> QuickSim | None:
+    """The active version's own quick sim check, from its stored metrics, when it was run
+    exactly as this one would run it (the same n, latent seed, trial profile and simulator
+    version: `quick_sim` is deterministic, so it would give the same share again); None
+    otherwise, and the active version is checked afresh."""
+    share = metrics.get(QUICK_SIM_METRIC)
+    same = (
+        metrics.get("quick_sim_trials") == n
+        and metrics.get("quick_sim_seed") == QUICK_SIM_SEED
+        and metrics.get("quick_sim_profile") == profile
+        and metrics.get("quick_sim_sim_version") == sim_version
+    )
+    if not same or not isinstance(share, int | float):
+        return None
+    reasons = metrics.get("quick_sim_reasons") or {}
+    return QuickSim(
+        share=float(share),
+        successes=int(round(float(share) * n)),
+        trials=n,
+        reasons=dict(reasons) if isinstance(reasons, Mapping) else {},
+        seconds=0.0,
     )
 
 
@@ -638,6 +666,7 @@ class Trainer:
         return runner
 
     def _run_job(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
+        from sim_worker.trial import sim_version
         from training.export import decoder_metadata, decoder_onnx_bytes
         from training.train import train
 
@@ -671,8 +700,10 @@ class Trainer:
         n = self.settings.quick_sim_grasps
         new_sim = quick_sim(runner, onnx, n, should_stop=lambda: self._check(beat))
         self._progress(job, 0.8)
-        active_sim: QuickSim | None = None
-        if data.active_onnx is not None:
+        active_sim: QuickSim | None = stored_quick_sim(
+            data.active_metrics, n, self.settings.trial_profile, sim_version()
+        )
+        if active_sim is None and data.active_onnx is not None:
             try:
                 active_sim = quick_sim(
                     runner, data.active_onnx, n, should_stop=lambda: self._check(beat)
@@ -698,6 +729,8 @@ class Trainer:
                 "quick_sim_trials": new_sim.trials,
                 "quick_sim_reasons": new_sim.reasons,
                 "quick_sim_profile": self.settings.trial_profile,
+                "quick_sim_seed": QUICK_SIM_SEED,
+                "quick_sim_sim_version": sim_version(),
                 "active_version": data.active_version,
                 "active_quick_sim_success_share": None if active_sim is None else active_sim.share,
                 "n_primitives": len(data.primitives),

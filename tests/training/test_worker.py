@@ -142,9 +142,29 @@ def test_a_retrain_keeps_the_active_versions_latent_size(trainer_db: TrainerData
     assert run_once(trainer_db) == 0
     trainer_db.enqueue()  # no latent size given: the active version's, not the default 3
     assert run_once(trainer_db, sim_tolerance=1.0) == 0
-    first, second = trainer_db.versions()
+    first, second = sorted(trainer_db.versions(), key=lambda v: v.version)
     assert read_metadata(first.onnx)["latent_size"] == "2"
     assert read_metadata(second.onnx)["latent_size"] == "2"
+    # The active version's check was run exactly so before: its stored share is reused.
+    assert second.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
+
+
+def test_a_stored_quick_sim_is_reused_only_when_run_the_same_way() -> None:
+    from sim_worker.trial import sim_version
+    from training.worker import QUICK_SIM_SEED, stored_quick_sim
+
+    stored = {
+        QUICK_SIM_METRIC: 0.625, "quick_sim_trials": 8, "quick_sim_seed": QUICK_SIM_SEED,
+        "quick_sim_profile": "full", "quick_sim_sim_version": sim_version(),
+        "quick_sim_reasons": {"success": 5, "dropped": 3},
+    }
+    again = stored_quick_sim(stored, 8, "full", sim_version())
+    assert again is not None and again.share == 0.625 and again.successes == 5
+    assert stored_quick_sim(stored, 16, "full", sim_version()) is None
+    assert stored_quick_sim(stored, 8, "fast", sim_version()) is None
+    assert stored_quick_sim(stored, 8, "full", "mujoco-0+trial-0") is None
+    assert stored_quick_sim({**stored, "quick_sim_seed": None}, 8, "full", sim_version()) is None
+    assert stored_quick_sim({}, 8, "full", sim_version()) is None
 
 
 def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> None:
