@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
 
 from training.evaluate import (
     INVALID_GRASP,
@@ -142,6 +143,8 @@ class ServedEvaluation:
     config: ServedConfig
     seconds: float
     sim_versions: tuple[str, ...] = field(default_factory=tuple)
+    success: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))
+    """Per served grasp, in `served.grasps` order: did its trial succeed."""
 
     def line(self) -> dict[str, Any]:
         out = {
@@ -401,6 +404,7 @@ def evaluate_served(
         share, coverage, novelty = metrics.success_share, metrics.coverage, metrics.novelty_mm
         per_pose, reasons = metrics.per_pose_share, metrics.reasons
         versions = (sim_version(),)
+        ok = metrics.success_mask
     else:
         records = wait_outcomes(api, served.ids, config, progress)
         ok = np.array([bool(r and r["success"]) for r in records], dtype=bool)
@@ -422,6 +426,7 @@ def evaluate_served(
         config=config,
         seconds=time.perf_counter() - started,
         sim_versions=versions,
+        success=np.asarray(ok, dtype=bool),
     )
 
 
@@ -454,6 +459,10 @@ def add_served_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--validate", choices=VALIDATIONS, default="local",
                        help="local: trials here (run_trials); pool: validate=true and wait for "
                        "the sim workers of the service's database (needs --url)")
+    group.add_argument("--save-trials", type=Path, metavar="CSV",
+                       help="write the served grasps and their trial outcomes as a labelled "
+                       "trials file (origin sample), e.g. for fit-evaluator --trials; use "
+                       "other seeds than the ones a measurement runs on")
     group.add_argument("--timeout-s", type=float, default=900.0, metavar="S",
                        help="with --validate pool: how long to wait for outcomes (default 900)")
 
@@ -563,6 +572,8 @@ def run_served_command(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from exc
     except ServedError as exc:
         raise RunError(str(exc)) from exc
+    if args.save_trials is not None:
+        save_served_trials(args.save_trials, evaluation, primitives)
     line = evaluation.line()
     if args.json:
         print(json.dumps(line))
@@ -576,6 +587,31 @@ def run_served_command(args: argparse.Namespace) -> int:
             f"{'n/a' if novelty is None else f'{novelty:.1f} mm'} ({line['seconds']:.0f} s)"
         )
     return 0
+
+
+def save_served_trials(path: Path, evaluation: ServedEvaluation, primitives: Any) -> None:
+    """The served grasps with their outcomes as a trials CSV (`training.outcomes`), each
+    with the table plane of its stable pose."""
+    from training.outcomes import SAMPLE, labelled_from_arrays, write_labelled_csv
+
+    served = evaluation.served
+    planes_of = {
+        int(pose): plane
+        for pose, plane in zip(primitives.stable_poses, primitives.planes, strict=True)
+    }
+    missing = sorted({int(p) for p in served.poses} - set(planes_of))
+    if missing:
+        raise ServedError(f"no primitive gives the table plane of stable poses {missing}")
+    labelled = labelled_from_arrays(
+        served.grasps,
+        np.asarray([planes_of[int(p)] for p in served.poses]),
+        evaluation.success,
+        stable_poses=served.poses,
+        origins=[SAMPLE] * served.grasps.shape[0],
+        source=f"{served.object_id} served (seed {evaluation.config.seed})",
+    )
+    write_labelled_csv(path, labelled)
+    log.info("%d served trials written to %s", len(labelled), path)
 
 
 @contextmanager

@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 from sqlalchemy.engine import Engine
 
@@ -22,6 +23,7 @@ from tests.faults.processes import Command, wait_until
 from tests.service.factories import add_decoder, add_object, pulley_planes, tiny_decoder_onnx
 from training.cli import main
 from training.dataset import primitives_from_arrays
+from training.outcomes import load_labelled_csv
 from training.served import SERVED_KEYS
 
 
@@ -120,7 +122,7 @@ def test_local_and_pool_validation_agree(
     url, database_url, csv = pulley_service
     common = ["--url", url, "--samples", "14", "--per-request", "4", "--seed", "3",
               "--primitives", str(csv), "--json"]
-    code, out, err = _evaluate(capsys, *common)
+    code, out, err = _evaluate(capsys, *common, "--save-trials", str(tmp_path / "local.csv"))
     assert code == 0, err
     local = json.loads(out.strip())
     assert tuple(local) == SERVED_KEYS
@@ -136,7 +138,8 @@ def test_local_and_pool_validation_agree(
     pool = Command("sim_worker", ["--workers", "1"], tmp_path / "pool.log",
                    {"HGG_DATABASE_URL": database_url, "HGG_SIM_LEASE_S": "30"})
     with pool:
-        code, out, err = _evaluate(capsys, *common, "--validate", "pool", "--timeout-s", "240")
+        code, out, err = _evaluate(capsys, *common, "--validate", "pool", "--timeout-s", "240",
+                                   "--save-trials", str(tmp_path / "pool.csv"))
     assert code == 0, err + pool.log()[-2000:]
     pooled = json.loads(out.strip())
     assert pooled["validation"] == "pool"
@@ -144,6 +147,13 @@ def test_local_and_pool_validation_agree(
     for key in ("model_version", "returned", "served_success_share", "coverage", "novelty_mm",
                 "per_pose_share", "reasons", "sim_versions"):
         assert pooled[key] == local[key], key
+    # --save-trials: the served grasps with their outcomes, the same from both validations.
+    saved = [load_labelled_csv(tmp_path / name) for name in ("local.csv", "pool.csv")]
+    for labelled in saved:
+        assert len(labelled) == local["returned"] and set(labelled.origins) == {"sample"}
+        assert labelled.success.mean() == pytest.approx(local["served_success_share"])
+    np.testing.assert_allclose(saved[0].grasps, saved[1].grasps, atol=1e-12)
+    np.testing.assert_array_equal(saved[0].success, saved[1].success)
     listed = httpx.get(f"{url}/objects/pulley/grasps", params={"limit": 100}).json()["grasps"]
     assert len(listed) == pooled["returned"]
     assert all(g["status"] == "done" and g["outcome"] for g in listed)
