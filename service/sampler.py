@@ -61,7 +61,7 @@ one draw serves about 900 requests of n = 32 with 3 latents."""
 class SamplerConfig:
     oversample: float = 1.5
     max_rounds: int = 4
-    rank_oversample: float = 4.0
+    rank_oversample: float = 8.0
     """With an evaluator, candidates scored per grasp returned (the ranking's choice)."""
     min_distance_m: float = DEFAULT_MIN_DISTANCE_M
     min_angle_deg: float = DEFAULT_MIN_ANGLE_DEG

@@ -46,11 +46,12 @@ class Settings(BaseSettings):
         "filter drops some",
     )
     rank_oversample: float = Field(
-        default=4.0,
+        default=8.0,
         ge=1.0,
         le=64.0,
         description="with an evaluator, candidates scored per grasp returned: the ranking "
-        "keeps the best n of about this many times n",
+        "keeps the best n of about this many times n (8: measured on the demo objects, "
+        "4 served fewer successes, 16 less coverage)",
     )
     rank_min_distance_m: float = Field(
         default=0.01,

@@ -18,9 +18,12 @@ from db.engine import session_factory
 from db.model_versions import add_model_version
 from db.models import ModelKind
 from grasp import quaternion as quat
+from tests.service.factories import add_decoder, add_object
 
 PULLEY = "/objects/pulley/grasps"
-EVALUATOR_ONNX = Path(__file__).resolve().parents[2] / "models_onnx" / "pulley.evaluator.onnx"
+MODELS = Path(__file__).resolve().parents[2] / "models_onnx"
+DECODER_ONNX = MODELS / "pulley.onnx"
+EVALUATOR_ONNX = MODELS / "pulley.evaluator.onnx"
 
 
 def add_evaluator(engine: Engine, onnx: bytes, *, activate: bool = True) -> int:
@@ -44,8 +47,11 @@ def evaluator_scores(grasps: np.ndarray, plane: list[float]) -> np.ndarray:
 
 
 @pytest.fixture
-def ranked_api(pulley_db: Engine, make_client: Callable[..., TestClient]) -> TestClient:
-    add_evaluator(pulley_db, EVALUATOR_ONNX.read_bytes())
+def ranked_api(engine: Engine, make_client: Callable[..., TestClient]) -> TestClient:
+    """The pulley with its shipped decoder and evaluator active."""
+    add_object(engine)
+    add_decoder(engine, DECODER_ONNX.read_bytes())
+    add_evaluator(engine, EVALUATOR_ONNX.read_bytes())
     return make_client()
 
 
@@ -68,11 +74,16 @@ def test_ranked_grasps_carry_their_evaluator_scores_best_first(ranked_api: TestC
 
 
 def test_ranking_beats_the_unranked_order_and_keeps_the_grasps_distinct(
-    api: TestClient, pulley_db: Engine
+    engine: Engine, make_client: Callable[..., TestClient]
 ) -> None:
+    # The shipped pulley decoder and evaluator: the evaluator was fit on that decoder's
+    # samples, so its scores tell them apart (a test decoder's grasps all score ~0).
+    add_object(engine)
+    add_decoder(engine, DECODER_ONNX.read_bytes())
+    api = make_client()
     unranked = api.post(PULLEY, json={"stable_pose": 1, "n": 8, "seed": 11}).json()
     assert unranked["ranked"] is False and unranked["evaluator_version"] is None
-    add_evaluator(pulley_db, EVALUATOR_ONNX.read_bytes())
+    add_evaluator(engine, EVALUATOR_ONNX.read_bytes())
     api.app.state.registry.refresh()  # type: ignore[attr-defined]
     ranked = api.post(PULLEY, json={"stable_pose": 1, "n": 8, "seed": 11}).json()
     assert ranked["ranked"] is True
@@ -92,7 +103,7 @@ def test_ranking_beats_the_unranked_order_and_keeps_the_grasps_distinct(
 def test_min_score_drops_lower_scores_and_says_so(ranked_api: TestClient) -> None:
     first = ranked_api.post(PULLEY, json={"stable_pose": 0, "n": 32, "seed": 2}).json()
     scores = sorted(g["score"] for g in first["grasps"])
-    threshold = scores[-1]  # the best score of 4 x 32 candidates: few reach it
+    threshold = scores[-1]  # the best score of 8 x 32 candidates: few reach it
     body = ranked_api.post(
         PULLEY, json={"stable_pose": 0, "n": 32, "seed": 2, "min_score": threshold}
     ).json()

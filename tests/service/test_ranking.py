@@ -162,14 +162,16 @@ def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
         assert not np.any(close & same & spread)
 
     # The same seed and batch sizes decode the very candidates the ranked call scored.
-    candidates = sample(decoder, table, 64, seed=5)
+    scored = math.ceil(16 * default_sampler_config().rank_oversample)
+    candidates = sample(decoder, table, scored, seed=5)
     every = scorer(candidates.grasps, plane)
     assert ranked.scores[0] == pytest.approx(every.max(), abs=1e-9)
     threshold = float(np.sort(every)[-5])
     strict = sample(decoder, table, 16, seed=5, scorer=scorer, min_score=threshold)
     assert strict.scores is not None and 1 <= strict.grasps.shape[0] <= 5
     assert np.all(strict.scores >= threshold) and not strict.complete
-    assert "59 of 64 scored candidates were below min_score" in (strict.detail or "")
+    below = f"{scored - 5} of {scored} scored candidates were below min_score"
+    assert below in (strict.detail or "")
 
 
 def greedy_reference(
