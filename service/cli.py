@@ -219,9 +219,13 @@ def add_onboard_parser(commands: Any) -> None:
                          help="min_score of the sample requests (ranked objects only)")
     onboard.add_argument("--calibrate", type=int, default=defaults.calibrate_trials,
                          metavar="N", dest="calibrate_trials",
-                         help="validated samples to fit the evaluator on before the measured "
-                         f"ones (default {defaults.calibrate_trials}; 0: no calibration, "
+                         help="validated samples a calibration round fits the evaluator on "
+                         f"(default {defaults.calibrate_trials}; 0: no calibration, "
                          "unranked unless the object has an evaluator)")
+    onboard.add_argument("--calibrate-rounds", type=_positive_int,
+                         default=defaults.calibrate_rounds, metavar="R",
+                         help="calibration rounds, each --calibrate validated samples and an "
+                         f"evaluator refit (default {defaults.calibrate_rounds})")
     onboard.add_argument("--evaluator-wait-s", type=_positive_float,
                          default=defaults.evaluator_wait_s, metavar="S",
                          help="how long calibration waits for the evaluator before sampling "
@@ -279,6 +283,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         seed=None if args.unseeded else args.seed,
         min_score=args.min_score,
         calibrate_trials=args.calibrate_trials,
+        calibrate_rounds=args.calibrate_rounds,
         evaluator_wait_s=args.evaluator_wait_s,
         timeout_s=60.0 * args.timeout_min,
     )

@@ -116,7 +116,12 @@ class OnboardConfig:
     min_score: float | None = None
     """Passed to every sample request (the service drops lower-scored grasps when ranked)."""
     calibrate_trials: int = 300
-    """Validated samples whose outcomes the evaluator is fit on (0: no calibrate stage)."""
+    """Validated samples a calibration round adds to what the evaluator is fit on (0: no
+    calibrate stage)."""
+    calibrate_rounds: int = 3
+    """Calibration rounds: each samples `calibrate_trials` grasps as the service serves them
+    (ranked by the evaluator of the round before, from the second on: its mistakes are the
+    hard negatives the next fit learns from), waits for their outcomes and for the refit."""
     calibrate_seed: int = 1_000_000
     """Seed of the first calibration request (+1 for each next one): apart from `seed`, so
     the measured grasps are not the calibration grasps again."""
@@ -351,28 +356,41 @@ class Onboarding:
         poses = len(obj.stable_poses)
         per_pose = [cfg.calibrate_trials // poses + (i < cfg.calibrate_trials % poses)
                     for i in range(poses)]
-        queued, _ranked, _short = self._request_validated(
-            obj, per_pose, None if cfg.seed is None else cfg.calibrate_seed, min_score=None
-        )
-        log.info("calibrate: %d sampled grasps queued for validation", len(queued))
-        records = self._validate([g for g, _ in queued], label="calibrate")
-        wins = sum(1 for r in records.values() if r.outcome and r.outcome.success)
-        log.info("calibrate: %d of %d succeeded; waiting for the evaluator", wins, len(records))
-        evaluator = self._wait_evaluator(obj.id, self.seed_outcomes + len(records))
-        if evaluator is None:
-            return
-        self.report.evaluator_version = evaluator.version
-        log.info(
-            "evaluator version %d served: auc %s, brier %s (fit on %s outcomes)",
-            evaluator.version, evaluator.metrics.get("auc"), evaluator.metrics.get("brier"),
-            evaluator.metrics.get("outcome_count"),
-        )
+        labelled = self.seed_outcomes
+        for round_ in range(max(1, cfg.calibrate_rounds)):
+            before = labelled
+            first_seed = None if cfg.seed is None else cfg.calibrate_seed + 10_000 * round_
+            queued, ranked, _short = self._request_validated(
+                obj, per_pose, first_seed, min_score=None
+            )
+            log.info(
+                "calibrate round %d: %d sampled grasps (%s) queued for validation",
+                round_ + 1, len(queued), "ranked" if ranked else "unranked",
+            )
+            records = self._validate([g for g, _ in queued], label=f"calibrate {round_ + 1}")
+            labelled += len(records)
+            wins = sum(1 for r in records.values() if r.outcome and r.outcome.success)
+            log.info(
+                "calibrate round %d: %d of %d succeeded; waiting for the evaluator",
+                round_ + 1, wins, len(records),
+            )
+            # The trainer refits once HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES new outcomes are in,
+            # possibly before the last of this round's: any fit that includes some of them.
+            evaluator = self._wait_evaluator(obj.id, before + 1)
+            if evaluator is None:
+                return
+            self.report.evaluator_version = evaluator.version
+            log.info(
+                "evaluator version %d served: auc %s, brier %s (fit on %s outcomes)",
+                evaluator.version, evaluator.metrics.get("auc"), evaluator.metrics.get("brier"),
+                evaluator.metrics.get("outcome_count"),
+            )
 
     def _wait_evaluator(self, object_id: str, outcomes: int) -> ModelOut | None:
-        """The evaluator fit on at least `outcomes` outcomes (the seeding's and the
-        calibration's), once served, waiting up to `evaluator_wait_s`. When the newest such
-        version was refused by its gates, or none comes in time, the one served before (an
-        evaluator of the seeding trials alone), or None: logged either way."""
+        """The newest evaluator fit on at least `outcomes` outcomes, once served, waiting up
+        to `evaluator_wait_s`. When the newest such version was refused by its gates, or none
+        comes in time, the one served before (of fewer outcomes), or None: logged either
+        way."""
         deadline = min(self.deadline, time.monotonic() + self.config.evaluator_wait_s)
         while True:
             models = self.client.models(object_id, kind="evaluator").models

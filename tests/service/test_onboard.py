@@ -9,6 +9,7 @@ command's refusals without a pool.
 from __future__ import annotations
 
 import json
+import re
 import socket
 import subprocess
 import sys
@@ -146,7 +147,7 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         done = _onboard_cli(
             "--mesh", str(mesh), "--url", url, "--count", "40", "--per-pose", "10",
             "--request-n", "5", "--density-kg-m3", "2300", "--friction", "0.5",
-            "--calibrate", "90", "--evaluator-wait-s", "60",
+            "--calibrate", "90", "--calibrate-rounds", "1", "--evaluator-wait-s", "60",
             "--timeout-min", "7", timeout_s=460.0,
         )
         elapsed = time.monotonic() - started
@@ -159,7 +160,8 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         # Progress was shown: the stages and the bars went to stderr.
         for stage in STAGES:
             assert f"stage {stage} done" in done.stderr
-        assert "calibrate: 90 sampled grasps queued for validation" in done.stderr
+        assert re.search(r"calibrate round 1: 90 sampled grasps \((un)?ranked\) queued",
+                         done.stderr)
         assert "validate:" in done.stderr and "seed:" in done.stderr
 
         with GraspClient(url) as client:
