@@ -20,6 +20,7 @@ import hashlib
 import json
 import logging
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,13 @@ from db.queue import enqueue_job
 from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from service import catalog
 from service.errors import ServiceError
-from service.registry import ModelLoadError, load_decoder, load_evaluator, stable_planes
+from service.registry import (
+    LoadedModel,
+    ModelLoadError,
+    load_decoder,
+    load_evaluator,
+    stable_planes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -77,6 +84,18 @@ def onnx_metadata(data: bytes) -> dict[str, str]:
     return dict(session.get_modelmeta().custom_metadata_map)
 
 
+def _checked(
+    path: Path, loader: Callable[..., LoadedModel], name: str, planes: dict[int, Any]
+) -> tuple[bytes, dict[str, str]]:
+    """A bundled model's bytes and metadata, once `loader` (the registry's own) has built and
+    warmed it as it would serve it; `ModelLoadError` otherwise."""
+    data = path.read_bytes()
+    model = loader(
+        data, object_id=name, version=1, sha256=hashlib.sha256(data).hexdigest(), planes=planes
+    )
+    return data, dict(model.session.get_modelmeta().custom_metadata_map)
+
+
 def _prepare(
     name: str, objects_dir: Path, primitives_dir: Path, models_dir: Path, report: BootstrapReport
 ) -> DemoObject:
@@ -97,16 +116,8 @@ def _prepare(
         report.missing.append(f"{name}: no primitives ({csv_path} does not exist)")
     onnx_path = models_dir / f"{name}.onnx"
     if onnx_path.is_file():
-        data = onnx_path.read_bytes()
         try:
-            load_decoder(
-                data,
-                object_id=name,
-                version=1,
-                sha256=hashlib.sha256(data).hexdigest(),
-                planes=planes,
-            )
-            demo.onnx, demo.onnx_metadata = data, onnx_metadata(data)
+            demo.onnx, demo.onnx_metadata = _checked(onnx_path, load_decoder, name, planes)
         except ModelLoadError as exc:
             report.missing.append(f"{name}: decoder {onnx_path} rejected: {exc}")
         meta_object = demo.onnx_metadata.get("object_id")
@@ -117,16 +128,10 @@ def _prepare(
         report.missing.append(f"{name}: no decoder ({onnx_path} does not exist)")
     evaluator_path = models_dir / f"{name}.evaluator.onnx"
     if demo.onnx is not None and evaluator_path.is_file():
-        data = evaluator_path.read_bytes()
         try:
-            load_evaluator(
-                data,
-                object_id=name,
-                version=1,
-                sha256=hashlib.sha256(data).hexdigest(),
-                planes=planes,
+            demo.evaluator, demo.evaluator_metadata = _checked(
+                evaluator_path, load_evaluator, name, planes
             )
-            demo.evaluator, demo.evaluator_metadata = data, onnx_metadata(data)
             demo.evaluator_trials = _card_trials(models_dir / f"{name}.evaluator.json")
         except ModelLoadError as exc:
             report.missing.append(f"{name}: evaluator {evaluator_path} rejected: {exc}")
