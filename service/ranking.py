@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.distance import cdist
 
+from grasp.finger_clearance import CLEARANCE_CAP_M, POINTS_PER_FINGER, point_coefficients
 from grasp.gripper import PRE_GRASP_DISTANCE_M
 from service.pipeline import APPROACH_MATRIX, OUTER_LEFT, OUTER_RIGHT, ROTATION_COEFFICIENTS
 
@@ -248,6 +249,13 @@ FEATURE_NAMES = (
 """The features `training.evaluator.grasp_features` computes, in its order: what
 `compile_evaluator` rewrites (an evaluator whose metadata lists other features is served as
 it is)."""
+GEOMETRY_FEATURE_NAMES = (
+    "finger1_clearance_m", "finger2_clearance_m", "finger3_clearance_m",
+    "finger_clearance_min_m",
+)  # fmt: skip
+"""`training.evaluator.GEOMETRY_FEATURE_NAMES`: when an evaluator's features end with these,
+the rewritten graph computes them as `grasp.finger_clearance` does, from the hulls' planes
+and the finger points the evaluator holds."""
 SPREAD_SCALE_RAD = math.pi / 2
 DISTANCE_EPS_M = 1e-6
 QUATERNION_EPS = 1e-9
@@ -275,6 +283,24 @@ class _EvaluatorWeights:
     slope: float
     intercept: float
     activation: str
+    hull_planes: FloatArray | None = None
+    """`(H, F, 4)` when the evaluator has the finger-clearance features."""
+    finger_points: FloatArray | None = None
+    """`(3, P, 3)`: `grasp.finger_clearance.point_coefficients()` in float32, as the
+    evaluator holds them (the planes come from its metadata, `hull_planes`)."""
+
+    @property
+    def base_features(self) -> int:
+        return len(FEATURE_NAMES)
+
+
+def _hull_planes(meta: dict[str, str]) -> FloatArray:
+    import json
+
+    try:
+        return np.asarray(json.loads(meta["hull_planes"]), dtype=np.float64)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise ValueError(f"no usable hull_planes in the metadata ({exc})") from None
 
 
 def _evaluator_weights(model: Any) -> _EvaluatorWeights:
@@ -290,7 +316,8 @@ def _evaluator_weights(model: Any) -> _EvaluatorWeights:
         args = json.loads(meta["model_args"])
     except (KeyError, ValueError) as exc:
         raise ValueError(f"no features or model_args in the metadata ({exc})") from None
-    if features != FEATURE_NAMES:
+    geometry = features == FEATURE_NAMES + GEOMETRY_FEATURE_NAMES
+    if features != FEATURE_NAMES and not geometry:
         raise ValueError(f"features {features} are not the ones this service rewrites")
     activation = str(args.get("activation"))
     if activation not in ACTIVATION_OPS:
@@ -322,11 +349,25 @@ def _evaluator_weights(model: Any) -> _EvaluatorWeights:
             slope=float(tensors["slope"]),
             intercept=float(tensors["intercept"]),
             activation=activation,
+            hull_planes=_hull_planes(meta) if geometry else None,
+            finger_points=(
+                np.stack(point_coefficients()).astype(np.float32).astype(np.float64)
+                if geometry
+                else None
+            ),
         )
     except KeyError as exc:
         raise ValueError(f"no constant {exc} in the graph") from None
-    if weights.first[0].shape[1] != len(FEATURE_NAMES) or weights.std.shape != (21,):
+    width = len(features)
+    if weights.first[0].shape[1] != width or weights.std.shape != (width,):
         raise ValueError(f"first layers of shape {weights.first[0].shape}")
+    if weights.finger_points is not None and (
+        weights.finger_points.shape != (3, 3 * POINTS_PER_FINGER, 3)
+        or weights.hull_planes is None
+        or weights.hull_planes.ndim != 3
+        or weights.hull_planes.shape[2] != 4
+    ):
+        raise ValueError("finger-clearance constants of unexpected shapes")
     return weights
 
 
@@ -380,7 +421,11 @@ def compile_evaluator(onnx_bytes: bytes) -> tuple[bytes, _EvaluatorWeights]:
     ], "towards_neg")
     inputs = node("Concat", [outer, position, spread, distance, along, towards], "inputs",
                   axis=1)
-    hidden = node(op, [node("Gemm", [inputs, "weights", "bias"], "first_pre")], "first")
+    first_pre = node("Gemm", [inputs, "weights", "bias"], "first_pre")
+    if w.hull_planes is not None and w.finger_points is not None:
+        first_pre = node("Add", [first_pre, _clearance_nodes(w, outer, position, spread,
+                                                             const, node)], "first_pre_geo")
+    hidden = node(op, [first_pre], "first")
     hidden32 = node("Cast", [hidden], "first32", to=TensorProto.FLOAT)
     width = w.first[0].shape[0] // len(w.out)
     parts = [f"first32/{m}" for m in range(len(w.out))]
@@ -420,6 +465,67 @@ def compile_evaluator(onnx_bytes: bytes) -> tuple[bytes, _EvaluatorWeights]:
     onnx.checker.check_model(served)
 
     return bytes(served.SerializeToString()), w
+
+
+def _clearance_nodes(
+    w: _EvaluatorWeights,
+    outer: str,
+    position: str,
+    spread: str,
+    const: Callable[..., str],
+    node: Callable[..., str],
+) -> str:
+    """Nodes computing the finger clearances (`grasp.finger_clearance.finger_clearance_m`
+    and their minimum) and their standardised product with the first layers: `(N, M h)`.
+    In float32, as the evaluator computes them (and onnxruntime's float32 kernels are the
+    fast ones): points x planes is the largest tensor of the graph."""
+    from onnx import TensorProto
+
+    assert w.hull_planes is not None and w.finger_points is not None
+    f32 = np.float32
+    points = w.finger_points.shape[1]
+    h, f = w.hull_planes.shape[0], w.hull_planes.shape[1]
+    outer32 = node("Cast", [outer], "geo/outer32", to=TensorProto.FLOAT)
+    position32 = node("Cast", [position], "geo/position32", to=TensorProto.FLOAT)
+    spread32 = node("Cast", [spread], "geo/spread32", to=TensorProto.FLOAT)
+    # The points in F_grip, homogeneous: [1, cos t, sin t] @ ([A 1], [B 0], [C 0]) stacked.
+    one = node("Add", [node("Mul", [spread32, const("geo/zero", 0.0, f32)], "geo/spread0"),
+                       const("geo/one", 1.0, f32)], "geo/one")
+    trig = node("Concat", [one, node("Cos", [spread32], "geo/cos"),
+                           node("Sin", [spread32], "geo/sin")], "geo/trig", axis=1)
+    abc = np.concatenate([w.finger_points, np.zeros((3, points, 1))], axis=2)
+    abc[0, :, 3] = 1.0
+    local = node("Reshape", [node("MatMul", [trig, const(
+        "geo/abc", abc.reshape(3, points * 4), f32)], "geo/local_flat"),
+        const("geo/local_shape", [-1, points, 4], np.int64)], "geo/local")
+    # To F_obj: [local 1] @ [R^T; position], R^T from q (x) q.
+    rt = node("Reshape", [node("MatMul", [outer32, const(
+        "geo/rot_t", ROTATION_COEFFICIENTS.transpose(2, 1, 0).reshape(16, 9), f32)],
+        "geo/rt_flat"), const("geo/rt_shape", [-1, 3, 3], np.int64)], "geo/rt")
+    pose = node("Concat", [rt, node("Unsqueeze", [position32, const("geo/axis1", [1],
+                                                                    np.int64)],
+                                    "geo/position3")], "geo/pose", axis=1)
+    world = node("MatMul", [local, pose], "geo/world")
+    # Signed distances to every plane: one product with the offsets as its bias.
+    planes = w.hull_planes.reshape(h * f, 4)
+    signed = node("Gemm", [
+        node("Reshape", [world, const("geo/rows", [-1, 3], np.int64)], "geo/world_rows"),
+        const("geo/plane_n", planes[:, :3].T, f32), const("geo/plane_d", planes[:, 3], f32),
+    ], "geo/signed")
+    per_hull = node("ReduceMax", [node("Reshape", [signed, const(
+        "geo/signed_shape", [-1, points, h, f], np.int64)], "geo/signed4")], "geo/per_hull",
+        axes=[3], keepdims=0)
+    per_point = node("ReduceMin", [per_hull], "geo/per_point", axes=[2], keepdims=0)
+    per_finger = node("Min", [node("ReduceMin", [node("Reshape", [per_point, const(
+        "geo/finger_shape", [-1, 3, POINTS_PER_FINGER], np.int64)], "geo/per_finger3")],
+        "geo/per_finger_raw", axes=[2], keepdims=0), const("geo/cap", CLEARANCE_CAP_M, f32)],
+        "geo/per_finger")
+    lowest = node("ReduceMin", [per_finger], "geo/lowest", axes=[1], keepdims=1)
+    geometry = node("Cast", [node("Concat", [per_finger, lowest], "geo/features32", axis=1)],
+                    "geo/features", to=TensorProto.DOUBLE)
+    k = w.base_features
+    weight = w.first[0][:, k:] / w.std[k:]
+    return node("MatMul", [geometry, const("geo/weights", weight.T)], "geo/pre")
 
 
 class ServedEvaluator:
@@ -462,9 +568,13 @@ class ServedEvaluator:
         linear[:16, 16] = self._approach @ normal
         linear[:16, 17] = self._x_axis @ normal
         weight, bias = w.first
+        k = w.base_features
+        # The finger clearances' own standardisation offset (their product is in the graph).
+        bias = bias - (w.mean[k:] / w.std[k:]) @ weight[:, k:].T
+        weight, mean, std = weight[:, :k], w.mean[:k], w.std[:k]
         found = {
-            "weights": np.ascontiguousarray((linear / w.std) @ weight.T),
-            "bias": (((constant - w.mean) / w.std) @ weight.T + bias).reshape(1, -1),
+            "weights": np.ascontiguousarray((linear / std) @ weight.T),
+            "bias": (((constant - mean) / std) @ weight.T + bias).reshape(1, -1),
             "along": np.eye(3) - np.outer(normal, normal),
         }
         if len(self._terms) >= MAX_CACHED_TABLES:

@@ -501,6 +501,11 @@ def _configure_fit_evaluator(parser: argparse.ArgumentParser) -> None:
         help="maximum epochs per ensemble member (default 600)",
     )
     parser.add_argument(
+        "--no-finger-clearance",
+        action="store_true",
+        help="leave out the open fingers' clearances to the object's hulls as features",
+    )
+    parser.add_argument(
         "--model-version", metavar="V", help="model version (default: UTC time and data hash)"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
@@ -594,11 +599,13 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     config = default_evaluator_config()
     if args.epochs is not None:
         config = replace(config, max_epochs=args.epochs)
-    config = replace(config, seed=args.seed)
+    config = replace(config, seed=args.seed, finger_clearance=not args.no_finger_clearance)
     decoder_meta = read_metadata(decoder) if decoder else {}
     decoder_version = decoder_meta.get("model_version")
     try:
-        result = fit_evaluator(labelled, config, centre=obj.center_of_mass, progress=progress)
+        result = fit_evaluator(
+            labelled, config, centre=obj.center_of_mass, hulls=obj.hulls, progress=progress
+        )
         exported = export_evaluator(
             result,
             out,

@@ -12,8 +12,13 @@ continuous 6-D rotation representation: a quaternion's sign flip at `qw = 0` wou
 jump), the spread, the unit table normal and offset, and what the table does to the hand:
 the grip origin's height above the table and the pre-grasp's, how much the approach and the
 x axis point along the normal, the distance to the centre (whole and along the table) and
-how squarely the approach points at the centre. They are standardised with the training
-split's mean and standard deviation (constants of the graph).
+how squarely the approach points at the centre. With the object's collision hulls (the
+default wherever the object is known), also how close each open finger's edges come to the
+part (`GEOMETRY_FEATURE_NAMES`, `grasp.finger_clearance`; the hulls' planes are constants of
+the graph): most failures of ranked grasps on a blocky part are fingers that land on a wall
+and push it, which the pose features let the network learn only from many examples. They
+are standardised with the training split's mean and standard deviation (constants of the
+graph).
 
 Training (`fit_evaluator`): a stratified split by (label, origin) into train / validation /
 test; binary cross-entropy with the classes balanced (`pos_weight = negatives / positives`,
@@ -41,7 +46,7 @@ import math
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -52,6 +57,12 @@ from numpy.typing import NDArray
 from torch import Tensor, nn
 from tqdm import tqdm
 
+from grasp.finger_clearance import (
+    CLEARANCE_CAP_M,
+    POINTS_PER_FINGER,
+    hull_planes,
+    point_coefficients,
+)
 from grasp.gripper import PRE_GRASP_DISTANCE_M
 from training.export import ExportedModel, _write_atomic, default_model_version
 from training.outcomes import LabelledSet
@@ -82,6 +93,12 @@ FEATURE_NAMES = (
     "height_m", "pre_grasp_height_m", "approach_dot_normal", "x_axis_dot_normal",
     "distance_m", "distance_along_table_m", "approach_towards_centre",
 )  # fmt: skip
+GEOMETRY_FEATURE_NAMES = (
+    "finger1_clearance_m", "finger2_clearance_m", "finger3_clearance_m",
+    "finger_clearance_min_m",
+)  # fmt: skip
+"""With the object's hulls (`fit_evaluator(..., hulls=...)`): how close each open finger's
+edges come to the part, and the closest of the three (`grasp.finger_clearance`)."""
 FEATURE_STD_FLOOR = 0.02
 """Floor on each feature's standard deviation: a feature (nearly) constant in the training
 data, such as the normal of an object's only stable pose, is not blown up at inference."""
@@ -132,6 +149,30 @@ def grasp_features(grasp: Tensor, plane: Tensor, centre: Tensor) -> Tensor:
     )  # fmt: skip
 
 
+def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> Tensor:
+    """`(N, 4)`: `grasp.finger_clearance.finger_clearance_m` of each finger and their minimum,
+    in torch ops that export to ONNX. `planes` is `hull_planes(...)` `(H, F, 4)`; `points`
+    stacks `point_coefficients()` as `(3, P, 3)` (A, B, C)."""
+    q = grasp[:, 3:7] / torch.linalg.vector_norm(grasp[:, 3:7], dim=1, keepdim=True).clamp_min(1e-9)
+    x, y, z, w = q[:, 0:1], q[:, 1:2], q[:, 2:3], q[:, 3:4]
+    x_axis = torch.cat([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], dim=1)
+    y_axis = torch.cat([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], dim=1)
+    approach = torch.cat([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=1)
+    theta = grasp[:, 7:8].unsqueeze(2)  # (N, 1, 1)
+    local = points[0] + torch.cos(theta) * points[1] + torch.sin(theta) * points[2]  # (N, P, 3)
+    world = (
+        local[:, :, 0:1] * x_axis.unsqueeze(1)
+        + local[:, :, 1:2] * y_axis.unsqueeze(1)
+        + local[:, :, 2:3] * approach.unsqueeze(1)
+        + grasp[:, 0:3].unsqueeze(1)
+    )
+    h, f = planes.shape[0], planes.shape[1]
+    signed = world @ planes[:, :, 0:3].reshape(h * f, 3).T + planes[:, :, 3].reshape(1, 1, h * f)
+    per_point = signed.reshape(-1, points.shape[1], h, f).amax(dim=3).amin(dim=2)
+    per_finger = per_point.reshape(-1, 3, POINTS_PER_FINGER).amin(dim=2).clamp_max(CLEARANCE_CAP_M)
+    return torch.cat([per_finger, per_finger.amin(dim=1, keepdim=True)], dim=1)
+
+
 # ------------------------------------------------------------------------------ model
 
 
@@ -148,6 +189,12 @@ class EvaluatorArgs:
     members: int = 3
     """MLPs in the ensemble; their logits are averaged."""
     activation: str = "relu"
+    finger_clearance: bool = False
+    """GEOMETRY_FEATURE_NAMES follow FEATURE_NAMES (the net holds the hulls' planes)."""
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return FEATURE_NAMES + (GEOMETRY_FEATURE_NAMES if self.finger_clearance else ())
 
 
 def _mlp(args: EvaluatorArgs) -> nn.Sequential:
@@ -160,6 +207,10 @@ def _mlp(args: EvaluatorArgs) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def _point_tensor() -> Tensor:
+    return torch.tensor(np.stack(point_coefficients()), dtype=torch.float32)
+
+
 class EvaluatorNet(nn.Module):
     """Standardised features -> an ensemble of small MLPs -> their mean logit per grasp.
 
@@ -170,18 +221,38 @@ class EvaluatorNet(nn.Module):
     centre: Tensor
     feature_mean: Tensor
     feature_std: Tensor
+    hull_planes: Tensor
+    finger_points: Tensor
 
-    def __init__(self, args: EvaluatorArgs, centre: Tensor, mean: Tensor, std: Tensor) -> None:
+    def __init__(
+        self,
+        args: EvaluatorArgs,
+        centre: Tensor,
+        mean: Tensor,
+        std: Tensor,
+        planes: Tensor | None = None,
+    ) -> None:
         super().__init__()
+        if args.finger_clearance != (planes is not None):
+            raise ValueError("finger_clearance features need the hulls' planes, and only they")
         self.args = args
         self.register_buffer("centre", centre.reshape(1, 3).float())
         self.register_buffer("feature_mean", mean.reshape(1, -1).float())
         self.register_buffer("feature_std", std.reshape(1, -1).float())
+        if planes is not None:
+            self.register_buffer("hull_planes", planes.float())
+            self.register_buffer("finger_points", _point_tensor())
         self.members = nn.ModuleList([_mlp(args) for _ in range(args.members)])
 
-    def features(self, grasp: Tensor, plane: Tensor) -> Tensor:
+    def raw_features(self, grasp: Tensor, plane: Tensor) -> Tensor:
         raw = grasp_features(grasp, plane, self.centre)
-        return (raw - self.feature_mean) / self.feature_std
+        if not self.args.finger_clearance:
+            return raw
+        geometry = finger_clearance_features(grasp, self.hull_planes, self.finger_points)
+        return torch.cat([raw, geometry], dim=1)
+
+    def features(self, grasp: Tensor, plane: Tensor) -> Tensor:
+        return (self.raw_features(grasp, plane) - self.feature_mean) / self.feature_std
 
     def logits_of_features(self, features: Tensor) -> Tensor:
         """Mean logit `(N,)` of the members on standardised features."""
@@ -386,6 +457,9 @@ class EvaluatorConfig:
     min_per_class: int = 10
     """Fewer successes (or failures) than this cannot make a classifier worth serving."""
     threads: int = 1
+    finger_clearance: bool = True
+    """Use the fingers' clearances to the object's hulls as features when the hulls are
+    given (GEOMETRY_FEATURE_NAMES)."""
 
 
 def default_evaluator_config() -> EvaluatorConfig:
@@ -555,18 +629,25 @@ def fit_evaluator(
     config: EvaluatorConfig | None = None,
     *,
     centre: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    hulls: tuple[FloatArray, ...] | None = None,
     progress: bool = False,
 ) -> EvaluatorResult:
     """Train, calibrate and measure an evaluator on `labelled` (see the module docstring).
     `centre` is the object's centre in F_obj (its centre of mass), the origin of the
-    distance features. Same data, config and seed -> same weights."""
+    distance features; with `hulls` (`ObjectModel.hulls`), the fingers' clearances to them
+    are features too (GEOMETRY_FEATURE_NAMES). Same data, config and seed -> same weights."""
     config = config or default_evaluator_config()
     check_trainable(labelled, config)
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     try:
-        return _fit(labelled, config, centre, progress)
+        planes = (
+            torch.tensor(hull_planes(hulls), dtype=torch.float32)
+            if hulls is not None and config.finger_clearance
+            else None
+        )
+        return _fit(labelled, config, centre, planes, progress)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -576,6 +657,7 @@ def _fit(
     labelled: LabelledSet,
     config: EvaluatorConfig,
     centre: tuple[float, float, float],
+    planes: Tensor | None,
     progress: bool,
 ) -> EvaluatorResult:
     started = time.perf_counter()
@@ -594,18 +676,23 @@ def _fit(
 
     torch.manual_seed(config.seed)
     centre_t = torch.tensor(centre, dtype=torch.float32)
-    with torch.no_grad():
-        raw = grasp_features(g_train, p_train, centre_t.reshape(1, 3))
-        mean, std = raw.mean(dim=0), raw.std(dim=0).clamp_min(FEATURE_STD_FLOOR)
     if config.activation not in ACTIVATIONS:
         raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}")
+    geometry = planes is not None
     args = EvaluatorArgs(
+        n_features=len(FEATURE_NAMES) + (len(GEOMETRY_FEATURE_NAMES) if geometry else 0),
         hidden_width=config.hidden_width,
         hidden_layers=config.hidden_layers,
         members=config.members,
         activation=config.activation,
+        finger_clearance=geometry,
     )
-    net = EvaluatorNet(args, centre_t, mean, std)
+    unscaled = torch.ones(args.n_features)
+    probe_net = EvaluatorNet(args, centre_t, 0 * unscaled, unscaled, planes)
+    with torch.no_grad():
+        raw = probe_net.raw_features(g_train, p_train)
+        mean, std = raw.mean(dim=0), raw.std(dim=0).clamp_min(FEATURE_STD_FLOOR)
+    net = EvaluatorNet(args, centre_t, mean, std, planes)
     with torch.no_grad():
         f_train, f_val = net.features(g_train, p_train), net.features(g_val, p_val)
     n_pos = float(y_train.sum())
@@ -770,7 +857,7 @@ def evaluator_metadata(
         "kind": MODEL_KIND,
         "metrics": metrics,
         "calibration": json.dumps(asdict(result.calibration)),
-        "features": json.dumps(list(FEATURE_NAMES)),
+        "features": json.dumps(list(result.args.feature_names)),
         "feature_centre": json.dumps(list(result.centre)),
         "outcomes_sha256": result.outcomes_sha256,
         "seed": str(result.config.seed),
@@ -779,6 +866,11 @@ def evaluator_metadata(
         "model_args": json.dumps(asdict(result.args)),
         "train_config": json.dumps(asdict(result.config)),
     }
+    if result.args.finger_clearance:
+        # The planes as the graph holds them (float32), for a server that computes the
+        # clearances itself (`service.ranking.compile_evaluator`): the export folds them
+        # into anonymous constants.
+        meta["hull_planes"] = json.dumps(result.model.net.hull_planes.tolist())
     if decoder_model_version is not None:
         meta["decoder_model_version"] = decoder_model_version
     return meta
@@ -887,7 +979,7 @@ def evaluator_card(
         },
         "data": result.data,
         "outcomes_sha256": result.outcomes_sha256,
-        "features": list(FEATURE_NAMES),
+        "features": list(result.args.feature_names),
         "feature_centre": list(result.centre),
         "seed": result.config.seed,
         "train_seconds": round(result.train_seconds, 2),
@@ -1029,6 +1121,18 @@ class DatabaseFit:
     result: EvaluatorResult
 
 
+def active_uses_finger_clearance(onnx: bytes | str | Path) -> bool:
+    """Whether an exported evaluator has the finger-clearance features (its metadata's
+    `features`); False when unreadable."""
+    from training.export import read_metadata
+
+    try:
+        features = json.loads(read_metadata(onnx).get("features", "[]"))
+    except (ValueError, RuntimeError, OSError):
+        return False
+    return isinstance(features, list) and GEOMETRY_FEATURE_NAMES[0] in features
+
+
 def fit_from_database(
     session: Session,
     object_id: str,
@@ -1040,9 +1144,14 @@ def fit_from_database(
     bytes (metadata `model_version`, default: the next evaluator version number). Raises
     `EvaluatorError` when the outcomes cannot make one (too few, one outcome only) and
     `LookupError` for an unknown object. Reads only: the caller registers the result in its
-    own transaction, so a long fit holds no write lock."""
+    own transaction, so a long fit holds no write lock.
+
+    A refit keeps the active evaluator's features: with or without the finger clearances
+    (`active_uses_finger_clearance`), so an automatic refit never changes what a request
+    costs; an object's first evaluator follows `config`."""
     import sqlalchemy as sa
 
+    from db.model_versions import active_version
     from db.models import ModelKind, ModelVersion, ObjectRecord
     from training.outcomes import labelled_from_database, outcome_count
 
@@ -1060,7 +1169,11 @@ def fit_from_database(
             )
         )
         model_version = str(int(latest or 0) + 1)
-    result = fit_evaluator(labelled, config, centre=obj.center_of_mass)
+    config = config or default_evaluator_config()
+    active = active_version(session, object_id, ModelKind.EVALUATOR)
+    if active is not None:
+        config = replace(config, finger_clearance=active_uses_finger_clearance(active.onnx))
+    result = fit_evaluator(labelled, config, centre=obj.center_of_mass, hulls=obj.hulls)
     created_at = datetime.now(UTC).replace(microsecond=0)
     metadata = evaluator_metadata(result, object_id, model_version, created_at)
     onnx = evaluator_onnx_bytes(result, metadata)

@@ -280,3 +280,31 @@ def test_an_evaluator_the_rewrite_does_not_know_is_served_as_exported() -> None:
     assert note is not None and "finger_spread" in note
     grasps, plane = random_grasps(20, 2), np.asarray(pulley_planes()[0])
     np.testing.assert_array_equal(scorer(grasps, plane), evaluator_scorer(session)(grasps, plane))
+
+
+def test_the_served_evaluator_computes_the_finger_clearances_as_the_exported_one() -> None:
+    # The shipped cinder block evaluator has the finger-clearance features.
+    path = EVALUATOR_ONNX.with_name("cinder_block.evaluator.onnx")
+    onnx_bytes = path.read_bytes()
+    meta = {p.key: p.value for p in onnx.load_from_string(onnx_bytes).metadata_props}
+    assert "finger_clearance_min_m" in meta["features"]
+    session = new_session(onnx_bytes)
+    plane = np.array([0.0, 0.0, 1.0, 0.04])
+    served, note = serving_scorer(onnx_bytes, session, new_session, [plane])
+    assert isinstance(served, ServedEvaluator) and note is None
+    # Grasps around the block, many with a finger in or at a wall: the clearances matter.
+    grasps = random_grasps(600, 4)
+    grasps[:, :3] *= 1.5
+    got, expected = served(grasps, plane), evaluator_scorer(session)(grasps, plane)
+    np.testing.assert_allclose(got, expected, atol=1e-5)
+    assert np.ptp(expected) > 0.5
+
+    # Without the planes in its metadata the rewrite cannot compute them: served as exported.
+    model = onnx.load_from_string(onnx_bytes)
+    kept = [p for p in model.metadata_props if p.key != "hull_planes"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    stripped = model.SerializeToString()
+    scorer, note = serving_scorer(stripped, new_session(stripped), new_session, [plane])
+    assert not isinstance(scorer, ServedEvaluator) and note is not None and "hull_planes" in note
+    np.testing.assert_allclose(scorer(grasps, plane), expected, atol=1e-6)

@@ -23,6 +23,7 @@ from db.model_versions import active_version
 from db.models import ModelKind
 from db.queue import add_candidates, complete_candidate
 from grasp import quaternion as quat
+from grasp.finger_clearance import finger_clearance_m, hull_planes
 from grasp.plane import signed_distance
 from grasp.vector import Grasp, approach_vectors
 from sim_worker.pool import fast_trial_config
@@ -34,8 +35,10 @@ from training.cli import main
 from training.dataset import primitives_from_arrays
 from training.evaluator import (
     FEATURE_NAMES,
+    GEOMETRY_FEATURE_NAMES,
     EvaluatorError,
     EvaluatorResult,
+    active_uses_finger_clearance,
     default_evaluator_config,
     enqueue_due_evaluator_jobs,
     evaluator_due,
@@ -66,6 +69,7 @@ from training.outcomes import (
 )
 
 ROOT = Path(__file__).resolve().parents[2]
+EVALUATORS = ROOT / "models_onnx"
 TABLE = (0.0, 0.0, 1.0, 0.02)
 """The synthetic object's table: 2 cm below its origin."""
 
@@ -237,6 +241,58 @@ def test_onnx_export_matches_torch_and_documents_itself(
     assert card["data"]["all"]["by_origin"]["near_miss"]["trials"] == 400
 
 
+def wall_set(n: int = 1500, seed: int = 0) -> tuple[LabelledSet, tuple[np.ndarray, ...]]:
+    """Downward grasps over a thin wall (a 12 mm plate standing on the table), labelled by
+    where the fingers are: success when no finger edge is more than 2 mm inside the wall,
+    as when a finger that lands on the wall pushes the part away. Hulls: the wall."""
+    rng = np.random.default_rng(seed)
+    wall = np.array([(x, y, z) for x in (-0.006, 0.006) for y in (-0.08, 0.08)
+                     for z in (-0.02, 0.1)])  # fmt: skip
+    position = np.column_stack(
+        [rng.uniform(-0.08, 0.08, n), rng.uniform(-0.05, 0.05, n), rng.uniform(0.1, 0.16, n)]
+    )
+    # Approach straight down, turned about the vertical by any angle.
+    yaw = rng.uniform(0.0, 2 * math.pi, n)
+    q = np.column_stack([np.cos(yaw / 2), np.sin(yaw / 2), np.zeros(n), np.zeros(n)])
+    theta = rng.choice([0.0, math.pi / 6, math.pi / 4, math.pi / 2], size=(n, 1))
+    grasps = np.concatenate([position, q, theta], axis=1)
+    clearance = finger_clearance_m(grasps, hull_planes([wall])).min(axis=1)
+    success = clearance > -0.002
+    labelled = labelled_from_arrays(
+        grasps, np.tile(TABLE, (n, 1)), success, origins=[SAMPLE] * n, source="wall"
+    )
+    return labelled, (wall,)
+
+
+def test_the_fingers_clearance_to_the_part_is_learnt_from_its_hulls(tmp_path: Path) -> None:
+    labelled, hulls = wall_set()
+    config = replace(default_evaluator_config(), max_epochs=150)
+    plain = fit_evaluator(labelled, replace(config, finger_clearance=False), hulls=hulls)
+    aware = fit_evaluator(labelled, config, hulls=hulls)
+    assert not plain.args.finger_clearance and aware.args.finger_clearance
+    # Where the fingers land relative to a thin wall is a sharp function of the pose that
+    # the plain features do not spell out; the clearances do.
+    assert aware.metrics["auc"] > 0.97
+    assert aware.metrics["auc"] > plain.metrics["auc"] + 0.03
+    # The graph's clearances are grasp.finger_clearance's, and its ONNX export agrees.
+    fresh, _ = wall_set(300, seed=3)
+    g = torch.tensor(fresh.grasps, dtype=torch.float32)
+    p = torch.tensor(fresh.planes, dtype=torch.float32)
+    net = aware.model.net
+    with torch.no_grad():
+        raw = net.raw_features(g, p).numpy()
+    expected = finger_clearance_m(fresh.grasps, hull_planes(hulls))
+    np.testing.assert_allclose(raw[:, len(FEATURE_NAMES) : -1], expected, atol=1e-6)
+    np.testing.assert_allclose(raw[:, -1], expected.min(axis=1), atol=1e-6)
+    exported = export_evaluator(aware, tmp_path / "wall.evaluator.onnx", "wall")
+    meta = read_metadata(exported.path)
+    assert json.loads(meta["features"]) == [*FEATURE_NAMES, *GEOMETRY_FEATURE_NAMES]
+    session = ort.InferenceSession(str(exported.path), providers=["CPUExecutionProvider"])
+    feeds = {"grasp": fresh.grasps.astype(np.float32), "plane": fresh.planes.astype(np.float32)}
+    (got,) = session.run(["score"], feeds)
+    np.testing.assert_allclose(got, aware.score(fresh.grasps, fresh.planes), atol=1e-5)
+
+
 # ---------------------------------------------------------------------- labelled sets
 
 
@@ -343,9 +399,11 @@ def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str
             assert enqueue_due_evaluator_jobs(session, min_new=200) == []  # one is pending
 
         with sessions() as session:
-            fit = fit_from_database(session, "box")
+            plain = replace(default_evaluator_config(), finger_clearance=False)
+            fit = fit_from_database(session, "box", plain)
         assert fit.outcome_count == 270 and fit.result.metrics["n_test"] >= 50
         assert read_metadata(fit.onnx)["model_version"] == "1"
+        assert not fit.result.args.finger_clearance
         with sessions.begin() as session:
             row = register_evaluator(
                 session, "box", fit.onnx, fit.metrics, outcome_count=fit.outcome_count
@@ -357,6 +415,12 @@ def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str
             assert row.active and row.notes.startswith("activated")
             assert refused.version == 2 and not refused.active
             assert "auc 0.55 < 0.7" in refused.notes
+        with sessions() as session:
+            # A refit keeps the active version's features (the default would add the finger
+            # clearances to the box's hulls): an automatic refit never changes the cost.
+            refit = fit_from_database(session, "box")
+            assert not refit.result.args.finger_clearance
+            assert active_uses_finger_clearance(EVALUATORS / "cinder_block.evaluator.onnx")
         with sessions.begin() as session:
             assert not evaluator_due(session, "box", min_new=5)
             for cid in ids2:
