@@ -226,6 +226,10 @@ def add_onboard_parser(commands: Any) -> None:
                          default=defaults.calibrate_rounds, metavar="R",
                          help="calibration rounds, each --calibrate validated samples and an "
                          f"evaluator refit (default {defaults.calibrate_rounds})")
+    onboard.add_argument("--calibrate-budget-min", type=_positive_float,
+                         default=defaults.calibrate_budget_s / 60.0, metavar="M",
+                         help="start no calibration round after this many minutes of "
+                         f"calibration (default {defaults.calibrate_budget_s / 60.0:g})")
     onboard.add_argument("--evaluator-wait-s", type=_positive_float,
                          default=defaults.evaluator_wait_s, metavar="S",
                          help="how long calibration waits for the evaluator before sampling "
@@ -284,6 +288,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         min_score=args.min_score,
         calibrate_trials=args.calibrate_trials,
         calibrate_rounds=args.calibrate_rounds,
+        calibrate_budget_s=60.0 * args.calibrate_budget_min,
         evaluator_wait_s=args.evaluator_wait_s,
         timeout_s=60.0 * args.timeout_min,
     )

@@ -20,7 +20,9 @@ service. The stages, each timed:
    the API serves an evaluator fit on all of them; if that fit is refused by its gates or
    does not come within `evaluator_wait_s`, the evaluator served before (of the seeding
    trials) ranks, or sampling stays unranked (the report's `ranked` and
-   `evaluator_version` say which). With `calibrate_trials` 0 the stage is skipped.
+   `evaluator_version` say which). That is one round; there are up to `calibrate_rounds`,
+   each ranked by the evaluator the round before made, until `calibrate_budget_s` is spent
+   (the report's `calibration` lists them). With `calibrate_trials` 0 the stage is skipped.
 5. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
    stable pose, `request_n` per request (seeded `seed`, `seed + 1`, ... or unseeded), with
    `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
@@ -84,6 +86,7 @@ REPORT_KEYS = (
     "min_score",
     "reasons",
     "sim_versions",
+    "calibration",
 )
 """The keys of the JSON line, in order."""
 
@@ -118,10 +121,15 @@ class OnboardConfig:
     calibrate_trials: int = 300
     """Validated samples a calibration round adds to what the evaluator is fit on (0: no
     calibrate stage)."""
-    calibrate_rounds: int = 3
-    """Calibration rounds: each samples `calibrate_trials` grasps as the service serves them
-    (ranked by the evaluator of the round before, from the second on: its mistakes are the
-    hard negatives the next fit learns from), waits for their outcomes and for the refit."""
+    calibrate_rounds: int = 16
+    """Calibration rounds at most: each samples `calibrate_trials` grasps as the service
+    serves them (ranked by the evaluator of the round before, from the second on: its
+    mistakes are the hard negatives the next fit learns from), waits for their outcomes and
+    for the refit. On the mug (`assets/unseen.py`), 3 rounds served 0.795 and 8 rounds
+    0.865 of 400 measured grasps."""
+    calibrate_budget_s: float = 720.0
+    """No calibration round starts when the stage has run this long, or when the round
+    before took longer than what is left of it: onboarding stays well within 20 minutes."""
     calibrate_seed: int = 1_000_000
     """Seed of the first calibration request (+1 for each next one): apart from `seed`, so
     the measured grasps are not the calibration grasps again."""
@@ -168,6 +176,9 @@ class OnboardReport:
     reasons: dict[str, int] = field(default_factory=dict)
     """Trial outcome reasons of the served grasps (`failed` for validations that errored)."""
     sim_versions: list[str] = field(default_factory=list)
+    calibration: list[dict[str, Any]] = field(default_factory=list)
+    """Per calibration round: grasps served and succeeded, whether they were ranked, and the
+    round's seconds (its trials and the refit after them)."""
 
     def line(self) -> dict[str, Any]:
         out = {
@@ -189,6 +200,7 @@ class OnboardReport:
             "min_score": self.min_score,
             "reasons": dict(sorted(self.reasons.items())),
             "sim_versions": self.sim_versions,
+            "calibration": self.calibration,
         }
         assert tuple(out) == REPORT_KEYS
         return out
@@ -357,7 +369,17 @@ class Onboarding:
         per_pose = [cfg.calibrate_trials // poses + (i < cfg.calibrate_trials % poses)
                     for i in range(poses)]
         labelled = self.seed_outcomes
+        stage_started = time.monotonic()
+        last_round_s = 0.0
         for round_ in range(max(1, cfg.calibrate_rounds)):
+            spent = time.monotonic() - stage_started
+            if round_ and spent + last_round_s > cfg.calibrate_budget_s:
+                log.info(
+                    "calibrate: %d rounds in %.0f s; another would pass the %.0f s budget",
+                    round_, spent, cfg.calibrate_budget_s,
+                )
+                break
+            round_started = time.monotonic()
             before = labelled
             first_seed = None if cfg.seed is None else cfg.calibrate_seed + 10_000 * round_
             queued, ranked, _short = self._request_validated(
@@ -374,9 +396,18 @@ class Onboarding:
                 "calibrate round %d: %d of %d succeeded; waiting for the evaluator",
                 round_ + 1, wins, len(records),
             )
+            entry: dict[str, Any] = {
+                "round": round_ + 1,
+                "served": len(records),
+                "succeeded": wins,
+                "ranked": ranked,
+            }
+            self.report.calibration.append(entry)
             # The trainer refits once HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES new outcomes are in,
             # possibly before the last of this round's: any fit that includes some of them.
             evaluator = self._wait_evaluator(obj.id, before + 1)
+            last_round_s = time.monotonic() - round_started
+            entry["seconds"] = round(last_round_s, 1)
             if evaluator is None:
                 return
             self.report.evaluator_version = evaluator.version

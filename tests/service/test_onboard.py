@@ -157,6 +157,9 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         assert len(lines) == 1, done.stdout
         report = json.loads(lines[0])
         assert tuple(report) == REPORT_KEYS
+        [calibration] = report["calibration"]  # --calibrate-rounds 1
+        assert calibration["round"] == 1 and calibration["served"] == 90
+        assert 0 <= calibration["succeeded"] <= 90 and calibration["seconds"] > 0.0
         # Progress was shown: the stages and the bars went to stderr.
         for stage in STAGES:
             assert f"stage {stage} done" in done.stderr
