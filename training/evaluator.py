@@ -116,6 +116,18 @@ class EvaluatorError(RuntimeError):
 # --------------------------------------------------------------------------- features
 
 
+def _grip_axis(grasp: Tensor, axis: int) -> Tensor:
+    """`(N, 3)`: the x (0), y (1) or approach (2) axis of F_grip in F_obj, from the grasps'
+    quaternions (normalised here)."""
+    q = grasp[:, 3:7] / torch.linalg.vector_norm(grasp[:, 3:7], dim=1, keepdim=True).clamp_min(1e-9)
+    x, y, z, w = q[:, 0:1], q[:, 1:2], q[:, 2:3], q[:, 3:4]
+    if axis == 0:
+        return torch.cat([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], dim=1)
+    if axis == 1:
+        return torch.cat([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], dim=1)
+    return torch.cat([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=1)
+
+
 def grasp_features(grasp: Tensor, plane: Tensor, centre: Tensor) -> Tensor:
     """`(N, 8)` grasps and `(N, 4)` planes (F_obj) -> `(N, len(FEATURE_NAMES))` features.
 
@@ -123,10 +135,7 @@ def grasp_features(grasp: Tensor, plane: Tensor, centre: Tensor) -> Tensor:
     the exported graph. The quaternion and the plane normal are normalised here.
     """
     position = grasp[:, 0:3]
-    q = grasp[:, 3:7] / torch.linalg.vector_norm(grasp[:, 3:7], dim=1, keepdim=True).clamp_min(1e-9)
-    x, y, z, w = q[:, 0:1], q[:, 1:2], q[:, 2:3], q[:, 3:4]
-    x_axis = torch.cat([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], dim=1)
-    approach = torch.cat([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=1)
+    x_axis, approach = _grip_axis(grasp, 0), _grip_axis(grasp, 2)
     spread = grasp[:, 7:8] / SPREAD_SCALE_RAD
     norm = torch.linalg.vector_norm(plane[:, 0:3], dim=1, keepdim=True).clamp_min(1e-9)
     normal = plane[:, 0:3] / norm
@@ -153,11 +162,7 @@ def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> 
     """`(N, 4)`: `grasp.finger_clearance.finger_clearance_m` of each finger and their minimum,
     in torch ops that export to ONNX. `planes` is `hull_planes(...)` `(H, F, 4)`; `points`
     stacks `point_coefficients()` as `(3, P, 3)` (A, B, C)."""
-    q = grasp[:, 3:7] / torch.linalg.vector_norm(grasp[:, 3:7], dim=1, keepdim=True).clamp_min(1e-9)
-    x, y, z, w = q[:, 0:1], q[:, 1:2], q[:, 2:3], q[:, 3:4]
-    x_axis = torch.cat([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], dim=1)
-    y_axis = torch.cat([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], dim=1)
-    approach = torch.cat([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], dim=1)
+    x_axis, y_axis, approach = (_grip_axis(grasp, axis) for axis in range(3))
     theta = grasp[:, 7:8].unsqueeze(2)  # (N, 1, 1)
     local = points[0] + torch.cos(theta) * points[1] + torch.sin(theta) * points[2]  # (N, P, 3)
     world = (
@@ -171,6 +176,21 @@ def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> 
     per_point = signed.reshape(-1, points.shape[1], h, f).amax(dim=3).amin(dim=2)
     per_finger = per_point.reshape(-1, 3, POINTS_PER_FINGER).amin(dim=2).clamp_max(CLEARANCE_CAP_M)
     return torch.cat([per_finger, per_finger.amin(dim=1, keepdim=True)], dim=1)
+
+
+def raw_features(
+    grasp: Tensor,
+    plane: Tensor,
+    centre: Tensor,
+    planes: Tensor | None = None,
+    points: Tensor | None = None,
+) -> Tensor:
+    """The unstandardised features: `grasp_features`, then, with the hulls' `planes` and
+    the finger `points`, `finger_clearance_features` (GEOMETRY_FEATURE_NAMES)."""
+    base = grasp_features(grasp, plane, centre)
+    if planes is None or points is None:
+        return base
+    return torch.cat([base, finger_clearance_features(grasp, planes, points)], dim=1)
 
 
 # ------------------------------------------------------------------------------ model
@@ -245,11 +265,9 @@ class EvaluatorNet(nn.Module):
         self.members = nn.ModuleList([_mlp(args) for _ in range(args.members)])
 
     def raw_features(self, grasp: Tensor, plane: Tensor) -> Tensor:
-        raw = grasp_features(grasp, plane, self.centre)
         if not self.args.finger_clearance:
-            return raw
-        geometry = finger_clearance_features(grasp, self.hull_planes, self.finger_points)
-        return torch.cat([raw, geometry], dim=1)
+            return raw_features(grasp, plane, self.centre)
+        return raw_features(grasp, plane, self.centre, self.hull_planes, self.finger_points)
 
     def features(self, grasp: Tensor, plane: Tensor) -> Tensor:
         return (self.raw_features(grasp, plane) - self.feature_mean) / self.feature_std
@@ -687,10 +705,9 @@ def _fit(
         activation=config.activation,
         finger_clearance=geometry,
     )
-    unscaled = torch.ones(args.n_features)
-    probe_net = EvaluatorNet(args, centre_t, 0 * unscaled, unscaled, planes)
     with torch.no_grad():
-        raw = probe_net.raw_features(g_train, p_train)
+        points = None if planes is None else _point_tensor()
+        raw = raw_features(g_train, p_train, centre_t.reshape(1, 3), planes, points)
         mean, std = raw.mean(dim=0), raw.std(dim=0).clamp_min(FEATURE_STD_FLOOR)
     net = EvaluatorNet(args, centre_t, mean, std, planes)
     with torch.no_grad():
