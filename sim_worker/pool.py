@@ -686,7 +686,14 @@ class SimWorker:
                 with self.sessions.begin() as session:
                     self._write(session, write)
             except DATABASE_ERRORS as exc:
-                if not block:
+                if not block:  # the batch goes on; the next trial's write or the end retries
+                    log.warning(
+                        "%s: database unavailable (writing %d result(s): %s); keeping them "
+                        "for after the next trial",
+                        self.worker_id,
+                        len(pending),
+                        describe_error(exc),
+                    )
                     return
                 if self.stop.is_set():
                     now = time.monotonic()
