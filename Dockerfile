@@ -22,7 +22,7 @@ RUN useradd --create-home --uid 10001 hgg
 WORKDIR /app
 # Source and data the processes read at run time: the bundled assets (demo objects and
 # primitives) and the committed decoders. Editable installs keep `assets/` beside the code.
-COPY pyproject.toml README.md ./
+COPY pyproject.toml constraints.txt README.md ./
 COPY grasp/ grasp/
 COPY db/ db/
 COPY service/ service/
@@ -33,7 +33,7 @@ COPY models_onnx/ models_onnx/
 
 # ---- the API -----------------------------------------------------------------------------
 FROM base AS api
-RUN pip install -e . && rm -rf service/web/node_modules
+RUN pip install -c constraints.txt -e . && rm -rf service/web/node_modules
 COPY --from=web /web/dist/ service/web/dist/
 USER hgg
 # Bound to all interfaces, so the service refuses to start without API tokens
@@ -49,7 +49,7 @@ FROM base AS worker
 # torch is pinned to the CPU build (the wheel index keeps the image small); the rest of the
 # [train] and [sim] extras come from PyPI.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
-    && pip install -e '.[train,sim]'
+    && pip install -c constraints.txt -e '.[train,sim]'
 USER hgg
 # Workers hold no port: healthy means the database answers at the models' schema.
 HEALTHCHECK --interval=30s --timeout=20s --start-period=60s --retries=3 \

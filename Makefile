@@ -1,6 +1,6 @@
 # The two commands of the quick start are `make run` and `make test`; both install what is
-# missing first. `make install` is idempotent: it redoes the venv only when pyproject.toml
-# changes, and the system packages only when they are missing.
+# missing first. `make install` is idempotent: it redoes the venv only when pyproject.toml or
+# constraints.txt (the pinned versions) change, and the system packages only when missing.
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -12,10 +12,10 @@ export PYOPENGL_PLATFORM ?= egl
 
 install: $(STAMP) system-deps web
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[train,sim,dev]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[train,sim,dev]'
 	touch $(STAMP)
 
 # MuJoCo renders offscreen on the CPU through EGL (Mesa).

@@ -160,3 +160,30 @@ def test_dockerfile_targets_and_commands_match_compose(
     pyproject = (ROOT / "pyproject.toml").read_text()
     (torch_pin,) = re.findall(r"torch==[\d.]+", text)
     assert f'"{torch_pin}"' in pyproject  # the image installs the project's torch
+
+
+def test_every_install_takes_the_pinned_versions_and_they_pin_every_dependency() -> None:
+    """The Makefile and each image install with `-c constraints.txt`, which the image copies
+    in first, and the file names a version for every dependency pyproject.toml lists."""
+    import tomllib
+
+    dockerfile = DOCKERFILE.read_text()
+    installs = re.findall(r"pip install [^&\n]*-e [^&\n]*", dockerfile)
+    assert len(installs) == 2 and all("-c constraints.txt" in line for line in installs)
+    copy_line = next(line for line in dockerfile.splitlines() if "pyproject.toml" in line)
+    assert copy_line.startswith("COPY") and "constraints.txt" in copy_line
+    makefile = (ROOT / "Makefile").read_text()
+    assert "-c constraints.txt -e '.[train,sim,dev]'" in makefile
+    pinned = {}
+    for line in (ROOT / "constraints.txt").read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, version = line.split("==")
+            pinned[re.sub(r"[-_.]+", "-", name).lower()] = version
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    wanted = list(project["dependencies"])
+    for extra in project["optional-dependencies"].values():
+        wanted += extra
+    bare = (re.split(r"[<>=!~\[; ]", w, maxsplit=1)[0] for w in wanted)
+    names = {re.sub(r"[-_.]+", "-", name).lower() for name in bare}
+    assert names - set(pinned) == set()
+    assert pinned["torch"] == "2.13.0"
