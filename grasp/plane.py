@@ -33,10 +33,7 @@ def normalize_plane(plane: ArrayLike) -> FloatArray:
         raise PlaneError(f"table plane must have 4 numbers [a, b, c, d], got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise PlaneError("table plane has a NaN or infinite value")
-    norm = float(np.linalg.norm(arr[:3]))
-    if norm < 1e-9:
-        raise PlaneError("table plane normal (a, b, c) is zero")
-    return arr / norm
+    return normalize_planes(arr[None, :])[0]
 
 
 def normalize_planes(planes: ArrayLike) -> FloatArray:
@@ -46,10 +43,17 @@ def normalize_planes(planes: ArrayLike) -> FloatArray:
         raise PlaneError(f"table planes must be (N, 4), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise PlaneError("table plane has a NaN or infinite value")
-    norm = np.linalg.norm(arr[:, :3], axis=1, keepdims=True)
+    # The norm of a scaled-down normal: a normal of 1e300 has a norm, not an overflow.
+    scale = np.max(np.abs(arr[:, :3]), axis=1, keepdims=True)
+    safe = np.where(scale > 0.0, scale, 1.0)
+    norm = np.linalg.norm(arr[:, :3] / safe, axis=1, keepdims=True) * scale
     if np.any(norm < 1e-9):
         raise PlaneError("table plane normal (a, b, c) is zero")
-    return arr / norm
+    with np.errstate(over="ignore"):
+        out = (arr / safe) / (norm / safe)
+    if not np.all(np.isfinite(out)):
+        raise PlaneError("table plane offset d is too large for its normal (|d| / |n| overflows)")
+    return np.asarray(out, dtype=np.float64)
 
 
 def signed_distance(plane: ArrayLike, points: ArrayLike) -> FloatArray:

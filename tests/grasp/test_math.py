@@ -109,11 +109,20 @@ def test_planes_close_tells_offsets_apart(plane: np.ndarray, shift: float) -> No
         ([0.0, 0.0, 0.0, 1.0], "zero"),
         ([0.0, float("nan"), 1.0, 0.0], "NaN"),
         ([0.0, 0.0, 1.0], "4 numbers"),
+        ([1e-5, 0.0, 0.0, 1e308], "too large"),
     ],
 )
 def test_unusable_planes_are_refused(plane: list[float], message: str) -> None:
     with pytest.raises(PlaneError, match=message):
         normalize_plane(plane)
+
+
+def test_a_huge_normal_is_scaled_not_overflowed() -> None:
+    # Found by schemathesis: a normal of 1e308 overflowed the norm to inf, the plane became
+    # all zeros and a later check raised outside the request's validation (a 500).
+    np.testing.assert_allclose(normalize_plane([1e308, 1e308, 0.0, 0.0]),
+                               [2**-0.5, 2**-0.5, 0.0, 0.0])  # fmt: skip
+    np.testing.assert_allclose(normalize_plane([0.0, 0.0, -2.0, 0.03]), [0.0, 0.0, -1.0, 0.015])
 
 
 # ----------------------------------------------------------------------------- quaternions
