@@ -114,6 +114,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         rank_oversample=settings.rank_oversample,
         min_distance_m=settings.rank_min_distance_m,
         min_angle_deg=settings.rank_min_angle_deg,
+        anchor_share=settings.anchor_share,
+        anchor_sigma=settings.anchor_sigma,
+        spread_min_score=settings.rank_spread_min_score if settings.rank_spread else None,
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)

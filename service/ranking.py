@@ -13,6 +13,16 @@ The sampler over-samples the decoder, scores every candidate with the object's e
    first, after the distinct ones (n is what the cell asked for; the detail says how many
    are near-copies).
 
+Spread over grasp types: when the candidates were drawn around the primitives' latent
+anchors (`service.anchors`) the sampler passes each one's anchor (`groups`) and an order to
+visit the anchors in (`group_order`, drawn per request). Step 2 then first takes, anchor by
+anchor in that order, the best candidate of each anchor that scores at least
+`spread_min_score`, and only then the rest best first. Best first alone returns the same
+few grasp types to every request (the pulley's 200 served grasps came near 0.55 of its
+primitives, its candidates near 0.96); visiting the types in a random order keeps every
+pick above the floor and spreads the answers of successive requests over the object. The
+answer is still ordered by score, best first.
+
 Without scores (no evaluator) `select` keeps the first n in the sampler's order: unranked.
 """
 
@@ -85,10 +95,15 @@ def select(
     min_distance_m: float = DEFAULT_MIN_DISTANCE_M,
     min_angle_deg: float = DEFAULT_MIN_ANGLE_DEG,
     fill: bool = True,
+    groups: ArrayLike | None = None,
+    group_order: ArrayLike | None = None,
+    spread_min_score: float | None = None,
 ) -> Selection:
     """Choose up to `n` of the `(N, 8)` canonical `grasps` by `scores` (see the module doc).
 
-    `fill=False` returns only distinct grasps, possibly fewer than n.
+    `fill=False` returns only distinct grasps, possibly fewer than n. `groups` `(N,)` (an
+    anchor per candidate, -1 for none), `group_order` (the anchors in the order to visit)
+    and `spread_min_score` together spread the picks over the anchors.
     """
     arr = np.asarray(grasps, dtype=np.float64).reshape(-1, 8)
     total = arr.shape[0]
@@ -107,6 +122,10 @@ def select(
         below = int((~passing).sum())
         order = order[passing]
 
+    spread = groups is not None and group_order is not None and spread_min_score is not None
+    if groups is not None and group_order is not None and spread_min_score is not None:
+        order = _spread_order(order, s, np.asarray(groups), np.asarray(group_order),
+                              spread_min_score)  # fmt: skip
     picks, passed_over = _greedy_distinct(
         arr[order], n, min_distance_m=min_distance_m, min_angle_deg=min_angle_deg
     )
@@ -116,7 +135,29 @@ def select(
         picks = np.concatenate([picks, extra])
         near_copies = int(extra.size)
     indices = order[picks] if picks.size else np.empty(0, np.int64)
+    if spread and indices.size:  # best first; the fill stays after the distinct picks
+        distinct = indices[: indices.size - near_copies]
+        distinct = distinct[np.argsort(-s[distinct], kind="stable")]
+        indices = np.concatenate([distinct, indices[distinct.size :]])
     return Selection(indices.astype(np.int64), n, total, below, near_copies, True)
+
+
+def _spread_order(
+    order: IntArray, scores: FloatArray, groups: IntArray, group_order: IntArray, floor: float
+) -> IntArray:
+    """`order` (candidates best first) with each group's best candidate scoring at least
+    `floor` moved to the front, groups in `group_order`."""
+    g = groups.reshape(-1)[order]
+    eligible = (g >= 0) & (scores[order] >= floor)
+    # The first eligible position of each group in `order` is its best candidate.
+    ids, first = np.unique(g[eligible], return_index=True)
+    best = np.flatnonzero(eligible)[first]
+    rank_of = {int(group): i for i, group in enumerate(np.asarray(group_order).reshape(-1))}
+    visit = sorted(range(ids.size), key=lambda i: rank_of.get(int(ids[i]), len(rank_of)))
+    front = best[visit]
+    rest = np.ones(order.size, dtype=bool)
+    rest[front] = False
+    return np.concatenate([order[front], order[rest]]).astype(np.int64)
 
 
 NEAR_BLOCK_ENTRIES = 1 << 16

@@ -36,8 +36,9 @@ from numpy.typing import NDArray
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
-from db.models import ModelKind, ModelVersion, ObjectRecord, utcnow
+from db.models import ModelKind, ModelVersion, ObjectRecord, Primitive, utcnow
 from service import pipeline
+from service.anchors import latent_anchors
 from service.ranking import check_evaluator, serving_scorer
 
 log = logging.getLogger(__name__)
@@ -89,6 +90,11 @@ class LoadedModel:
     """Evaluators: `(grasps (N, 8), plane (4,)) -> P(success) (N,)` for the sampler."""
     _terms: dict[bytes, pipeline.TableTerms] = field(default_factory=dict, repr=False)
     """Table plane bytes -> its terms (`table_terms`), filled as planes are used."""
+    anchors: Mapping[int, NDArray[np.float32]] = field(default_factory=dict, repr=False)
+    """Decoders: stable pose -> the latents of its primitives (`service.anchors`), around
+    which the sampler draws; empty without primitives."""
+    anchor_sigma: float = 0.0
+    """Decoders with anchors: the standard deviation of the draws around them."""
 
     def decode(self, z: NDArray[np.float32], planes: NDArray[np.float32]) -> FloatArray:
         """`(N, n)` latents and `(N, 4)` planes -> `(N, 8)` grasps (float64)."""
@@ -151,8 +157,11 @@ def load_decoder(
     version: int,
     sha256: str,
     planes: Mapping[int, FloatArray],
+    primitives: tuple[FloatArray, list[int | None]] | None = None,
 ) -> LoadedModel:
-    """Build and warm a decoder session; `ModelLoadError` says what is wrong with it."""
+    """Build and warm a decoder session, and find the latent anchors of `primitives`
+    (`(m, 12)` rows `x .. theta a b c d` and their stable poses) when given;
+    `ModelLoadError` says what is wrong with it."""
     import onnxruntime as ort
 
     started = time.perf_counter()
@@ -193,6 +202,9 @@ def load_decoder(
         load_seconds=0.0,
     )
     _warm(model)
+    if primitives is not None and primitives[0].shape[0]:
+        anchors, sigma = latent_anchors(model, primitives[0], primitives[1])
+        model = replace(model, anchors=anchors, anchor_sigma=sigma)
     return _with_load_time(model, time.perf_counter() - started)
 
 
@@ -434,12 +446,31 @@ class ModelRegistry:
             metadata = session.scalar(
                 sa.select(ObjectRecord.metadata_json).where(ObjectRecord.id == row.object_id)
             )
+            primitives = (
+                session.scalars(
+                    sa.select(Primitive)
+                    .where(Primitive.object_id == row.object_id)
+                    .order_by(Primitive.id)
+                ).all()
+                if row.kind == ModelKind.DECODER.value
+                else []
+            )
+            rows = (
+                np.stack([p.vector() for p in primitives]) if primitives else np.empty((0, 12))
+            )
+            poses = [p.stable_pose for p in primitives]
         if onnx is None or metadata is None:
             raise ModelLoadError("the version or its object vanished while loading")
+        planes = stable_planes(metadata)
+        if row.kind == ModelKind.DECODER.value:  # its anchors are the object's primitives
+            return load_decoder(
+                onnx,
+                object_id=row.object_id,
+                version=row.version,
+                sha256=row.sha256,
+                planes=planes,
+                primitives=(rows, poses),
+            )
         return LOADERS[row.kind](
-            onnx,
-            object_id=row.object_id,
-            version=row.version,
-            sha256=row.sha256,
-            planes=stable_planes(metadata),
+            onnx, object_id=row.object_id, version=row.version, sha256=row.sha256, planes=planes
         )

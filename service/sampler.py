@@ -3,9 +3,14 @@
 1. The table plane: the object's stored plane of `stable_pose`, or `table_plane` normalised
    by `grasp.plane` (a zero or non-finite normal is a 422); a given plane that matches a
    stable pose is reported as that pose, and both may be given when they agree.
-2. `z ~ N(0, I)` from `numpy.random.default_rng(seed)`: the same seed, model and request
-   give the same grasps. Without a seed, the latents come from this thread's pool of
-   standard normals (`_LatentPool`): fresh draws for every request, drawn in bulk.
+2. The latents: on a stable pose whose primitives the decoder has anchors for
+   (`service.anchors`), `anchor_share` of them are an anchor drawn uniformly plus
+   `anchor_sigma * N(0, I)` (the decoder's own unless configured): around the grasps the
+   decoder learned, not in the prior's holes between grasp types; the rest, and all of
+   them on other planes, are
+   `z ~ N(0, I)`. Draws come from `numpy.random.default_rng(seed)`: the same seed, model
+   and request give the same grasps. Without a seed, they come from this thread's pool
+   (`_LatentPool`): fresh draws for every request, drawn in bulk.
 3. Decode, then make every grasp canonical (unit quaternion, `qw >= 0`, spread clamped to
    [0, pi/2]), and
 4. drop grasps whose open hand goes through the table at the grasp or pre-grasp pose
@@ -17,7 +22,9 @@
 5. Ranking: with a `scorer` (the object's evaluator, `service.ranking.evaluator_scorer`)
    the rounds collect `rank_oversample * n` candidates instead of n, every one is scored,
    and `service.ranking.select` keeps the best n that reach `min_score`, passing over
-   near-copies of better ones (`min_distance_m`, `min_angle_deg`). Without one, grasps are
+   near-copies of better ones (`min_distance_m`, `min_angle_deg`), and first spreads them
+   over the anchors (each one's best above `spread_min_score`, the anchors in an order
+   drawn from the request's seed). Without one, grasps are
    returned in decoding order with `score` None and `ranked` False.
 """
 
@@ -57,6 +64,17 @@ LATENT_POOL_SIZE = 1 << 16
 one draw serves about 900 requests of n = 32 with 3 latents."""
 
 
+DEFAULT_ANCHOR_SHARE = 1.0
+"""Measured on the pulley (README): around its anchors with a standard deviation of 0.05
+its decoded grasps succeed 0.74 against 0.52 from the prior (0.58 with 0.2, 0.53 with 0.4);
+the successes cover 0.98 of its primitives at a median 4.3 mm from the nearest."""
+
+
+DEFAULT_SPREAD_MIN_SCORE = 0.8
+"""Measured on the pulley (README): its served grasps' coverage 0.62 best first, 0.80 with
+this floor at 98.5 % success (0.83 at 97.5 % with 0.7, 0.75 at 98.5 % with 0.9)."""
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
     oversample: float = 1.5
@@ -65,6 +83,14 @@ class SamplerConfig:
     """With an evaluator, candidates scored per grasp returned (the ranking's choice)."""
     min_distance_m: float = DEFAULT_MIN_DISTANCE_M
     min_angle_deg: float = DEFAULT_MIN_ANGLE_DEG
+    anchor_share: float = DEFAULT_ANCHOR_SHARE
+    """Share of the latents drawn around the primitives' anchors (where there are any)."""
+    anchor_sigma: float | None = None
+    """Standard deviation of those draws around their anchor, in latent units; None: the
+    decoder's own (`service.anchors.anchor_sigma`)."""
+    spread_min_score: float | None = DEFAULT_SPREAD_MIN_SCORE
+    """Ranked answers visit the anchors in a random order and take each one's best
+    candidate scoring at least this first (`service.ranking`); None: best first only."""
 
 
 def default_sampler_config() -> SamplerConfig:
@@ -182,15 +208,57 @@ class _LatentPool:
         start, self._next = self._next, self._next + count
         return self._values[start : self._next].reshape(rows, columns)
 
+    def indices(self, high: int, size: int) -> NDArray[np.int64]:
+        return self._rng.integers(0, high, size)
+
+    def permutation(self, size: int) -> NDArray[np.int64]:
+        return self._rng.permutation(size)
+
 
 _POOLS = threading.local()
 
 
-def _unseeded_latents(rows: int, columns: int) -> NDArray[np.float32]:
+def _pool() -> _LatentPool:
     pool: _LatentPool | None = getattr(_POOLS, "pool", None)
     if pool is None:
         pool = _POOLS.pool = _LatentPool()
-    return pool.take(rows, columns)
+    return pool
+
+
+def _unseeded_latents(rows: int, columns: int) -> NDArray[np.float32]:
+    return _pool().take(rows, columns)
+
+
+def _latents(
+    model: LoadedModel,
+    table: TablePlane,
+    rows: int,
+    rng: np.random.Generator | None,
+    config: SamplerConfig,
+) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
+    """`(rows, n)` latents of one decode round (the module doc's step 2) and the anchor each
+    was drawn around (-1: the prior)."""
+    n = model.latent_size
+    z = (
+        rng.standard_normal((rows, n), dtype=np.float32)
+        if rng is not None
+        else _unseeded_latents(rows, n)
+    )
+    anchors = model.anchors.get(table.stable_pose) if table.stable_pose is not None else None
+    around = round(rows * config.anchor_share) if anchors is not None else 0
+    groups = np.full(rows, -1, dtype=np.int64)
+    if around == 0 or anchors is None or anchors.shape[0] == 0:
+        return z, groups
+    pick = (
+        rng.integers(0, anchors.shape[0], around)
+        if rng is not None
+        else _pool().indices(anchors.shape[0], around)
+    )
+    z = z.copy()  # the pool's slice is not ours to write
+    sigma = config.anchor_sigma if config.anchor_sigma is not None else model.anchor_sigma
+    z[:around] = anchors[pick] + np.float32(sigma) * z[:around]
+    groups[:around] = pick
+    return z, groups
 
 
 def sample(
@@ -210,6 +278,7 @@ def sample(
     rng = np.random.default_rng(seed) if seed is not None else None
     terms = model.table_terms(table.plane)
     kept: list[FloatArray] = []
+    kept_groups: list[NDArray[np.int64]] = []
     n_kept = decoded = passed = rounds = 0
     target = n if scorer is None else max(n, math.ceil(n * config.rank_oversample))
     while n_kept < target and rounds < config.max_rounds:
@@ -220,19 +289,19 @@ def sample(
             rate = max(passed / decoded, MIN_PASS_RATE)
             batch = math.ceil(missing / rate * ROUND_MARGIN)
         batch = min(max(batch, missing), MAX_DECODE_BATCH)
-        z = (
-            rng.standard_normal((batch, model.latent_size), dtype=np.float32)
-            if rng is not None
-            else _unseeded_latents(batch, model.latent_size)
-        )
+        z, groups = _latents(model, table, batch, rng, config)
         rows, clear = model.sample_rows(z, terms)
         good = rows[clear]
         kept.append(good)
+        kept_groups.append(groups[clear])
         n_kept += good.shape[0]
         decoded += batch
         passed += good.shape[0]
         rounds += 1
     rows = (kept[0] if len(kept) == 1 else np.concatenate(kept))[:target]
+    row_groups = (kept_groups[0] if len(kept_groups) == 1 else np.concatenate(kept_groups))[
+        :target
+    ]
     notes: list[str] = []
     if rows.shape[0] < n:
         notes.append(
@@ -248,6 +317,14 @@ def sample(
             if grasps.shape[0]
             else np.empty(0)
         )
+        anchors = model.anchors.get(table.stable_pose) if table.stable_pose is not None else None
+        group_order = (
+            None
+            if anchors is None or config.spread_min_score is None
+            else rng.permutation(anchors.shape[0])
+            if rng is not None
+            else _pool().permutation(anchors.shape[0])
+        )
         chosen = select(
             grasps,
             candidate_scores,
@@ -255,6 +332,9 @@ def sample(
             min_score=min_score,
             min_distance_m=config.min_distance_m,
             min_angle_deg=config.min_angle_deg,
+            groups=row_groups,
+            group_order=group_order,
+            spread_min_score=config.spread_min_score,
         )
         rows, scores = rows[chosen.indices], candidate_scores[chosen.indices]
         notes.extend(chosen.notes(min_score))

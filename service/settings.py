@@ -63,6 +63,31 @@ class Settings(BaseSettings):
     rank_min_angle_deg: float = Field(
         default=15.0, gt=0.0, le=180.0, description="see rank_min_distance_m"
     )
+    anchor_share: float = Field(
+        default=1.0,
+        ge=0.0,
+        le=1.0,
+        description="share of the latents drawn around the primitives' latent anchors rather "
+        "than from N(0, I) (on stable poses with anchors; 0: the prior only, as in the paper)",
+    )
+    anchor_sigma: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=3.0,
+        description="standard deviation (latent units) of the draws around an anchor; unset: "
+        "each decoder's own, the step whose draws lie about 4 mm from the primitives",
+    )
+    rank_spread_min_score: float = Field(
+        default=0.8,
+        ge=0.0,
+        le=1.0,
+        description="ranked answers on a stable pose with anchors: visit the grasp types "
+        "(anchors) in a random order and take each one's best candidate scoring at least "
+        "this first, so successive requests cover the object (0.8: measured on the pulley)",
+    )
+    rank_spread: bool = Field(
+        default=True, description="false: ranked answers are the best n only, no spreading"
+    )
     max_sample_rounds: int = Field(
         default=4, ge=1, le=64, description="decode rounds before returning fewer grasps than asked"
     )

@@ -98,6 +98,87 @@ def test_min_score_drops_low_scores_and_says_so() -> None:
     assert "0 of 4 grasps passed" in notes
 
 
+def spread_groups() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Twelve grasps 3 cm apart in four groups (anchors) of three: group 0 holds the best
+    scores, group 3 scores below 0.5 only."""
+    grasps = np.array([grasp(0.03 * i) for i in range(12)])
+    groups = np.repeat(np.arange(4), 3)
+    scores = np.array([0.99, 0.98, 0.97, 0.9, 0.85, 0.7, 0.95, 0.6, 0.5, 0.4, 0.3, 0.2])
+    return grasps, scores, groups
+
+
+def test_spreading_takes_each_anchors_best_above_the_floor_in_the_drawn_order() -> None:
+    grasps, scores, groups = spread_groups()
+    assert select(grasps, scores, 3).indices.tolist() == [0, 1, 2]  # best first: one group
+    chosen = select(grasps, scores, 3, groups=groups, group_order=[3, 2, 1, 0],
+                    spread_min_score=0.8)  # fmt: skip
+    # Group 3 is below the floor; 2, 1 and 0 give their best; the answer is best first.
+    assert chosen.indices.tolist() == [0, 6, 3]
+    other = select(grasps, scores, 3, groups=groups, group_order=[1, 0, 2, 3],
+                   spread_min_score=0.8)  # fmt: skip
+    assert other.indices.tolist() == [0, 6, 3]  # the same three types, any order drawn
+    two = select(grasps, scores, 2, groups=groups, group_order=[2, 1, 0, 3],
+                 spread_min_score=0.8)  # fmt: skip
+    assert two.indices.tolist() == [6, 3]  # the drawn order decides which types, not rank
+    # Past the groups above the floor, the rest follow (and the answer is best first).
+    many = select(grasps, scores, 5, groups=groups, group_order=[0, 1, 2, 3],
+                  spread_min_score=0.8)  # fmt: skip
+    assert many.indices.tolist() == [0, 1, 2, 6, 3]  # all of them best first
+    # Candidates drawn from the prior (-1) are never spread, only ranked.
+    prior = select(grasps, scores, 2, groups=np.full(12, -1), group_order=[0, 1],
+                   spread_min_score=0.8)  # fmt: skip
+    assert prior.indices.tolist() == [0, 1]
+    # min_score still drops first.
+    floor = select(grasps, scores, 3, groups=groups, group_order=[2, 1, 0, 3],
+                   spread_min_score=0.8, min_score=0.96)  # fmt: skip
+    assert floor.indices.tolist() == [0, 1, 2] and floor.below_min_score == 9
+
+
+def test_successive_requests_spread_over_the_pulleys_grasp_types() -> None:
+    """The committed pulley decoder and evaluator: five seeded requests of 20 on one pose come
+    near more of its primitives with spreading than best first, every pick above 0.8."""
+    import hashlib
+
+    from grasp.objects import load_asset
+    from grasp.primitives import read_primitives
+    from service.anchors import grasp_distance
+    from service.bootstrap import MODELS_DIR
+    from service.registry import load_evaluator
+
+    obj = load_asset("pulley")
+    planes = stable_planes(obj.metadata_json())
+    prims = read_primitives(MODELS_DIR.parent / "assets/primitives/pulley.csv", obj=obj)
+    rows = np.hstack([prims.grasps, prims.planes])
+    poses: list[int | None] = [int(p) for p in prims.stable_poses]
+    data = (MODELS_DIR / "pulley.onnx").read_bytes()
+    decoder = load_decoder(data, object_id="pulley", version=1, sha256="x", planes=planes,
+                           primitives=(rows, poses))  # fmt: skip
+    evaluator_bytes = EVALUATOR_ONNX.read_bytes()
+    evaluator = load_evaluator(evaluator_bytes, object_id="pulley", version=1,
+                               sha256=hashlib.sha256(evaluator_bytes).hexdigest(), planes=planes)
+    assert evaluator.scorer is not None
+    table = TablePlane(plane=np.asarray(planes[0]), stable_pose=0)
+    own = prims.grasps[prims.stable_poses == 0]
+
+    def covered(config_spread: float | None) -> tuple[int, float]:
+        config = replace(default_sampler_config(), spread_min_score=config_spread)
+        near: set[int] = set()
+        lowest = 1.0
+        for seed in range(5):
+            result = sample(decoder, table, 20, seed=seed, config=config,
+                            scorer=evaluator.scorer)  # fmt: skip
+            assert result.scores is not None and result.ranked
+            assert np.all(np.diff(result.scores) <= 0)  # best first, spread or not
+            lowest = min(lowest, float(result.scores.min()))
+            close = grasp_distance(own, result.grasps) <= 1.0
+            near |= set(np.flatnonzero(close.any(axis=1)).tolist())
+        return len(near), lowest
+
+    best_first, _ = covered(None)
+    spread, lowest = covered(0.8)
+    assert spread >= best_first + 8 and lowest >= 0.8, (best_first, spread)
+
+
 def test_without_scores_the_order_is_kept_unranked() -> None:
     grasps, _ = clusters()
     chosen = select(grasps, None, 4, min_score=0.5)

@@ -1,0 +1,115 @@
+"""Latent anchors (`service.anchors`) on the committed pulley decoder and its primitives, and
+the sampler drawing around them."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from grasp.objects import load_asset
+from grasp.primitives import read_primitives
+from service.anchors import MAX_ANCHOR_DISTANCE, grasp_distance, latent_anchors, pose_of_plane
+from service.bootstrap import MODELS_DIR
+from service.registry import LoadedModel, load_decoder, stable_planes
+from service.sampler import SamplerConfig, TablePlane, sample
+
+PRIMITIVES = "assets/primitives/pulley.csv"
+
+
+@pytest.fixture(scope="module")
+def pulley() -> tuple[LoadedModel, np.ndarray, list[int | None]]:
+    obj = load_asset("pulley")
+    primitives = read_primitives(MODELS_DIR.parent / PRIMITIVES, obj=obj)
+    rows = np.hstack([primitives.grasps, primitives.planes])
+    poses: list[int | None] = [int(p) for p in primitives.stable_poses]
+    data = (MODELS_DIR / "pulley.onnx").read_bytes()
+    model = load_decoder(
+        data,
+        object_id="pulley",
+        version=1,
+        sha256=hashlib.sha256(data).hexdigest(),
+        planes=stable_planes(obj.metadata_json()),
+        primitives=(rows, poses),
+    )
+    return model, rows, poses
+
+
+def test_anchors_decode_to_the_primitives(
+    pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
+) -> None:
+    model, rows, poses = pulley
+    assert set(model.anchors) == set(poses)
+    kept = sum(a.shape[0] for a in model.anchors.values())
+    assert kept >= 0.9 * rows.shape[0]  # the decoder reproduces nearly all of them
+    for pose, anchors in model.anchors.items():
+        assert anchors.dtype == np.float32 and anchors.shape[1] == model.latent_size
+        decoded, _ = model.sample_rows(anchors, model.table_terms(model.planes[pose]))
+        own = rows[[i for i, p in enumerate(poses) if p == pose], :8]
+        nearest = grasp_distance(decoded[:, :8], own).min(axis=1)
+        assert np.all(nearest <= MAX_ANCHOR_DISTANCE)
+        assert np.median(nearest) < 0.3  # about 4 mm and 2 deg: close, not exact
+
+
+def test_a_primitive_given_by_its_plane_joins_its_stable_pose(
+    pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
+) -> None:
+    model, rows, poses = pulley
+    assert pose_of_plane(model.planes, model.planes[1]) == 1
+    tilted = np.array([0.0, np.sin(0.1), -np.cos(0.1), 0.015])
+    assert pose_of_plane(model.planes, tilted) is None
+    first = [i for i, p in enumerate(poses) if p == 1][:5]
+    anchors, _ = latent_anchors(model, rows[first], [None] * len(first))
+    assert set(anchors) == {1} and anchors[1].shape[0] == len(first)
+
+
+def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
+    pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
+) -> None:
+    model, rows, poses = pulley
+    table = TablePlane(plane=np.asarray(model.planes[0]), stable_pose=0)
+    own = rows[[i for i, p in enumerate(poses) if p == 0], :8]
+    anchored = sample(model, table, 400, seed=3)
+    prior = sample(model, table, 400, seed=3, config=SamplerConfig(anchor_share=0.0))
+    without = sample(replace(model, anchors={}), table, 400, seed=3)
+    np.testing.assert_array_equal(prior.grasps, without.grasps)  # share 0: the prior as before
+    near_anchor = grasp_distance(anchored.grasps, own).min(axis=1)
+    near_prior = grasp_distance(prior.grasps, own).min(axis=1)
+    assert np.median(near_anchor) < 0.5 * np.median(near_prior)
+    assert np.median(near_anchor) > 0.05  # new grasps, not the primitives themselves
+    again = sample(model, table, 400, seed=3)
+    np.testing.assert_array_equal(anchored.grasps, again.grasps)
+    unseeded = [sample(model, table, 50).grasps for _ in range(2)]
+    assert not np.array_equal(*unseeded)
+    # A plane that is no stable pose has no anchors: the prior.
+    other = TablePlane(plane=np.array([0.0, np.sin(0.2), -np.cos(0.2), 0.03]), stable_pose=None)
+    prior_other = sample(model, other, 50, seed=4, config=SamplerConfig(anchor_share=0.0))
+    np.testing.assert_array_equal(sample(model, other, 50, seed=4).grasps, prior_other.grasps)
+
+
+def test_the_registry_anchors_a_served_decoder_on_the_objects_stored_primitives(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    from db.engine import make_engine
+    from service.bootstrap import bootstrap_demo
+    from service.registry import ModelRegistry
+
+    engine = make_engine(sqlite_database_url)
+    primitives_dir, models_dir = tmp_path / "primitives", tmp_path / "models"
+    primitives_dir.mkdir()
+    models_dir.mkdir()
+    shutil.copy(MODELS_DIR.parent / PRIMITIVES, primitives_dir / "pulley.csv")
+    shutil.copy(MODELS_DIR / "pulley.onnx", models_dir / "pulley.onnx")
+    bootstrap_demo(engine, primitives_dir=primitives_dir, models_dir=models_dir)
+    registry = ModelRegistry(engine)
+    registry.refresh()
+    model = registry.get("pulley")
+    assert model is not None and set(model.anchors) == {0, 1}
+    total = len((primitives_dir / "pulley.csv").read_text().splitlines()) - 1
+    assert sum(a.shape[0] for a in model.anchors.values()) >= 0.9 * total
+    assert 0.01 <= model.anchor_sigma <= 0.1  # the pulley's own step (0.03, module doc)
+    engine.dispose()
