@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.distance import cdist
 
 from grasp import quaternion as quat
 
@@ -66,6 +67,11 @@ SIGMA_DRAWS = 16
 """Draws per anchor to measure a step's distance."""
 MAX_SEARCH_ROWS = 65536
 """Latents decoded in one pipeline call (about 4 MB of output)."""
+CHUNK_PRIMITIVES = 64
+CHUNK_POINTS = 4096
+"""Distance matrices are built this many rows at a time (a few MB each), so an object with
+thousands of primitives costs time, not memory."""
+
 
 
 def grasp_distance(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -121,14 +127,18 @@ def invert(
     if m == 0:
         return np.empty((0, n), np.float32), np.empty(0)
     coarse = coarse_latents(n, seed)
-    distance = grasp_distance(grasps, _decoded(model, coarse, plane))
-    best_index = distance.argmin(axis=1)
+    decoded_coarse = _decoded(model, coarse, plane)
+    best_index = np.empty(m, dtype=np.int64)
+    best_distance = np.empty(m)
+    for start in range(0, m, CHUNK_PRIMITIVES):  # (chunk, 4096, 3) floats at a time
+        d = grasp_distance(grasps[start : start + CHUNK_PRIMITIVES], decoded_coarse)
+        best_index[start : start + d.shape[0]] = d.argmin(axis=1)
+        best_distance[start : start + d.shape[0]] = d.min(axis=1)
     best = coarse[best_index]
-    best_distance = distance[np.arange(m), best_index]
     rng = np.random.default_rng(seed + 1)
     for step in REFINE_STEPS:
-        tries = best[:, None, :] + step * rng.standard_normal((m, REFINE_DRAWS, n))
-        tries = tries.astype(np.float32).reshape(-1, n)
+        noise = rng.standard_normal((m, REFINE_DRAWS, n)).astype(np.float32)
+        tries = (best[:, None, :] + np.float32(step) * noise).reshape(-1, n)
         decoded = _decoded(model, tries, plane).reshape(m, REFINE_DRAWS, 8)
         d = np.stack([grasp_distance(grasps[i : i + 1], decoded[i])[0] for i in range(m)])
         pick = d.argmin(axis=1)
@@ -174,6 +184,16 @@ def latent_anchors(
     return anchors, anchor_sigma(model, anchors, own)
 
 
+def _nearest_m(points: FloatArray, others: FloatArray) -> FloatArray:
+    """Distance of each of `points` `(N, 3)` to the nearest of `others` `(M, 3)`."""
+    return np.concatenate(
+        [
+            cdist(points[i : i + CHUNK_POINTS], others).min(axis=1)
+            for i in range(0, points.shape[0], CHUNK_POINTS)
+        ]
+    )
+
+
 def anchor_sigma(
     model: LoadedModel, anchors: Mapping[int, NDArray[np.float32]], own: Mapping[int, FloatArray]
 ) -> float:
@@ -191,8 +211,7 @@ def anchor_sigma(
         for pose, a in anchors.items():
             z = np.repeat(a, SIGMA_DRAWS, axis=0) + np.float32(sigma) * noise[pose]
             decoded = _decoded(model, z, np.asarray(model.planes[pose]))
-            gap = decoded[:, None, :3] - own[pose][None, :, :3]
-            distances.append(np.linalg.norm(gap, axis=2).min(axis=1))
+            distances.append(_nearest_m(decoded[:, :3], own[pose][:, :3]))
         if float(np.median(np.concatenate(distances))) >= NOVELTY_TARGET_M:
             return float(sigma)
     return float(SIGMA_LADDER[-1])
