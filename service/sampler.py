@@ -3,14 +3,15 @@
 1. The table plane: the object's stored plane of `stable_pose`, or `table_plane` normalised
    by `grasp.plane` (a zero or non-finite normal is a 422); a given plane that matches a
    stable pose is reported as that pose, and both may be given when they agree.
-2. The latents: on a stable pose whose primitives the decoder has anchors for
-   (`service.anchors`), `anchor_share` of them are an anchor drawn uniformly plus
-   `anchor_sigma * N(0, I)` (the decoder's own unless configured): around the grasps the
-   decoder learned, not in the prior's holes between grasp types; the rest, and all of
-   them on other planes, are
-   `z ~ N(0, I)`. Draws come from `numpy.random.default_rng(seed)`: the same seed, model
-   and request give the same grasps. Without a seed, they come from this thread's pool
-   (`_LatentPool`): fresh draws for every request, drawn in bulk.
+2. The latents: for a ranked request (step 5) on a stable pose whose primitives the
+   decoder has anchors for (`service.anchors`), `anchor_share` of them are an anchor drawn
+   uniformly plus `anchor_sigma * N(0, I)` (the decoder's own unless configured): around
+   the grasps the decoder learned, not in the prior's holes between grasp types. The rest,
+   all of them on other planes and all of an unranked request's (the paper's sampling, as
+   before any evaluator), are `z ~ N(0, I)`. Draws come from
+   `numpy.random.default_rng(seed)`: the same seed, model and request give the same
+   grasps. Without a seed, they come from this thread's pool (`_LatentPool`): fresh draws
+   for every request, drawn in bulk.
 3. Decode, then make every grasp canonical (unit quaternion, `qw >= 0`, spread clamped to
    [0, pi/2]), and
 4. drop grasps whose open hand goes through the table at the grasp or pre-grasp pose
@@ -235,16 +236,21 @@ def _latents(
     rows: int,
     rng: np.random.Generator | None,
     config: SamplerConfig,
+    anchored: bool,
 ) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
     """`(rows, n)` latents of one decode round (the module doc's step 2) and the anchor each
-    was drawn around (-1: the prior)."""
+    was drawn around (-1: the prior); `anchored` False: the prior only."""
     n = model.latent_size
     z = (
         rng.standard_normal((rows, n), dtype=np.float32)
         if rng is not None
         else _unseeded_latents(rows, n)
     )
-    anchors = model.anchors.get(table.stable_pose) if table.stable_pose is not None else None
+    anchors = (
+        model.anchors.get(table.stable_pose)
+        if anchored and table.stable_pose is not None
+        else None
+    )
     around = round(rows * config.anchor_share) if anchors is not None else 0
     groups = np.full(rows, -1, dtype=np.int64)
     if around == 0 or anchors is None or anchors.shape[0] == 0:
@@ -289,7 +295,7 @@ def sample(
             rate = max(passed / decoded, MIN_PASS_RATE)
             batch = math.ceil(missing / rate * ROUND_MARGIN)
         batch = min(max(batch, missing), MAX_DECODE_BATCH)
-        z, groups = _latents(model, table, batch, rng, config)
+        z, groups = _latents(model, table, batch, rng, config, anchored=scorer is not None)
         rows, clear = model.sample_rows(z, terms)
         good = rows[clear]
         kept.append(good)

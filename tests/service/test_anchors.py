@@ -73,22 +73,35 @@ def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
     model, rows, poses = pulley
     table = TablePlane(plane=np.asarray(model.planes[0]), stable_pose=0)
     own = rows[[i for i, p in enumerate(poses) if p == 0], :8]
-    anchored = sample(model, table, 400, seed=3)
-    prior = sample(model, table, 400, seed=3, config=SamplerConfig(anchor_share=0.0))
-    without = sample(replace(model, anchors={}), table, 400, seed=3)
-    np.testing.assert_array_equal(prior.grasps, without.grasps)  # share 0: the prior as before
+
+    def flat(grasps: np.ndarray, plane: np.ndarray) -> np.ndarray:
+        return np.full(grasps.shape[0], 0.5)  # ranked, with no preference
+
+    anchored = sample(model, table, 400, seed=3, scorer=flat)
+    prior = sample(model, table, 400, seed=3, scorer=flat,
+                   config=SamplerConfig(anchor_share=0.0))  # fmt: skip
+    without = sample(replace(model, anchors={}), table, 400, seed=3, scorer=flat)
+    np.testing.assert_array_equal(prior.grasps, without.grasps)  # share 0: the prior
+    # Unranked requests sample the prior, as they did before there were anchors.
+    unranked = sample(model, table, 50, seed=3)
+    np.testing.assert_array_equal(
+        unranked.grasps, sample(replace(model, anchors={}), table, 50, seed=3).grasps
+    )
     near_anchor = grasp_distance(anchored.grasps, own).min(axis=1)
     near_prior = grasp_distance(prior.grasps, own).min(axis=1)
     assert np.median(near_anchor) < 0.5 * np.median(near_prior)
     assert np.median(near_anchor) > 0.05  # new grasps, not the primitives themselves
-    again = sample(model, table, 400, seed=3)
+    again = sample(model, table, 400, seed=3, scorer=flat)
     np.testing.assert_array_equal(anchored.grasps, again.grasps)
-    unseeded = [sample(model, table, 50).grasps for _ in range(2)]
+    unseeded = [sample(model, table, 50, scorer=flat).grasps for _ in range(2)]
     assert not np.array_equal(*unseeded)
     # A plane that is no stable pose has no anchors: the prior.
     other = TablePlane(plane=np.array([0.0, np.sin(0.2), -np.cos(0.2), 0.03]), stable_pose=None)
-    prior_other = sample(model, other, 50, seed=4, config=SamplerConfig(anchor_share=0.0))
-    np.testing.assert_array_equal(sample(model, other, 50, seed=4).grasps, prior_other.grasps)
+    prior_other = sample(model, other, 50, seed=4, scorer=flat,
+                         config=SamplerConfig(anchor_share=0.0))  # fmt: skip
+    np.testing.assert_array_equal(
+        sample(model, other, 50, seed=4, scorer=flat).grasps, prior_other.grasps
+    )
 
 
 def test_the_registry_anchors_a_served_decoder_on_the_objects_stored_primitives(
