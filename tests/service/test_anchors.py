@@ -126,3 +126,21 @@ def test_the_registry_anchors_a_served_decoder_on_the_objects_stored_primitives(
     assert sum(a.shape[0] for a in model.anchors.values()) >= 0.9 * total
     assert 0.01 <= model.anchor_sigma <= 0.1  # the pulley's own step (0.03, module doc)
     engine.dispose()
+
+
+def test_the_settings_reach_the_sampler(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from service.app import create_app
+    from service.settings import Settings
+
+    monkeypatch.setenv("HGG_ANCHOR_SHARE", "0.25")
+    monkeypatch.setenv("HGG_ANCHOR_SIGMA", "0.1")
+    monkeypatch.setenv("HGG_RANK_SPREAD_MIN_SCORE", "0.9")
+    config = create_app(Settings(database_url=f"sqlite:///{tmp_path}/a.db")).state.sampler_config
+    assert (config.anchor_share, config.anchor_sigma, config.spread_min_score) == (0.25, 0.1, 0.9)
+    monkeypatch.setenv("HGG_RANK_SPREAD", "false")
+    monkeypatch.delenv("HGG_ANCHOR_SIGMA")
+    config = create_app(Settings(database_url=f"sqlite:///{tmp_path}/a.db")).state.sampler_config
+    assert config.spread_min_score is None and config.anchor_sigma is None
+    monkeypatch.setenv("HGG_ANCHOR_SHARE", "1.5")
+    with pytest.raises(ValueError, match="anchor_share"):
+        Settings(database_url=f"sqlite:///{tmp_path}/a.db")
