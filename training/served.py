@@ -376,12 +376,17 @@ def evaluate_served(
     """Request, validate and measure (module docstring). `obj` is needed for `local`."""
     started = time.perf_counter()
     if obj is not None and config.validation == "local":
+        from db.models import ObjectRecord
+
         remote = api.call("GET", f"/objects/{object_id}")
-        if remote.get("sha256") != obj.sha256:
+        # The service hashes the model as stored (its mesh as an STL triangle soup), so the
+        # local model is compared in that form too: the same part gives the same hash.
+        local = ObjectRecord.from_model(obj, object_id=object_id).sha256
+        if remote.get("sha256") != local:
             log.warning(
                 "the local model of %s (sha256 %s) is not the service's (%s): local trials "
                 "run on another geometry or mass than the service samples for",
-                object_id, obj.sha256[:12], str(remote.get("sha256"))[:12],
+                object_id, local[:12], str(remote.get("sha256"))[:12],
             )
     served = request_served(api, object_id, config, progress)
     if served.grasps.shape[0] == 0:

@@ -118,12 +118,15 @@ def test_local_and_pool_validation_agree(
     pulley_service: tuple[str, str, Path],
     tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
+    caplog: pytest.LogCaptureFixture,
 ) -> None:
     url, database_url, csv = pulley_service
     common = ["--url", url, "--samples", "14", "--per-request", "4", "--seed", "3",
               "--primitives", str(csv), "--json"]
     code, out, err = _evaluate(capsys, *common, "--save-trials", str(tmp_path / "local.csv"))
     assert code == 0, err
+    # The same pulley here and in the service: no warning that the geometry differs.
+    assert not [r for r in caplog.records if "is not the service's" in r.getMessage()]
     local = json.loads(out.strip())
     assert tuple(local) == SERVED_KEYS
     assert local["validation"] == "local" and local["requested"] == 14
