@@ -122,10 +122,11 @@ def select(
         below = int((~passing).sum())
         order = order[passing]
 
-    spread = groups is not None and group_order is not None and spread_min_score is not None
+    spread = False
     if groups is not None and group_order is not None and spread_min_score is not None:
         order = _spread_order(order, s, np.asarray(groups), np.asarray(group_order),
                               spread_min_score)  # fmt: skip
+        spread = True
     picks, passed_over = _greedy_distinct(
         arr[order], n, min_distance_m=min_distance_m, min_angle_deg=min_angle_deg
     )
@@ -152,9 +153,11 @@ def _spread_order(
     # The first eligible position of each group in `order` is its best candidate.
     ids, first = np.unique(g[eligible], return_index=True)
     best = np.flatnonzero(eligible)[first]
-    rank_of = {int(group): i for i, group in enumerate(np.asarray(group_order).reshape(-1))}
-    visit = sorted(range(ids.size), key=lambda i: rank_of.get(int(ids[i]), len(rank_of)))
-    front = best[visit]
+    visits = group_order.reshape(-1)
+    # Each group's place in the visit (groups the order does not name go last).
+    place = np.full(max(int(ids.max(initial=-1)), int(visits.max(initial=-1))) + 1, visits.size)
+    place[visits] = np.arange(visits.size)
+    front = best[np.argsort(place[ids], kind="stable")]
     rest = np.ones(order.size, dtype=bool)
     rest[front] = False
     return np.concatenate([order[front], order[rest]]).astype(np.int64)

@@ -461,16 +461,13 @@ class ModelRegistry:
             poses = [p.stable_pose for p in primitives]
         if onnx is None or metadata is None:
             raise ModelLoadError("the version or its object vanished while loading")
-        planes = stable_planes(metadata)
-        if row.kind == ModelKind.DECODER.value:  # its anchors are the object's primitives
-            return load_decoder(
-                onnx,
-                object_id=row.object_id,
-                version=row.version,
-                sha256=row.sha256,
-                planes=planes,
-                primitives=(rows, poses),
-            )
+        # A decoder's anchors are the object's primitives (`service.anchors`).
+        extra = {"primitives": (rows, poses)} if row.kind == ModelKind.DECODER.value else {}
         return LOADERS[row.kind](
-            onnx, object_id=row.object_id, version=row.version, sha256=row.sha256, planes=planes
+            onnx,
+            object_id=row.object_id,
+            version=row.version,
+            sha256=row.sha256,
+            planes=stable_planes(metadata),
+            **extra,
         )

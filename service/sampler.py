@@ -35,6 +35,7 @@ import math
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -209,11 +210,10 @@ class _LatentPool:
         start, self._next = self._next, self._next + count
         return self._values[start : self._next].reshape(rows, columns)
 
-    def indices(self, high: int, size: int) -> NDArray[np.int64]:
-        return self._rng.integers(0, high, size)
-
-    def permutation(self, size: int) -> NDArray[np.int64]:
-        return self._rng.permutation(size)
+    @property
+    def generator(self) -> np.random.Generator:
+        """The pool's generator, for this thread's other unseeded draws."""
+        return self._rng
 
 
 _POOLS = threading.local()
@@ -231,40 +231,34 @@ def _unseeded_latents(rows: int, columns: int) -> NDArray[np.float32]:
 
 
 def _latents(
-    model: LoadedModel,
-    table: TablePlane,
     rows: int,
+    latent_size: int,
     rng: np.random.Generator | None,
-    config: SamplerConfig,
-    anchored: bool,
+    anchors: NDArray[np.float32] | None,
+    share: float,
+    sigma: float,
 ) -> tuple[NDArray[np.float32], NDArray[np.int64]]:
     """`(rows, n)` latents of one decode round (the module doc's step 2) and the anchor each
-    was drawn around (-1: the prior); `anchored` False: the prior only."""
-    n = model.latent_size
+    was drawn around (-1: the prior); `anchors` None: the prior only."""
     z = (
-        rng.standard_normal((rows, n), dtype=np.float32)
+        rng.standard_normal((rows, latent_size), dtype=np.float32)
         if rng is not None
-        else _unseeded_latents(rows, n)
+        else _unseeded_latents(rows, latent_size)
     )
-    anchors = (
-        model.anchors.get(table.stable_pose)
-        if anchored and table.stable_pose is not None
-        else None
-    )
-    around = round(rows * config.anchor_share) if anchors is not None else 0
     groups = np.full(rows, -1, dtype=np.int64)
-    if around == 0 or anchors is None or anchors.shape[0] == 0:
+    around = round(rows * share) if anchors is not None else 0
+    if anchors is None or around == 0:
         return z, groups
-    pick = (
-        rng.integers(0, anchors.shape[0], around)
-        if rng is not None
-        else _pool().indices(anchors.shape[0], around)
-    )
+    pick = (rng or _pool().generator).integers(0, anchors.shape[0], around)
     z = z.copy()  # the pool's slice is not ours to write
-    sigma = config.anchor_sigma if config.anchor_sigma is not None else model.anchor_sigma
     z[:around] = anchors[pick] + np.float32(sigma) * z[:around]
     groups[:around] = pick
     return z, groups
+
+
+def _joined(parts: list[NDArray[Any]], rows: int) -> NDArray[Any]:
+    """The first `rows` rows of the rounds' `parts`, one after the other."""
+    return (parts[0] if len(parts) == 1 else np.concatenate(parts))[:rows]
 
 
 def sample(
@@ -283,6 +277,14 @@ def sample(
         raise InvalidInput(f"n must be at least 1, got {n}", field="n")
     rng = np.random.default_rng(seed) if seed is not None else None
     terms = model.table_terms(table.plane)
+    # Ranked requests on a stable pose with anchors draw around them (step 2).
+    anchors = (
+        model.anchors.get(table.stable_pose)
+        if scorer is not None and table.stable_pose is not None
+        else None
+    )
+    anchors = anchors if anchors is not None and anchors.shape[0] else None
+    sigma = config.anchor_sigma if config.anchor_sigma is not None else model.anchor_sigma
     kept: list[FloatArray] = []
     kept_groups: list[NDArray[np.int64]] = []
     n_kept = decoded = passed = rounds = 0
@@ -295,7 +297,7 @@ def sample(
             rate = max(passed / decoded, MIN_PASS_RATE)
             batch = math.ceil(missing / rate * ROUND_MARGIN)
         batch = min(max(batch, missing), MAX_DECODE_BATCH)
-        z, groups = _latents(model, table, batch, rng, config, anchored=scorer is not None)
+        z, groups = _latents(batch, model.latent_size, rng, anchors, config.anchor_share, sigma)
         rows, clear = model.sample_rows(z, terms)
         good = rows[clear]
         kept.append(good)
@@ -304,10 +306,8 @@ def sample(
         decoded += batch
         passed += good.shape[0]
         rounds += 1
-    rows = (kept[0] if len(kept) == 1 else np.concatenate(kept))[:target]
-    row_groups = (kept_groups[0] if len(kept_groups) == 1 else np.concatenate(kept_groups))[
-        :target
-    ]
+    rows = _joined(kept, target)
+    row_groups = _joined(kept_groups, target)
     notes: list[str] = []
     if rows.shape[0] < n:
         notes.append(
@@ -323,13 +323,10 @@ def sample(
             if grasps.shape[0]
             else np.empty(0)
         )
-        anchors = model.anchors.get(table.stable_pose) if table.stable_pose is not None else None
         group_order = (
             None
             if anchors is None or config.spread_min_score is None
-            else rng.permutation(anchors.shape[0])
-            if rng is not None
-            else _pool().permutation(anchors.shape[0])
+            else (rng or _pool().generator).permutation(anchors.shape[0])
         )
         chosen = select(
             grasps,
