@@ -18,7 +18,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from grasp.objects import PRIMITIVES_DIR
 
@@ -184,12 +184,73 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="model version (default: UTC time and the data hash prefix)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+    refine = parser.add_argument_group(
+        "critic refinement",
+        "after training, fine-tune the decoder so that its prior samples score well with a "
+        "success evaluator fitted here on labelled trials (training.refine); needs the "
+        "object's geometry (a bundled asset)",
+    )
+    refine.add_argument(
+        "--critic-trials",
+        type=Path,
+        action="append",
+        metavar="CSV",
+        help="labelled trials (fit-evaluator --save-trials, evaluate --save-trials) to fit "
+        "the critic on; repeatable; refinement runs only when given",
+    )
+    refine.add_argument(
+        "--critic-weight",
+        type=_non_negative_float,
+        metavar="W",
+        help="weight of the critic term (default 0.007)",
+    )
+    refine.add_argument(
+        "--refine-steps",
+        type=_int_at_least(1),
+        metavar="K",
+        help="refinement steps (default 1500)",
+    )
+
+
+def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
+    """The object, a critic fitted on `--critic-trials` (the evaluator's default config,
+    seeded by `--seed`) and what the refinement records of it."""
+    from grasp.objects import UnknownObjectError, load_asset
+    from training.evaluator import EvaluatorError, default_evaluator_config, fit_evaluator
+    from training.outcomes import LabelledSetError, combine, load_labelled_csv
+
+    try:
+        obj = load_asset(args.object)
+    except UnknownObjectError as exc:
+        raise CommandError(
+            f"--critic-trials: refinement needs the geometry of {args.object!r}, a bundled "
+            f"asset ({exc})"
+        ) from None
+    try:
+        parts = [load_labelled_csv(path) for path in args.critic_trials]
+    except LabelledSetError as exc:
+        raise CommandError(str(exc)) from exc
+    labelled = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    config = replace(default_evaluator_config(), seed=args.seed or 0)
+    try:
+        fitted = fit_evaluator(labelled, config, centre=obj.center_of_mass, hulls=obj.hulls)
+    except (EvaluatorError, ValueError) as exc:
+        raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
+    info = {
+        "trials": len(labelled),
+        "files": [str(path) for path in args.critic_trials],
+        "outcomes_sha256": fitted.outcomes_sha256,
+        "finger_clearance": fitted.args.finger_clearance,
+        "test_auc": fitted.metrics.get("auc"),
+        "test_brier": fitted.metrics.get("brier"),
+    }
+    return obj, fitted.model, info
 
 
 def _run_train(args: argparse.Namespace) -> int:
     from training.dataset import load_primitives
     from training.export import ExportError, export_decoder
-    from training.train import TrainingError, default_train_config, train
+    from training.train import TrainingError, default_train_config, save_checkpoint, train
 
     source = primitives_path(args)
     out = args.out if args.out is not None else MODELS_DIR / f"{args.object}.onnx"
@@ -210,11 +271,38 @@ def _run_train(args: argparse.Namespace) -> int:
     config = replace(
         default_train_config(), **{k: v for k, v in overrides.items() if v is not None}
     )
+    refine_overrides = {"critic_weight": args.critic_weight, "steps": args.refine_steps}
+    if args.critic_trials is None and any(v is not None for v in refine_overrides.values()):
+        raise CommandError("--critic-weight and --refine-steps need --critic-trials")
     progress = not args.quiet and sys.stderr.isatty()
+    # The critic first: a bad trials file fails in seconds, not after training.
+    critic = _critic(args) if args.critic_trials else None
     try:
-        result = train(primitives, config, progress=progress, checkpoint_path=args.checkpoint)
+        refining = critic is not None
+        result = train(
+            primitives,
+            config,
+            progress=progress,
+            checkpoint_path=None if refining else args.checkpoint,
+        )
+        if critic is not None:
+            from training.refine import default_refine_config, refine
+
+            obj, model, info = critic
+            refine_config = replace(
+                default_refine_config(),
+                seed=config.seed,
+                **{k: v for k, v in refine_overrides.items() if v is not None},
+            )
+            planes = [pose.plane for pose in obj.stable_poses]
+            result = refine(
+                result, primitives, model, planes, refine_config, critic_info=info,
+                progress=progress,
+            )  # fmt: skip
+            if args.checkpoint is not None:
+                save_checkpoint(result.checkpoint, args.checkpoint)
         exported = export_decoder(result, out, args.object, model_version=args.model_version)
-    except (TrainingError, ExportError) as exc:
+    except (TrainingError, ExportError, ValueError) as exc:
         raise RunError(str(exc)) from exc
     line = {
         "object": args.object,
@@ -231,6 +319,7 @@ def _run_train(args: argparse.Namespace) -> int:
         "best_epoch": result.checkpoint["epoch"],
         "train_seconds": round(result.train_seconds, 2),
         **result.metrics,
+        **({"refinement": result.refinement} if result.refinement is not None else {}),
     }
     print(json.dumps(line))
     return 0

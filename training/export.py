@@ -87,6 +87,11 @@ def decoder_metadata(
         "normalizer": json.dumps(result.normalizer.to_json()),
         "model_args": json.dumps(asdict(result.model_args)),
         "train_config": json.dumps(asdict(result.config)),
+        **(
+            {"refinement": json.dumps(result.refinement, sort_keys=True)}
+            if result.refinement is not None
+            else {}
+        ),
     }
 
 
@@ -193,6 +198,7 @@ def model_card(
         "param_count": result.param_count,
         "model_args": asdict(result.model_args),
         "hyperparameters": asdict(result.config),
+        "refinement": result.refinement,
         "normalizer": result.normalizer.to_json(),
         "software": {"torch": torch.__version__, "onnxruntime": ort.__version__},
         "reference": "Rolinat, Grossard, Aloui, Godin, IFAC 2021 (HGG): selected n = 3, "

@@ -114,6 +114,8 @@ class TrainResult:
     n_train: int
     n_val: int
     history: list[dict[str, float]] = field(default_factory=list)
+    refinement: dict[str, Any] | None = None
+    """`training.refine`'s record (config, critic and its scores) when the model was refined."""
 
     @property
     def param_count(self) -> int:

@@ -1,0 +1,157 @@
+"""Critic refinement (`training.refine`, `train --critic-trials`): the decoder's prior
+samples move towards what the critic scores well, the primitives are still reproduced,
+and the refinement is recorded in the checkpoint, the ONNX metadata and the model card."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from grasp import quaternion as quat
+from grasp.objects import load_asset
+from tests.training.factories import pulley_primitives, pulley_primitives_csv, tiny_train_config
+from training.cli import main
+from training.export import read_metadata
+from training.outcomes import PRIMITIVE, SAMPLE, labelled_from_arrays, write_labelled_csv
+from training.refine import critic_loss, critic_score, default_refine_config, refine
+from training.train import train
+
+
+class SideCritic(torch.nn.Module):
+    """Scores a grasp high only on one side of the pulley (x above 5 mm). The test
+    primitives lie on a 12 mm ring about the axle, a third of them on that side: the critic's
+    mean score rises only if the prior samples move there."""
+
+    def forward(self, grasp: torch.Tensor, plane: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid((grasp[:, 0] - 0.005) / 0.002)
+
+
+def _planes() -> np.ndarray:
+    return np.array([pose.plane for pose in load_asset("pulley").stable_poses])
+
+
+def test_critic_loss_is_zero_at_the_target_and_grows_below_it() -> None:
+    scores = torch.tensor([0.95, 0.91, 0.5, 0.1])
+    assert float(critic_loss(scores[:2], 0.9)) == 0.0
+    assert float(critic_loss(scores[2:3], 0.9)) == pytest.approx(np.log(0.9 / 0.5), rel=1e-5)
+    assert float(critic_loss(scores[3:], 0.9)) > float(critic_loss(scores[2:3], 0.9))
+
+
+def test_refinement_moves_the_prior_towards_the_critic_and_records_it() -> None:
+    primitives = pulley_primitives()
+    result = train(primitives, tiny_train_config(max_epochs=60))
+    stage_one = {k: v.clone() for k, v in result.checkpoint["model"].items()}
+    critic, planes = SideCritic(), _planes()
+    before = critic_score(result, critic, planes, samples=1024, seed=0)
+    config = default_refine_config()
+    refined = refine(
+        result,
+        primitives,
+        critic,
+        planes,
+        type(config)(steps=150, critic_weight=0.05, learning_rate=3e-3),
+        critic_info={"name": "side"},
+    )
+    after = critic_score(refined, critic, planes, samples=1024, seed=0)
+    assert after > before + 0.1, (before, after)
+    record = refined.refinement
+    assert record is not None and record["critic"] == {"name": "side"}
+    assert record["critic_score_before"] == pytest.approx(before, abs=1e-3)
+    assert record["critic_score_after"] == pytest.approx(after, abs=1e-3)
+    # The checkpoint holds the refined weights; the metrics are measured again.
+    changed = [
+        k for k, v in refined.checkpoint["model"].items() if not torch.equal(v, stage_one[k])
+    ]
+    assert changed
+    # The paper's terms stay: the primitives are still decoded near where they were.
+    assert refined.metrics["pos_err_m"] < max(3 * result.metrics["pos_err_m"], 0.01)
+
+
+def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
+    primitives = pulley_primitives()
+    critic, planes = SideCritic(), _planes()
+    chased = refine(
+        train(primitives, tiny_train_config(max_epochs=60)),
+        primitives,
+        critic,
+        planes,
+        type(default_refine_config())(steps=150, critic_weight=0.05, learning_rate=3e-3),
+    )
+    ignored = refine(
+        train(primitives, tiny_train_config(max_epochs=60)),
+        primitives,
+        critic,
+        planes,
+        type(default_refine_config())(steps=150, critic_weight=0.0, learning_rate=3e-3),
+    )
+    assert chased.refinement is not None and ignored.refinement is not None
+    assert chased.refinement["critic_score_after"] > ignored.refinement["critic_score_after"] + 0.1
+
+
+def _trials_csv(path: Path) -> Path:
+    """Labelled trials on the pulley: its test primitives succeed, the same grasps 10 cm
+    higher (out of reach) fail."""
+    primitives = pulley_primitives()
+    lifted = primitives.grasps.copy()
+    lifted[:, 2] += np.where(primitives.stable_poses == 0, 0.1, -0.1)
+    rng = np.random.default_rng(0)
+    jitter = primitives.grasps.copy()
+    jitter[:, :3] += rng.normal(0.0, 0.002, (len(primitives), 3))
+    jitter[:, 3:7] = quat.canonical(quat.normalize(jitter[:, 3:7]))
+    grasps = np.vstack(
+        [primitives.grasps, jitter, lifted, lifted + [0.0, 0.0, 0.01, 0, 0, 0, 0, 0]]
+    )
+    planes = np.vstack([primitives.planes] * 4)
+    poses = np.concatenate([primitives.stable_poses] * 4)
+    n = len(primitives)
+    success = np.concatenate([np.ones(2 * n, bool), np.zeros(2 * n, bool)])
+    origins = [PRIMITIVE] * n + [SAMPLE] * (3 * n)
+    labelled = labelled_from_arrays(
+        grasps, planes, success, stable_poses=poses, origins=origins, source="test trials"
+    )
+    write_labelled_csv(path, labelled)
+    return path
+
+
+def test_train_with_critic_trials_refines_and_records_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "pulley.onnx"
+    argv = [
+        "train", "--object", "pulley",
+        "--primitives", str(pulley_primitives_csv(tmp_path / "p.csv")),
+        "--out", str(out), "--epochs", "30", "--params", "2000", "--quiet",
+        "--critic-trials", str(_trials_csv(tmp_path / "trials.csv")), "--refine-steps", "20",
+        "--checkpoint", str(tmp_path / "pulley.pt"),
+    ]  # fmt: skip
+    assert main(argv) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    record = line["refinement"]
+    assert record["steps"] == 20 and record["critic"]["trials"] == 96
+    assert record["critic"]["files"] == [str(tmp_path / "trials.csv")]
+    card = json.loads(out.with_suffix(".json").read_text())
+    assert card["refinement"] == record
+    assert json.loads(read_metadata(out)["refinement"]) == record
+    checkpoint = torch.load(tmp_path / "pulley.pt", weights_only=True)
+    assert checkpoint["refinement"] == record
+
+
+def test_refinement_options_without_trials_or_geometry_are_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    csv = str(pulley_primitives_csv(tmp_path / "p.csv"))
+    out = str(tmp_path / "x.onnx")
+    code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
+                 "--critic-weight", "0.01"])  # fmt: skip
+    assert code == 2
+    assert "need --critic-trials" in capsys.readouterr().err
+    trials = str(_trials_csv(tmp_path / "trials.csv"))
+    code = main(["train", "--object", "widget", "--primitives", csv, "--out", out,
+                 "--critic-trials", trials])  # fmt: skip
+    assert code == 2
+    assert "bundled asset" in capsys.readouterr().err
+    assert not Path(out).exists()

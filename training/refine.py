@@ -1,0 +1,219 @@
+"""Critic refinement: fine-tune a trained HGG so that its prior samples succeed more often.
+
+The paper stops at the VAE: grasps decoded from z ~ N(0, I) that land between two grasp
+types fail (on our trial, the pulley's raw samples succeeded 0.45 against 0.96 for its
+decoded primitives). Refinement continues training the same model with one more term, the
+critic's: a batch of latents drawn from the prior, decoded on the object's stable planes
+and scored by a success evaluator (`training.evaluator`, fitted on labelled trials, frozen
+here), adds `critic_weight x mean(relu(log(target_score) - log(score)))` to the loss. A
+sample that already scores `target_score` costs nothing, so the term moves the prior's
+mass out of the holes between grasp types without piling it on the single best one; the
+paper's reconstruction and KL terms on the primitives stay, so the encoder-decoder still
+reproduces every primitive (checked by the metrics of design.md section 8 afterwards).
+
+The critic only judges what the simulator taught it: what counts is what the trial says of
+the refined decoder's samples (`python -m training evaluate`), never the critic's own score.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import ArrayLike
+from tqdm import tqdm
+
+from training.dataset import PrimitiveSet
+from training.model import hgg_loss
+from training.train import TrainResult, reconstruction_metrics
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    steps: int = 1500
+    """Optimiser steps (about 8 ms each on one core: a primitive batch and a prior batch)."""
+    critic_weight: float = 0.007
+    """Weight of the critic term against the reconstruction (a sum of 8 MSEs of about 1e-3
+    once trained). Measured on the pulley (200 raw samples through the trial, seed 0): 0.01
+    gave 0.855 success at 4.05 mm; 0.003 gave 0.78 at 3.5 mm; 0.1 gave 0.855 too but
+    6.2 mm and coverage 0.35 (the prior collapsed onto a few grasp types)."""
+    target_score: float = 0.9
+    """Scores at or above this cost nothing."""
+    prior_batch: int = 256
+    primitive_batch: int = 45
+    learning_rate: float = 1e-3
+    """Peak of a cosine decay to zero: a tenth of training's, the model is already fit."""
+    grad_clip: float = 1.0
+    seed: int = 0
+    log_interval: int = 250
+    threads: int = 1
+
+
+def default_refine_config() -> RefineConfig:
+    return RefineConfig()
+
+
+def critic_loss(scores: torch.Tensor, target_score: float) -> torch.Tensor:
+    """`mean(relu(log(target) - log(score)))`: zero for samples scoring `target` or more."""
+    return torch.relu(math.log(target_score) - torch.log(scores.clamp_min(1e-6))).mean()
+
+
+def refine(
+    result: TrainResult,
+    primitives: PrimitiveSet,
+    critic: torch.nn.Module,
+    stable_planes: ArrayLike,
+    config: RefineConfig | None = None,
+    *,
+    critic_info: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> TrainResult:
+    """Fine-tune `result.model` in place with the critic term (module doc), the paper's
+    terms on the `primitives` it was trained on, and prior samples on the object's
+    `stable_planes` `(K, 4)` in F_obj; `critic(grasp (N, 8), plane (N, 4)) -> score (N,)`
+    in physical units (`training.evaluator.CalibratedEvaluator`). Returns the result with
+    its metrics measured again on the primitives, its checkpoint holding the refined weights
+    and the refinement recorded (with `critic_info`, what the critic is, under `critic`)."""
+    config = config or default_refine_config()
+    if config.steps < 1 or not config.critic_weight >= 0 or not 0 < config.target_score < 1:
+        raise ValueError("steps >= 1, critic_weight >= 0 and 0 < target_score < 1")
+    planes = np.asarray(stable_planes, dtype=np.float64).reshape(-1, 4)
+    if planes.shape[0] == 0:
+        raise ValueError("refinement needs the object's stable planes")
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(config.threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        return _refine(result, primitives, critic, planes, config, critic_info or {}, progress)
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+
+
+def _refine(
+    result: TrainResult,
+    primitives: PrimitiveSet,
+    critic: torch.nn.Module,
+    planes: np.ndarray,
+    config: RefineConfig,
+    critic_info: dict[str, Any],
+    progress: bool,
+) -> TrainResult:
+    started = time.perf_counter()
+    model, normalizer = result.model, result.normalizer
+    critic.eval()
+    for parameter in critic.parameters():
+        parameter.requires_grad_(False)
+    grasps = torch.tensor(normalizer.grasps_to_model(primitives.grasps), dtype=torch.float32)
+    prim_planes = torch.tensor(normalizer.planes_to_model(primitives.planes), dtype=torch.float32)
+    physical_planes = torch.tensor(planes, dtype=torch.float32)
+    model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)
+    low = torch.tensor(normalizer.position_low, dtype=torch.float32)
+    span = torch.tensor(normalizer.position_span, dtype=torch.float32)
+    latent = result.model_args.latent_size
+    beta = result.config.beta
+    generator = torch.Generator().manual_seed(config.seed)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, foreach=True)
+    before = critic_score(result, critic, planes, samples=1024, seed=config.seed)
+    logger.info(
+        "refining with the critic: %d steps, weight %g, prior samples score %.3f on mean",
+        config.steps, config.critic_weight, before,
+    )  # fmt: skip
+
+    bar = tqdm(range(config.steps), desc="refine", unit="step", disable=not progress)
+    reconstruction = kl = critic_term = torch.zeros(())  # the last step's, for the log
+    for step in bar:
+        lr = 0.5 * config.learning_rate * (1.0 + math.cos(math.pi * step / config.steps))
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        model.train()
+        rows = torch.randint(0, grasps.shape[0], (config.primitive_batch,), generator=generator)
+        noise = torch.randn(config.primitive_batch, latent, generator=generator)
+        pred, mean, logvar = model(grasps[rows], prim_planes[rows], noise)
+        _, reconstruction, kl = hgg_loss(pred, grasps[rows], mean, logvar, beta)
+
+        which = torch.randint(0, planes.shape[0], (config.prior_batch,), generator=generator)
+        z = torch.randn(config.prior_batch, latent, generator=generator)
+        decoded = model.decode(z, model_planes[which])
+        # To physical units: the normaliser's inverse (the decoder's quaternion is unit).
+        physical = torch.cat(
+            [
+                low + decoded[:, 0:3] * span,
+                decoded[:, 3:7],
+                decoded[:, 7:8] * normalizer.spread_scale,
+            ],
+            dim=1,
+        )
+        critic_term = critic_loss(critic(physical, physical_planes[which]), config.target_score)
+        loss = reconstruction + beta * kl + config.critic_weight * critic_term
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        reconstruction, kl, critic_term = reconstruction.detach(), kl.detach(), critic_term.detach()
+        if (step + 1) % config.log_interval == 0 or step + 1 == config.steps:
+            bar.set_postfix(rec=f"{float(reconstruction):.4g}", critic=f"{float(critic_term):.3g}")
+            logger.info(
+                "step %d lr %.2e reconstruction %.5f kl %.3f critic %.4f",
+                step + 1, lr, float(reconstruction), float(kl), float(critic_term),
+            )  # fmt: skip
+    bar.close()
+    model.eval()
+    if not all(bool(torch.isfinite(p.detach()).all()) for p in model.parameters()):
+        raise ValueError("refinement diverged: the weights are not finite")
+    after = critic_score(result, critic, planes, samples=1024, seed=config.seed)
+    metrics = {**result.metrics, **reconstruction_metrics(model, normalizer, primitives)}
+    seconds = time.perf_counter() - started
+    logger.info(
+        "refined in %.1f s: prior samples score %.3f on mean (was %.3f)", seconds, after, before
+    )
+    record: dict[str, Any] = {
+        **asdict(config),
+        "critic_score_before": round(before, 4),
+        "critic_score_after": round(after, 4),
+        "seconds": round(seconds, 2),
+        "critic": critic_info,
+    }
+    checkpoint = {
+        **result.checkpoint,
+        "model": copy.deepcopy(model.state_dict()),
+        "refinement": record,
+    }
+    return replace(
+        result,
+        metrics=metrics,
+        checkpoint=checkpoint,
+        train_seconds=result.train_seconds + seconds,
+        refinement=record,
+    )
+
+
+@torch.no_grad()
+def critic_score(
+    result: TrainResult,
+    critic: torch.nn.Module,
+    planes: np.ndarray,
+    *,
+    samples: int,
+    seed: int,
+) -> float:
+    """Mean critic score of `samples` prior samples spread evenly over `planes`."""
+    result.model.eval()
+    generator = torch.Generator().manual_seed(seed + 1)
+    which = torch.arange(samples) % planes.shape[0]
+    z = torch.randn(samples, result.model_args.latent_size, generator=generator)
+    normalizer = result.normalizer
+    model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)[which]
+    decoded = normalizer.grasps_from_model(result.model.decode(z, model_planes).double().numpy())
+    scores = critic(
+        torch.tensor(decoded, dtype=torch.float32), torch.tensor(planes, dtype=torch.float32)[which]
+    )
+    return float(scores.mean())
