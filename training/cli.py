@@ -195,8 +195,8 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         type=Path,
         action="append",
         metavar="CSV",
-        help="labelled trials (fit-evaluator --save-trials, evaluate --save-trials) to fit "
-        "the critic on; repeatable; refinement runs only when given",
+        help="labelled trials (fit-evaluator --save-trials, evaluate --served --save-trials) "
+        "to fit the critic on; repeatable; refinement runs only when given",
     )
     refine.add_argument(
         "--critic-weight",

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -71,25 +72,23 @@ def test_refinement_moves_the_prior_towards_the_critic_and_records_it() -> None:
     assert refined.metrics["pos_err_m"] < max(3 * result.metrics["pos_err_m"], 0.01)
 
 
-def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
+def _refined_side(critic_weight: float) -> dict[str, Any]:
+    """The refinement record of a tiny pulley model refined with `SideCritic`."""
     primitives = pulley_primitives()
-    critic, planes = SideCritic(), _planes()
-    chased = refine(
+    result = refine(
         train(primitives, tiny_train_config(max_epochs=60)),
         primitives,
-        critic,
-        planes,
-        type(default_refine_config())(steps=150, critic_weight=0.05, learning_rate=3e-3),
+        SideCritic(),
+        _planes(),
+        type(default_refine_config())(steps=150, critic_weight=critic_weight, learning_rate=3e-3),
     )
-    ignored = refine(
-        train(primitives, tiny_train_config(max_epochs=60)),
-        primitives,
-        critic,
-        planes,
-        type(default_refine_config())(steps=150, critic_weight=0.0, learning_rate=3e-3),
-    )
-    assert chased.refinement is not None and ignored.refinement is not None
-    assert chased.refinement["critic_score_after"] > ignored.refinement["critic_score_after"] + 0.1
+    assert result.refinement is not None
+    return result.refinement
+
+
+def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
+    chased, ignored = _refined_side(0.05), _refined_side(0.0)
+    assert chased["critic_score_after"] > ignored["critic_score_after"] + 0.1
 
 
 def _trials_csv(path: Path) -> Path:
