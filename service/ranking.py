@@ -164,8 +164,11 @@ def _spread_order(
 
 
 NEAR_BLOCK_ENTRIES = 1 << 16
-"""Candidate pairs `_greedy_distinct` compares in one block (about 1 MB of float64): the
-whole matrix for the few hundred candidates of a usual request, row blocks for thousands."""
+"""Candidate pairs `_greedy_distinct` compares in one block at most (about 1 MB of float64)."""
+MIN_BLOCK_ROWS = 64
+"""Rows of a block, at least; else twice the picks still wanted. A request for 32 out of 256
+candidates takes its picks from the first 40 or so rows: comparing all 256 rows with each
+other cost 0.3 ms more than the rows it needs (pulley, n = 32)."""
 
 
 def _greedy_distinct(
@@ -176,10 +179,11 @@ def _greedy_distinct(
     taken before it, until n are taken; `passed_over` are the rows skipped as near-copies
     so far (when fewer than n were taken: every row not taken).
 
-    The near-copy relation is computed a block of rows at a time against the rows ranked
-    after them, in a few numpy calls per block, and packed into one Python int per row:
-    finding the next unmarked row is then a few int operations, and a pick one `|=` (a
-    numpy call per row or per pick costs more than the whole block)."""
+    The near-copy relation is computed a block of rows at a time (about twice the picks
+    still wanted) against the rows ranked after them, in a few numpy calls per block, and
+    packed into one Python int per row: finding the next unmarked row is then a few int
+    operations, and a pick one `|=` (a numpy call per row or per pick costs more than the
+    whole block)."""
     total = ranked.shape[0]
     position = np.ascontiguousarray(ranked[:, :3])
     q = np.ascontiguousarray(ranked[:, 3:7])
@@ -191,7 +195,8 @@ def _greedy_distinct(
     taken: list[int] = []
     start = 0
     while start < total and len(taken) < n:
-        stop = min(total, start + max(1, NEAR_BLOCK_ENTRIES // (total - start)))
+        wanted = max(MIN_BLOCK_ROWS, 2 * (n - len(taken)))
+        stop = min(total, start + max(1, min(wanted, NEAR_BLOCK_ENTRIES // (total - start))))
         near = (
             (cdist(position[start:stop], position[start:], "sqeuclidean") < min_distance2)
             & (np.abs(q[start:stop] @ q[start:].T) > cos_half)

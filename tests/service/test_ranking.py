@@ -300,7 +300,9 @@ def test_select_is_the_greedy_rule_on_crowded_candidates(seed: int) -> None:
     grasps[:, 7] = rng.uniform(0.0, 0.5, count)
     scores = rng.uniform(size=count)
     scores[rng.integers(0, count, 3)] = np.nan
-    for n, min_score, fill in ((count // 4, None, True), (count, 0.3, True), (count, None, False)):
+    # A few picks end in the first block of rows; count // 4 and count span several.
+    cases = ((8, None, True), (count // 4, None, True), (count, 0.3, True), (count, None, False))
+    for n, min_score, fill in cases:
         chosen = select(grasps, scores, n, min_score=min_score, fill=fill)
         assert chosen.indices.tolist() == greedy_reference(grasps, scores, n, min_score, fill)
     if crowded:  # the fill of near-copies is exercised too
