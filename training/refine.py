@@ -42,9 +42,11 @@ class RefineConfig:
     """Optimiser steps (about 8 ms each on one core: a primitive batch and a prior batch)."""
     critic_weight: float = 0.007
     """Weight of the critic term against the reconstruction (a sum of 8 MSEs of about 1e-3
-    once trained). Measured on the pulley (200 raw samples through the trial, seed 0): 0.01
-    gave 0.855 success at 4.05 mm; 0.003 gave 0.78 at 3.5 mm; 0.1 gave 0.855 too but
-    6.2 mm and coverage 0.35 (the prior collapsed onto a few grasp types)."""
+    once trained). Measured on the pulley (200 raw samples through the trial, seed 0), with
+    a critic without the finger clearances on the same trials: 0.01 gave 0.855 success at
+    4.05 mm; 0.003 gave 0.78 at 3.5 mm; 0.1 gave 0.855 too but 6.2 mm and coverage 0.35
+    (the prior collapsed onto a few grasp types). This default, with the finger
+    clearances: 0.84 at 4.07 mm (README)."""
     target_score: float = 0.9
     """Scores at or above this cost nothing."""
     prior_batch: int = 256
