@@ -278,12 +278,12 @@ def _run_train(args: argparse.Namespace) -> int:
     # The critic first: a bad trials file fails in seconds, not after training.
     critic = _critic(args) if args.critic_trials else None
     try:
-        refining = critic is not None
         result = train(
             primitives,
             config,
             progress=progress,
-            checkpoint_path=None if refining else args.checkpoint,
+            # With refinement the checkpoint is written once, after it.
+            checkpoint_path=None if critic is not None else args.checkpoint,
         )
         if critic is not None:
             from training.refine import default_refine_config, refine

@@ -29,7 +29,7 @@ import torch
 from numpy.typing import ArrayLike
 from tqdm import tqdm
 
-from training.dataset import PrimitiveSet
+from training.dataset import Normalizer, PrimitiveSet
 from training.model import hgg_loss
 from training.train import TrainResult, reconstruction_metrics
 
@@ -118,8 +118,6 @@ def _refine(
     prim_planes = torch.tensor(normalizer.planes_to_model(primitives.planes), dtype=torch.float32)
     physical_planes = torch.tensor(planes, dtype=torch.float32)
     model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)
-    low = torch.tensor(normalizer.position_low, dtype=torch.float32)
-    span = torch.tensor(normalizer.position_span, dtype=torch.float32)
     latent = result.model_args.latent_size
     beta = result.config.beta
     generator = torch.Generator().manual_seed(config.seed)
@@ -144,16 +142,7 @@ def _refine(
 
         which = torch.randint(0, planes.shape[0], (config.prior_batch,), generator=generator)
         z = torch.randn(config.prior_batch, latent, generator=generator)
-        decoded = model.decode(z, model_planes[which])
-        # To physical units: the normaliser's inverse (the decoder's quaternion is unit).
-        physical = torch.cat(
-            [
-                low + decoded[:, 0:3] * span,
-                decoded[:, 3:7],
-                decoded[:, 7:8] * normalizer.spread_scale,
-            ],
-            dim=1,
-        )
+        physical = _physical(model.decode(z, model_planes[which]), normalizer)
         critic_term = critic_loss(critic(physical, physical_planes[which]), config.target_score)
         loss = reconstruction + beta * kl + config.critic_weight * critic_term
         optimizer.zero_grad(set_to_none=True)
@@ -214,8 +203,15 @@ def critic_score(
     z = torch.randn(samples, result.model_args.latent_size, generator=generator)
     normalizer = result.normalizer
     model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)[which]
-    decoded = normalizer.grasps_from_model(result.model.decode(z, model_planes).double().numpy())
-    scores = critic(
-        torch.tensor(decoded, dtype=torch.float32), torch.tensor(planes, dtype=torch.float32)[which]
-    )
-    return float(scores.mean())
+    physical = _physical(result.model.decode(z, model_planes), normalizer)
+    return float(critic(physical, torch.tensor(planes, dtype=torch.float32)[which]).mean())
+
+
+def _physical(decoded: torch.Tensor, normalizer: Normalizer) -> torch.Tensor:
+    """The decoder's normalised grasps in physical units, differentiably: the normaliser's
+    inverse (`Normalizer.grasps_from_model`) without its clip and sign choice, which the
+    decoder's sigmoid and the critic's sign-invariant features make unnecessary."""
+    low = torch.tensor(normalizer.position_low, dtype=torch.float32)
+    span = torch.tensor(normalizer.position_span, dtype=torch.float32)
+    position = low + decoded[:, 0:3] * span
+    return torch.cat([position, decoded[:, 3:7], decoded[:, 7:8] * normalizer.spread_scale], 1)
