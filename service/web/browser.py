@@ -98,11 +98,16 @@ def console_errors(driver: Any) -> list[str]:
 def wait_until(driver: Any, condition: Callable[[Any], T], timeout_s: float, what: str) -> T:
     """`condition(driver)` once truthy; a TimeoutError naming `what` (and the page's shown
     errors) otherwise."""
-    from selenium.common.exceptions import TimeoutException
+    from selenium.common.exceptions import StaleElementReferenceException, TimeoutException
     from selenium.webdriver.support.ui import WebDriverWait
 
+    # The page re-renders parts of itself while it polls (the job status, the grasp list): an
+    # element found in one poll may be gone by the time it is read, which is not a failure.
+    wait = WebDriverWait(
+        driver, timeout_s, poll_frequency=0.1, ignored_exceptions=(StaleElementReferenceException,)
+    )
     try:
-        return WebDriverWait(driver, timeout_s, poll_frequency=0.1).until(condition)
+        return wait.until(condition)
     except TimeoutException:
         shown = page_errors(driver)
         raise TimeoutError(

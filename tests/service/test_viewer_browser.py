@@ -129,6 +129,15 @@ def _row_labels(driver: Any) -> list[str]:
     ]
 
 
+def _job_status(driver: Any) -> str | None:
+    """The shown job's `data-status`, read in one script: the panel is re-rendered on each poll,
+    so an element found first and read after may already be replaced."""
+    value = driver.execute_script(
+        "return document.querySelector('#job-status dl')?.dataset.status ?? null"
+    )
+    return None if value is None else str(value)
+
+
 def _wait_for_frame_after(driver: Any, before: int) -> None:
     wait_until(driver, lambda d: frames(d) > before, PAGE_TIMEOUT_S, "the view to redraw")
 
@@ -278,10 +287,10 @@ def test_validated_grasps_go_from_pending_to_their_outcome(
     _artifact(page, "viewer_validated.png")
 
     # Each row says what GET /grasps/{id} says.
-    grasp_ids = [
-        row.get_attribute("data-grasp-id")
-        for row in page.find_elements(By.CSS_SELECTOR, "#grasp-list tr.grasp-row")
-    ]
+    grasp_ids = page.execute_script(
+        "return [...document.querySelectorAll('#grasp-list tr.grasp-row')]"
+        ".map(r => r.dataset.graspId)"
+    )
     assert len(grasp_ids) == n
     with httpx.Client(base_url=service.base_url, timeout=10.0) as http:
         records = [http.get(f"/grasps/{gid}").json() for gid in grasp_ids]
@@ -357,7 +366,7 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
     status = (By.CSS_SELECTOR, "#job-status dl")
     wait_until(page, lambda d: d.find_elements(*status), PAGE_TIMEOUT_S, "the training job")
     assert f"{len(rows)} primitives stored" in page.find_element(By.ID, "job-status").text
-    assert page.find_element(*status).get_attribute("data-status") == "pending"
+    assert _job_status(page) == "pending"
 
     with (tmp_path / "train.log").open("wb") as sink:
         trainer = subprocess.run(
@@ -372,7 +381,7 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
     assert trainer.returncode == 0, (tmp_path / "train.log").read_text()[-2000:]
     wait_until(
         page,
-        lambda d: d.find_element(*status).get_attribute("data-status") == "done",
+        lambda d: _job_status(d) == "done",
         PAGE_TIMEOUT_S,
         "the page to see the job done",
     )
