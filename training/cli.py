@@ -202,7 +202,14 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "--critic-weight",
         type=_non_negative_float,
         metavar="W",
-        help="weight of the critic term (default 0.007)",
+        help="weight of the critic term (default 0.004)",
+    )
+    refine.add_argument(
+        "--critic-ensemble",
+        choices=("min", "mean"),
+        help="how the critic pools its ensemble members' logits: min (default) scores a grasp "
+        "by its most doubtful member, so the decoder cannot chase one member's mistakes; "
+        "mean is what the served evaluator does",
     )
     refine.add_argument(
         "--refine-steps",
@@ -214,10 +221,12 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
 
 def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
     """The object, a critic fitted on `--critic-trials` (the evaluator's default config,
-    seeded by `--seed`) and what the refinement records of it."""
+    seeded by `--seed`, its members pooled by `--critic-ensemble`) and what the refinement
+    records of it."""
     from grasp.objects import UnknownObjectError, load_asset
     from training.evaluator import EvaluatorError, default_evaluator_config, fit_evaluator
     from training.outcomes import LabelledSetError, combine, load_labelled_csv
+    from training.refine import EnsembleCritic
 
     try:
         obj = load_asset(args.object)
@@ -236,7 +245,9 @@ def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
         fitted = fit_evaluator(labelled, config, centre=obj.center_of_mass, hulls=obj.hulls)
     except (EvaluatorError, ValueError) as exc:
         raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
+    reduction = args.critic_ensemble or "min"
     info = {
+        "ensemble": reduction,
         "trials": len(labelled),
         "files": [str(path) for path in args.critic_trials],
         "outcomes_sha256": fitted.outcomes_sha256,
@@ -244,7 +255,7 @@ def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
         "test_auc": fitted.metrics.get("auc"),
         "test_brier": fitted.metrics.get("brier"),
     }
-    return obj, fitted.model, info
+    return obj, EnsembleCritic(fitted.model, reduction), info
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -272,8 +283,12 @@ def _run_train(args: argparse.Namespace) -> int:
         default_train_config(), **{k: v for k, v in overrides.items() if v is not None}
     )
     refine_overrides = {"critic_weight": args.critic_weight, "steps": args.refine_steps}
-    if args.critic_trials is None and any(v is not None for v in refine_overrides.values()):
-        raise CommandError("--critic-weight and --refine-steps need --critic-trials")
+    if args.critic_trials is None and (
+        any(v is not None for v in refine_overrides.values()) or args.critic_ensemble is not None
+    ):
+        raise CommandError(
+            "--critic-weight, --critic-ensemble and --refine-steps need --critic-trials"
+        )
     progress = not args.quiet and sys.stderr.isatty()
     # The critic first: a bad trials file fails in seconds, not after training.
     critic = _critic(args) if args.critic_trials else None

@@ -13,6 +13,10 @@ reproduces every primitive (checked by the metrics of design.md section 8 afterw
 
 The critic only judges what the simulator taught it: what counts is what the trial says of
 the refined decoder's samples (`python -m training evaluate`), never the critic's own score.
+A decoder pushed to please a critic finds the grasps the critic overrates; `EnsembleCritic`
+with `"min"` scores a grasp by its most doubtful ensemble member, so only grasps all members
+agree on score high (on the bent pipe, 200 raw samples through the trial, seed 0, weight
+0.004: 0.545 with the members' mean, 0.76 with their minimum; README).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from numpy.typing import ArrayLike
 from tqdm import tqdm
 
 from training.dataset import Normalizer, PrimitiveSet
+from training.evaluator import CalibratedEvaluator
 from training.model import hgg_loss
 from training.train import TrainResult, reconstruction_metrics
 
@@ -40,13 +45,14 @@ logger = logging.getLogger(__name__)
 class RefineConfig:
     steps: int = 1500
     """Optimiser steps (about 8 ms each on one core: a primitive batch and a prior batch)."""
-    critic_weight: float = 0.007
+    critic_weight: float = 0.004
     """Weight of the critic term against the reconstruction (a sum of 8 MSEs of about 1e-3
     once trained). Measured on the pulley (200 raw samples through the trial, seed 0), with
-    a critic without the finger clearances on the same trials: 0.01 gave 0.855 success at
+    the members' mean and a critic without the finger clearances: 0.01 gave 0.855 success at
     4.05 mm; 0.003 gave 0.78 at 3.5 mm; 0.1 gave 0.855 too but 6.2 mm and coverage 0.35
-    (the prior collapsed onto a few grasp types). This default, with the finger
-    clearances: 0.84 at 4.07 mm (README)."""
+    (the prior collapsed onto a few grasp types). With the members' minimum (the default
+    critic of `train --critic-trials`) on the cinder block: 0.007 gave 0.67 at 1.89 deg,
+    this default 0.695 at 1.44 deg (README)."""
     target_score: float = 0.9
     """Scores at or above this cost nothing."""
     prior_batch: int = 256
@@ -61,6 +67,28 @@ class RefineConfig:
 
 def default_refine_config() -> RefineConfig:
     return RefineConfig()
+
+
+ENSEMBLE_REDUCTIONS = ("min", "mean")
+
+
+class EnsembleCritic(torch.nn.Module):
+    """A fitted success evaluator scoring with its members' minimum logit (`"min"`) or their
+    mean (`"mean"`, what the served evaluator does), then its calibration: `grasp (N, 8)`,
+    `plane (N, 4)` in physical units -> `score (N,)`."""
+
+    def __init__(self, evaluator: CalibratedEvaluator, reduction: str = "min") -> None:
+        super().__init__()
+        if reduction not in ENSEMBLE_REDUCTIONS:
+            raise ValueError(f"reduction must be one of {ENSEMBLE_REDUCTIONS}, got {reduction!r}")
+        self.evaluator, self.reduction = evaluator, reduction
+
+    def forward(self, grasp: torch.Tensor, plane: torch.Tensor) -> torch.Tensor:
+        net = self.evaluator.net
+        features = net.features(grasp, plane)
+        logits = torch.stack([member(features)[:, 0] for member in net.members], dim=1)
+        pooled = logits.amin(dim=1) if self.reduction == "min" else logits.mean(dim=1)
+        return torch.sigmoid(self.evaluator.slope * pooled + self.evaluator.intercept)
 
 
 def critic_loss(scores: torch.Tensor, target_score: float) -> torch.Tensor:

@@ -16,9 +16,16 @@ from grasp import quaternion as quat
 from grasp.objects import load_asset
 from tests.training.factories import pulley_primitives, pulley_primitives_csv, tiny_train_config
 from training.cli import main
+from training.evaluator import CalibratedEvaluator, Calibration, EvaluatorArgs, EvaluatorNet
 from training.export import read_metadata
 from training.outcomes import PRIMITIVE, SAMPLE, labelled_from_arrays, write_labelled_csv
-from training.refine import critic_loss, critic_score, default_refine_config, refine
+from training.refine import (
+    EnsembleCritic,
+    critic_loss,
+    critic_score,
+    default_refine_config,
+    refine,
+)
 from training.train import train
 
 
@@ -40,6 +47,29 @@ def test_critic_loss_is_zero_at_the_target_and_grows_below_it() -> None:
     assert float(critic_loss(scores[:2], 0.9)) == 0.0
     assert float(critic_loss(scores[2:3], 0.9)) == pytest.approx(np.log(0.9 / 0.5), rel=1e-5)
     assert float(critic_loss(scores[3:], 0.9)) > float(critic_loss(scores[2:3], 0.9))
+
+
+def test_the_ensemble_critic_scores_by_its_most_doubtful_member_or_their_mean() -> None:
+    torch.manual_seed(0)
+    args = EvaluatorArgs()
+    net = EvaluatorNet(
+        args, torch.zeros(3), torch.zeros(args.n_features), torch.ones(args.n_features)
+    )
+    evaluator = CalibratedEvaluator(net, Calibration(slope=1.5, intercept=-0.3))
+    primitives = pulley_primitives()
+    grasp = torch.tensor(primitives.grasps, dtype=torch.float32)
+    plane = torch.tensor(primitives.planes, dtype=torch.float32)
+    with torch.no_grad():
+        served = evaluator(grasp, plane)
+        mean = EnsembleCritic(evaluator, "mean")(grasp, plane)
+        low = EnsembleCritic(evaluator, "min")(grasp, plane)
+        features = net.features(grasp, plane)
+        each = torch.stack([torch.sigmoid(1.5 * m(features)[:, 0] - 0.3) for m in net.members])
+    torch.testing.assert_close(mean, served)
+    torch.testing.assert_close(low, each.amin(dim=0))
+    assert bool((low <= mean + 1e-6).all()) and bool((low < mean - 1e-3).any())
+    with pytest.raises(ValueError, match="reduction"):
+        EnsembleCritic(evaluator, "max")
 
 
 def test_refinement_moves_the_prior_towards_the_critic_and_records_it() -> None:
@@ -131,6 +161,7 @@ def test_train_with_critic_trials_refines_and_records_it(
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     record = line["refinement"]
     assert record["steps"] == 20 and record["critic"]["trials"] == 96
+    assert record["critic"]["ensemble"] == "min"
     assert record["critic"]["files"] == [str(tmp_path / "trials.csv")]
     card = json.loads(out.with_suffix(".json").read_text())
     assert card["refinement"] == record
@@ -146,6 +177,10 @@ def test_refinement_options_without_trials_or_geometry_are_refused(
     out = str(tmp_path / "x.onnx")
     code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
                  "--critic-weight", "0.01"])  # fmt: skip
+    assert code == 2
+    assert "need --critic-trials" in capsys.readouterr().err
+    code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
+                 "--critic-ensemble", "mean"])  # fmt: skip
     assert code == 2
     assert "need --critic-trials" in capsys.readouterr().err
     trials = str(_trials_csv(tmp_path / "trials.csv"))
