@@ -18,14 +18,16 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import TYPE_CHECKING, NoReturn
 
 from grasp.objects import PRIMITIVES_DIR
 
 if TYPE_CHECKING:
     from grasp.objects import ObjectModel
+    from training.dataset import PrimitiveSet
     from training.evaluate import OnnxDecoder
     from training.outcomes import LabelledSet
+    from training.train import TrainResult
 
 OBJECT_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 """Object ids (design.md section 9)."""
@@ -217,16 +219,40 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         metavar="K",
         help="refinement steps (default 1500)",
     )
+    refine.add_argument(
+        "--critic-rounds",
+        type=_int_at_least(0),
+        metavar="R",
+        help="after the first refinement, R more (training.mining): each refinement's prior "
+        "samples go through the trial, their outcomes join the next critic's trials, and "
+        "the refinement that passes the reconstruction gates with the best measured share "
+        "is kept; without this option, one refinement and no trials",
+    )
+    refine.add_argument(
+        "--round-samples",
+        type=_int_at_least(1),
+        metavar="N",
+        help="prior samples of each round through the trial (default 600)",
+    )
+    refine.add_argument(
+        "--save-mined",
+        type=Path,
+        metavar="CSV",
+        help="write the rounds' labelled trials here (a --critic-trials file for later)",
+    )
+    refine.add_argument(
+        "--workers",
+        type=_int_at_least(1),
+        default=2,
+        metavar="W",
+        help="trial processes of the rounds (default 2)",
+    )
 
 
-def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
-    """The object, a critic fitted on `--critic-trials` (the evaluator's default config,
-    seeded by `--seed`, its members pooled by `--critic-ensemble`) and what the refinement
-    records of it."""
+def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
+    """The object and the labelled trials of `--critic-trials`, checked before training."""
     from grasp.objects import UnknownObjectError, load_asset
-    from training.evaluator import EvaluatorError, default_evaluator_config, fit_evaluator
     from training.outcomes import LabelledSetError, combine, load_labelled_csv
-    from training.refine import EnsembleCritic
 
     try:
         obj = load_asset(args.object)
@@ -239,23 +265,60 @@ def _critic(args: argparse.Namespace) -> tuple[Any, Any, dict[str, Any]]:
         parts = [load_labelled_csv(path) for path in args.critic_trials]
     except LabelledSetError as exc:
         raise CommandError(str(exc)) from exc
-    labelled = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
-    config = replace(default_evaluator_config(), seed=args.seed or 0)
-    try:
-        fitted = fit_evaluator(labelled, config, centre=obj.center_of_mass, hulls=obj.hulls)
-    except (EvaluatorError, ValueError) as exc:
-        raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
+    return obj, combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+
+
+def _refined(
+    args: argparse.Namespace,
+    result: TrainResult,
+    primitives: PrimitiveSet,
+    obj: ObjectModel,
+    trials: LabelledSet,
+    progress: bool,
+) -> TrainResult:
+    """`result` refined with a critic fitted on `trials` (the evaluator's default config,
+    seeded by `--seed`, its members pooled by `--critic-ensemble`), over `--critic-rounds`
+    trial-measured rounds when asked."""
+    from training.evaluator import EvaluatorError, default_evaluator_config
+    from training.mining import default_mining_config, refine_with_mining
+    from training.outcomes import write_labelled_csv
+    from training.refine import default_refine_config, fit_critic, refine
+
+    evaluator_config = replace(default_evaluator_config(), seed=args.seed or 0)
+    refine_config = replace(
+        default_refine_config(),
+        seed=result.config.seed,
+        **{
+            k: v
+            for k, v in {"critic_weight": args.critic_weight, "steps": args.refine_steps}.items()
+            if v is not None
+        },
+    )
     reduction = args.critic_ensemble or "min"
-    info = {
-        "ensemble": reduction,
-        "trials": len(labelled),
-        "files": [str(path) for path in args.critic_trials],
-        "outcomes_sha256": fitted.outcomes_sha256,
-        "finger_clearance": fitted.args.finger_clearance,
-        "test_auc": fitted.metrics.get("auc"),
-        "test_brier": fitted.metrics.get("brier"),
-    }
-    return obj, EnsembleCritic(fitted.model, reduction), info
+    files = {"files": [str(path) for path in args.critic_trials]}
+    try:
+        if args.critic_rounds is None:
+            critic, info = fit_critic(trials, obj, evaluator_config, reduction)
+            planes = [pose.plane for pose in obj.stable_poses]
+            return refine(
+                result, primitives, critic, planes, refine_config,
+                critic_info={**info, **files}, progress=progress,
+            )  # fmt: skip
+        mining = replace(
+            default_mining_config(),
+            rounds=args.critic_rounds,
+            workers=args.workers,
+            **({} if args.round_samples is None else {"samples": args.round_samples}),
+        )
+        refined, mined = refine_with_mining(
+            result, primitives, obj, trials, evaluator_config, refine_config, mining,
+            reduction=reduction, critic_info=files, progress=progress,
+        )  # fmt: skip
+    except EvaluatorError as exc:
+        raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
+    if args.save_mined is not None:
+        write_labelled_csv(args.save_mined, mined)
+    return refined
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -282,38 +345,35 @@ def _run_train(args: argparse.Namespace) -> int:
     config = replace(
         default_train_config(), **{k: v for k, v in overrides.items() if v is not None}
     )
-    refine_overrides = {"critic_weight": args.critic_weight, "steps": args.refine_steps}
-    if args.critic_trials is None and (
-        any(v is not None for v in refine_overrides.values()) or args.critic_ensemble is not None
+    refine_options = {
+        "--critic-weight": args.critic_weight,
+        "--critic-ensemble": args.critic_ensemble,
+        "--refine-steps": args.refine_steps,
+        "--critic-rounds": args.critic_rounds,
+        "--round-samples": args.round_samples,
+        "--save-mined": args.save_mined,
+    }
+    given = [name for name, value in refine_options.items() if value is not None]
+    if args.critic_trials is None and given:
+        raise CommandError(f"{', '.join(given)} need --critic-trials")
+    if args.critic_rounds is None and (
+        args.round_samples is not None or args.save_mined is not None
     ):
-        raise CommandError(
-            "--critic-weight, --critic-ensemble and --refine-steps need --critic-trials"
-        )
+        raise CommandError("--round-samples and --save-mined need --critic-rounds")
     progress = not args.quiet and sys.stderr.isatty()
-    # The critic first: a bad trials file fails in seconds, not after training.
-    critic = _critic(args) if args.critic_trials else None
+    # The critic's trials first: a bad trials file fails in seconds, not after training.
+    critic_trials = _critic_trials(args) if args.critic_trials else None
     try:
         result = train(
             primitives,
             config,
             progress=progress,
             # With refinement the checkpoint is written once, after it.
-            checkpoint_path=None if critic is not None else args.checkpoint,
+            checkpoint_path=None if critic_trials is not None else args.checkpoint,
         )
-        if critic is not None:
-            from training.refine import default_refine_config, refine
-
-            obj, model, info = critic
-            refine_config = replace(
-                default_refine_config(),
-                seed=config.seed,
-                **{k: v for k, v in refine_overrides.items() if v is not None},
-            )
-            planes = [pose.plane for pose in obj.stable_poses]
-            result = refine(
-                result, primitives, model, planes, refine_config, critic_info=info,
-                progress=progress,
-            )  # fmt: skip
+        if critic_trials is not None:
+            obj, trials = critic_trials
+            result = _refined(args, result, primitives, obj, trials, progress)
             if args.checkpoint is not None:
                 save_checkpoint(result.checkpoint, args.checkpoint)
         exported = export_decoder(result, out, args.object, model_version=args.model_version)

@@ -33,9 +33,11 @@ import torch
 from numpy.typing import ArrayLike
 from tqdm import tqdm
 
+from grasp.objects import ObjectModel
 from training.dataset import Normalizer, PrimitiveSet
-from training.evaluator import CalibratedEvaluator
+from training.evaluator import CalibratedEvaluator, EvaluatorConfig, fit_evaluator
 from training.model import hgg_loss
+from training.outcomes import LabelledSet
 from training.train import TrainResult, reconstruction_metrics
 
 logger = logging.getLogger(__name__)
@@ -89,6 +91,24 @@ class EnsembleCritic(torch.nn.Module):
         logits = torch.stack([member(features)[:, 0] for member in net.members], dim=1)
         pooled = logits.amin(dim=1) if self.reduction == "min" else logits.mean(dim=1)
         return torch.sigmoid(self.evaluator.slope * pooled + self.evaluator.intercept)
+
+
+def fit_critic(
+    trials: LabelledSet, obj: ObjectModel, config: EvaluatorConfig, reduction: str = "min"
+) -> tuple[EnsembleCritic, dict[str, Any]]:
+    """A success evaluator fitted on `trials` of `obj` (with its hulls when `config` asks for
+    the finger clearances), pooled by `reduction`, and what a refinement records of it.
+    `EvaluatorError` when these trials cannot make one."""
+    fitted = fit_evaluator(trials, config, centre=obj.center_of_mass, hulls=obj.hulls)
+    info = {
+        "ensemble": reduction,
+        "trials": len(trials),
+        "outcomes_sha256": fitted.outcomes_sha256,
+        "finger_clearance": fitted.args.finger_clearance,
+        "test_auc": fitted.metrics.get("auc"),
+        "test_brier": fitted.metrics.get("brier"),
+    }
+    return EnsembleCritic(fitted.model, reduction), info
 
 
 def critic_loss(scores: torch.Tensor, target_score: float) -> torch.Tensor:

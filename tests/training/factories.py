@@ -20,6 +20,7 @@ from grasp.vector import Grasp
 from sim_worker.cli import DEMO_GRASPS
 from training.dataset import PrimitiveSet, primitives_from_arrays, write_primitives
 from training.export import ExportedModel, export_decoder
+from training.outcomes import PRIMITIVE, SAMPLE, labelled_from_arrays, write_labelled_csv
 from training.train import TrainConfig, default_train_config, train
 
 OBJECT = "pulley"
@@ -67,3 +68,28 @@ def tiny_pulley_decoder(out: Path, latent_size: int = 2) -> ExportedModel:
     """A tiny decoder (and its model card) for the pulley, written to `out`."""
     result = train(pulley_primitives(), tiny_train_config(latent_size=latent_size))
     return export_decoder(result, out, OBJECT)
+
+
+def pulley_trials_csv(path: Path) -> Path:
+    """Labelled trials on the pulley: its test primitives succeed, the same grasps 10 cm
+    higher (out of reach) fail."""
+    primitives = pulley_primitives()
+    lifted = primitives.grasps.copy()
+    lifted[:, 2] += np.where(primitives.stable_poses == 0, 0.1, -0.1)
+    rng = np.random.default_rng(0)
+    jitter = primitives.grasps.copy()
+    jitter[:, :3] += rng.normal(0.0, 0.002, (len(primitives), 3))
+    jitter[:, 3:7] = quat.canonical(quat.normalize(jitter[:, 3:7]))
+    grasps = np.vstack(
+        [primitives.grasps, jitter, lifted, lifted + [0.0, 0.0, 0.01, 0, 0, 0, 0, 0]]
+    )
+    planes = np.vstack([primitives.planes] * 4)
+    poses = np.concatenate([primitives.stable_poses] * 4)
+    n = len(primitives)
+    success = np.concatenate([np.ones(2 * n, bool), np.zeros(2 * n, bool)])
+    origins = [PRIMITIVE] * n + [SAMPLE] * (3 * n)
+    labelled = labelled_from_arrays(
+        grasps, planes, success, stable_poses=poses, origins=origins, source="test trials"
+    )
+    write_labelled_csv(path, labelled)
+    return path

@@ -12,13 +12,16 @@ import numpy as np
 import pytest
 import torch
 
-from grasp import quaternion as quat
 from grasp.objects import load_asset
-from tests.training.factories import pulley_primitives, pulley_primitives_csv, tiny_train_config
+from tests.training.factories import (
+    pulley_primitives,
+    pulley_primitives_csv,
+    pulley_trials_csv,
+    tiny_train_config,
+)
 from training.cli import main
 from training.evaluator import CalibratedEvaluator, Calibration, EvaluatorArgs, EvaluatorNet
 from training.export import read_metadata
-from training.outcomes import PRIMITIVE, SAMPLE, labelled_from_arrays, write_labelled_csv
 from training.refine import (
     EnsembleCritic,
     critic_loss,
@@ -121,31 +124,6 @@ def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
     assert chased["critic_score_after"] > ignored["critic_score_after"] + 0.1
 
 
-def _trials_csv(path: Path) -> Path:
-    """Labelled trials on the pulley: its test primitives succeed, the same grasps 10 cm
-    higher (out of reach) fail."""
-    primitives = pulley_primitives()
-    lifted = primitives.grasps.copy()
-    lifted[:, 2] += np.where(primitives.stable_poses == 0, 0.1, -0.1)
-    rng = np.random.default_rng(0)
-    jitter = primitives.grasps.copy()
-    jitter[:, :3] += rng.normal(0.0, 0.002, (len(primitives), 3))
-    jitter[:, 3:7] = quat.canonical(quat.normalize(jitter[:, 3:7]))
-    grasps = np.vstack(
-        [primitives.grasps, jitter, lifted, lifted + [0.0, 0.0, 0.01, 0, 0, 0, 0, 0]]
-    )
-    planes = np.vstack([primitives.planes] * 4)
-    poses = np.concatenate([primitives.stable_poses] * 4)
-    n = len(primitives)
-    success = np.concatenate([np.ones(2 * n, bool), np.zeros(2 * n, bool)])
-    origins = [PRIMITIVE] * n + [SAMPLE] * (3 * n)
-    labelled = labelled_from_arrays(
-        grasps, planes, success, stable_poses=poses, origins=origins, source="test trials"
-    )
-    write_labelled_csv(path, labelled)
-    return path
-
-
 def test_train_with_critic_trials_refines_and_records_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -154,7 +132,7 @@ def test_train_with_critic_trials_refines_and_records_it(
         "train", "--object", "pulley",
         "--primitives", str(pulley_primitives_csv(tmp_path / "p.csv")),
         "--out", str(out), "--epochs", "30", "--params", "2000", "--quiet",
-        "--critic-trials", str(_trials_csv(tmp_path / "trials.csv")), "--refine-steps", "20",
+        "--critic-trials", str(pulley_trials_csv(tmp_path / "trials.csv")), "--refine-steps", "20",
         "--checkpoint", str(tmp_path / "pulley.pt"),
     ]  # fmt: skip
     assert main(argv) == 0
@@ -183,7 +161,7 @@ def test_refinement_options_without_trials_or_geometry_are_refused(
                  "--critic-ensemble", "mean"])  # fmt: skip
     assert code == 2
     assert "need --critic-trials" in capsys.readouterr().err
-    trials = str(_trials_csv(tmp_path / "trials.csv"))
+    trials = str(pulley_trials_csv(tmp_path / "trials.csv"))
     code = main(["train", "--object", "widget", "--primitives", csv, "--out", out,
                  "--critic-trials", trials])  # fmt: skip
     assert code == 2

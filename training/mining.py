@@ -1,0 +1,207 @@
+"""Critic refinement checked by the trial: refine, measure, refit the critic, refine again.
+
+One refinement (`training.refine`) pushes the prior's samples towards what the critic scores
+well, and a critic fitted on other grasps overrates some of the ones it is pushed to: on the
+bent pipe, refinements that differed only in their seeds gave 0.635 and 0.76 raw success
+(200 samples through the trial). So each round here refines the trained model afresh and
+then asks the trial: `samples` prior samples of the candidate, spread evenly over the stable
+poses, run through the full trial. Their outcomes are the candidate's measured share and
+become labelled trials of the next round's critic, which so learns where the last candidate
+went wrong. The kept candidate is the one with the highest measured share among those that
+pass the reconstruction gates of `training.gates` (the best share when none does).
+
+The measuring latents are drawn from their own seed (`seed_offset` + round), never the
+evaluation's, so `python -m training evaluate` still measures the kept decoder on samples it
+was not chosen on.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from grasp.objects import ObjectModel
+from training.dataset import PrimitiveSet
+from training.evaluate import evaluation_poses, run_grasp_trials
+from training.evaluator import EvaluatorConfig
+from training.gates import GateConfig, default_gate_config
+from training.outcomes import SAMPLE, LabelledSet, combine, labelled_from_arrays
+from training.refine import RefineConfig, fit_critic, refine
+from training.train import TrainResult
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MiningConfig:
+    rounds: int = 3
+    """Refinements after the first, each with a critic that also knows the trials of the
+    candidates before it."""
+    samples: int = 600
+    """Prior samples of each candidate through the trial (one grasp is 1/600 of its share)."""
+    workers: int = 1
+    seed_offset: int = 1000
+    """The measuring latents of round r come from seed `seed_offset + r`."""
+
+
+def default_mining_config() -> MiningConfig:
+    return MiningConfig()
+
+
+@dataclass(frozen=True)
+class Measured:
+    """One candidate as the trial saw it."""
+
+    round: int
+    share: float
+    passed_gates: bool
+
+
+def choose(candidates: Sequence[Measured]) -> Measured:
+    """The candidate with the highest share among those passing the gates, or among all when
+    none does; the earliest on a tie."""
+    if not candidates:
+        raise ValueError("no candidates to choose from")
+    pool = [c for c in candidates if c.passed_gates] or list(candidates)
+    return max(pool, key=lambda c: (c.share, -c.round))
+
+
+def passes_gates(metrics: dict[str, Any], gates: GateConfig) -> bool:
+    return bool(
+        metrics["pos_err_m"] <= gates.max_pos_err_m
+        and metrics["ori_err_deg"] <= gates.max_ori_err_deg
+    )
+
+
+@torch.no_grad()
+def prior_samples(
+    result: TrainResult, obj: ObjectModel, n: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`n` grasps decoded from z ~ N(0, I) (seeded), evenly over the object's stable poses:
+    their poses `(n,)`, planes `(n, 4)` and canonical grasps `(n, 8)` in physical units."""
+    poses = evaluation_poses(obj, n)
+    planes = np.array([obj.stable_pose(int(k)).plane for k in poses], dtype=np.float64)
+    generator = torch.Generator().manual_seed(seed)
+    z = torch.randn(n, result.model_args.latent_size, generator=generator)
+    model_planes = torch.tensor(result.normalizer.planes_to_model(planes), dtype=torch.float32)
+    result.model.eval()
+    decoded = result.model.decode(z, model_planes).numpy()
+    return poses, planes, result.normalizer.grasps_from_model(decoded)
+
+
+def measure(
+    result: TrainResult, obj: ObjectModel, samples: int, seed: int, workers: int, progress: bool
+) -> LabelledSet:
+    """`samples` prior samples of `result` through the full trial, as labelled trials."""
+    poses, planes, grasps = prior_samples(result, obj, samples, seed)
+    reasons = run_grasp_trials(obj, poses, grasps, processes=workers, progress=progress)
+    return labelled_from_arrays(
+        grasps,
+        planes,
+        [reason == "success" for reason in reasons],
+        stable_poses=poses,
+        origins=[SAMPLE] * samples,
+        reasons=reasons,
+        source=f"prior samples, seed {seed}",
+    )
+
+
+def refine_with_mining(
+    base: TrainResult,
+    primitives: PrimitiveSet,
+    obj: ObjectModel,
+    trials: LabelledSet,
+    evaluator_config: EvaluatorConfig,
+    refine_config: RefineConfig,
+    mining: MiningConfig | None = None,
+    *,
+    reduction: str = "min",
+    gates: GateConfig | None = None,
+    critic_info: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> tuple[TrainResult, LabelledSet]:
+    """`mining.rounds + 1` refinements of `base` (left as it is), each measured by the trial
+    (module doc); the kept one, its refinement record holding every round under `mining`,
+    and the trials the rounds ran (labelled, for the next critic)."""
+    mining = mining or default_mining_config()
+    gates = gates or default_gate_config()
+    if mining.rounds < 0 or mining.samples < 1 or mining.workers < 1:
+        raise ValueError("rounds >= 0, samples >= 1 and workers >= 1")
+    started = time.perf_counter()
+    planes = [pose.plane for pose in obj.stable_poses]
+    mined: list[LabelledSet] = []
+    rounds: list[dict[str, Any]] = []
+    measured: list[Measured] = []
+    kept: TrainResult | None = None
+    for r in range(mining.rounds + 1):
+        labelled = combine([trials, *mined], source=trials.source)
+        critic, info = fit_critic(labelled, obj, evaluator_config, reduction)
+        candidate = refine(
+            copy.deepcopy(base),
+            primitives,
+            critic,
+            planes,
+            replace(refine_config, seed=refine_config.seed + r),
+            critic_info={**(critic_info or {}), **info},
+            progress=progress,
+        )
+        seed = mining.seed_offset + r
+        outcome = measure(candidate, obj, mining.samples, seed, mining.workers, progress)
+        mined.append(outcome)
+        passed = passes_gates(candidate.metrics, gates)
+        this = Measured(r, round(outcome.positive_rate, 4), passed)
+        measured.append(this)
+        assert candidate.refinement is not None
+        rounds.append(
+            {
+                "round": r,
+                "success_share": this.share,
+                "trials": len(outcome),
+                "reasons": dict(sorted(Counter(outcome.reasons).items())),
+                "latent_seed": seed,
+                "pos_err_m": candidate.metrics["pos_err_m"],
+                "ori_err_deg": candidate.metrics["ori_err_deg"],
+                "passed_gates": passed,
+                "critic": info,
+                "critic_score_after": candidate.refinement["critic_score_after"],
+            }
+        )
+        logger.info(
+            "round %d: %d of %d prior samples succeeded (%.3f), %.2f mm, %.2f deg%s",
+            r, outcome.positives, len(outcome), this.share,
+            candidate.metrics["pos_err_m"] * 1000.0, candidate.metrics["ori_err_deg"],
+            "" if passed else " (fails the reconstruction gates)",
+        )  # fmt: skip
+        if choose(measured) is this:
+            kept = candidate
+    best = choose(measured)
+    assert kept is not None and kept.refinement is not None
+    if not best.passed_gates:
+        logger.warning("no refinement passed the reconstruction gates; kept the best share")
+    seconds = time.perf_counter() - started
+    record = {
+        **kept.refinement,
+        "mining": {
+            **asdict(mining),
+            "chosen_round": best.round,
+            "chosen_passed_gates": best.passed_gates,
+            "gates": asdict(gates),
+            "rounds_run": rounds,
+            "seconds": round(seconds, 2),
+        },
+    }
+    kept = replace(
+        kept,
+        refinement=record,
+        checkpoint={**kept.checkpoint, "refinement": record},
+        train_seconds=base.train_seconds + seconds,
+    )
+    return kept, combine(mined, source="mined prior samples")
