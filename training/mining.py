@@ -2,13 +2,15 @@
 
 One refinement (`training.refine`) pushes the prior's samples towards what the critic scores
 well, and a critic fitted on other grasps overrates some of the ones it is pushed to: on the
-bent pipe, refinements that differed only in their seeds gave 0.635 and 0.76 raw success
-(200 samples through the trial). So each round here refines the trained model afresh and
-then asks the trial: `samples` prior samples of the candidate, spread evenly over the stable
-poses, run through the full trial. Their outcomes are the candidate's measured share and
-become labelled trials of the next round's critic, which so learns where the last candidate
-went wrong. The kept candidate is the one with the highest measured share among those that
-pass the reconstruction gates of `training.gates` (the best share when none does).
+bent pipe, refinements that differed only in their seeds gave 0.76, 0.635 and 0.535 raw
+success (200 samples through the trial). So each round here refines the trained model afresh
+and then asks the trial: `samples` prior samples of the candidate, spread evenly over the
+stable poses, run through the full trial. Their outcomes are the candidate's measured share
+and become labelled trials of the next round's critic, which so learns where the last
+candidate went wrong. The kept candidate is the one with the highest measured share among
+those that pass the reconstruction gates of `training.gates` (the best share when none
+does). Coverage and novelty are recorded too, over all `samples`: with more samples than an
+evaluation's 200, coverage reads higher than its.
 
 The measuring latents are drawn from their own seed (`seed_offset` + round), never the
 evaluation's, so `python -m training evaluate` still measures the kept decoder on samples it
@@ -30,7 +32,7 @@ import torch
 
 from grasp.objects import ObjectModel
 from training.dataset import PrimitiveSet
-from training.evaluate import evaluation_poses, run_grasp_trials
+from training.evaluate import coverage_and_novelty, evaluation_poses, run_grasp_trials
 from training.evaluator import EvaluatorConfig
 from training.gates import GateConfig, default_gate_config
 from training.outcomes import SAMPLE, LabelledSet, combine, labelled_from_arrays
@@ -159,11 +161,17 @@ def refine_with_mining(
         passed = passes_gates(candidate.metrics, gates)
         this = Measured(r, round(outcome.positive_rate, 4), passed)
         measured.append(this)
+        ok = outcome.success
+        coverage, novelty = coverage_and_novelty(
+            outcome.grasps[ok], outcome.stable_poses[ok], primitives
+        )
         assert candidate.refinement is not None
         rounds.append(
             {
                 "round": r,
                 "success_share": this.share,
+                "coverage": round(coverage, 4),
+                "novelty_mm": None if novelty is None else round(novelty, 2),
                 "trials": len(outcome),
                 "reasons": dict(sorted(Counter(outcome.reasons).items())),
                 "latent_seed": seed,
