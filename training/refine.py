@@ -16,7 +16,7 @@ the refined decoder's samples (`python -m training evaluate`), never the critic'
 A decoder pushed to please a critic finds the grasps the critic overrates; `EnsembleCritic`
 with `"min"` scores a grasp by its most doubtful ensemble member, so only grasps all members
 agree on score high (on the bent pipe, 200 raw samples through the trial, seed 0, weight
-0.004: 0.545 with the members' mean, 0.76 with their minimum; README).
+0.004: 0.655 with the members' mean, 0.76 with their minimum; README).
 """
 
 from __future__ import annotations
