@@ -250,8 +250,10 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
 
 
 def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
-    """The object and the labelled trials of `--critic-trials`, checked before training."""
+    """The object and the labelled trials of `--critic-trials`, checked before training:
+    a file a critic cannot be fitted on fails in seconds, not after training."""
     from grasp.objects import UnknownObjectError, load_asset
+    from training.evaluator import EvaluatorError, check_trainable, default_evaluator_config
     from training.outcomes import LabelledSetError, combine, load_labelled_csv
 
     try:
@@ -265,7 +267,12 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
         parts = [load_labelled_csv(path) for path in args.critic_trials]
     except LabelledSetError as exc:
         raise CommandError(str(exc)) from exc
-    return obj, combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    trials = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    try:
+        check_trainable(trials, default_evaluator_config())
+    except EvaluatorError as exc:
+        raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
+    return obj, trials
 
 
 def _refined(
@@ -361,7 +368,6 @@ def _run_train(args: argparse.Namespace) -> int:
     ):
         raise CommandError("--round-samples and --save-mined need --critic-rounds")
     progress = not args.quiet and sys.stderr.isatty()
-    # The critic's trials first: a bad trials file fails in seconds, not after training.
     critic_trials = _critic_trials(args) if args.critic_trials else None
     try:
         result = train(

@@ -166,4 +166,12 @@ def test_refinement_options_without_trials_or_geometry_are_refused(
                  "--critic-trials", trials])  # fmt: skip
     assert code == 2
     assert "bundled asset" in capsys.readouterr().err
+    one_class = tmp_path / "successes.csv"
+    rows = Path(trials).read_text().splitlines()
+    successes = [r for r in rows[1:] if r.endswith(",1,success")]
+    one_class.write_text("\n".join([rows[0], *successes]) + "\n")
+    code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
+                 "--critic-trials", str(one_class)])  # fmt: skip
+    assert code == 2
+    assert "no critic can be fitted" in capsys.readouterr().err
     assert not Path(out).exists()
