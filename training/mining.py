@@ -23,7 +23,7 @@ import copy
 import logging
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
@@ -128,11 +128,13 @@ def refine_with_mining(
     reduction: str = "min",
     gates: GateConfig | None = None,
     critic_info: dict[str, Any] | None = None,
+    on_round: Callable[[LabelledSet], None] | None = None,
     progress: bool = False,
 ) -> tuple[TrainResult, LabelledSet]:
     """`mining.rounds + 1` refinements of `base` (left as it is), each measured by the trial
     (module doc); the kept one, its refinement record holding every round under `mining`,
-    and the trials the rounds ran (labelled, for the next critic)."""
+    and the trials the rounds ran (labelled, for the next critic). `on_round` gets the
+    trials run so far after each round (to keep them should a later round fail)."""
     mining = mining or default_mining_config()
     gates = gates or default_gate_config()
     if mining.rounds < 0 or mining.samples < 1 or mining.workers < 1:
@@ -158,6 +160,8 @@ def refine_with_mining(
         seed = mining.seed_offset + r
         outcome = measure(candidate, obj, mining.samples, seed, mining.workers, progress)
         mined.append(outcome)
+        if on_round is not None:
+            on_round(combine(mined, source="mined prior samples"))
         passed = passes_gates(candidate.metrics, gates)
         this = Measured(r, round(outcome.positive_rate, 4), passed)
         measured.append(this)

@@ -81,6 +81,7 @@ def test_rounds_run_through_the_trial_teach_the_next_critic_and_are_recorded(
     assert critic == rounds[chosen.round]["critic"]
     assert record["critic"]["files"] == [str(tmp_path / "trials.csv")]
 
+    assert sorted(p.name for p in tmp_path.iterdir() if "mined" in p.name) == ["mined.csv"]
     saved = load_labelled_csv(mined)
     assert len(saved) == 2 * samples and set(saved.origins) == {SAMPLE}
     assert int(saved.success.sum()) == sum(r["reasons"].get("success", 0) for r in rounds)
@@ -101,3 +102,33 @@ def test_round_options_need_rounds_and_trials(
     assert main([*base, "--critic-trials", trials, "--round-samples", "10"]) == 2
     assert "need --critic-rounds" in capsys.readouterr().err
     assert not Path(out).exists()
+
+
+def test_each_round_hands_over_the_trials_run_so_far(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from training.evaluator import default_evaluator_config
+    from training.mining import MiningConfig, refine_with_mining
+    from training.refine import default_refine_config
+
+    primitives = pulley_primitives()
+    base = train(primitives, tiny_train_config(max_epochs=20))
+    trials = load_labelled_csv(pulley_trials_csv(tmp_path / "trials.csv"))
+    before = {k: v.clone() for k, v in base.model.state_dict().items()}
+    handed: list[int] = []
+    kept, mined = refine_with_mining(
+        base,
+        primitives,
+        load_asset("pulley"),
+        trials,
+        default_evaluator_config(),
+        replace(default_refine_config(), steps=5),
+        MiningConfig(rounds=1, samples=3, workers=1),
+        on_round=lambda so_far: handed.append(len(so_far)),
+    )
+    assert handed == [3, 6] and len(mined) == 6
+    assert kept.refinement is not None and len(kept.refinement["mining"]["rounds_run"]) == 2
+    # `base` is left as it was: each round refines a copy.
+    assert base.refinement is None
+    assert all(torch.equal(v, before[k]) for k, v in base.model.state_dict().items())
+    assert any(not torch.equal(v, before[k]) for k, v in kept.model.state_dict().items())
