@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 
 from grasp import gripper
 from service.errors import NotFound, ServiceError
@@ -72,6 +72,13 @@ async def page() -> FileResponse:
         media_type="text/html; charset=utf-8",
         headers=PAGE_HEADERS,
     )
+
+
+@router.api_route("/favicon.ico", methods=["GET", "HEAD"])
+async def favicon() -> Response:
+    """No icon, and no error: browsers ask for one on every page of the service (its JSON,
+    `/docs`), and a 404 there is a console error on each."""
+    return Response(status_code=204, headers={"Cache-Control": "max-age=86400"})
 
 
 @router.get("/viewer/gripper.json")

@@ -153,6 +153,9 @@ def test_page_and_bundle_are_served_with_their_content_types(service: LiveServic
         assert "default-src 'self'" in page.headers["content-security-policy"]
         assert '<script type="module" src="/viewer/app.js">' in page.text
         assert http.head("/").status_code == 200
+        # Browsers ask every page of the service for an icon: no 404 in their consoles.
+        icon = http.get("/favicon.ico")
+        assert icon.status_code == 204 and icon.content == b""
 
         script = http.get("/viewer/app.js")
         assert script.status_code == 200
