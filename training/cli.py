@@ -289,6 +289,7 @@ def _refined(
     trial-measured rounds when asked."""
     from training.evaluator import EvaluatorError, default_evaluator_config
     from training.mining import default_mining_config, refine_with_mining
+    from training.outcomes import write_labelled_csv
     from training.refine import default_refine_config, fit_critic, refine
 
     evaluator_config = replace(default_evaluator_config(), seed=args.seed or 0)
@@ -317,7 +318,7 @@ def _refined(
             workers=args.workers,
             **({} if args.round_samples is None else {"samples": args.round_samples}),
         )
-        save = None if args.save_mined is None else partial(_save_trials, args.save_mined)
+        save = None if args.save_mined is None else partial(write_labelled_csv, args.save_mined)
         refined, _ = refine_with_mining(
             result, primitives, obj, trials, evaluator_config, refine_config, mining,
             reduction=reduction, critic_info=files, on_round=save, progress=progress,
@@ -325,15 +326,6 @@ def _refined(
     except EvaluatorError as exc:
         raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
     return refined
-
-
-def _save_trials(path: Path, trials: LabelledSet) -> None:
-    """`trials` written to `path` whole or not at all (a temp file, then a rename)."""
-    from training.outcomes import write_labelled_csv
-
-    partial_path = path.with_name(f".{path.name}.partial")
-    write_labelled_csv(partial_path, trials)
-    os.replace(partial_path, path)
 
 
 def _run_train(args: argparse.Namespace) -> int:

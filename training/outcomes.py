@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import logging
 import math
 from collections import Counter
@@ -200,22 +201,25 @@ def combine(sets: Sequence[LabelledSet], source: str | None = None) -> LabelledS
 
 
 def write_labelled_csv(path: str | Path, labelled: LabelledSet) -> None:
-    """Write a trials CSV (`TRIALS_COLUMNS`, full float precision)."""
+    """Write a trials CSV (`TRIALS_COLUMNS`, full float precision), whole or not at all."""
+    from training.export import _write_atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle)
-        writer.writerow(TRIALS_COLUMNS)
-        for g, p, s, o, y, r in zip(
-            labelled.grasps,
-            labelled.planes,
-            labelled.stable_poses,
-            labelled.origins,
-            labelled.success,
-            labelled.reasons,
-            strict=True,
-        ):
-            writer.writerow([*(repr(float(v)) for v in (*g, *p)), int(s), o, int(y), r])
+    text = io.StringIO(newline="")
+    writer = csv.writer(text)
+    writer.writerow(TRIALS_COLUMNS)
+    for g, p, s, o, y, r in zip(
+        labelled.grasps,
+        labelled.planes,
+        labelled.stable_poses,
+        labelled.origins,
+        labelled.success,
+        labelled.reasons,
+        strict=True,
+    ):
+        writer.writerow([*(repr(float(v)) for v in (*g, *p)), int(s), o, int(y), r])
+    _write_atomic(path, text.getvalue().encode("utf-8"))
 
 
 def load_labelled_csv(path: str | Path) -> LabelledSet:
