@@ -86,6 +86,17 @@ def _at_most(metrics: Mapping[str, Any], name: str, limit: float, unit: str) -> 
     return GateCheck(name, value, limit, passed, f"{name} {value:.4g} {sign} {limit:g} {unit}")
 
 
+def reconstruction_checks(
+    metrics: Mapping[str, Any], config: GateConfig | None = None
+) -> tuple[GateCheck, GateCheck]:
+    """The reconstruction gates alone: `pos_err_m` and `ori_err_deg` at most their limits."""
+    config = config or default_gate_config()
+    return (
+        _at_most(metrics, "pos_err_m", config.max_pos_err_m, "m"),
+        _at_most(metrics, "ori_err_deg", config.max_ori_err_deg, "deg"),
+    )
+
+
 def decide(
     metrics: Mapping[str, Any],
     active_sim_share: float | None,
@@ -95,10 +106,7 @@ def decide(
     `quick_sim_success_share`) against the active version's quick-sim share on the same
     samples (None when no version is active)."""
     config = config or default_gate_config()
-    checks = [
-        _at_most(metrics, "pos_err_m", config.max_pos_err_m, "m"),
-        _at_most(metrics, "ori_err_deg", config.max_ori_err_deg, "deg"),
-    ]
+    checks = list(reconstruction_checks(metrics, config))
     share = _number(metrics, QUICK_SIM_METRIC)
     if active_sim_share is None:
         checks.append(

@@ -34,7 +34,7 @@ from grasp.objects import ObjectModel
 from training.dataset import PrimitiveSet
 from training.evaluate import coverage_and_novelty, evaluation_poses, run_grasp_trials
 from training.evaluator import EvaluatorConfig
-from training.gates import GateConfig, default_gate_config
+from training.gates import GateConfig, default_gate_config, reconstruction_checks
 from training.outcomes import SAMPLE, LabelledSet, combine, labelled_from_arrays
 from training.refine import RefineConfig, fit_critic, refine
 from training.train import TrainResult
@@ -74,13 +74,6 @@ def choose(candidates: Sequence[Measured]) -> Measured:
         raise ValueError("no candidates to choose from")
     pool = [c for c in candidates if c.passed_gates] or list(candidates)
     return max(pool, key=lambda c: (c.share, -c.round))
-
-
-def passes_gates(metrics: dict[str, Any], gates: GateConfig) -> bool:
-    return bool(
-        metrics["pos_err_m"] <= gates.max_pos_err_m
-        and metrics["ori_err_deg"] <= gates.max_ori_err_deg
-    )
 
 
 @torch.no_grad()
@@ -162,7 +155,7 @@ def refine_with_mining(
         mined.append(outcome)
         if on_round is not None:
             on_round(combine(mined, source="mined prior samples"))
-        passed = passes_gates(candidate.metrics, gates)
+        passed = all(check.passed for check in reconstruction_checks(candidate.metrics, gates))
         this = Measured(r, round(outcome.positive_rate, 4), passed)
         measured.append(this)
         ok = outcome.success
