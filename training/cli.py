@@ -208,6 +208,13 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="weight of the critic term (default 0.004)",
     )
     refine.add_argument(
+        "--coverage-weight",
+        type=_non_negative_float,
+        metavar="W",
+        help="weight of the coverage term, which pulls each primitive's nearest prior sample "
+        "within the coverage tolerances (default 0: off)",
+    )
+    refine.add_argument(
         "--critic-ensemble",
         choices=("min", "mean"),
         help="how the critic pools its ensemble members' logits: min (default) scores a grasp "
@@ -298,7 +305,11 @@ def _refined(
         seed=result.config.seed,
         **{
             k: v
-            for k, v in {"critic_weight": args.critic_weight, "steps": args.refine_steps}.items()
+            for k, v in {
+                "critic_weight": args.critic_weight,
+                "coverage_weight": args.coverage_weight,
+                "steps": args.refine_steps,
+            }.items()
             if v is not None
         },
     )
@@ -354,6 +365,7 @@ def _run_train(args: argparse.Namespace) -> int:
     )
     refine_options = {
         "--critic-weight": args.critic_weight,
+        "--coverage-weight": args.coverage_weight,
         "--critic-ensemble": args.critic_ensemble,
         "--refine-steps": args.refine_steps,
         "--critic-rounds": args.critic_rounds,

@@ -65,6 +65,13 @@ class RefineConfig:
     seed: int = 0
     log_interval: int = 250
     threads: int = 1
+    coverage_weight: float = 0.0
+    """Weight of the coverage term (`coverage_loss`): 0 leaves it out."""
+    coverage_samples: int = 64
+    """Prior samples decoded on each stable pose's plane for the coverage term, every step."""
+    coverage_margin: float = 0.5
+    """A primitive whose nearest prior sample lies within this share of the coverage
+    tolerances (`coverage_loss`) costs nothing."""
 
 
 def default_refine_config() -> RefineConfig:
@@ -116,6 +123,35 @@ def critic_loss(scores: torch.Tensor, target_score: float) -> torch.Tensor:
     return torch.relu(math.log(target_score) - torch.log(scores.clamp_min(1e-6))).mean()
 
 
+COVERAGE_POSITION_M = 0.02
+COVERAGE_HALF_ANGLE_SIN2 = math.sin(math.radians(20.0) / 2.0) ** 2
+"""The coverage tolerances of design.md section 8 (2 cm, 20 deg; `training.evaluate`), as
+the scales of `coverage_loss`: sin^2 of half the angle is `1 - <q1, q2>^2`."""
+
+
+def coverage_loss(
+    positions: torch.Tensor,
+    quaternions: torch.Tensor,
+    sample_poses: torch.Tensor,
+    target_positions: torch.Tensor,
+    target_quaternions: torch.Tensor,
+    target_poses: torch.Tensor,
+    margin: float,
+) -> torch.Tensor:
+    """`mean_i relu(min_j d_ij - margin)` over the primitives i, j over the prior samples of
+    the same stable pose, `d = (|dp| / 2 cm)^2 + (1 - <q_i, q_j>^2) / sin^2(10 deg)`: d <= 1
+    lies inside the coverage tolerances. Only each primitive's nearest sample is pulled (a
+    one-sided Chamfer term), so the prior keeps some mass near every grasp the operator
+    showed while the critic moves the rest."""
+    distance = (
+        torch.cdist(target_positions, positions).square() / COVERAGE_POSITION_M**2
+        + (1.0 - (target_quaternions @ quaternions.T).square()) / COVERAGE_HALF_ANGLE_SIN2
+    )
+    other_pose = target_poses[:, None] != sample_poses[None, :]
+    nearest = distance.masked_fill(other_pose, math.inf).amin(dim=1)
+    return torch.relu(nearest - margin).mean()
+
+
 def refine(
     result: TrainResult,
     primitives: PrimitiveSet,
@@ -135,6 +171,8 @@ def refine(
     config = config or default_refine_config()
     if config.steps < 1 or not config.critic_weight >= 0 or not 0 < config.target_score < 1:
         raise ValueError("steps >= 1, critic_weight >= 0 and 0 < target_score < 1")
+    if not config.coverage_weight >= 0 or config.coverage_samples < 1:
+        raise ValueError("coverage_weight >= 0 and coverage_samples >= 1")
     planes = np.asarray(stable_planes, dtype=np.float64).reshape(-1, 4)
     if planes.shape[0] == 0:
         raise ValueError("refinement needs the object's stable planes")
@@ -170,6 +208,19 @@ def _refine(
     beta = result.config.beta
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, foreach=True)
+    # The coverage term's fixed inputs: the primitives (physical) and their stable poses.
+    pose_ids, pose_rows = np.unique(primitives.stable_poses, return_index=True)
+    cover_poses = torch.tensor(pose_ids, dtype=torch.int64).repeat_interleave(
+        config.coverage_samples
+    )
+    cover_planes = prim_planes[torch.tensor(pose_rows)].repeat_interleave(
+        config.coverage_samples, dim=0
+    )
+    target_positions = torch.tensor(primitives.grasps[:, :3], dtype=torch.float32)
+    target_quaternions = torch.nn.functional.normalize(
+        torch.tensor(primitives.grasps[:, 3:7], dtype=torch.float32), dim=1
+    )
+    target_poses = torch.tensor(primitives.stable_poses, dtype=torch.int64)
     before = critic_score(result, critic, planes, samples=1024, seed=config.seed)
     logger.info(
         "refining with the critic: %d steps, weight %g, prior samples score %.3f on mean",
@@ -177,7 +228,8 @@ def _refine(
     )  # fmt: skip
 
     bar = tqdm(range(config.steps), desc="refine", unit="step", disable=not progress)
-    reconstruction = kl = critic_term = torch.zeros(())  # the last step's, for the log
+    # the last step's, for the log
+    reconstruction = kl = critic_term = coverage_term = torch.zeros(())
     for step in bar:
         lr = 0.5 * config.learning_rate * (1.0 + math.cos(math.pi * step / config.steps))
         for group in optimizer.param_groups:
@@ -193,6 +245,15 @@ def _refine(
         physical = _physical(model.decode(z, model_planes[which]), normalizer)
         critic_term = critic_loss(critic(physical, physical_planes[which]), config.target_score)
         loss = reconstruction + beta * kl + config.critic_weight * critic_term
+        if config.coverage_weight > 0:
+            zc = torch.randn(cover_planes.shape[0], latent, generator=generator)
+            near = _physical(model.decode(zc, cover_planes), normalizer)
+            coverage_term = coverage_loss(
+                near[:, :3], near[:, 3:7], cover_poses,
+                target_positions, target_quaternions, target_poses, config.coverage_margin,
+            )  # fmt: skip
+            loss = loss + config.coverage_weight * coverage_term
+            coverage_term = coverage_term.detach()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
@@ -201,8 +262,9 @@ def _refine(
         if (step + 1) % config.log_interval == 0 or step + 1 == config.steps:
             bar.set_postfix(rec=f"{float(reconstruction):.4g}", critic=f"{float(critic_term):.3g}")
             logger.info(
-                "step %d lr %.2e reconstruction %.5f kl %.3f critic %.4f",
+                "step %d lr %.2e reconstruction %.5f kl %.3f critic %.4f coverage %.4f",
                 step + 1, lr, float(reconstruction), float(kl), float(critic_term),
+                float(coverage_term),
             )  # fmt: skip
     bar.close()
     model.eval()

@@ -4,6 +4,7 @@ and the refinement is recorded in the checkpoint, the ONNX metadata and the mode
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from training.evaluator import CalibratedEvaluator, Calibration, EvaluatorArgs, 
 from training.export import read_metadata
 from training.refine import (
     EnsembleCritic,
+    coverage_loss,
     critic_loss,
     critic_score,
     default_refine_config,
@@ -50,6 +52,40 @@ def test_critic_loss_is_zero_at_the_target_and_grows_below_it() -> None:
     assert float(critic_loss(scores[:2], 0.9)) == 0.0
     assert float(critic_loss(scores[2:3], 0.9)) == pytest.approx(np.log(0.9 / 0.5), rel=1e-5)
     assert float(critic_loss(scores[3:], 0.9)) > float(critic_loss(scores[2:3], 0.9))
+
+
+def _unit(rows: list[list[float]]) -> torch.Tensor:
+    return torch.nn.functional.normalize(torch.tensor(rows, dtype=torch.float32), dim=1)
+
+
+def test_coverage_loss_pulls_only_each_primitives_nearest_sample_of_its_own_pose() -> None:
+    upright = [0.0, 0.0, 0.0, 1.0]
+    targets = torch.tensor([[0.0, 0.0, 0.1], [0.05, 0.0, 0.1]])
+    target_q, target_poses = _unit([upright, upright]), torch.tensor([0, 1])
+    # Sample 0 sits on primitive 0 (pose 0); sample 1 sits on primitive 1 but is of pose 0;
+    # sample 2 (pose 1) is 3 cm from primitive 1; sample 3 (pose 1) 6 cm.
+    positions = torch.tensor(
+        [[0.0, 0.0, 0.1], [0.05, 0.0, 0.1], [0.08, 0.0, 0.1], [0.11, 0.0, 0.1]],
+        requires_grad=True,
+    )
+    quaternions = _unit([upright] * 4)
+    poses = torch.tensor([0, 0, 1, 1])
+    loss = coverage_loss(positions, quaternions, poses, targets, target_q, target_poses, 0.5)
+    # Primitive 0 is covered; primitive 1's nearest of its pose is 3 cm off: (3/2)^2 - 0.5.
+    assert float(loss.detach()) == pytest.approx((2.25 - 0.5) / 2, rel=1e-5)
+    loss.backward()
+    assert positions.grad is not None
+    moved = positions.grad.abs().sum(dim=1)
+    assert float(moved[2]) > 0 and float(moved[0]) == float(moved[1]) == float(moved[3]) == 0
+    # A turn of 20 degrees costs as much as 2 cm (both reach the tolerance, d = 1).
+    half = np.radians(10.0)
+    turned = _unit([[0.0, 0.0, float(np.sin(half)), float(np.cos(half))]])
+    one = (targets[:1], target_q[:1], target_poses[:1], 0.0)
+    at_angle = coverage_loss(targets[:1], turned, poses[:1], *one)
+    at_distance = coverage_loss(targets[:1] + torch.tensor([0.02, 0.0, 0.0]), target_q[:1],
+                                poses[:1], *one)  # fmt: skip
+    assert float(at_angle) == pytest.approx(1.0, rel=1e-4)
+    assert float(at_distance) == pytest.approx(1.0, rel=1e-4)
 
 
 def test_the_ensemble_critic_scores_by_its_most_doubtful_member_or_their_mean() -> None:
@@ -124,6 +160,53 @@ def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
     assert chased["critic_score_after"] > ignored["critic_score_after"] + 0.1
 
 
+@torch.no_grad()
+def _uncovered(result: Any, primitives: Any) -> float:
+    """Mean over the primitives of `coverage_loss`'s distance (margin 0) to the nearest of
+    256 prior samples decoded on their own stable pose (seeded)."""
+    from training.refine import _physical
+
+    poses = np.unique(primitives.stable_poses)
+    planes = torch.tensor(
+        result.normalizer.planes_to_model(
+            [primitives.planes[primitives.stable_poses == k][0] for k in poses]
+        ),
+        dtype=torch.float32,
+    ).repeat_interleave(256, dim=0)
+    z = torch.randn(planes.shape[0], result.model_args.latent_size,
+                    generator=torch.Generator().manual_seed(5))  # fmt: skip
+    result.model.eval()
+    near = _physical(result.model.decode(z, planes), result.normalizer)
+    return float(
+        coverage_loss(
+            near[:, :3],
+            near[:, 3:7],
+            torch.tensor(poses).repeat_interleave(256),
+            torch.tensor(primitives.grasps[:, :3], dtype=torch.float32),
+            torch.nn.functional.normalize(
+                torch.tensor(primitives.grasps[:, 3:7], dtype=torch.float32), dim=1
+            ),
+            torch.tensor(primitives.stable_poses),
+            0.0,
+        )  # fmt: skip
+    )
+
+
+def test_the_coverage_term_brings_prior_samples_near_every_primitive() -> None:
+    primitives = pulley_primitives()
+    base = train(primitives, tiny_train_config(max_epochs=60))
+    uncovered = {}
+    for weight in (0.0, 0.05):
+        config = type(default_refine_config())(
+            steps=150, critic_weight=0.0, coverage_weight=weight, learning_rate=3e-3
+        )
+        refined = refine(copy.deepcopy(base), primitives, SideCritic(), _planes(), config)
+        assert refined.refinement is not None
+        assert refined.refinement["coverage_weight"] == weight
+        uncovered[weight] = _uncovered(refined, primitives)
+    assert uncovered[0.05] < 0.7 * uncovered[0.0], uncovered
+
+
 def test_train_with_critic_trials_refines_and_records_it(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -133,12 +216,13 @@ def test_train_with_critic_trials_refines_and_records_it(
         "--primitives", str(pulley_primitives_csv(tmp_path / "p.csv")),
         "--out", str(out), "--epochs", "30", "--params", "2000", "--quiet",
         "--critic-trials", str(pulley_trials_csv(tmp_path / "trials.csv")), "--refine-steps", "20",
-        "--checkpoint", str(tmp_path / "pulley.pt"),
+        "--coverage-weight", "0.01", "--checkpoint", str(tmp_path / "pulley.pt"),
     ]  # fmt: skip
     assert main(argv) == 0
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     record = line["refinement"]
     assert record["steps"] == 20 and record["critic"]["trials"] == 96
+    assert record["coverage_weight"] == 0.01
     assert record["critic"]["ensemble"] == "min"
     assert record["critic"]["files"] == [str(tmp_path / "trials.csv")]
     card = json.loads(out.with_suffix(".json").read_text())
