@@ -10,7 +10,8 @@ and become labelled trials of the next round's critic, which so learns where the
 candidate went wrong. The kept candidate is the one with the highest measured share among
 those that pass the reconstruction gates of `training.gates` (the best share when none
 does). Coverage and novelty are recorded too, over all `samples`: with more samples than an
-evaluation's 200, coverage reads higher than its.
+evaluation's 200, coverage reads higher than its, so `coverage_200` is also recorded, the
+mean coverage of consecutive slices of 200 (what `evaluate --samples 200` would read).
 
 The measuring latents are drawn from their own seed (`seed_offset` + round), never the
 evaluation's, so `python -m training evaluate` still measures the kept decoder on samples it
@@ -109,6 +110,24 @@ def measure(
     )
 
 
+EVALUATION_SAMPLES = 200
+"""The sample count of `python -m training evaluate` (its default), for `coverage_200`."""
+
+
+def _sliced_coverage(outcome: LabelledSet, primitives: PrimitiveSet, size: int) -> float | None:
+    """Mean coverage of the consecutive slices of `size` trials (None when fewer)."""
+    slices = len(outcome) // size
+    if slices == 0:
+        return None
+    values = []
+    for k in range(slices):
+        part = slice(k * size, (k + 1) * size)
+        ok = outcome.success[part]
+        grasps, poses = outcome.grasps[part][ok], outcome.stable_poses[part][ok]
+        values.append(coverage_and_novelty(grasps, poses, primitives)[0])
+    return float(np.mean(values))
+
+
 def refine_with_mining(
     base: TrainResult,
     primitives: PrimitiveSet,
@@ -162,12 +181,14 @@ def refine_with_mining(
         coverage, novelty = coverage_and_novelty(
             outcome.grasps[ok], outcome.stable_poses[ok], primitives
         )
+        coverage_200 = _sliced_coverage(outcome, primitives, EVALUATION_SAMPLES)
         assert candidate.refinement is not None
         rounds.append(
             {
                 "round": r,
                 "success_share": this.share,
                 "coverage": round(coverage, 4),
+                "coverage_200": None if coverage_200 is None else round(coverage_200, 4),
                 "novelty_mm": None if novelty is None else round(novelty, 2),
                 "trials": len(outcome),
                 "reasons": dict(sorted(Counter(outcome.reasons).items())),

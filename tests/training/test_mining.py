@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -18,9 +19,10 @@ from tests.training.factories import (
     tiny_train_config,
 )
 from training.cli import main
+from training.evaluate import coverage_and_novelty
 from training.export import read_metadata
-from training.mining import Measured, choose, prior_samples
-from training.outcomes import SAMPLE, load_labelled_csv
+from training.mining import Measured, _sliced_coverage, choose, prior_samples
+from training.outcomes import SAMPLE, labelled_from_arrays, load_labelled_csv
 from training.train import train
 
 
@@ -31,6 +33,24 @@ def test_the_best_gated_candidate_is_chosen_and_the_best_share_when_none_passes(
     assert choose([Measured(0, 0.7, True), Measured(1, 0.7, True)]).round == 0  # the earliest
     with pytest.raises(ValueError):
         choose([])
+
+
+def test_coverage_200_is_the_mean_over_slices_an_evaluation_would_see() -> None:
+    primitives = pulley_primitives()
+    rows = np.resize(np.arange(len(primitives)), 400)
+    grasps, planes = primitives.grasps[rows], primitives.planes[rows]
+    success = np.zeros(400, dtype=bool)
+    success[:200] = True  # the first slice replays primitives and succeeds, the second fails
+    trials = labelled_from_arrays(
+        grasps, planes, success, stable_poses=primitives.stable_poses[rows]
+    )
+    first, _ = coverage_and_novelty(grasps[:200], primitives.stable_poses[rows[:200]], primitives)
+    assert first > 0.5
+    assert _sliced_coverage(trials, primitives, 200) == pytest.approx(first / 2)
+    # All 400 read as one set give the first slice's coverage: twice the sliced figure.
+    assert coverage_and_novelty(grasps[success], primitives.stable_poses[rows][success],
+                                primitives)[0] == pytest.approx(first)  # fmt: skip
+    assert _sliced_coverage(trials, primitives, 401) is None
 
 
 def test_prior_samples_are_seeded_valid_and_spread_over_the_stable_poses() -> None:
