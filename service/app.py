@@ -110,6 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.metrics = metrics
     app.state.sampler_config = SamplerConfig(
         oversample=settings.oversample,
+        anchored_oversample=settings.anchored_oversample,
         max_rounds=settings.max_sample_rounds,
         rank_oversample=settings.rank_oversample,
         min_distance_m=settings.rank_min_distance_m,

@@ -17,7 +17,8 @@
 4. drop grasps whose open hand goes through the table at the grasp or pre-grasp pose
    (`grasp.clearance`): steps 3 and 4, with the pre-grasp positions and approach axes, are
    ONE onnxruntime call of the model's pipeline graph (`service.pipeline`); numpy only
-   keeps the rows that passed. The first round decodes `oversample * n`; later rounds size
+   keeps the rows that passed. The first round decodes `oversample * n` (prior latents) or
+   `anchored_oversample * n` (around anchors, which nearly all clear); later rounds size
    themselves on the pass rate seen so far, up to `max_rounds`; then whatever passed is
    returned, and the result says how many were asked for and why fewer came back.
 5. Ranking: with a `scorer` (the object's evaluator, `service.ranking.evaluator_scorer`)
@@ -77,9 +78,20 @@ DEFAULT_SPREAD_MIN_SCORE = 0.8
 this floor at 98.5 % success (0.83 at 97.5 % with 0.7, 0.75 at 98.5 % with 0.9)."""
 
 
+DEFAULT_ANCHORED_OVERSAMPLE = 1.1
+"""Measured on the shipped decoders (4,096 draws per stable pose, anchors' own sigma): 0.96 to
+1.0 of the draws around the anchors clear the table (the primitives do), against 0.87 to 1.0
+from the prior. A first round of 1.5 times the candidates wasted a third of the decoding of
+every ranked request; a short round is topped up by the next."""
+
+
 @dataclass(frozen=True)
 class SamplerConfig:
     oversample: float = 1.5
+    """First round: decode this many times the rows wanted, for latents from the prior."""
+    anchored_oversample: float = DEFAULT_ANCHORED_OVERSAMPLE
+    """The same for latents drawn around anchors; with `anchor_share` between 0 and 1, the
+    two mixed in that proportion."""
     max_rounds: int = 4
     rank_oversample: float = 8.0
     """With an evaluator, candidates scored per grasp returned (the ranking's choice)."""
@@ -285,6 +297,8 @@ def sample(
     )
     anchors = anchors if anchors is not None and anchors.shape[0] else None
     sigma = config.anchor_sigma if config.anchor_sigma is not None else model.anchor_sigma
+    share = config.anchor_share if anchors is not None else 0.0
+    first_oversample = share * config.anchored_oversample + (1.0 - share) * config.oversample
     kept: list[FloatArray] = []
     kept_groups: list[NDArray[np.int64]] = []
     n_kept = decoded = passed = rounds = 0
@@ -292,7 +306,7 @@ def sample(
     while n_kept < target and rounds < config.max_rounds:
         missing = target - n_kept
         if rounds == 0:
-            batch = math.ceil(missing * config.oversample)
+            batch = math.ceil(missing * first_oversample)
         else:
             rate = max(passed / decoded, MIN_PASS_RATE)
             batch = math.ceil(missing / rate * ROUND_MARGIN)

@@ -45,6 +45,13 @@ class Settings(BaseSettings):
         description="decode this many times n in the first round, since the clearance "
         "filter drops some",
     )
+    anchored_oversample: float = Field(
+        default=1.1,
+        ge=1.0,
+        le=64.0,
+        description="the same for latents drawn around the primitives' anchors, which "
+        "nearly all clear the table (0.96-1.0 on the demo objects)",
+    )
     rank_oversample: float = Field(
         default=8.0,
         ge=1.0,

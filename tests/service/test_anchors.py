@@ -104,6 +104,30 @@ def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
     )
 
 
+def test_draws_around_the_anchors_are_decoded_with_a_smaller_first_round(
+    pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
+) -> None:
+    model, _, _ = pulley
+    table = TablePlane(plane=np.asarray(model.planes[0]), stable_pose=0)
+
+    def flat(grasps: np.ndarray, plane: np.ndarray) -> np.ndarray:
+        return np.full(grasps.shape[0], 0.5)
+
+    # n = 32 ranked: 256 candidates wanted. Around the anchors nearly every draw clears the
+    # table, so the first round decodes 1.1 times that; from the prior, 1.5 times.
+    anchored = sample(model, table, 32, seed=1, scorer=flat)
+    assert (anchored.decoded, anchored.rounds, anchored.grasps.shape[0]) == (282, 1, 32)
+    prior = sample(model, table, 32, seed=1, scorer=flat, config=SamplerConfig(anchor_share=0))
+    assert prior.decoded == 384
+    half = sample(model, table, 32, seed=1, scorer=flat, config=SamplerConfig(anchor_share=0.5))
+    assert half.decoded == 333  # ceil(256 * (0.5 * 1.1 + 0.5 * 1.5))
+    # Draws far from the anchors (sigma 0.6) do not all clear: a first round of exactly 256
+    # falls short and the next tops it up.
+    short = sample(model, table, 32, seed=1, scorer=flat,
+                   config=SamplerConfig(anchored_oversample=1.0, anchor_sigma=0.6))  # fmt: skip
+    assert short.rounds == 2 and short.decoded > 256 and short.grasps.shape[0] == 32
+
+
 def test_the_registry_anchors_a_served_decoder_on_the_objects_stored_primitives(
     sqlite_database_url: str, tmp_path: Path
 ) -> None:
@@ -135,8 +159,10 @@ def test_the_settings_reach_the_sampler(monkeypatch: pytest.MonkeyPatch, tmp_pat
     monkeypatch.setenv("HGG_ANCHOR_SHARE", "0.25")
     monkeypatch.setenv("HGG_ANCHOR_SIGMA", "0.1")
     monkeypatch.setenv("HGG_RANK_SPREAD_MIN_SCORE", "0.9")
+    monkeypatch.setenv("HGG_ANCHORED_OVERSAMPLE", "1.2")
     config = create_app(Settings(database_url=f"sqlite:///{tmp_path}/a.db")).state.sampler_config
     assert (config.anchor_share, config.anchor_sigma, config.spread_min_score) == (0.25, 0.1, 0.9)
+    assert config.anchored_oversample == 1.2
     monkeypatch.setenv("HGG_RANK_SPREAD", "false")
     monkeypatch.delenv("HGG_ANCHOR_SIGMA")
     config = create_app(Settings(database_url=f"sqlite:///{tmp_path}/a.db")).state.sampler_config
