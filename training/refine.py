@@ -35,8 +35,9 @@ from tqdm import tqdm
 
 from grasp.objects import ObjectModel
 from training.dataset import Normalizer, PrimitiveSet
+from training.evaluate import COVERAGE_ANGLE_DEG, COVERAGE_POSITION_M
 from training.evaluator import CalibratedEvaluator, EvaluatorConfig, fit_evaluator
-from training.model import hgg_loss
+from training.model import HGG, hgg_loss
 from training.outcomes import LabelledSet
 from training.train import TrainResult, reconstruction_metrics
 
@@ -123,10 +124,9 @@ def critic_loss(scores: torch.Tensor, target_score: float) -> torch.Tensor:
     return torch.relu(math.log(target_score) - torch.log(scores.clamp_min(1e-6))).mean()
 
 
-COVERAGE_POSITION_M = 0.02
-COVERAGE_HALF_ANGLE_SIN2 = math.sin(math.radians(20.0) / 2.0) ** 2
-"""The coverage tolerances of design.md section 8 (2 cm, 20 deg; `training.evaluate`), as
-the scales of `coverage_loss`: sin^2 of half the angle is `1 - <q1, q2>^2`."""
+COVERAGE_HALF_ANGLE_SIN2 = math.sin(math.radians(COVERAGE_ANGLE_DEG) / 2.0) ** 2
+"""The coverage angle (`training.evaluate`, design.md section 8) as a scale of
+`coverage_loss`: sin^2 of half the angle is `1 - <q1, q2>^2`."""
 
 
 def coverage_loss(
@@ -150,6 +150,45 @@ def coverage_loss(
     other_pose = target_poses[:, None] != sample_poses[None, :]
     nearest = distance.masked_fill(other_pose, math.inf).amin(dim=1)
     return torch.relu(nearest - margin).mean()
+
+
+@dataclass(frozen=True)
+class CoverageTargets:
+    """The fixed inputs of the coverage term: the primitives in physical units with their
+    stable poses, and the planes (normalised, the decoder's condition) and poses of
+    `samples` prior samples per stable pose."""
+
+    positions: torch.Tensor
+    quaternions: torch.Tensor
+    poses: torch.Tensor
+    sample_planes: torch.Tensor
+    sample_poses: torch.Tensor
+
+    @classmethod
+    def of(cls, primitives: PrimitiveSet, normalizer: Normalizer, samples: int) -> CoverageTargets:
+        pose_ids, first_rows = np.unique(primitives.stable_poses, return_index=True)
+        planes = normalizer.planes_to_model(primitives.planes[first_rows])
+        return cls(
+            positions=torch.tensor(primitives.grasps[:, :3], dtype=torch.float32),
+            quaternions=torch.nn.functional.normalize(
+                torch.tensor(primitives.grasps[:, 3:7], dtype=torch.float32), dim=1
+            ),
+            poses=torch.tensor(primitives.stable_poses, dtype=torch.int64),
+            sample_planes=torch.tensor(planes, dtype=torch.float32).repeat_interleave(
+                samples, dim=0
+            ),
+            sample_poses=torch.tensor(pose_ids, dtype=torch.int64).repeat_interleave(samples),
+        )
+
+    def loss(
+        self, model: HGG, normalizer: Normalizer, z: torch.Tensor, margin: float
+    ) -> torch.Tensor:
+        """`coverage_loss` of the latents `z` (one row per sample plane) decoded by `model`."""
+        near = _physical(model.decode(z, self.sample_planes), normalizer)
+        return coverage_loss(
+            near[:, :3], near[:, 3:7], self.sample_poses,
+            self.positions, self.quaternions, self.poses, margin,
+        )  # fmt: skip
 
 
 def refine(
@@ -208,19 +247,11 @@ def _refine(
     beta = result.config.beta
     generator = torch.Generator().manual_seed(config.seed)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, foreach=True)
-    # The coverage term's fixed inputs: the primitives (physical) and their stable poses.
-    pose_ids, pose_rows = np.unique(primitives.stable_poses, return_index=True)
-    cover_poses = torch.tensor(pose_ids, dtype=torch.int64).repeat_interleave(
-        config.coverage_samples
+    cover = (
+        CoverageTargets.of(primitives, normalizer, config.coverage_samples)
+        if config.coverage_weight > 0
+        else None
     )
-    cover_planes = prim_planes[torch.tensor(pose_rows)].repeat_interleave(
-        config.coverage_samples, dim=0
-    )
-    target_positions = torch.tensor(primitives.grasps[:, :3], dtype=torch.float32)
-    target_quaternions = torch.nn.functional.normalize(
-        torch.tensor(primitives.grasps[:, 3:7], dtype=torch.float32), dim=1
-    )
-    target_poses = torch.tensor(primitives.stable_poses, dtype=torch.int64)
     before = critic_score(result, critic, planes, samples=1024, seed=config.seed)
     logger.info(
         "refining with the critic: %d steps, weight %g, prior samples score %.3f on mean",
@@ -245,13 +276,9 @@ def _refine(
         physical = _physical(model.decode(z, model_planes[which]), normalizer)
         critic_term = critic_loss(critic(physical, physical_planes[which]), config.target_score)
         loss = reconstruction + beta * kl + config.critic_weight * critic_term
-        if config.coverage_weight > 0:
-            zc = torch.randn(cover_planes.shape[0], latent, generator=generator)
-            near = _physical(model.decode(zc, cover_planes), normalizer)
-            coverage_term = coverage_loss(
-                near[:, :3], near[:, 3:7], cover_poses,
-                target_positions, target_quaternions, target_poses, config.coverage_margin,
-            )  # fmt: skip
+        if cover is not None:
+            zc = torch.randn(cover.sample_planes.shape[0], latent, generator=generator)
+            coverage_term = cover.loss(model, normalizer, zc, config.coverage_margin)
             loss = loss + config.coverage_weight * coverage_term
             coverage_term = coverage_term.detach()
         optimizer.zero_grad(set_to_none=True)

@@ -24,6 +24,7 @@ from training.cli import main
 from training.evaluator import CalibratedEvaluator, Calibration, EvaluatorArgs, EvaluatorNet
 from training.export import read_metadata
 from training.refine import (
+    CoverageTargets,
     EnsembleCritic,
     coverage_loss,
     critic_loss,
@@ -164,32 +165,11 @@ def test_without_the_critic_term_refinement_does_not_chase_it() -> None:
 def _uncovered(result: Any, primitives: Any) -> float:
     """Mean over the primitives of `coverage_loss`'s distance (margin 0) to the nearest of
     256 prior samples decoded on their own stable pose (seeded)."""
-    from training.refine import _physical
-
-    poses = np.unique(primitives.stable_poses)
-    planes = torch.tensor(
-        result.normalizer.planes_to_model(
-            [primitives.planes[primitives.stable_poses == k][0] for k in poses]
-        ),
-        dtype=torch.float32,
-    ).repeat_interleave(256, dim=0)
-    z = torch.randn(planes.shape[0], result.model_args.latent_size,
+    targets = CoverageTargets.of(primitives, result.normalizer, 256)
+    z = torch.randn(targets.sample_planes.shape[0], result.model_args.latent_size,
                     generator=torch.Generator().manual_seed(5))  # fmt: skip
     result.model.eval()
-    near = _physical(result.model.decode(z, planes), result.normalizer)
-    return float(
-        coverage_loss(
-            near[:, :3],
-            near[:, 3:7],
-            torch.tensor(poses).repeat_interleave(256),
-            torch.tensor(primitives.grasps[:, :3], dtype=torch.float32),
-            torch.nn.functional.normalize(
-                torch.tensor(primitives.grasps[:, 3:7], dtype=torch.float32), dim=1
-            ),
-            torch.tensor(primitives.stable_poses),
-            0.0,
-        )  # fmt: skip
-    )
+    return float(targets.loss(result.model, result.normalizer, z, 0.0))
 
 
 def test_the_coverage_term_brings_prior_samples_near_every_primitive() -> None:
