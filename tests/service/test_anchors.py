@@ -39,6 +39,11 @@ def pulley() -> tuple[LoadedModel, np.ndarray, list[int | None]]:
     return model, rows, poses
 
 
+def flat(grasps: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    """A scorer that ranks with no preference (every candidate 0.5)."""
+    return np.full(grasps.shape[0], 0.5)
+
+
 def test_anchors_decode_to_the_primitives(
     pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
 ) -> None:
@@ -74,9 +79,6 @@ def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
     table = TablePlane(plane=np.asarray(model.planes[0]), stable_pose=0)
     own = rows[[i for i, p in enumerate(poses) if p == 0], :8]
 
-    def flat(grasps: np.ndarray, plane: np.ndarray) -> np.ndarray:
-        return np.full(grasps.shape[0], 0.5)  # ranked, with no preference
-
     anchored = sample(model, table, 400, seed=3, scorer=flat)
     prior = sample(model, table, 400, seed=3, scorer=flat,
                    config=SamplerConfig(anchor_share=0.0))  # fmt: skip
@@ -109,9 +111,6 @@ def test_draws_around_the_anchors_are_decoded_with_a_smaller_first_round(
 ) -> None:
     model, _, _ = pulley
     table = TablePlane(plane=np.asarray(model.planes[0]), stable_pose=0)
-
-    def flat(grasps: np.ndarray, plane: np.ndarray) -> np.ndarray:
-        return np.full(grasps.shape[0], 0.5)
 
     # n = 32 ranked: 256 candidates wanted. Around the anchors nearly every draw clears the
     # table, so the first round decodes 1.1 times that; from the prior, 1.5 times.
