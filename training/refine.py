@@ -79,6 +79,22 @@ def default_refine_config() -> RefineConfig:
     return RefineConfig()
 
 
+def check_refine_config(config: RefineConfig) -> RefineConfig:
+    """`config` if it can run, else `ValueError` saying what is out of range."""
+    if config.steps < 1 or not config.critic_weight >= 0 or not 0 < config.target_score < 1:
+        raise ValueError("refinement needs steps >= 1, critic_weight >= 0, 0 < target_score < 1")
+    if not config.coverage_weight >= 0 or config.coverage_samples < 1:
+        raise ValueError("refinement needs coverage_weight >= 0 and coverage_samples >= 1")
+    if min(
+        config.prior_batch, config.primitive_batch, config.threads, config.log_interval
+    ) < 1 or not (config.learning_rate > 0 and config.grad_clip > 0):
+        raise ValueError(
+            "refinement needs prior_batch, primitive_batch, threads, log_interval >= 1 "
+            "and a positive learning_rate and grad_clip"
+        )
+    return config
+
+
 ENSEMBLE_REDUCTIONS = ("min", "mean")
 
 
@@ -207,11 +223,7 @@ def refine(
     in physical units (`training.evaluator.CalibratedEvaluator`). Returns the result with
     its metrics measured again on the primitives, its checkpoint holding the refined weights
     and the refinement recorded (with `critic_info`, what the critic is, under `critic`)."""
-    config = config or default_refine_config()
-    if config.steps < 1 or not config.critic_weight >= 0 or not 0 < config.target_score < 1:
-        raise ValueError("steps >= 1, critic_weight >= 0 and 0 < target_score < 1")
-    if not config.coverage_weight >= 0 or config.coverage_samples < 1:
-        raise ValueError("coverage_weight >= 0 and coverage_samples >= 1")
+    config = check_refine_config(config or default_refine_config())
     planes = np.asarray(stable_planes, dtype=np.float64).reshape(-1, 4)
     if planes.shape[0] == 0:
         raise ValueError("refinement needs the object's stable planes")

@@ -6,7 +6,10 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    table plane and no stable pose is assigned the stable pose with the closest plane);
 2. trains the HGG (`training.train.train`, the defaults of `default_train_config()`, then the
    `HGG_TRAINER_TRAIN_OVERRIDES` setting, then the job payload's `train_config`; a retry after
-   a diverged run uses the next seed) and exports the decoder's ONNX bytes
+   a diverged run uses the next seed); when the active version was refined with a critic
+   (or `HGG_TRAINER_REFINE` / the payload's `refine` say so) it refines the new model the
+   same way, with a critic fitted on the object's stored outcomes (`training.recipe`), so
+   that the gate compares like with like; then it exports the decoder's ONNX bytes
    (`training.export.decoder_onnx_bytes`, checked in onnxruntime against torch);
 3. evaluates it: the reconstruction metrics of training (`pos_err_m`, `ori_err_deg`, ...) and
    a QUICK sim check: `quick_sim_grasps` grasps decoded from z ~ N(0, I) (a fixed seed),
@@ -36,9 +39,9 @@ job for good with the reason; other errors retry with the queue's backoff.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
-import math
 import os
 import signal
 import socket
@@ -46,10 +49,10 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from types import FrameType
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Literal, TypeVar, get_args
 
 import numpy as np
 import sqlalchemy as sa
@@ -93,6 +96,15 @@ from training.evaluator import (
     register_evaluator,
 )
 from training.gates import QUICK_SIM_METRIC, GateConfig, GateDecision, decide
+from training.recipe import (
+    DEFAULT_REFINE_MIN_OUTCOMES,
+    REFINE_MODES,
+    RefinePlan,
+    config_overrides,
+    recipe_overrides,
+    refine_plan,
+    refinement_record,
+)
 
 if TYPE_CHECKING:
     from sim_worker.trial import TrialRunner
@@ -106,6 +118,8 @@ UNSPECIFIED_GRASP_TYPE = "unspecified"
 """Grasp type of primitives stored without one (training stratifies by type)."""
 
 QUICK_SIM_SEED = 0
+RefineMode = Literal["auto", "always", "never"]
+assert REFINE_MODES == get_args(RefineMode)
 TRIAL_SEED = 0
 
 
@@ -144,6 +158,21 @@ class TrainerSettings(BaseSettings):
         default_factory=dict,
         description='TrainConfig fields to change, JSON: {"max_epochs": 500}',
     )
+    refine: RefineMode = Field(
+        "auto",
+        description="refine retrains with a critic of the stored outcomes: auto (when the "
+        "active decoder was refined, as it was), always or never (training.recipe)",
+    )
+    refine_overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="RefineConfig fields (and ensemble, finger_clearance) to change, JSON: "
+        '{"critic_weight": 0.002}',
+    )
+    refine_min_outcomes: int = Field(
+        DEFAULT_REFINE_MIN_OUTCOMES,
+        ge=1,
+        description="stored full-profile outcomes an object needs before a retrain is refined",
+    )
     max_pos_err_m: float = Field(GateConfig.max_pos_err_m, gt=0.0)
     max_ori_err_deg: float = Field(GateConfig.max_ori_err_deg, gt=0.0)
     sim_tolerance: float = Field(GateConfig.sim_tolerance, ge=0.0, le=1.0)
@@ -169,6 +198,12 @@ class TrainerSettings(BaseSettings):
     @classmethod
     def _known_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
         train_config_overrides(value)
+        return value
+
+    @field_validator("refine_overrides")
+    @classmethod
+    def _known_refine_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
+        recipe_overrides(value, "refine_overrides")
         return value
 
     @property
@@ -198,20 +233,7 @@ def train_config_overrides(values: Mapping[str, Any]) -> dict[str, Any]:
     """Check `values` names `TrainConfig` fields with values of their type; `ValueError`."""
     from training.train import TrainConfig
 
-    known = {f.name: f.type for f in fields(TrainConfig)}
-    out: dict[str, Any] = {}
-    for name, value in values.items():
-        if name not in known:
-            raise ValueError(f"unknown train_config field {name!r} (known: {', '.join(known)})")
-        kind = known[name]
-        if kind == "int" and not (isinstance(value, int) and not isinstance(value, bool)):
-            raise ValueError(f"train_config {name} must be an integer, got {value!r}")
-        if kind == "float" and not (
-            isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-        ):
-            raise ValueError(f"train_config {name} must be a number, got {value!r}")
-        out[name] = float(value) if kind == "float" else value
-    return out
+    return config_overrides(TrainConfig, values, "train_config")
 
 
 # --------------------------------------------------------------------------- data
@@ -655,6 +677,60 @@ class Trainer:
         # A retry of a diverged run would diverge again with the same seed.
         return replace(config, seed=config.seed + max(job.attempts - 1, 0))
 
+    def _refine_plan(
+        self, job: ClaimedJob, active_onnx: bytes | None, seed: int
+    ) -> RefinePlan | None:
+        """How this job refines its model (`training.recipe`), None for not at all."""
+        try:
+            return refine_plan(
+                self.settings.refine,
+                refinement_record(active_onnx),
+                self.settings.refine_overrides,
+                job.payload.get("refine"),
+                seed,
+            )
+        except ValueError as exc:
+            raise JobDataError(str(exc)) from None
+
+    def _refine(
+        self, job: ClaimedJob, data: TrainingData, result: TrainResult, plan: RefinePlan
+    ) -> tuple[TrainResult, str | None]:
+        """`result` refined by `plan` with a critic of the object's stored outcomes, or
+        `result` as it is and why not (too few outcomes, none a critic can be fit on, a
+        refinement that diverged): the gates then judge the unrefined model."""
+        from training.evaluator import default_evaluator_config
+        from training.outcomes import labelled_from_database
+        from training.refine import fit_critic, refine
+
+        labelled = self._with_database(
+            "load outcomes", lambda s: labelled_from_database(s, job.object_id), read=True
+        )
+        needed = self.settings.refine_min_outcomes
+        if len(labelled) < needed:
+            return result, f"{len(labelled)} stored outcomes; refining needs {needed}"
+        evaluator_config = replace(
+            default_evaluator_config(),
+            seed=plan.config.seed,
+            finger_clearance=plan.finger_clearance,
+        )
+        try:
+            critic, info = fit_critic(labelled, data.obj, evaluator_config, plan.ensemble)
+        except EvaluatorError as exc:
+            return result, f"no critic can be fitted on the stored outcomes: {exc}"
+        planes = [pose.plane for pose in data.obj.stable_poses]
+        try:  # on a copy: a refinement that diverges leaves the trained model as it was
+            refined = refine(
+                copy.deepcopy(result),
+                data.primitives,
+                critic,
+                planes,
+                plan.config,
+                critic_info={**info, "source": "database outcomes", "recipe": plan.source},
+            )
+        except ValueError as exc:
+            return result, f"refinement failed: {exc}"
+        return refined, None
+
     def _runner(self, obj: ObjectModel) -> TrialRunner:
         from sim_worker.trial import TrialRunner
 
@@ -675,6 +751,7 @@ class Trainer:
             "load primitives", lambda s: load_training_data(s, job.object_id), read=True
         )
         config = self._train_config(job, data.active_onnx)
+        plan = self._refine_plan(job, data.active_onnx, config.seed)
         self._check(beat)
         self._progress(job, 0.05)
 
@@ -683,7 +760,21 @@ class Trainer:
         result = train(data.primitives, config)
         self.interruptible = False
         self._check(beat)
-        self._progress(job, 0.6)
+        self._progress(job, 0.45 if plan is not None else 0.6)
+        refine_skipped: str | None = None
+        if plan is not None:
+            self.interruptible = True
+            result, refine_skipped = self._refine(job, data, result, plan)
+            self.interruptible = False
+            self._check(beat)
+            if refine_skipped is not None:
+                log.warning(
+                    "%s: %s trained without refinement: %s",
+                    self.worker_id,
+                    job.object_id,
+                    refine_skipped,
+                )
+            self._progress(job, 0.6)
 
         version = data.latest_version + 1
         created_at = datetime.now(UTC).replace(microsecond=0)
@@ -739,6 +830,9 @@ class Trainer:
                 "train_seconds": round(result.train_seconds, 2),
                 "param_count": result.param_count,
                 "seed": config.seed,
+                "refined": result.refinement is not None,
+                "refine_plan": None if plan is None else plan.to_json(),
+                "refine_skipped": refine_skipped,
             }
         )
         active_share = None if active_sim is None else active_sim.share

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
@@ -19,8 +20,16 @@ from sqlalchemy.orm import Session, sessionmaker
 from db.engine import make_engine, session_factory
 from db.model_versions import active_version, list_versions
 from db.models import Job, ModelVersion, Primitive, utcnow
-from db.queue import enqueue_job
-from tests.faults.factories import OBJECT_ID, add_demo_object, add_demo_primitives, demo_object
+from db.queue import add_candidates, complete_candidate, enqueue_job
+from tests.db.factories import trial_record
+from tests.faults.factories import (
+    DEMO_GRASP,
+    OBJECT_ID,
+    add_demo_object,
+    add_demo_primitives,
+    candidate_rows,
+    demo_object,
+)
 from tests.faults.processes import Command, wait_until
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
@@ -147,6 +156,70 @@ def test_a_retrain_keeps_the_active_versions_latent_size(trainer_db: TrainerData
     assert read_metadata(second.onnx)["latent_size"] == "2"
     # The active version's check was run exactly so before: its stored share is reused.
     assert second.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
+
+
+def add_labelled_outcomes(db: TrainerDatabase, n: int) -> None:
+    """`n` sampled candidates with full-profile outcomes: the demo grasp's variants succeed,
+    the random grasps among them fail (a critic's worth of labels without n trials)."""
+    obj = demo_object()
+    rows, poses = candidate_rows(obj, n, seed=11)
+    centres = np.array([DEMO_GRASP[:3], [0.0, 0.0, -DEMO_GRASP[2]]])  # pose 0 and upside down
+    near = np.linalg.norm(rows[:, None, :3] - centres[None], axis=2).min(axis=1) < 0.01
+    with db.sessions.begin() as session:
+        ids = add_candidates(session, OBJECT_ID, rows, origin="sample", stable_poses=poses)
+        for cid, success in zip(ids, near.tolist(), strict=True):
+            record = {**trial_record(success), "trial_profile": "full"}
+            complete_candidate(session, cid, "sim-worker", record)
+
+
+def test_a_retrain_refines_with_a_critic_of_the_stored_outcomes_and_so_do_later_ones(
+    trainer_db: TrainerDatabase,
+) -> None:
+    short = {"steps": 40, "critic_weight": 0.01}
+    first = trainer_db.enqueue({"refine": short})
+    assert run_once(trainer_db, refine_min_outcomes=100) == 0
+    # No outcomes yet: trained as it is, and the version says why it was not refined.
+    (v1,) = trainer_db.versions()
+    assert v1.active and v1.metrics["refined"] is False
+    assert v1.metrics["refine_skipped"] == "0 stored outcomes; refining needs 100"
+    assert "refinement" not in read_metadata(v1.onnx)
+    assert trainer_db.job(first).status == "done"
+
+    add_labelled_outcomes(trainer_db, 150)
+    trainer_db.enqueue({"refine": short})
+    assert run_once(trainer_db, refine_min_outcomes=100, sim_tolerance=1.0) == 0
+    v2 = max(trainer_db.versions(), key=lambda v: v.version)
+    assert v2.active and v2.metrics["refined"] is True and v2.metrics["refine_skipped"] is None
+    record = json.loads(read_metadata(v2.onnx)["refinement"])
+    assert record["steps"] == 40 and record["critic_weight"] == 0.01
+    assert record["critic"]["source"] == "database outcomes" and record["critic"]["trials"] == 150
+    assert record["critic"]["recipe"] == "defaults + job" and record["critic"]["ensemble"] == "min"
+    assert v2.metrics["refine_plan"]["config"]["steps"] == 40
+    # The paper's metrics are measured again on the refined model.
+    assert v2.metrics["pos_err_m"] != v1.metrics["pos_err_m"]
+
+    # A retrain nobody asked to refine follows the active version's recipe ...
+    trainer_db.enqueue()
+    assert run_once(trainer_db, refine_min_outcomes=100, sim_tolerance=1.0) == 0
+    v3 = max(trainer_db.versions(), key=lambda v: v.version)
+    again = json.loads(read_metadata(v3.onnx)["refinement"])
+    assert v3.metrics["refined"] is True and again["critic"]["recipe"] == "active version"
+    assert (again["steps"], again["critic_weight"]) == (40, 0.01)
+    # ... unless the trainer is told never to refine.
+    trainer_db.enqueue()
+    assert run_once(trainer_db, refine="never", sim_tolerance=1.0) == 0
+    v4 = max(trainer_db.versions(), key=lambda v: v.version)
+    assert v4.metrics["refined"] is False and v4.metrics["refine_plan"] is None
+
+
+def test_a_bad_refine_payload_fails_the_job_for_good(sqlite_database_url: str) -> None:
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue({"refine": {"ensemble": "max"}})
+    assert run_once(db) == 1
+    job = db.job(job_id)
+    assert job.status == "failed" and job.error is not None and "ensemble" in job.error
+    assert db.versions() == []
+    db.engine.dispose()
 
 
 def test_a_stored_quick_sim_is_reused_only_when_run_the_same_way() -> None:

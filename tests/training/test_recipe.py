@@ -1,0 +1,92 @@
+"""Whether and how a retrain refines (`training.recipe`): it follows the active version's
+recorded refinement unless the settings or the job say otherwise, and every setting it takes
+is checked with the field named."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from pydantic import ValidationError
+
+from training.recipe import config_overrides, refine_plan
+from training.refine import default_refine_config
+from training.train import TrainConfig
+from training.worker import TrainerSettings
+
+RECORDED: dict[str, Any] = {  # what `training.refine` writes into a refined decoder's metadata
+    **default_refine_config().__dict__,
+    "steps": 900,
+    "critic_weight": 0.0025,
+    "seed": 7,
+    "threads": 4,
+    "critic_score_before": 0.5,
+    "critic": {"ensemble": "mean", "finger_clearance": False, "trials": 3000},
+}
+
+
+def test_auto_refines_only_as_the_active_version_was() -> None:
+    assert refine_plan("auto", None, {}, None, seed=3) is None
+    plan = refine_plan("auto", RECORDED, {}, None, seed=3)
+    assert plan is not None and plan.source == "active version"
+    assert plan.config.steps == 900 and plan.config.critic_weight == 0.0025
+    assert plan.ensemble == "mean" and plan.finger_clearance is False
+    # The job's own seed and this machine's threads, not the recorded ones.
+    assert plan.config.seed == 3 and plan.config.threads == default_refine_config().threads
+    assert plan.to_json()["config"]["steps"] == 900
+
+
+def test_settings_and_the_job_turn_it_on_and_off_in_that_order() -> None:
+    assert refine_plan("never", RECORDED, {}, None, seed=0) is None
+    always = refine_plan("always", None, {}, None, seed=0)
+    assert always is not None and always.source == "defaults"
+    assert always.config == default_refine_config() and always.ensemble == "min"
+    assert always.finger_clearance is True
+    assert refine_plan("always", RECORDED, {}, False, seed=0) is None  # the job says no
+    on = refine_plan("never", None, {}, True, seed=0)
+    assert on is not None and on.config.steps == default_refine_config().steps
+    both = refine_plan("auto", RECORDED, {"steps": 100, "ensemble": "min"}, {"steps": 50}, seed=0)
+    assert both is not None and both.source == "active version + settings + job"
+    assert both.config.steps == 50 and both.config.critic_weight == 0.0025
+    assert both.ensemble == "min"
+
+
+@pytest.mark.parametrize(
+    ("settings", "job", "message"),
+    [
+        ({"stepz": 5}, None, "unknown refine_overrides field 'stepz'"),
+        ({}, {"steps": 1.5}, "payload refine steps must be an integer"),
+        ({}, {"critic_weight": "high"}, "payload refine critic_weight must be a number"),
+        ({}, {"ensemble": "max"}, "payload refine ensemble must be one of min, mean"),
+        ({}, {"finger_clearance": 1}, "finger_clearance must be true or false"),
+        ({}, {"steps": 0}, "refinement needs steps >= 1"),
+        ({}, "yes", "payload refine must be true, false or an object"),
+    ],
+)
+def test_bad_refine_settings_name_the_field(
+    settings: dict[str, Any], job: object, message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        refine_plan("always", None, settings, job, seed=0)
+
+
+def test_a_recorded_refinement_that_no_longer_fits_is_refused() -> None:
+    with pytest.raises(ValueError, match="the active version's refinement steps"):
+        refine_plan("auto", {**RECORDED, "steps": "many"}, {}, None, seed=0)
+
+
+def test_trainer_settings_check_the_refine_fields_at_start() -> None:
+    with pytest.raises(ValidationError, match="unknown refine_overrides field"):
+        TrainerSettings(refine_overrides={"bogus": 1})
+    with pytest.raises(ValidationError, match="refine"):
+        TrainerSettings(refine="sometimes")  # type: ignore[arg-type]
+    assert TrainerSettings().refine == "auto"
+
+
+def test_config_overrides_check_types_of_any_config() -> None:
+    assert config_overrides(TrainConfig, {"max_epochs": 5, "beta": 1}, "x") == {
+        "max_epochs": 5,
+        "beta": 1.0,
+    }
+    with pytest.raises(ValueError, match="x beta must be a number"):
+        config_overrides(TrainConfig, {"beta": float("nan")}, "x")
