@@ -25,6 +25,9 @@ FloatArray = NDArray[np.float64]
 ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
 OBJECTS_DIR = ASSETS_DIR / "objects"
 PRIMITIVES_DIR = ASSETS_DIR / "primitives"
+TRIALS_DIR = ASSETS_DIR / "trials"
+"""Labelled trials of the bundled objects (`training.outcomes`): `NAME.csv` (primitives,
+decoded samples and near-misses) and `NAME_served_SEED.csv` (grasps the service returned)."""
 
 STABLE_POSE_MIN_PROBABILITY = 0.05
 """Stable poses less likely than this are dropped unless an asset names them (design.md 3)."""
@@ -143,6 +146,16 @@ class ObjectModel:
             "stable_poses": [p.to_json() for p in self.stable_poses],
             "properties": self.properties,
         }
+
+
+def same_object(a: ObjectModel, b: ObjectModel, atol_m: float = 1e-6) -> bool:
+    """Whether `a` and `b` are the same object: the same metadata (name, physical properties,
+    stable poses), collision hulls and triangles, corners within `atol_m` (a stored mesh is
+    float32 STL with unshared corners, so `sha256` differs after the round trip)."""
+    if a.metadata_json() != b.metadata_json() or a.hulls_to_bytes() != b.hulls_to_bytes():
+        return False
+    ta, tb = a.vertices[a.faces], b.vertices[b.faces]
+    return ta.shape == tb.shape and bool(np.allclose(ta, tb, rtol=0.0, atol=atol_m))
 
 
 def hulls_to_bytes(hulls: tuple[FloatArray, ...] | list[FloatArray]) -> bytes:

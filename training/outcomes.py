@@ -7,6 +7,8 @@ succeeded, with where each grasp came from (`origin`) and the trial's `reason`. 
   their candidates: seeding runs (`seed`), validated samples (`sample`) and primitives
   (`primitive`); only outcomes of the `full` trial profile count (the `fast` profile is for
   tests and benchmarks and never feeds training, see `sim_worker.pool`);
+- from the files bundled with a demo object (`bundled_trials`, `assets/trials/`), the trials
+  its shipped evaluator was fit on;
 - or offline (`generate_labelled_set`): the object's primitives, grasps decoded by its ONNX
   decoder (`sample`, only those whose open hand clears the table, as the service serves
   them) and near-misses (`near_miss`: primitives moved 1-3 cm, turned 5-30 degrees, their
@@ -38,7 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 from grasp import quaternion as quat
 from grasp.clearance import clears_table
 from grasp.gripper import SPREAD_RANGE_RAD
-from grasp.objects import ObjectModel
+from grasp.objects import TRIALS_DIR, ObjectModel, UnknownObjectError, load_asset, same_object
 from grasp.plane import PlaneError, normalize_planes
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS, Grasp, GraspError, validate_grasp_array
 from training.dataset import PrimitiveSet
@@ -278,6 +280,22 @@ def load_labelled_csv(path: str | Path) -> LabelledSet:
 
 
 # -------------------------------------------------------------------------- database
+
+
+def bundled_trials(obj: ObjectModel, trials_dir: Path = TRIALS_DIR) -> LabelledSet | None:
+    """The trial files bundled with `obj` (`NAME.csv`, then `NAME_served_*.csv` in name
+    order, `grasp.objects.TRIALS_DIR`) when it is that bundled asset unchanged
+    (`grasp.objects.same_object`); None for any other object or when there are none."""
+    paths = [trials_dir / f"{obj.name}.csv", *sorted(trials_dir.glob(f"{obj.name}_served_*.csv"))]
+    paths = [p for p in paths if p.is_file()]
+    if not paths:
+        return None
+    try:
+        if not same_object(load_asset(obj.name), obj):
+            return None
+    except UnknownObjectError:
+        return None
+    return combine([load_labelled_csv(p) for p in paths], source=f"{obj.name} (bundled trials)")
 
 
 def labelled_from_database(

@@ -695,19 +695,26 @@ class Trainer:
     def _refine(
         self, job: ClaimedJob, data: TrainingData, result: TrainResult, plan: RefinePlan
     ) -> tuple[TrainResult, str | None]:
-        """`result` refined by `plan` with a critic of the object's stored outcomes, or
-        `result` as it is and why not (too few outcomes, none a critic can be fit on, a
+        """`result` refined by `plan` with a critic of the object's labelled trials (its
+        stored outcomes, after the bundled trial files of an unchanged demo object), or
+        `result` as it is and why not (too few trials, none a critic can be fit on, a
         refinement that diverged): the gates then judge the unrefined model."""
         from training.evaluator import default_evaluator_config
-        from training.outcomes import labelled_from_database
+        from training.outcomes import bundled_trials, combine, labelled_from_database
         from training.refine import fit_critic, refine
 
-        labelled = self._with_database(
+        stored = self._with_database(
             "load outcomes", lambda s: labelled_from_database(s, job.object_id), read=True
         )
+        bundled = bundled_trials(data.obj)
+        counts = f"{len(stored)} stored outcomes"
+        labelled = stored
+        if bundled is not None:
+            counts += f" and {len(bundled)} bundled trials"
+            labelled = combine([bundled, stored])
         needed = self.settings.refine_min_outcomes
         if len(labelled) < needed:
-            return result, f"{len(labelled)} stored outcomes; refining needs {needed}"
+            return result, f"{counts}; refining needs {needed}"
         evaluator_config = replace(
             default_evaluator_config(),
             seed=plan.config.seed,
@@ -725,7 +732,14 @@ class Trainer:
                 critic,
                 planes,
                 plan.config,
-                critic_info={**info, "source": "database outcomes", "recipe": plan.source},
+                critic_info={
+                    **info,
+                    "source": "database outcomes"
+                    + ("" if bundled is None else " and bundled trials"),
+                    "stored_outcomes": len(stored),
+                    "bundled_trials": 0 if bundled is None else len(bundled),
+                    "recipe": plan.source,
+                },
             )
         except ValueError as exc:
             return result, f"refinement failed: {exc}"

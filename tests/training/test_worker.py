@@ -8,7 +8,7 @@ import json
 import signal
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +19,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.engine import make_engine, session_factory
 from db.model_versions import active_version, list_versions
-from db.models import Job, ModelVersion, Primitive, utcnow
+from db.models import Job, ModelVersion, ObjectRecord, ObjectSource, Primitive, utcnow
 from db.queue import add_candidates, complete_candidate, enqueue_job
+from grasp.objects import PRIMITIVES_DIR, load_asset
 from tests.db.factories import trial_record
 from tests.faults.factories import (
     DEMO_GRASP,
@@ -31,8 +32,10 @@ from tests.faults.factories import (
     demo_object,
 )
 from tests.faults.processes import Command, wait_until
+from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
+from training.outcomes import bundled_trials
 from training.worker import Trainer, TrainerSettings
 
 SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
@@ -210,6 +213,43 @@ def test_a_retrain_refines_with_a_critic_of_the_stored_outcomes_and_so_do_later_
     assert run_once(trainer_db, refine="never", sim_tolerance=1.0) == 0
     v4 = max(trainer_db.versions(), key=lambda v: v.version)
     assert v4.metrics["refined"] is False and v4.metrics["refine_plan"] is None
+
+
+def test_a_bundled_object_refines_on_its_bundled_trials(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    """A demo object in a database that holds no outcome yet (a fresh `make run`) still
+    refines a retrain: its critic learns from the trials bundled with it."""
+    pulley = load_asset("pulley")
+    expected = bundled_trials(pulley)
+    assert expected is not None and len(expected) > 3000  # assets/trials/pulley*.csv
+    assert bundled_trials(replace(pulley, stable_poses=pulley.stable_poses[:1])) is None
+    assert bundled_trials(pulley, trials_dir=tmp_path) is None
+
+    engine = make_engine(sqlite_database_url)
+    primitives = load_primitives(PRIMITIVES_DIR / "pulley.csv")
+    with session_factory(engine).begin() as session:
+        session.add(ObjectRecord.from_model(pulley, source=ObjectSource.ASSET))
+        rows = np.concatenate([primitives.grasps, primitives.planes], axis=1)
+        for row, pose in zip(rows, primitives.stable_poses.tolist(), strict=True):
+            session.add(
+                Primitive.from_vector("pulley", row, source="expert", stable_pose=int(pose))
+            )
+        job_id = enqueue_job(
+            session, "train", "pulley",
+            {"train_config": SHORT_TRAINING, "refine": {"steps": 10}},
+        ).id  # fmt: skip
+    db = TrainerDatabase(sqlite_database_url, engine, session_factory(engine))
+    assert run_once(db) == 0
+    assert db.job(job_id).status == "done"
+    with db.sessions() as session:
+        (version,) = list_versions(session, "pulley", with_onnx=True)
+    critic = json.loads(read_metadata(version.onnx)["refinement"])["critic"]
+    assert version.metrics["refined"] is True
+    assert critic["bundled_trials"] == len(expected) and critic["stored_outcomes"] == 0
+    assert critic["trials"] == len(expected)
+    assert critic["source"] == "database outcomes and bundled trials"
+    engine.dispose()
 
 
 def test_a_bad_refine_payload_fails_the_job_for_good(sqlite_database_url: str) -> None:
