@@ -173,7 +173,12 @@ def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> 
     )
     h, f = planes.shape[0], planes.shape[1]
     signed = world @ planes[:, :, 0:3].reshape(h * f, 3).T + planes[:, :, 3].reshape(1, 1, h * f)
-    per_point = signed.reshape(-1, points.shape[1], h, f).amax(dim=3).amin(dim=2)
+    signed = signed.reshape(-1, points.shape[1], h, f)
+    if torch.onnx.is_in_onnx_export():  # ReduceMax / ReduceMin: no ArgMax in the served graph
+        per_point = signed.amax(dim=3).amin(dim=2)
+    else:  # the same values; backward scatters through the indices instead of a tie mask of
+        # the whole (N, P, H, F) tensor: 2.3x faster through the critic (pulley, 256 rows)
+        per_point = signed.max(dim=3).values.min(dim=2).values
     per_finger = per_point.reshape(-1, 3, POINTS_PER_FINGER).amin(dim=2).clamp_max(CLEARANCE_CAP_M)
     return torch.cat([per_finger, per_finger.amin(dim=1, keepdim=True)], dim=1)
 
