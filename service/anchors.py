@@ -2,7 +2,8 @@
 
 The decoder was trained on the encoder's posteriors of the primitives; the prior N(0, I)
 also covers the space between grasp types, where decoded grasps mostly fail (README: the
-pulley's prior samples succeed 0.61 within 0.3 of a primitive's latent, 0.16 beyond 1.0).
+first pulley decoder's prior samples succeed 0.61 within 0.3 of a primitive's latent, 0.16
+beyond 1.0).
 So the sampler draws its latents around the anchors (`service.sampler`, `anchor_share`,
 `anchor_sigma`): the aggregate posterior the decoder learned, not the prior's holes.
 
@@ -15,8 +16,8 @@ orientation / 20 deg + spread / 20 deg. A primitive the decoder cannot come with
 would sample something else.
 
 How far around: `anchor_sigma` (latent units) is set per decoder, because a latent step
-moves the grasp by different amounts on different decoders (0.05 moves the pulley's
-grasps 2.2 mm on median, the cinder block's 1.0 mm): the smallest step of a ladder whose
+moves the grasp by different amounts on different decoders (0.05 moved the first pulley
+decoder's grasps 2.2 mm on median, the cinder block's 1.0 mm): the smallest step of a ladder whose
 draws lie a median `NOVELTY_TARGET_M` from their pose's nearest primitive. Those are new
 grasps (design.md 8 asks for novelty >= 3 mm) of the same type.
 """

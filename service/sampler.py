@@ -68,14 +68,16 @@ one draw serves about 900 requests of n = 32 with 3 latents."""
 
 
 DEFAULT_ANCHOR_SHARE = 1.0
-"""Measured on the pulley (README): around its anchors with a standard deviation of 0.05
-its decoded grasps succeed 0.74 against 0.52 from the prior (0.58 with 0.2, 0.53 with 0.4);
-the successes cover 0.98 of its primitives at a median 4.3 mm from the nearest."""
+"""Measured on the pulley's first decoder (README): around its anchors with a standard
+deviation of 0.05 its decoded grasps succeed 0.74 against 0.52 from the prior (0.58 with
+0.2, 0.53 with 0.4); the successes cover 0.98 of its primitives at a median 4.3 mm from
+the nearest."""
 
 
 DEFAULT_SPREAD_MIN_SCORE = 0.8
-"""Measured on the pulley (README): its served grasps' coverage 0.62 best first, 0.80 with
-this floor at 98.5 % success (0.83 at 97.5 % with 0.7, 0.75 at 98.5 % with 0.9)."""
+"""Measured on the pulley's first decoder (README): its served grasps' coverage 0.62 best
+first, 0.80 with this floor at 98.5 % success (0.83 at 97.5 % with 0.7, 0.75 at 98.5 %
+with 0.9)."""
 
 
 DEFAULT_ANCHORED_OVERSAMPLE = 1.1

@@ -1,7 +1,7 @@
 """Critic refinement: fine-tune a trained HGG so that its prior samples succeed more often.
 
 The paper stops at the VAE: grasps decoded from z ~ N(0, I) that land between two grasp
-types fail (on our trial, the pulley's raw samples succeeded 0.45 against 0.96 for its
+types fail (on our trial, the first pulley decoder's raw samples succeeded 0.45 against 0.96 for its
 decoded primitives). Refinement continues training the same model with one more term, the
 critic's: a batch of latents drawn from the prior, decoded on the object's stable planes
 and scored by a success evaluator (`training.evaluator`, fitted on labelled trials, frozen

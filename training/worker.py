@@ -95,7 +95,13 @@ from training.evaluator import (
     fit_from_database,
     register_evaluator,
 )
-from training.gates import QUICK_SIM_METRIC, GateConfig, GateDecision, decide
+from training.gates import (
+    QUICK_SIM_METRIC,
+    GateConfig,
+    GateDecision,
+    decide,
+    reconstruction_checks,
+)
 from training.recipe import (
     DEFAULT_REFINE_MIN_OUTCOMES,
     REFINE_MODES,
@@ -118,6 +124,10 @@ UNSPECIFIED_GRASP_TYPE = "unspecified"
 """Grasp type of primitives stored without one (training stratifies by type)."""
 
 QUICK_SIM_SEED = 0
+REFINE_ATTEMPTS = 2
+"""A refinement whose reconstruction fails the activation gates is run once more at half
+the critic weight (the refinement trades reconstruction for share, and a refined pulley
+sits at 3.96 mm against the 4 mm gate: one more critic file moved a retrain to 4.01 mm)."""
 RefineMode = Literal["auto", "always", "never"]
 assert REFINE_MODES == get_args(RefineMode)
 TRIAL_SEED = 0
@@ -725,25 +735,42 @@ class Trainer:
         except EvaluatorError as exc:
             return result, f"no critic can be fitted on the stored outcomes: {exc}"
         planes = [pose.plane for pose in data.obj.stable_poses]
-        try:  # on a copy: a refinement that diverges leaves the trained model as it was
-            refined = refine(
-                copy.deepcopy(result),
-                data.primitives,
-                critic,
-                planes,
-                plan.config,
-                critic_info={
-                    **info,
-                    "source": "database outcomes"
-                    + ("" if bundled is None else " and bundled trials"),
-                    "stored_outcomes": len(stored),
-                    "bundled_trials": 0 if bundled is None else len(bundled),
-                    "recipe": plan.source,
-                },
+        critic_info = {
+            **info,
+            "source": "database outcomes" + ("" if bundled is None else " and bundled trials"),
+            "stored_outcomes": len(stored),
+            "bundled_trials": 0 if bundled is None else len(bundled),
+            "recipe": plan.source,
+        }
+        config = plan.config
+        for attempt in range(1, REFINE_ATTEMPTS + 1):
+            try:  # on a copy: a refinement that diverges leaves the trained model as it was
+                refined = refine(
+                    copy.deepcopy(result),
+                    data.primitives,
+                    critic,
+                    planes,
+                    config,
+                    critic_info={**critic_info, "attempt": attempt},
+                )
+            except ValueError as exc:
+                return result, f"refinement failed: {exc}"
+            failing = [
+                c.text
+                for c in reconstruction_checks(refined.metrics, self.settings.gates)
+                if not c.passed
+            ]
+            if not failing or attempt == REFINE_ATTEMPTS:
+                return refined, None
+            log.info(
+                "%s: refined %s fails %s; refining again at critic weight %g",
+                self.worker_id,
+                job.object_id,
+                "; ".join(failing),
+                config.critic_weight / 2.0,
             )
-        except ValueError as exc:
-            return result, f"refinement failed: {exc}"
-        return refined, None
+            config = replace(config, critic_weight=config.critic_weight / 2.0)
+        raise AssertionError("unreachable")
 
     def _runner(self, obj: ObjectModel) -> TrialRunner:
         from sim_worker.trial import TrialRunner

@@ -345,7 +345,9 @@ def test_the_served_evaluator_gives_the_exported_scores() -> None:
     every = []
     for plane in planes:
         got, expected = served(grasps, plane), exported(grasps, plane)
-        np.testing.assert_allclose(got, expected, atol=1e-5)
+        # float32 sums in another order: the refit pulley evaluator differs by up to 1.2e-5
+        # on one score of 500; a wrong feature or weight moves scores by 1e-2 and more.
+        np.testing.assert_allclose(got, expected, atol=3e-5)
         every.append(expected)
     assert np.ptp(np.concatenate(every)) > 0.5  # graded scores, not one value everywhere
     assert served(grasps[:0], planes[0]).shape == (0,)

@@ -215,6 +215,27 @@ def test_a_retrain_refines_with_a_critic_of_the_stored_outcomes_and_so_do_later_
     assert v4.metrics["refined"] is False and v4.metrics["refine_plan"] is None
 
 
+def test_a_refinement_over_the_reconstruction_gate_is_run_again_at_half_the_weight(
+    sqlite_database_url: str,
+) -> None:
+    db = make_db(sqlite_database_url)
+    add_labelled_outcomes(db, 150)
+    db.enqueue({"refine": {"steps": 20, "critic_weight": 0.01}})
+    # No model reconstructs to a micrometre: both attempts fail the gate, the second at
+    # half the weight, and the version is stored, refused, with the reason.
+    assert run_once(db, refine_min_outcomes=100, max_pos_err_m=1e-6) == 0
+    (version,) = db.versions()
+    record = json.loads(read_metadata(version.onnx)["refinement"])
+    assert record["critic_weight"] == 0.005 and record["critic"]["attempt"] == 2
+    assert not version.active and "pos_err_m" in version.notes
+    db.enqueue({"refine": {"steps": 20, "critic_weight": 0.01}})
+    assert run_once(db, refine_min_outcomes=100, sim_tolerance=1.0) == 0
+    passed = max(db.versions(), key=lambda v: v.version)
+    record = json.loads(read_metadata(passed.onnx)["refinement"])  # passed at once
+    assert record["critic_weight"] == 0.01 and record["critic"]["attempt"] == 1
+    db.engine.dispose()
+
+
 def test_a_bundled_object_refines_on_its_bundled_trials(
     sqlite_database_url: str, tmp_path: Path
 ) -> None:
