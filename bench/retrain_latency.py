@@ -14,8 +14,13 @@ against it). A round ends when `GET /objects/<id>/models` shows the new version 
 or when its training job ends without activating it (the gates refused it: the JSON line
 says why). Target: the retrain under 60 s here.
 
-Prints one JSON line: {"object", "primitives", "primitives_source", "first_version_s",
-"retrain_s", "retrain_train_s", "activated", "reasons"}.
+`--demo` measures the retrain of a demo object as `make run` has it instead: the database
+starts with the demo objects and their committed models (the pulley's decoder is refined,
+so its retrain refines too, `training.recipe`), and only the retrain round runs.
+
+Prints one JSON line: {"object", "primitives", "primitives_source", "demo",
+"first_version_s" (null with --demo), "retrain_s", "retrain_train_s", "refined",
+"activated", "reasons"}.
 """
 
 from __future__ import annotations
@@ -163,6 +168,12 @@ def main() -> int:
     parser.add_argument("--object", default="cinder_block", choices=sorted(DEMO_GRASPS))
     parser.add_argument("--database-url", help="default: a temporary SQLite file")
     parser.add_argument("--timeout", type=float, default=300.0, help="per round (s)")
+    parser.add_argument(
+        "--demo",
+        action="store_true",
+        help="retrain a demo object of the bootstrapped demo database (its committed model "
+        "active) instead of registering the object and training its first version",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per poll otherwise
@@ -174,7 +185,7 @@ def main() -> int:
             **os.environ,
             "PYTHONPATH": str(ROOT),
             "HGG_DATABASE_URL": url,
-            "HGG_BOOTSTRAP_DEMO": "false",
+            "HGG_BOOTSTRAP_DEMO": "true" if args.demo else "false",
             "HGG_LOG_LEVEL": "info",
         }
         api = start(
@@ -191,14 +202,18 @@ def main() -> int:
             [sys.executable, "-m", "training", "worker"], env, Path(scratch) / "trainer.log"
         )
         stack.callback(stop, trainer, 60)
-        created = client.post("/objects", json={"asset": args.object})
-        created.raise_for_status()
-        object_id = created.json()["id"]
         items, source = primitives(args.object)
         body = {"primitives": items}
-
-        first = round_trip(client, object_id, body, args.timeout)
-        log.info("first version: %.1f s (activated %s)", first["seconds"], first["activated"])
+        first: dict[str, Any] | None = None
+        if args.demo:
+            object_id = args.object
+            client.get(f"/objects/{object_id}").raise_for_status()
+        else:
+            created = client.post("/objects", json={"asset": args.object})
+            created.raise_for_status()
+            object_id = created.json()["id"]
+            first = round_trip(client, object_id, body, args.timeout)
+            log.info("first version: %.1f s (activated %s)", first["seconds"], first["activated"])
         second = round_trip(client, object_id, body, args.timeout)
         log.info("retrain: %.1f s (activated %s)", second["seconds"], second["activated"])
         if trainer.poll() is not None:
@@ -210,10 +225,12 @@ def main() -> int:
                 "object": args.object,
                 "primitives": len(items),
                 "primitives_source": source,
-                "first_version_s": round(first["seconds"], 2),
-                "first_activated": first["activated"],
+                "demo": args.demo,
+                "first_version_s": None if first is None else round(first["seconds"], 2),
+                "first_activated": None if first is None else first["activated"],
                 "retrain_s": round(second["seconds"], 2),
                 "retrain_train_s": metrics.get("train_seconds"),
+                "refined": metrics.get("refined"),
                 "activated": second["activated"],
                 "reasons": second["reasons"],
             }

@@ -25,6 +25,7 @@ import copy
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
@@ -218,13 +219,15 @@ def refine(
     *,
     critic_info: dict[str, Any] | None = None,
     progress: bool = False,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     """Fine-tune `result.model` in place with the critic term (module doc), the paper's
     terms on the `primitives` it was trained on, and prior samples on the object's
     `stable_planes` `(K, 4)` in F_obj; `critic(grasp (N, 8), plane (N, 4)) -> score (N,)`
     in physical units (`training.evaluator.CalibratedEvaluator`). Returns the result with
     its metrics measured again on the primitives, its checkpoint holding the refined weights
-    and the refinement recorded (with `critic_info`, what the critic is, under `critic`)."""
+    and the refinement recorded (with `critic_info`, what the critic is, under `critic`).
+    `on_step(done, steps)` is called after every optimiser step (progress for a job)."""
     config = check_refine_config(config or default_refine_config())
     planes = np.asarray(stable_planes, dtype=np.float64).reshape(-1, 4)
     if planes.shape[0] == 0:
@@ -233,7 +236,9 @@ def refine(
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     try:
-        return _refine(result, primitives, critic, planes, config, critic_info or {}, progress)
+        return _refine(
+            result, primitives, critic, planes, config, critic_info or {}, progress, on_step
+        )
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -247,6 +252,7 @@ def _refine(
     config: RefineConfig,
     critic_info: dict[str, Any],
     progress: bool,
+    on_step: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     started = time.perf_counter()
     model, normalizer = result.model, result.normalizer
@@ -300,6 +306,8 @@ def _refine(
         torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
         optimizer.step()
         reconstruction, kl, critic_term = reconstruction.detach(), kl.detach(), critic_term.detach()
+        if on_step is not None:
+            on_step(step + 1, config.steps)
         if (step + 1) % config.log_interval == 0 or step + 1 == config.steps:
             bar.set_postfix(rec=f"{float(reconstruction):.4g}", critic=f"{float(critic_term):.3g}")
             logger.info(

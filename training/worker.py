@@ -461,6 +461,24 @@ class JobHeartbeat(threading.Thread):
         self.join(timeout=40.0)
 
 
+class _ProgressReport:
+    """Steps of long work as job progress from `start` to `start + span`, at most every 5 s
+    (each report also extends the job's lease)."""
+
+    INTERVAL_S = 5.0
+
+    def __init__(self, trainer: Trainer, job: ClaimedJob, start: float, span: float) -> None:
+        self.trainer, self.job, self.start, self.span = trainer, job, start, span
+        self.next_at = time.monotonic() + self.INTERVAL_S
+
+    def step(self, done: int, total: int) -> None:
+        now = time.monotonic()
+        if now < self.next_at:
+            return
+        self.next_at = now + self.INTERVAL_S
+        self.trainer._progress(self.job, self.start + self.span * done / max(total, 1))
+
+
 class Trainer:
     """The trainer process's loop (see the module docstring)."""
 
@@ -744,6 +762,8 @@ class Trainer:
         }
         config = plan.config
         for attempt in range(1, REFINE_ATTEMPTS + 1):
+            band = 0.15 / REFINE_ATTEMPTS  # refinement's share of the job: 0.45 -> 0.6
+            report = _ProgressReport(self, job, 0.45 + band * (attempt - 1), band)
             try:  # on a copy: a refinement that diverges leaves the trained model as it was
                 refined = refine(
                     copy.deepcopy(result),
@@ -752,6 +772,7 @@ class Trainer:
                     planes,
                     config,
                     critic_info={**critic_info, "attempt": attempt},
+                    on_step=report.step,
                 )
             except ValueError as exc:
                 return result, f"refinement failed: {exc}"

@@ -119,6 +119,7 @@ def test_refinement_moves_the_prior_towards_the_critic_and_records_it() -> None:
     critic, planes = SideCritic(), _planes()
     before = critic_score(result, critic, planes, samples=1024, seed=0)
     config = default_refine_config()
+    steps: list[tuple[int, int]] = []
     refined = refine(
         result,
         primitives,
@@ -126,7 +127,9 @@ def test_refinement_moves_the_prior_towards_the_critic_and_records_it() -> None:
         planes,
         type(config)(steps=150, critic_weight=0.05, learning_rate=3e-3),
         critic_info={"name": "side"},
+        on_step=lambda done, total: steps.append((done, total)),
     )
+    assert steps == [(i, 150) for i in range(1, 151)]  # what a job's progress is made of
     after = critic_score(refined, critic, planes, samples=1024, seed=0)
     assert after > before + 0.1, (before, after)
     record = refined.refinement
