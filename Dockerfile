@@ -20,8 +20,9 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN useradd --create-home --uid 10001 hgg
 WORKDIR /app
-# Source and data the processes read at run time: the bundled assets (demo objects and
-# primitives) and the committed decoders. Editable installs keep `assets/` beside the code.
+# Source and data the processes read at run time: the bundled assets (demo objects, their
+# primitives and labelled trials: a refined retrain's critic reads them) and the committed
+# decoders. Editable installs keep `assets/` beside the code.
 COPY pyproject.toml constraints.txt README.md ./
 COPY grasp/ grasp/
 COPY db/ db/
