@@ -15,11 +15,13 @@ the recipe of the version it replaces, as it keeps its latent size:
   `RefineConfig`, plus `ensemble` (`min` or `mean`) and `finger_clearance`. A payload's
   `refine: false` turns refinement off for that job, `true` or an object turns it on.
 - The critic is fitted on the object's stored full-profile outcomes
-  (`training.outcomes.labelled_from_database`: seeding trials, validated samples), the
-  evaluator's default config with the recipe's finger clearances and the job's seed. With
-  fewer than `HGG_TRAINER_REFINE_MIN_OUTCOMES` of them, or outcomes no critic can be fitted
-  on, the retrain is not refined and its metrics say why (`refine_skipped`); the gate then
-  judges it as it is.
+  (`training.outcomes.labelled_from_database`: seeding trials, validated samples), after
+  the trial files bundled with a demo object that is that asset unchanged
+  (`training.outcomes.bundled_trials`), with the evaluator's default config, the recipe's
+  finger clearances and the job's seed. With fewer than `HGG_TRAINER_REFINE_MIN_OUTCOMES`
+  labelled trials, or trials no critic can be fitted on, the retrain is not refined and its
+  metrics say why (`refine_skipped`); the gate then judges it as it is. A refinement whose
+  reconstruction fails the gates runs once more at half the critic weight (`training.worker`).
 
 Pure: no torch at import (the `RefineConfig` fields are read when a plan is made).
 """

@@ -751,7 +751,7 @@ class Trainer:
         try:
             critic, info = fit_critic(labelled, data.obj, evaluator_config, plan.ensemble)
         except EvaluatorError as exc:
-            return result, f"no critic can be fitted on the stored outcomes: {exc}"
+            return result, f"no critic can be fitted on {counts}: {exc}"
         planes = [pose.plane for pose in data.obj.stable_poses]
         critic_info = {
             **info,
