@@ -163,6 +163,8 @@ def refine_plan(
         # What an older card recorded must still be valid here.
         values = recipe_overrides(values, "the active version's refinement")
         source = "active version"
+        if isinstance(active_record.get("mining"), Mapping):  # `train --critic-rounds`
+            source += " (one refinement, not its mining rounds)"
     if settings_overrides:
         values.update(recipe_overrides(settings_overrides, "refine_overrides"))
         source += " + settings"

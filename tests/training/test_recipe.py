@@ -9,7 +9,8 @@ from typing import Any
 import pytest
 from pydantic import ValidationError
 
-from training.recipe import config_overrides, refine_plan
+from training.cli import MODELS_DIR
+from training.recipe import config_overrides, refine_plan, refinement_record
 from training.refine import default_refine_config
 from training.train import TrainConfig
 from training.worker import TrainerSettings
@@ -90,3 +91,22 @@ def test_config_overrides_check_types_of_any_config() -> None:
     }
     with pytest.raises(ValueError, match="x beta must be a number"):
         config_overrides(TrainConfig, {"beta": float("nan")}, "x")
+
+
+def test_the_shipped_pulley_is_retrained_the_way_it_was_refined() -> None:
+    shipped = refinement_record((MODELS_DIR / "pulley.onnx").read_bytes())
+    assert shipped is not None  # models_onnx/pulley.onnx is refined (README, session 8)
+    plan = refine_plan("auto", shipped, {}, None, seed=0)
+    assert plan is not None and plan.source == "active version"
+    assert plan.config.critic_weight == shipped["critic_weight"] == 0.004
+    assert (plan.ensemble, plan.finger_clearance) == ("min", True)
+    for name in ("bent_pipe", "cinder_block"):  # unrefined: retrained unrefined
+        assert refinement_record((MODELS_DIR / f"{name}.onnx").read_bytes()) is None
+    assert refine_plan("auto", None, {}, None, seed=0) is None
+
+
+def test_a_mined_refinement_is_retrained_with_one_refinement_and_says_so() -> None:
+    mined = {**RECORDED, "mining": {"rounds": 3, "chosen_round": 2}}
+    plan = refine_plan("auto", mined, {}, None, seed=0)
+    assert plan is not None
+    assert plan.source == "active version (one refinement, not its mining rounds)"
