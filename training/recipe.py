@@ -9,11 +9,13 @@ the recipe of the version it replaces, as it keeps its latent size:
 
 - `HGG_TRAINER_REFINE=auto` (the default): refine when the active decoder's ONNX metadata
   records a refinement, with the same settings (steps, weights, target score, the critic's
-  ensemble pooling and finger clearances); `always`: refine every retrain (the active's
-  settings when it has them, else `training.refine.default_refine_config()`); `never`.
+  ensemble pooling and finger clearances, and the mining rounds of `train --critic-rounds`
+  with their sample count); `always`: refine every retrain (the active's settings when it
+  has them, else `training.refine.default_refine_config()`, one refinement); `never`.
 - `HGG_TRAINER_REFINE_OVERRIDES` (JSON), then a job payload's `refine`, change fields of
-  `RefineConfig`, plus `ensemble` (`min` or `mean`) and `finger_clearance`. A payload's
-  `refine: false` turns refinement off for that job, `true` or an object turns it on.
+  `RefineConfig`, plus `ensemble` (`min` or `mean`), `finger_clearance`, `rounds` and
+  `round_samples`. A payload's `refine: false` turns refinement off for that job, `true` or
+  an object turns it on.
 - The critic is fitted on the object's stored full-profile outcomes
   (`training.outcomes.labelled_from_database`: seeding trials, validated samples), after
   the trial files bundled with a demo object that is that asset unchanged
@@ -44,6 +46,10 @@ little (the evaluator itself is refit every 200 new outcomes)."""
 
 CRITIC_KEYS = ("ensemble", "finger_clearance")
 """Recipe keys that are not `RefineConfig` fields but say how the critic is made."""
+MINING_KEYS = ("rounds", "round_samples")
+"""Recipe keys for `training.mining` (`train --critic-rounds R --round-samples N`): rounds
+after the first refinement, each measured by N prior samples through the trial."""
+DEFAULT_ROUND_SAMPLES = 600
 RECORD_ONLY = ("seed", "threads", "log_interval")
 """`RefineConfig` fields a recorded refinement does not pass on: the job's seed, this
 machine's threads and its logging are the retrain's own."""
@@ -86,6 +92,9 @@ class RefinePlan:
     source: str
     """Where the settings came from: `active version`, `defaults`, with `+ settings` and
     `+ job` when those changed them."""
+    rounds: int = 0
+    """Mining rounds after the first refinement (0: one refinement)."""
+    round_samples: int = DEFAULT_ROUND_SAMPLES
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -93,6 +102,8 @@ class RefinePlan:
             "ensemble": self.ensemble,
             "finger_clearance": self.finger_clearance,
             "source": self.source,
+            "rounds": self.rounds,
+            "round_samples": self.round_samples,
         }
 
 
@@ -112,10 +123,17 @@ def refinement_record(onnx: bytes | None) -> dict[str, Any] | None:
 
 
 def recipe_overrides(values: Mapping[str, Any], what: str) -> dict[str, Any]:
-    """`values` checked as `RefineConfig` fields plus `CRITIC_KEYS`; `ValueError`."""
+    """`values` checked as `RefineConfig` fields plus `CRITIC_KEYS` and `MINING_KEYS`;
+    `ValueError`."""
     from training.refine import ENSEMBLE_REDUCTIONS, RefineConfig
 
-    critic = {k: values[k] for k in CRITIC_KEYS if k in values}
+    extra = (*CRITIC_KEYS, *MINING_KEYS)
+    for key, least in (("rounds", 0), ("round_samples", 1)):
+        if key in values:
+            value = values[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{what} {key} must be an integer >= {least}, got {value!r}")
+    critic = {k: values[k] for k in extra if k in values}
     if "ensemble" in critic and critic["ensemble"] not in ENSEMBLE_REDUCTIONS:
         raise ValueError(
             f"{what} ensemble must be one of {', '.join(ENSEMBLE_REDUCTIONS)}, "
@@ -125,8 +143,8 @@ def recipe_overrides(values: Mapping[str, Any], what: str) -> dict[str, Any]:
         raise ValueError(
             f"{what} finger_clearance must be true or false, got {critic['finger_clearance']!r}"
         )
-    rest = {k: v for k, v in values.items() if k not in CRITIC_KEYS}
-    return {**config_overrides(RefineConfig, rest, what, CRITIC_KEYS), **critic}
+    rest = {k: v for k, v in values.items() if k not in extra}
+    return {**config_overrides(RefineConfig, rest, what, extra), **critic}
 
 
 def refine_plan(
@@ -160,11 +178,12 @@ def refine_plan(
         critic = active_record.get("critic")
         if isinstance(critic, Mapping):
             values.update({k: critic[k] for k in CRITIC_KEYS if critic.get(k) is not None})
+        mining = active_record.get("mining")
+        if isinstance(mining, Mapping):  # `train --critic-rounds`: its rounds again
+            values.update({"rounds": mining.get("rounds"), "round_samples": mining.get("samples")})
         # What an older card recorded must still be valid here.
         values = recipe_overrides(values, "the active version's refinement")
         source = "active version"
-        if isinstance(active_record.get("mining"), Mapping):  # `train --critic-rounds`
-            source += " (one refinement, not its mining rounds)"
     if settings_overrides:
         values.update(recipe_overrides(settings_overrides, "refine_overrides"))
         source += " + settings"
@@ -172,7 +191,9 @@ def refine_plan(
         if job_refine:
             values.update(recipe_overrides(job_refine, "payload refine"))
             source += " + job"
+    rounds = int(values.pop("rounds", 0))
+    round_samples = int(values.pop("round_samples", DEFAULT_ROUND_SAMPLES))
     ensemble = str(values.pop("ensemble", "min"))
     finger_clearance = bool(values.pop("finger_clearance", True))
     config = check_refine_config(replace(default_refine_config(), **values, seed=seed))
-    return RefinePlan(config, ensemble, finger_clearance, source)
+    return RefinePlan(config, ensemble, finger_clearance, source, rounds, round_samples)

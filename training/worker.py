@@ -114,6 +114,8 @@ from training.recipe import (
 
 if TYPE_CHECKING:
     from sim_worker.trial import TrialRunner
+    from training.evaluator import EvaluatorConfig
+    from training.outcomes import LabelledSet
     from training.train import TrainConfig, TrainResult
 
 log = logging.getLogger(__name__)
@@ -760,6 +762,8 @@ class Trainer:
             "bundled_trials": 0 if bundled is None else len(bundled),
             "recipe": plan.source,
         }
+        if plan.rounds > 0:
+            return self._mine(job, data, result, plan, labelled, evaluator_config, critic_info)
         config = plan.config
         for attempt in range(1, REFINE_ATTEMPTS + 1):
             band = 0.15 / REFINE_ATTEMPTS  # refinement's share of the job: 0.45 -> 0.6
@@ -792,6 +796,49 @@ class Trainer:
             )
             config = replace(config, critic_weight=config.critic_weight / 2.0)
         raise AssertionError("unreachable")
+
+    def _mine(
+        self,
+        job: ClaimedJob,
+        data: TrainingData,
+        result: TrainResult,
+        plan: RefinePlan,
+        labelled: LabelledSet,
+        evaluator_config: EvaluatorConfig,
+        critic_info: dict[str, Any],
+    ) -> tuple[TrainResult, str | None]:
+        """`plan.rounds + 1` refinements of `result`, each measured by `plan.round_samples`
+        prior samples through the full trial in this process, the next critic learning from
+        them too (`training.mining.refine_with_mining`; it keeps the best round that passes
+        the reconstruction gates, so no half-weight retry)."""
+        from training.mining import MiningConfig, refine_with_mining
+
+        done = 0
+
+        def on_round(_: LabelledSet) -> None:
+            nonlocal done
+            done += 1
+            self._progress(job, 0.45 + 0.15 * done / (plan.rounds + 1))
+
+        try:
+            kept, _ = refine_with_mining(
+                result,
+                data.primitives,
+                data.obj,
+                labelled,
+                evaluator_config,
+                plan.config,
+                MiningConfig(rounds=plan.rounds, samples=plan.round_samples, workers=1),
+                reduction=plan.ensemble,
+                gates=self.settings.gates,
+                critic_info=critic_info,
+                on_round=on_round,
+            )
+        except EvaluatorError as exc:
+            return result, f"no critic can be fitted in a mining round: {exc}"
+        except ValueError as exc:
+            return result, f"refinement failed: {exc}"
+        return kept, None
 
     def _runner(self, obj: ObjectModel) -> TrialRunner:
         from sim_worker.trial import TrialRunner

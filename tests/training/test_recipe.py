@@ -105,8 +105,17 @@ def test_the_shipped_pulley_is_retrained_the_way_it_was_refined() -> None:
     assert refine_plan("auto", None, {}, None, seed=0) is None
 
 
-def test_a_mined_refinement_is_retrained_with_one_refinement_and_says_so() -> None:
-    mined = {**RECORDED, "mining": {"rounds": 3, "chosen_round": 2}}
+def test_a_mined_refinement_is_retrained_with_its_rounds() -> None:
+    mined = {**RECORDED, "mining": {"rounds": 3, "samples": 400, "chosen_round": 2}}
     plan = refine_plan("auto", mined, {}, None, seed=0)
-    assert plan is not None
-    assert plan.source == "active version (one refinement, not its mining rounds)"
+    assert plan is not None and plan.source == "active version"
+    assert (plan.rounds, plan.round_samples) == (3, 400)
+    assert plan.to_json()["rounds"] == 3
+    fewer = refine_plan("auto", mined, {"rounds": 1}, {"round_samples": 50}, seed=0)
+    assert fewer is not None and (fewer.rounds, fewer.round_samples) == (1, 50)
+    single = refine_plan("auto", RECORDED, {}, None, seed=0)
+    assert single is not None and (single.rounds, single.round_samples) == (0, 600)
+    with pytest.raises(ValueError, match="payload refine rounds must be an integer >= 0"):
+        refine_plan("auto", mined, {}, {"rounds": -1}, seed=0)
+    with pytest.raises(ValueError, match="round_samples must be an integer >= 1"):
+        refine_plan("auto", mined, {"round_samples": True}, None, seed=0)

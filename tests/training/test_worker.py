@@ -236,6 +236,28 @@ def test_a_refinement_over_the_reconstruction_gate_is_run_again_at_half_the_weig
     db.engine.dispose()
 
 
+def test_mining_rounds_are_run_and_followed_by_the_next_retrain(
+    sqlite_database_url: str,
+) -> None:
+    db = make_db(sqlite_database_url)
+    add_labelled_outcomes(db, 150)
+    mined = {"steps": 20, "critic_weight": 0.01, "rounds": 1, "round_samples": 6}
+    db.enqueue({"refine": mined})
+    assert run_once(db, refine_min_outcomes=100) == 0
+    (first,) = db.versions()
+    record = json.loads(read_metadata(first.onnx)["refinement"])
+    # Two refinements, each measured by 6 prior samples through the full trial.
+    assert record["mining"]["rounds"] == 1 and record["mining"]["samples"] == 6
+    assert [r["trials"] for r in record["mining"]["rounds_run"]] == [6, 6]
+    assert first.metrics["refine_plan"]["rounds"] == 1
+    db.enqueue()  # the active version was mined: so is its retrain
+    assert run_once(db, refine_min_outcomes=100, sim_tolerance=1.0) == 0
+    second = max(db.versions(), key=lambda v: v.version)
+    again = json.loads(read_metadata(second.onnx)["refinement"])
+    assert again["mining"]["rounds"] == 1 and again["critic"]["recipe"] == "active version"
+    db.engine.dispose()
+
+
 def test_a_bundled_object_refines_on_its_bundled_trials(
     sqlite_database_url: str, tmp_path: Path
 ) -> None:
