@@ -750,20 +750,20 @@ class Trainer:
             seed=plan.config.seed,
             finger_clearance=plan.finger_clearance,
         )
-        try:
-            critic, info = fit_critic(labelled, data.obj, evaluator_config, plan.ensemble)
-        except EvaluatorError as exc:
-            return result, f"no critic can be fitted on {counts}: {exc}"
-        planes = [pose.plane for pose in data.obj.stable_poses]
         critic_info = {
-            **info,
             "source": "database outcomes" + ("" if bundled is None else " and bundled trials"),
             "stored_outcomes": len(stored),
             "bundled_trials": 0 if bundled is None else len(bundled),
             "recipe": plan.source,
         }
-        if plan.rounds > 0:
+        if plan.rounds > 0:  # mining fits each round's critic itself, the first one too
             return self._mine(job, data, result, plan, labelled, evaluator_config, critic_info)
+        try:
+            critic, info = fit_critic(labelled, data.obj, evaluator_config, plan.ensemble)
+        except EvaluatorError as exc:
+            return result, f"no critic can be fitted on {counts}: {exc}"
+        critic_info = {**info, **critic_info}
+        planes = [pose.plane for pose in data.obj.stable_poses]
         config = plan.config
         for attempt in range(1, REFINE_ATTEMPTS + 1):
             band = 0.15 / REFINE_ATTEMPTS  # refinement's share of the job: 0.45 -> 0.6
