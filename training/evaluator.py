@@ -64,6 +64,7 @@ from grasp.finger_clearance import (
     point_coefficients,
 )
 from grasp.gripper import PRE_GRASP_DISTANCE_M
+from grasp.objects import TRIALS_DIR
 from training.export import ExportedModel, _write_atomic, default_model_version
 from training.outcomes import LabelledSet
 
@@ -1141,6 +1142,8 @@ class DatabaseFit:
     metrics: dict[str, Any]
     outcome_count: int
     result: EvaluatorResult
+    bundled_trials: int = 0
+    """Trials of the object's bundled files the fit learned from besides its outcomes."""
 
 
 def active_uses_finger_clearance(onnx: bytes | str | Path) -> bool:
@@ -1161,12 +1164,18 @@ def fit_from_database(
     config: EvaluatorConfig | None = None,
     *,
     model_version: str | None = None,
+    trials_dir: Path = TRIALS_DIR,
 ) -> DatabaseFit:
     """Fit `object_id`'s evaluator on its stored full-profile outcomes and export the ONNX
     bytes (metadata `model_version`, default: the next evaluator version number). Raises
     `EvaluatorError` when the outcomes cannot make one (too few, one outcome only) and
     `LookupError` for an unknown object. Reads only: the caller registers the result in its
     own transaction, so a long fit holds no write lock.
+
+    A demo object that is its bundled asset unchanged learns from the trial files bundled
+    with it first (`training.outcomes.bundled_trials`, what its shipped evaluator was fit
+    on), then from its outcomes: a refit after a few hundred validations adds them to those
+    thousands of trials instead of starting over from them alone.
 
     A refit keeps the active evaluator's features: with or without the finger clearances
     (`active_uses_finger_clearance`), so an automatic refit never changes what a request
@@ -1175,13 +1184,16 @@ def fit_from_database(
 
     from db.model_versions import active_version
     from db.models import ModelKind, ModelVersion, ObjectRecord
-    from training.outcomes import labelled_from_database, outcome_count
+    from training.outcomes import bundled_trials, combine, labelled_from_database, outcome_count
 
     row = session.get(ObjectRecord, object_id)
     if row is None:
         raise LookupError(f"object {object_id!r} does not exist")
     obj = row.to_model()
     labelled = labelled_from_database(session, object_id)
+    bundled = bundled_trials(obj, trials_dir)
+    if bundled is not None:
+        labelled = combine([bundled, labelled])
     count = outcome_count(session, object_id)
     if model_version is None:
         latest = session.scalar(
@@ -1204,5 +1216,12 @@ def fit_from_database(
         "calibration": asdict(result.calibration),
         "reliability": result.reliability["calibrated"],
         "data": result.data["all"],
+        "bundled_trials": 0 if bundled is None else len(bundled),
     }
-    return DatabaseFit(onnx=onnx, metrics=metrics, outcome_count=count, result=result)
+    return DatabaseFit(
+        onnx=onnx,
+        metrics=metrics,
+        outcome_count=count,
+        result=result,
+        bundled_trials=metrics["bundled_trials"],
+    )

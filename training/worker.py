@@ -23,7 +23,8 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
 
 It also claims `fit_evaluator` jobs: the object's success evaluator is fit on its stored
 full-profile outcomes (`training.evaluator.fit_from_database`: primitives, seeding trials,
-validated samples) and stored as its next evaluator version, activated when it passes
+validated samples; a demo object that is its bundled asset unchanged learns from its bundled
+trial files first) and stored as its next evaluator version, activated when it passes
 `evaluator_gates`. When idle, every `evaluator_check_s`, it queues such a job for every
 object with `evaluator_refit_outcomes` (default 200) outcomes more than its evaluator was
 fit on (`enqueue_due_evaluator_jobs`), so evaluators follow the outcomes the sim workers
@@ -965,9 +966,10 @@ class Trainer:
         raise RuntimeError("model version numbers kept moving; giving up this attempt")
 
     def _run_fit_evaluator(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
-        """Fit the object's success evaluator on its stored outcomes (`fit_from_database`,
-        read-only), then store it as the next evaluator version, activated if it passes
-        `evaluator_gates`, and complete the job, in one transaction."""
+        """Fit the object's success evaluator on its stored outcomes, after its bundled trial
+        files when it is an unchanged demo object (`fit_from_database`, read-only), then
+        store it as the next evaluator version, activated if it passes `evaluator_gates`, and
+        complete the job, in one transaction."""
         self._progress(job, 0.05)
         self.interruptible = True
         self._check(beat)
@@ -1011,6 +1013,7 @@ class Trainer:
                         if k in fitted.metrics
                     },
                     "outcome_count": fitted.outcome_count,
+                    "bundled_trials": fitted.bundled_trials,
                     "onnx_sha256": row.sha256,
                 },
             )

@@ -402,6 +402,7 @@ def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str
             plain = replace(default_evaluator_config(), finger_clearance=False)
             fit = fit_from_database(session, "box", plain)
         assert fit.outcome_count == 270 and fit.result.metrics["n_test"] >= 50
+        assert fit.bundled_trials == 0 and fit.metrics["bundled_trials"] == 0  # not an asset
         assert read_metadata(fit.onnx)["model_version"] == "1"
         assert not fit.result.args.finger_clearance
         with sessions.begin() as session:
@@ -428,6 +429,51 @@ def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str
         with sessions() as session:
             assert evaluator_due(session, "box", min_new=5)
             assert labelled_from_database(session, "box").origins[-5:] == ("seed",) * 5
+    finally:
+        engine.dispose()
+
+
+def test_a_demo_object_refits_on_its_bundled_trials_and_its_outcomes(
+    database_url: str, tmp_path: Path
+) -> None:
+    """A refit of an unchanged demo object starts from the trials its shipped evaluator was
+    fit on (here a slice of them, for time), then adds what the sim workers stored; the
+    same object changed, or an uploaded one, learns from its outcomes alone."""
+    from db.models import ObjectRecord, ObjectSource
+    from grasp.objects import TRIALS_DIR, load_asset
+
+    bundled = load_labelled_csv(TRIALS_DIR / "pulley.csv")
+    write_labelled_csv(tmp_path / "pulley.csv", bundled.subset(np.arange(0, 800, 2)))
+    stored = bundled.subset(np.arange(1, 241, 2))
+    engine = make_engine(database_url)
+    sessions = session_factory(engine)
+    pulley = load_asset("pulley")
+    try:
+        with sessions.begin() as session:
+            session.add(ObjectRecord.from_model(pulley, source=ObjectSource.ASSET))
+            rows = np.concatenate([stored.grasps, stored.planes], axis=1)
+            poses = stored.stable_poses.tolist()
+            ids = add_candidates(session, "pulley", rows, origin="sample", stable_poses=poses)
+            for cid, ok in zip(ids, stored.success.tolist(), strict=True):
+                complete_candidate(session, cid, "w", {**trial_record(ok), "trial_profile": "full"})
+        plain = replace(default_evaluator_config(), finger_clearance=False)
+        with sessions() as session:
+            fit = fit_from_database(session, "pulley", plain, trials_dir=tmp_path)
+            alone = fit_from_database(session, "pulley", plain, trials_dir=tmp_path / "none")
+        assert fit.bundled_trials == 400 and fit.metrics["bundled_trials"] == 400
+        assert fit.outcome_count == 120 and fit.metrics["data"]["trials"] == 520
+        assert fit.metrics["data"]["successes"] == int(
+            bundled.success[0:800:2].sum() + stored.success.sum()
+        )
+        assert alone.bundled_trials == 0 and alone.metrics["data"]["trials"] == 120
+        with sessions.begin() as session:  # the same name, other stable poses: not the asset
+            record = session.get(ObjectRecord, "pulley")
+            assert record is not None
+            meta = record.metadata_json
+            record.metadata_json = {**meta, "stable_poses": meta["stable_poses"][:1]}
+        with sessions() as session:
+            changed = fit_from_database(session, "pulley", plain, trials_dir=tmp_path)
+        assert changed.bundled_trials == 0 and changed.metrics["data"]["trials"] == 120
     finally:
         engine.dispose()
 
@@ -460,6 +506,7 @@ def test_the_trainer_queues_a_refit_and_serves_the_evaluator_it_fits(database_ur
             job = session.scalars(sa.select(Job)).one()
             assert job.kind == "fit_evaluator" and job.status == "done"
             assert job.result["evaluator_version"] == 1 and job.result["outcome_count"] == 300
+            assert job.result["bundled_trials"] == 0  # the box is no demo object
             row = active_version(session, "box", ModelKind.EVALUATOR)
             assert row is not None and row.version == 1 and row.metrics["outcome_count"] == 300
             assert row.training_job_id == job.id
