@@ -17,7 +17,6 @@ import re
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn
 
@@ -295,7 +294,7 @@ def _refined(
     seeded by `--seed`, its members pooled by `--critic-ensemble`), over `--critic-rounds`
     trial-measured rounds when asked."""
     from training.evaluator import EvaluatorError, default_evaluator_config
-    from training.mining import default_mining_config, refine_with_mining
+    from training.mining import MinedRound, default_mining_config, refine_with_mining
     from training.outcomes import write_labelled_csv
     from training.refine import default_refine_config, fit_critic, refine
 
@@ -329,7 +328,10 @@ def _refined(
             workers=args.workers,
             **({} if args.round_samples is None else {"samples": args.round_samples}),
         )
-        save = None if args.save_mined is None else partial(write_labelled_csv, args.save_mined)
+        def save(mined: MinedRound) -> None:
+            if args.save_mined is not None:
+                write_labelled_csv(args.save_mined, mined.so_far)
+
         refined, _ = refine_with_mining(
             result, primitives, obj, trials, evaluator_config, refine_config, mining,
             reduction=reduction, critic_info=files, on_round=save, progress=progress,

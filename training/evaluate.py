@@ -49,6 +49,8 @@ from training.dataset import PrimitiveSet
 if TYPE_CHECKING:
     import onnxruntime as ort
 
+    from sim_worker.trial import TrialOutcome
+
 log = logging.getLogger(__name__)
 
 FloatArray = NDArray[np.float64]
@@ -225,15 +227,15 @@ def coverage_and_novelty(
     return coverage, novelty
 
 
-def run_grasp_trials(
+def grasp_trial_outcomes(
     obj: ObjectModel,
     poses: Sequence[int] | IntArray,
     grasps: ArrayLike,
     processes: int = 1,
     progress: bool = False,
-) -> list[str]:
-    """The trial outcome `reason` of each grasp (`INVALID_GRASP` when it is not a valid
-    grasp vector), in order; trials in parallel over `processes`."""
+) -> list[TrialOutcome | None]:
+    """The full trial outcome of each grasp (None when it is not a valid grasp vector), in
+    order; trials in parallel over `processes`."""
     from sim_worker.trial import run_trials
 
     arr = np.asarray(grasps, dtype=np.float64).reshape(-1, 8)
@@ -244,7 +246,7 @@ def run_grasp_trials(
     unknown = sorted(set(pose_list) - known)
     if unknown:
         raise EvaluationError(f"object {obj.name!r} has no stable pose {unknown[0]}")
-    reasons: list[str] = [INVALID_GRASP] * arr.shape[0]
+    results: list[TrialOutcome | None] = [None] * arr.shape[0]
     items: list[tuple[int, Grasp]] = []
     slots: list[int] = []
     for i, (pose, vector) in enumerate(zip(pose_list, arr, strict=True)):
@@ -255,8 +257,21 @@ def run_grasp_trials(
         slots.append(i)
     outcomes = run_trials(obj, items, processes=processes, progress=progress)
     for slot, outcome in zip(slots, outcomes, strict=True):
-        reasons[slot] = outcome.reason
-    return reasons
+        results[slot] = outcome
+    return results
+
+
+def run_grasp_trials(
+    obj: ObjectModel,
+    poses: Sequence[int] | IntArray,
+    grasps: ArrayLike,
+    processes: int = 1,
+    progress: bool = False,
+) -> list[str]:
+    """The trial outcome `reason` of each grasp (`INVALID_GRASP` when it is not a valid
+    grasp vector), in order; trials in parallel over `processes`."""
+    outcomes = grasp_trial_outcomes(obj, poses, grasps, processes, progress)
+    return [INVALID_GRASP if o is None else o.reason for o in outcomes]
 
 
 def success_metrics(
@@ -278,9 +293,7 @@ def success_metrics(
     reasons = run_grasp_trials(obj, pose_arr, arr, processes=processes, progress=progress)
     ok = np.array([r == "success" for r in reasons], dtype=bool)
     coverage, novelty = coverage_and_novelty(arr[ok], pose_arr[ok], primitives)
-    per_pose = {
-        int(k): float(ok[pose_arr == k].mean()) for k in np.unique(pose_arr)
-    }
+    per_pose = {int(k): float(ok[pose_arr == k].mean()) for k in np.unique(pose_arr)}
     return SuccessMetrics(
         success_share=float(ok.mean()),
         coverage=coverage,
@@ -296,9 +309,7 @@ def success_metrics(
 # ---- training metrics --------------------------------------------------------------------
 
 
-def recomputed_training_metrics(
-    checkpoint_path: Path, primitives: PrimitiveSet
-) -> dict[str, Any]:
+def recomputed_training_metrics(checkpoint_path: Path, primitives: PrimitiveSet) -> dict[str, Any]:
     """`pos_err_m`, `ori_err_deg`, `used_latents`, `kl` of a checkpoint's model on its own
     training split of `primitives` (same split as at training: seed and held-out fraction)."""
     from training.dataset import split_indices
@@ -371,9 +382,10 @@ class Evaluation:
 
         return {
             **self.line(),
-            "evaluated_at": datetime.now(UTC).replace(microsecond=0).isoformat().replace(
-                "+00:00", "Z"
-            ),
+            "evaluated_at": datetime.now(UTC)
+            .replace(microsecond=0)
+            .isoformat()
+            .replace("+00:00", "Z"),
             "samples": self.samples,
             "latent_seed": self.seed,
             "training_metrics_source": self.training_source,
@@ -413,7 +425,10 @@ def evaluate_decoder(
         log.warning(
             "%s was trained on other primitives than %s (data hash %s, file %s): coverage and "
             "novelty are measured against the file",
-            decoder.source, primitives.source, model_hash[:12], primitives.sha256[:12],
+            decoder.source,
+            primitives.source,
+            model_hash[:12],
+            primitives.sha256[:12],
         )
     if checkpoint is not None:
         training = recomputed_training_metrics(checkpoint, primitives)
@@ -425,13 +440,17 @@ def evaluate_decoder(
     poses, grasps = decode_samples(decoder, obj, samples, seed)
     log.info(
         "evaluating %s: %d grasps from z ~ N(0, I) (seed %d) over stable poses %s, %d worker(s)",
-        decoder.model_version, samples, seed,
-        ", ".join(str(p.index) for p in obj.stable_poses), workers,
+        decoder.model_version,
+        samples,
+        seed,
+        ", ".join(str(p.index) for p in obj.stable_poses),
+        workers,
     )
     success = success_metrics(obj, poses, grasps, primitives, processes=workers, progress=progress)
     log.info(
         "%d/%d succeeded (%s); per stable pose %s",
-        success.successes, success.n_trials,
+        success.successes,
+        success.n_trials,
         ", ".join(f"{k} {v}" for k, v in sorted(success.reasons.items())),
         ", ".join(f"{k}: {v:.2f}" for k, v in sorted(success.per_pose_share.items())),
     )

@@ -26,19 +26,27 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from grasp.objects import ObjectModel
 from training.dataset import PrimitiveSet
-from training.evaluate import coverage_and_novelty, evaluation_poses, run_grasp_trials
+from training.evaluate import (
+    INVALID_GRASP,
+    coverage_and_novelty,
+    evaluation_poses,
+    grasp_trial_outcomes,
+)
 from training.evaluator import EvaluatorConfig
 from training.gates import GateConfig, default_gate_config, reconstruction_checks
 from training.outcomes import SAMPLE, LabelledSet, combine, labelled_from_arrays
 from training.refine import RefineConfig, fit_critic, refine
 from training.train import TrainResult
+
+if TYPE_CHECKING:
+    from sim_worker.trial import TrialOutcome
 
 logger = logging.getLogger(__name__)
 
@@ -93,13 +101,28 @@ def prior_samples(
     return poses, planes, result.normalizer.grasps_from_model(decoded)
 
 
+@dataclass(frozen=True)
+class MinedRound:
+    """What one round's trials gave, handed to `refine_with_mining`'s `on_round`."""
+
+    round: int
+    trials: LabelledSet
+    """This round's prior samples and their labels."""
+    outcomes: tuple[TrialOutcome | None, ...]
+    """Their full trial records, in the same order (None for a grasp that is not valid)."""
+    so_far: LabelledSet
+    """Every round's trials up to this one (what `--save-mined` keeps)."""
+
+
 def measure(
     result: TrainResult, obj: ObjectModel, samples: int, seed: int, workers: int, progress: bool
-) -> LabelledSet:
-    """`samples` prior samples of `result` through the full trial, as labelled trials."""
+) -> tuple[LabelledSet, tuple[TrialOutcome | None, ...]]:
+    """`samples` prior samples of `result` through the full trial: labelled, and with their
+    full outcome records."""
     poses, planes, grasps = prior_samples(result, obj, samples, seed)
-    reasons = run_grasp_trials(obj, poses, grasps, processes=workers, progress=progress)
-    return labelled_from_arrays(
+    outcomes = tuple(grasp_trial_outcomes(obj, poses, grasps, processes=workers, progress=progress))
+    reasons = [INVALID_GRASP if o is None else o.reason for o in outcomes]
+    labelled = labelled_from_arrays(
         grasps,
         planes,
         [reason == "success" for reason in reasons],
@@ -108,6 +131,7 @@ def measure(
         reasons=reasons,
         source=f"prior samples, seed {seed}",
     )
+    return labelled, outcomes
 
 
 EVALUATION_SAMPLES = 200
@@ -140,13 +164,14 @@ def refine_with_mining(
     reduction: str = "min",
     gates: GateConfig | None = None,
     critic_info: dict[str, Any] | None = None,
-    on_round: Callable[[LabelledSet], None] | None = None,
+    on_round: Callable[[MinedRound], None] | None = None,
     progress: bool = False,
 ) -> tuple[TrainResult, LabelledSet]:
     """`mining.rounds + 1` refinements of `base` (left as it is), each measured by the trial
     (module doc); the kept one, its refinement record holding every round under `mining`,
-    and the trials the rounds ran (labelled, for the next critic). `on_round` gets the
-    trials run so far after each round (to keep them should a later round fail)."""
+    and the trials the rounds ran (labelled, for the next critic). `on_round` gets each
+    round's trials with their records and the trials run so far (`MinedRound`), as soon as
+    the round has run: a caller keeps them even should a later round fail."""
     mining = mining or default_mining_config()
     gates = gates or default_gate_config()
     if mining.rounds < 0 or mining.samples < 1 or mining.workers < 1:
@@ -170,10 +195,11 @@ def refine_with_mining(
             progress=progress,
         )
         seed = mining.seed_offset + r
-        outcome = measure(candidate, obj, mining.samples, seed, mining.workers, progress)
+        outcome, records = measure(candidate, obj, mining.samples, seed, mining.workers, progress)
         mined.append(outcome)
         if on_round is not None:
-            on_round(combine(mined, source="mined prior samples"))
+            so_far = combine(mined, source="mined prior samples")
+            on_round(MinedRound(r, outcome, records, so_far))
         passed = all(check.passed for check in reconstruction_checks(candidate.metrics, gates))
         this = Measured(r, round(outcome.positive_rate, 4), passed)
         measured.append(this)

@@ -103,6 +103,7 @@ from training.gates import (
     decide,
     reconstruction_checks,
 )
+from training.outcomes import FULL_PROFILE
 from training.recipe import (
     DEFAULT_REFINE_MIN_OUTCOMES,
     REFINE_MODES,
@@ -116,6 +117,7 @@ from training.recipe import (
 if TYPE_CHECKING:
     from sim_worker.trial import TrialRunner
     from training.evaluator import EvaluatorConfig
+    from training.mining import MinedRound
     from training.outcomes import LabelledSet
     from training.train import TrainConfig, TrainResult
 
@@ -322,6 +324,27 @@ class QuickSim:
     trials: int
     reasons: dict[str, int]
     seconds: float
+
+
+def store_mined_trials(session: Session, job: ClaimedJob, mined: MinedRound, worker_id: str) -> int:
+    """A mining round's trials (prior samples of a candidate decoder, full trial) as the
+    object's candidates of origin `sample` in batch `job.id`, each with its outcome, in the
+    caller's transaction; returns how many (a grasp that was not valid has no trial)."""
+    kept = [i for i, outcome in enumerate(mined.outcomes) if outcome is not None]
+    if not kept:
+        return 0
+    trials = mined.trials
+    rows = np.concatenate([trials.grasps[kept], trials.planes[kept]], axis=1)
+    poses = [int(trials.stable_poses[i]) for i in kept]
+    ids = queue.add_candidates(
+        session, job.object_id, rows, origin="sample", stable_poses=poses, batch_id=job.id
+    )
+    for candidate_id, i, pose in zip(ids, kept, poses, strict=True):
+        outcome = mined.outcomes[i]
+        assert outcome is not None
+        record = {**outcome.to_json(), "stable_pose": pose, "trial_profile": FULL_PROFILE}
+        queue.complete_candidate(session, candidate_id, worker_id, record)
+    return len(ids)
 
 
 def quick_sim(
@@ -811,15 +834,24 @@ class Trainer:
         """`plan.rounds + 1` refinements of `result`, each measured by `plan.round_samples`
         prior samples through the full trial in this process, the next critic learning from
         them too (`training.mining.refine_with_mining`; it keeps the best round that passes
-        the reconstruction gates, so no half-weight retry)."""
+        the reconstruction gates, so no half-weight retry). Each round's trials are stored
+        as the object's outcomes as soon as they have run (`store_mined_trials`), so later
+        critics and evaluator refits learn from them and a failed job loses none."""
         from training.mining import MiningConfig, refine_with_mining
 
-        done = 0
-
-        def on_round(_: LabelledSet) -> None:
-            nonlocal done
-            done += 1
-            self._progress(job, 0.45 + 0.15 * done / (plan.rounds + 1))
+        def on_round(mined: MinedRound) -> None:
+            stored = self._with_database(
+                "store mined trials",
+                lambda s: store_mined_trials(s, job, mined, self.worker_id),
+            )
+            log.info(
+                "%s: round %d of %s: %d trials stored as outcomes",
+                self.worker_id,
+                mined.round,
+                job.object_id,
+                stored,
+            )
+            self._progress(job, 0.45 + 0.15 * (mined.round + 1) / (plan.rounds + 1))
 
         try:
             kept, _ = refine_with_mining(
@@ -1130,4 +1162,3 @@ def run_worker_command(args: argparse.Namespace) -> int:
     trainer = Trainer(settings)
     trainer.install_signal_handlers()
     return trainer.run(once=args.once)
-

@@ -128,14 +128,14 @@ def test_each_round_hands_over_the_trials_run_so_far(tmp_path: Path) -> None:
     from dataclasses import replace
 
     from training.evaluator import default_evaluator_config
-    from training.mining import MiningConfig, refine_with_mining
+    from training.mining import MinedRound, MiningConfig, refine_with_mining
     from training.refine import default_refine_config
 
     primitives = pulley_primitives()
     base = train(primitives, tiny_train_config(max_epochs=20))
     trials = load_labelled_csv(pulley_trials_csv(tmp_path / "trials.csv"))
     before = {k: v.clone() for k, v in base.model.state_dict().items()}
-    handed: list[int] = []
+    handed: list[MinedRound] = []
     kept, mined = refine_with_mining(
         base,
         primitives,
@@ -144,9 +144,15 @@ def test_each_round_hands_over_the_trials_run_so_far(tmp_path: Path) -> None:
         default_evaluator_config(),
         replace(default_refine_config(), steps=5),
         MiningConfig(rounds=1, samples=3, workers=1),
-        on_round=lambda so_far: handed.append(len(so_far)),
+        on_round=handed.append,
     )
-    assert handed == [3, 6] and len(mined) == 6
+    assert [r.round for r in handed] == [0, 1] and len(mined) == 6
+    assert [len(r.so_far) for r in handed] == [3, 6]
+    for r in handed:  # each round's trials with their full records, in order
+        assert len(r.trials) == len(r.outcomes) == 3
+        assert all(o is not None for o in r.outcomes)
+        assert [o.reason for o in r.outcomes if o is not None] == list(r.trials.reasons)
+        assert all(o.lift_height_m >= 0.0 for o in r.outcomes if o is not None)
     assert kept.refinement is not None and len(kept.refinement["mining"]["rounds_run"]) == 2
     # `base` is left as it was: each round refines a copy.
     assert base.refinement is None

@@ -19,7 +19,16 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.engine import make_engine, session_factory
 from db.model_versions import active_version, list_versions
-from db.models import Job, ModelVersion, ObjectRecord, ObjectSource, Primitive, utcnow
+from db.models import (
+    Candidate,
+    Job,
+    ModelVersion,
+    ObjectRecord,
+    ObjectSource,
+    Outcome,
+    Primitive,
+    utcnow,
+)
 from db.queue import add_candidates, complete_candidate, enqueue_job
 from grasp.objects import PRIMITIVES_DIR, load_asset
 from tests.db.factories import trial_record
@@ -35,7 +44,7 @@ from tests.faults.processes import Command, wait_until
 from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
-from training.outcomes import bundled_trials
+from training.outcomes import bundled_trials, labelled_from_database
 from training.worker import Trainer, TrainerSettings
 
 SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
@@ -242,19 +251,35 @@ def test_mining_rounds_are_run_and_followed_by_the_next_retrain(
     db = make_db(sqlite_database_url)
     add_labelled_outcomes(db, 150)
     mined = {"steps": 20, "critic_weight": 0.01, "rounds": 1, "round_samples": 6}
-    db.enqueue({"refine": mined})
+    job_id = db.enqueue({"refine": mined})
     assert run_once(db, refine_min_outcomes=100) == 0
     (first,) = db.versions()
     record = json.loads(read_metadata(first.onnx)["refinement"])
     # Two refinements, each measured by 6 prior samples through the full trial.
     assert record["mining"]["rounds"] == 1 and record["mining"]["samples"] == 6
-    assert [r["trials"] for r in record["mining"]["rounds_run"]] == [6, 6]
+    rounds = record["mining"]["rounds_run"]
+    assert [r["trials"] for r in rounds] == [6, 6]
     assert first.metrics["refine_plan"]["rounds"] == 1
+    # Those 12 trials are the object's outcomes now, as a sim worker would have stored them.
+    with db.sessions() as session:
+        stored = session.execute(
+            sa.select(Candidate.origin, Candidate.stable_pose, Outcome.success, Outcome.record)
+            .join(Outcome, Outcome.candidate_id == Candidate.id)
+            .where(Candidate.batch_id == job_id)
+        ).all()
+        total = len(labelled_from_database(session, OBJECT_ID))
+    assert len(stored) == 12 and total == 150 + 12
+    assert {row.origin for row in stored} == {"sample"}
+    assert all(row.record["trial_profile"] == "full" for row in stored)
+    assert all(row.record["stable_pose"] == row.stable_pose for row in stored)
+    assert all(row.record["success"] == row.success for row in stored)
+    assert sum(row.success for row in stored) == round(6 * sum(r["success_share"] for r in rounds))
     db.enqueue()  # the active version was mined: so is its retrain
     assert run_once(db, refine_min_outcomes=100, sim_tolerance=1.0) == 0
     second = max(db.versions(), key=lambda v: v.version)
     again = json.loads(read_metadata(second.onnx)["refinement"])
     assert again["mining"]["rounds"] == 1 and again["critic"]["recipe"] == "active version"
+    assert again["critic"]["stored_outcomes"] == 150 + 12  # its critic learnt from them
     db.engine.dispose()
 
 
