@@ -57,6 +57,7 @@ class TrainConfig:
     between them, and those samples decode between grasp types. The trainer keeps the
     active version's latent size when it retrains an object."""
     beta: float = DEFAULT_BETA
+    """The design's 5e-4; kept from the active version, like the latent size, by a retrain."""
     target_params: int = DEFAULT_PARAM_COUNT
     seed: int = 0
     max_epochs: int = 1500

@@ -43,6 +43,7 @@ import argparse
 import copy
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -231,17 +232,32 @@ class TrainerSettings(BaseSettings):
 
 
 def active_architecture(onnx: bytes | None) -> dict[str, Any]:
-    """`{"latent_size": n}` of an active decoder's metadata (empty without a decoder, or
-    when its metadata does not say): what a retrain keeps unless told otherwise."""
+    """`{"latent_size": n, "beta": b}` of an active decoder's metadata (empty without a
+    decoder; a value its metadata does not give, or gives unreadably, is left out): what a
+    retrain keeps unless told otherwise, so that it is compared with the active version as
+    that version was trained."""
     if onnx is None:
         return {}
     from training.export import read_metadata
 
     try:
-        latent = int(read_metadata(onnx).get("latent_size", ""))
+        metadata = read_metadata(onnx)
     except (ValueError, RuntimeError, OSError):  # unreadable metadata: the defaults
         return {}
-    return {"latent_size": latent} if latent >= 1 else {}
+    kept: dict[str, Any] = {}
+    try:
+        latent = int(metadata.get("latent_size", ""))
+    except ValueError:
+        latent = 0
+    if latent >= 1:
+        kept["latent_size"] = latent
+    try:
+        beta = float(metadata.get("beta", ""))
+    except ValueError:
+        beta = math.nan
+    if math.isfinite(beta) and beta > 0.0:
+        kept["beta"] = beta
+    return kept
 
 
 def train_config_overrides(values: Mapping[str, Any]) -> dict[str, Any]:
@@ -711,9 +727,9 @@ class Trainer:
             )
 
     def _train_config(self, job: ClaimedJob, active_onnx: bytes | None = None) -> TrainConfig:
-        """`default_train_config()`, with the active version's latent size (a retrain keeps
-        the architecture that serves), then `HGG_TRAINER_TRAIN_OVERRIDES`, then the job's
-        `train_config`."""
+        """`default_train_config()`, with the active version's latent size and beta (a
+        retrain keeps the architecture and the loss that serve), then
+        `HGG_TRAINER_TRAIN_OVERRIDES`, then the job's `train_config`."""
         from training.train import default_train_config
 
         payload = job.payload.get("train_config") or {}

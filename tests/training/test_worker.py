@@ -158,14 +158,17 @@ def test_train_job_becomes_an_active_version(trainer_db: TrainerDatabase) -> Non
     assert version.metrics[QUICK_SIM_METRIC] >= 0.5
 
 
-def test_a_retrain_keeps_the_active_versions_latent_size(trainer_db: TrainerDatabase) -> None:
-    trainer_db.enqueue({"train_config": {**SHORT_TRAINING, "latent_size": 2}})
+def test_a_retrain_keeps_the_active_versions_latent_size_and_beta(
+    trainer_db: TrainerDatabase,
+) -> None:
+    trainer_db.enqueue({"train_config": {**SHORT_TRAINING, "latent_size": 2, "beta": 2e-3}})
     assert run_once(trainer_db) == 0
-    trainer_db.enqueue()  # no latent size given: the active version's, not the default 3
+    trainer_db.enqueue()  # none given: the active version's, not the defaults 3 and 5e-4
     assert run_once(trainer_db, sim_tolerance=1.0) == 0
     first, second = sorted(trainer_db.versions(), key=lambda v: v.version)
-    assert read_metadata(first.onnx)["latent_size"] == "2"
-    assert read_metadata(second.onnx)["latent_size"] == "2"
+    for version in (first, second):
+        meta = read_metadata(version.onnx)
+        assert (meta["latent_size"], meta["beta"]) == ("2", "0.002")
     # The active version's check was run exactly so before: its stored share is reused.
     assert second.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
 
