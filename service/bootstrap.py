@@ -58,8 +58,10 @@ class DemoObject:
     evaluator: bytes | None = None
     evaluator_metadata: dict[str, str] = field(default_factory=dict)
     evaluator_trials: int = 0
-    """Trials the bundled evaluator was fit on (its card, `<name>.evaluator.json`): the
-    trainer refits it once the database holds that many outcomes and more."""
+    """Trials the bundled evaluator was fit on (its card, `<name>.evaluator.json`; the
+    files of `assets/trials/`). It was fit on no stored outcome, so the trainer refits it
+    once the sim workers have stored `HGG_TRAINER_EVALUATOR_REFIT_OUTCOMES`, on those
+    bundled trials and the new outcomes (`training.evaluator.fit_from_database`)."""
 
 
 @dataclass
@@ -207,7 +209,8 @@ def bootstrap_demo(
                     kind=ModelKind.EVALUATOR,
                     metrics={
                         **_metrics(demo.evaluator_metadata),
-                        "outcome_count": demo.evaluator_trials,
+                        "outcome_count": 0,
+                        "bundled_trials": demo.evaluator_trials,
                     },
                     notes=f"bundled models_onnx/{name}.evaluator.onnx (training version "
                     f"{demo.evaluator_metadata.get('model_version', 'unknown')})",

@@ -147,7 +147,10 @@ def test_bootstrap_serves_the_bundled_evaluators_and_rejects_a_broken_one(
         row = active_version(session, "pulley", ModelKind.EVALUATOR)
         assert row is not None and row.version == 1
         assert row.metrics["auc"] == card["metrics"]["auc"]
-        assert row.metrics["outcome_count"] == card["data"]["all"]["trials"]
+        # Fit on the bundled trials, none of the database's outcomes: the trainer refits it
+        # once the sim workers have stored enough (on those trials and the new outcomes).
+        assert row.metrics["outcome_count"] == 0
+        assert row.metrics["bundled_trials"] == card["data"]["all"]["trials"]
         assert active_version(session, "cinder_block", ModelKind.EVALUATOR) is None
     registry = ModelRegistry(engine)
     registry.refresh()
