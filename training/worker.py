@@ -104,7 +104,7 @@ from training.gates import (
     decide,
     reconstruction_checks,
 )
-from training.outcomes import FULL_PROFILE
+from training.outcomes import FULL_PROFILE, SAMPLE
 from training.recipe import (
     DEFAULT_REFINE_MIN_OUTCOMES,
     REFINE_MODES,
@@ -353,7 +353,7 @@ def store_mined_trials(session: Session, job: ClaimedJob, mined: MinedRound, wor
     rows = np.concatenate([trials.grasps[kept], trials.planes[kept]], axis=1)
     poses = [int(trials.stable_poses[i]) for i in kept]
     ids = queue.add_candidates(
-        session, job.object_id, rows, origin="sample", stable_poses=poses, batch_id=job.id
+        session, job.object_id, rows, origin=SAMPLE, stable_poses=poses, batch_id=job.id
     )
     for candidate_id, i, pose in zip(ids, kept, poses, strict=True):
         outcome = mined.outcomes[i]
