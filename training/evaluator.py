@@ -159,27 +159,66 @@ def grasp_features(grasp: Tensor, plane: Tensor, centre: Tensor) -> Tensor:
     )  # fmt: skip
 
 
-def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> Tensor:
-    """`(N, 4)`: `grasp.finger_clearance.finger_clearance_m` of each finger and their minimum,
-    in torch ops that export to ONNX. `planes` is `hull_planes(...)` `(H, F, 4)`; `points`
-    stacks `point_coefficients()` as `(3, P, 3)` (A, B, C)."""
+CLEARANCE_BLOCK_DISTANCES = 1 << 18
+"""Point-plane distances per block in the search for each finger point's deciding hull
+plane: about 1 MB of them, which stay in the CPU's cache."""
+
+
+def _finger_world_points(grasp: Tensor, points: Tensor) -> Tensor:
+    """`(N, P, 3)`: the finger test points `(3, P, 3)` (A, B, C) of each grasp, in F_obj."""
     x_axis, y_axis, approach = (_grip_axis(grasp, axis) for axis in range(3))
     theta = grasp[:, 7:8].unsqueeze(2)  # (N, 1, 1)
     local = points[0] + torch.cos(theta) * points[1] + torch.sin(theta) * points[2]  # (N, P, 3)
-    world = (
+    return (
         local[:, :, 0:1] * x_axis.unsqueeze(1)
         + local[:, :, 1:2] * y_axis.unsqueeze(1)
         + local[:, :, 2:3] * approach.unsqueeze(1)
         + grasp[:, 0:3].unsqueeze(1)
     )
+
+
+@torch.no_grad()
+def _deciding_planes(world: Tensor, flat: Tensor, faces: int) -> Tensor:
+    """`(N, P)` index into `flat` `(H * F, 4)` of the plane that decides each point's value,
+    `min over hulls of max over their faces of n . p + d`, in blocks of grasps whose
+    `(rows x P, H x F)` distances number about `CLEARANCE_BLOCK_DISTANCES`."""
+    rows, count = world.shape[0], world.shape[1]
+    step = max(1, CLEARANCE_BLOCK_DISTANCES // (count * flat.shape[0]))
+    points = torch.cat([world, torch.ones(rows, count, 1, dtype=world.dtype)], dim=2)
+    planes_t = flat.T.contiguous()  # (4, H * F): one product gives n . p + d
+    out = torch.empty(rows, count, dtype=torch.long)
+    for start in range(0, rows, step):
+        block = points[start : start + step].reshape(-1, 4)
+        signed = (block @ planes_t).reshape(block.shape[0], -1, faces)
+        per_hull, face = signed.max(dim=2)  # (rows x P, H)
+        hull = per_hull.argmin(dim=1, keepdim=True)
+        chosen = hull.squeeze(1) * faces + face.gather(1, hull).squeeze(1)
+        out[start : start + step] = chosen.reshape(-1, count)
+    return out
+
+
+def finger_clearance_features(grasp: Tensor, planes: Tensor, points: Tensor) -> Tensor:
+    """`(N, 4)`: `grasp.finger_clearance.finger_clearance_m` of each finger and their minimum,
+    in torch ops that export to ONNX. `planes` is `hull_planes(...)` `(H, F, 4)`; `points`
+    stacks `point_coefficients()` as `(3, P, 3)` (A, B, C).
+
+    Exported, the value is `min over hulls of max over faces` (ReduceMax / ReduceMin, no
+    ArgMax in the served graph). In torch the deciding plane of each point is found without
+    gradient, in cache-sized blocks, and only that plane's `n . p + d` is differentiated: the
+    same value and the same (sub)gradient as the max / min, without an `(N, P, H, F)` tensor
+    in the backward pass: a refinement step with this critic (256 prior samples, one core)
+    took 66-72 ms on the pulley through the max and min of every plane and 28-30 ms this
+    way, on the same machine (the bent pipe: 66 and 28-30 ms; the cinder block's 5 hulls:
+    9 ms either way)."""
+    world = _finger_world_points(grasp, points)
     h, f = planes.shape[0], planes.shape[1]
-    signed = world @ planes[:, :, 0:3].reshape(h * f, 3).T + planes[:, :, 3].reshape(1, 1, h * f)
-    signed = signed.reshape(-1, points.shape[1], h, f)
-    if torch.onnx.is_in_onnx_export():  # ReduceMax / ReduceMin: no ArgMax in the served graph
-        per_point = signed.amax(dim=3).amin(dim=2)
-    else:  # the same values; backward scatters through the indices instead of a tie mask of
-        # the whole (N, P, H, F) tensor: 2.3x faster through the critic (pulley, 256 rows)
-        per_point = signed.max(dim=3).values.min(dim=2).values
+    flat = planes.reshape(h * f, 4)
+    if torch.onnx.is_in_onnx_export():
+        signed = world @ flat[:, 0:3].T + flat[:, 3].reshape(1, 1, h * f)
+        per_point = signed.reshape(-1, points.shape[1], h, f).amax(dim=3).amin(dim=2)
+    else:
+        chosen = flat[_deciding_planes(world.detach(), flat.detach(), f)]  # (N, P, 4)
+        per_point = (world * chosen[..., 0:3]).sum(dim=2) + chosen[..., 3]
     per_finger = per_point.reshape(-1, 3, POINTS_PER_FINGER).amin(dim=2).clamp_max(CLEARANCE_CAP_M)
     return torch.cat([per_finger, per_finger.amin(dim=1, keepdim=True)], dim=1)
 

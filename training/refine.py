@@ -49,8 +49,9 @@ logger = logging.getLogger(__name__)
 class RefineConfig:
     steps: int = 1500
     """Optimiser steps, each a primitive batch and a prior batch: about 8 ms on one core with
-    a critic without the finger clearances, 47 ms with them (the pulley's 24 hulls; 111 ms
-    before `finger_clearance_features` took its maxima with indices)."""
+    a critic without the finger clearances, 28-30 ms with them on the pulley's 24 hulls
+    (session 9's machine; 66-72 ms there before `finger_clearance_features` differentiated
+    only the deciding plane of each finger point)."""
     critic_weight: float = 0.004
     """Weight of the critic term against the reconstruction (a sum of 8 MSEs of about 1e-3
     once trained). Measured on the pulley (200 raw samples through the trial, seed 0), with

@@ -23,7 +23,7 @@ from db.model_versions import active_version
 from db.models import ModelKind
 from db.queue import add_candidates, complete_candidate
 from grasp import quaternion as quat
-from grasp.finger_clearance import finger_clearance_m, hull_planes
+from grasp.finger_clearance import finger_clearance_m, hull_planes, point_coefficients
 from grasp.plane import signed_distance
 from grasp.vector import Grasp, approach_vectors
 from sim_worker.pool import fast_trial_config
@@ -43,6 +43,7 @@ from training.evaluator import (
     enqueue_due_evaluator_jobs,
     evaluator_due,
     export_evaluator,
+    finger_clearance_features,
     fit_evaluator,
     fit_from_database,
     fit_platt,
@@ -291,6 +292,55 @@ def test_the_fingers_clearance_to_the_part_is_learnt_from_its_hulls(tmp_path: Pa
     feeds = {"grasp": fresh.grasps.astype(np.float32), "plane": fresh.planes.astype(np.float32)}
     (got,) = session.run(["score"], feeds)
     np.testing.assert_allclose(got, aware.score(fresh.grasps, fresh.planes), atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["pulley", "cinder_block"])
+def test_finger_clearances_differentiate_through_the_deciding_plane(name: str) -> None:
+    """The clearance is `min over hulls of max over faces`; torch takes it through the plane
+    that decides each point, found block by block without gradient. Same values and the same
+    gradient as the max and min over every plane (float64, so no rounding hides a wrong
+    plane), for many blocks (the pulley's 24 hulls) and for one (the cinder block's 5)."""
+    from grasp.objects import TRIALS_DIR, load_asset
+
+    obj = load_asset(name)
+    planes = torch.tensor(hull_planes(obj.hulls), dtype=torch.float64)
+    points = torch.tensor(np.stack(point_coefficients()), dtype=torch.float64)
+    trials = load_labelled_csv(TRIALS_DIR / f"{name}.csv")
+    rows = trials.grasps[::7][:300]  # grasps on and around the part: every kind of contact
+    grasp = torch.tensor(rows, dtype=torch.float64, requires_grad=True)
+    reference = torch.tensor(rows, dtype=torch.float64, requires_grad=True)
+    weights = torch.linspace(0.5, 2.0, 4, dtype=torch.float64)
+
+    got = finger_clearance_features(grasp, planes, points)
+    (got * weights).sum().backward()
+
+    from training import evaluator
+
+    world = evaluator._finger_world_points(reference, points)
+    h, f = planes.shape[0], planes.shape[1]
+    signed = world @ planes[:, :, 0:3].reshape(h * f, 3).T + planes[:, :, 3].reshape(1, 1, -1)
+    # Where two planes tie, max and min (like argmax and argmin) pass the gradient to the
+    # first of them, as the deciding-plane search does (amax / amin would share it out).
+    per_point = signed.reshape(-1, points.shape[1], h, f).max(dim=3).values.min(dim=2).values
+    per_finger = per_point.reshape(-1, 3, per_point.shape[1] // 3).amin(dim=2)
+    per_finger = per_finger.clamp_max(evaluator.CLEARANCE_CAP_M)
+    expected = torch.cat([per_finger, per_finger.amin(dim=1, keepdim=True)], dim=1)
+    (expected * weights).sum().backward()
+
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-12)
+    numpy_values = finger_clearance_m(rows, planes.numpy())
+    np.testing.assert_allclose(got[:, :3].detach().numpy(), numpy_values, atol=1e-12)
+    assert reference.grad is not None and grasp.grad is not None
+    assert float(reference.grad.abs().sum()) > 0.0  # the grasps do move the clearances
+    # Where two points of a finger (or two fingers) are equally close, amin shares the
+    # gradient out, and which share a last-bit rounding leaves is either's right answer:
+    # the gradients are compared where every minimum is unique.
+    values = np.sort(per_point.detach().numpy().reshape(len(rows), 3, -1), axis=2)
+    unique = (values[:, :, 1] - values[:, :, 0] > 1e-9).all(axis=1)
+    fingers = np.sort(expected[:, :3].detach().numpy(), axis=1)
+    unique &= fingers[:, 1] - fingers[:, 0] > 1e-9
+    assert unique.mean() > 0.5, unique.mean()
+    torch.testing.assert_close(grasp.grad[unique], reference.grad[unique], rtol=0, atol=1e-9)
 
 
 # ---------------------------------------------------------------------- labelled sets
