@@ -168,6 +168,31 @@ def add_candidates(
     return ids
 
 
+def add_tried_candidates(
+    session: Session,
+    object_id: str,
+    vectors: Any,
+    outcomes: Sequence[Mapping[str, Any]],
+    worker_id: str,
+    *,
+    origin: str,
+    stable_poses: Sequence[int | None] | None = None,
+    batch_id: str | None = None,
+) -> list[str]:
+    """Candidates whose trials already ran (a seeding job's, a mining round's): queued with
+    `add_candidates` and completed at once with their `outcomes` records
+    (`complete_candidate`), in the caller's transaction, so no worker ever sees them
+    pending. Returns their ids in order."""
+    if len(outcomes) != np.asarray(vectors).reshape(-1, len(GRASP_WITH_PLANE_COLUMNS)).shape[0]:
+        raise ValueError("outcomes must have one record per candidate")
+    ids = add_candidates(
+        session, object_id, vectors, origin=origin, stable_poses=stable_poses, batch_id=batch_id
+    )
+    for candidate_id, record in zip(ids, outcomes, strict=True):
+        complete_candidate(session, candidate_id, worker_id, record)
+    return ids
+
+
 def enqueue_job(
     session: Session,
     kind: str,

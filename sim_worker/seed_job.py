@@ -438,14 +438,14 @@ def store_seeding_trials(
         return 0
     planes = {p.index: p.plane_array() for p in obj.stable_poses}
     rows = np.asarray([np.concatenate([t.grasp, planes[t.stable_pose]]) for t in tried])
-    ids = queue.add_candidates(
-        session, object_id, rows, origin="seed", stable_poses=[t.stable_pose for t in tried]
+    records = [{**t.outcome, "stable_pose": t.stable_pose, "trial_profile": "full"} for t in tried]
+    ids = queue.add_tried_candidates(
+        session,
+        object_id,
+        rows,
+        records,
+        worker_id,
+        origin="seed",
+        stable_poses=[t.stable_pose for t in tried],
     )
-    for candidate_id, t in zip(ids, tried, strict=True):
-        queue.complete_candidate(
-            session,
-            candidate_id,
-            worker_id,
-            {**t.outcome, "stable_pose": t.stable_pose, "trial_profile": "full"},
-        )
     return len(ids)

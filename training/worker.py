@@ -346,20 +346,21 @@ def store_mined_trials(session: Session, job: ClaimedJob, mined: MinedRound, wor
     """A mining round's trials (prior samples of a candidate decoder, full trial) as the
     object's candidates of origin `sample` in batch `job.id`, each with its outcome, in the
     caller's transaction; returns how many (a grasp that was not valid has no trial)."""
-    kept = [i for i, outcome in enumerate(mined.outcomes) if outcome is not None]
-    if not kept:
+    tried = [(i, outcome) for i, outcome in enumerate(mined.outcomes) if outcome is not None]
+    if not tried:
         return 0
     trials = mined.trials
+    kept = [i for i, _ in tried]
     rows = np.concatenate([trials.grasps[kept], trials.planes[kept]], axis=1)
     poses = [int(trials.stable_poses[i]) for i in kept]
-    ids = queue.add_candidates(
-        session, job.object_id, rows, origin=SAMPLE, stable_poses=poses, batch_id=job.id
-    )
-    for candidate_id, i, pose in zip(ids, kept, poses, strict=True):
-        outcome = mined.outcomes[i]
-        assert outcome is not None
-        record = {**outcome.to_json(), "stable_pose": pose, "trial_profile": FULL_PROFILE}
-        queue.complete_candidate(session, candidate_id, worker_id, record)
+    records = [
+        {**outcome.to_json(), "stable_pose": pose, "trial_profile": FULL_PROFILE}
+        for (_, outcome), pose in zip(tried, poses, strict=True)
+    ]
+    ids = queue.add_tried_candidates(
+        session, job.object_id, rows, records, worker_id,
+        origin=SAMPLE, stable_poses=poses, batch_id=job.id,
+    )  # fmt: skip
     return len(ids)
 
 

@@ -16,6 +16,7 @@ from db.engine import make_engine, session_factory
 from db.models import Candidate, Job, Outcome
 from db.queue import (
     UnknownCandidateError,
+    add_tried_candidates,
     claim_candidates,
     claim_jobs,
     complete_candidate,
@@ -29,7 +30,7 @@ from db.queue import (
     set_progress,
 )
 from db.retry import RetryPolicy
-from tests.db.factories import add_box, add_pending_candidates, trial_record
+from tests.db.factories import add_box, add_pending_candidates, grasp_rows, trial_record
 
 Row = TypeVar("Row", Candidate, Job)
 
@@ -337,3 +338,26 @@ def test_job_lifecycle(session: Session) -> None:
     row = reload(session, Job, seed.id)
     assert row.status == "failed" and row.error == "object has no stable poses"
     assert row.finished_at == at(3)
+
+
+def test_tried_candidates_are_stored_done_with_their_outcomes(database_url: str) -> None:
+    engine = make_engine(database_url)
+    try:
+        with session_factory(engine).begin() as s:
+            add_box(s)
+            records = [trial_record(True), trial_record(False)]
+            ids = add_tried_candidates(
+                s, "test-box", grasp_rows(2), records, "trainer", origin="sample",
+                stable_poses=[0, 0], batch_id="job-1",
+            )  # fmt: skip
+            with pytest.raises(ValueError, match="one record per candidate"):
+                add_tried_candidates(s, "test-box", grasp_rows(2), records[:1], "w", origin="seed")
+        with session_factory(engine)() as s:
+            rows = [reload(s, Candidate, i) for i in ids]
+            assert [r.status for r in rows] == ["done", "done"]
+            assert {r.batch_id for r in rows} == {"job-1"}
+            outcomes = s.scalars(sa.select(Outcome).where(Outcome.candidate_id.in_(ids))).all()
+            assert sorted(o.success for o in outcomes) == [False, True]
+            assert claim_candidates(s, "w", limit=10, lease_s=30) == []  # none left pending
+    finally:
+        engine.dispose()
