@@ -1223,16 +1223,15 @@ def fit_from_database(
 
     from db.model_versions import active_version
     from db.models import ModelKind, ModelVersion, ObjectRecord
-    from training.outcomes import bundled_trials, combine, labelled_from_database, outcome_count
+    from training.outcomes import labelled_from_database, outcome_count, with_bundled_trials
 
     row = session.get(ObjectRecord, object_id)
     if row is None:
         raise LookupError(f"object {object_id!r} does not exist")
     obj = row.to_model()
-    labelled = labelled_from_database(session, object_id)
-    bundled = bundled_trials(obj, trials_dir)
-    if bundled is not None:
-        labelled = combine([bundled, labelled])
+    labelled, bundled = with_bundled_trials(
+        obj, labelled_from_database(session, object_id), trials_dir
+    )
     count = outcome_count(session, object_id)
     if model_version is None:
         latest = session.scalar(
@@ -1255,12 +1254,8 @@ def fit_from_database(
         "calibration": asdict(result.calibration),
         "reliability": result.reliability["calibrated"],
         "data": result.data["all"],
-        "bundled_trials": 0 if bundled is None else len(bundled),
+        "bundled_trials": bundled,
     }
     return DatabaseFit(
-        onnx=onnx,
-        metrics=metrics,
-        outcome_count=count,
-        result=result,
-        bundled_trials=metrics["bundled_trials"],
+        onnx=onnx, metrics=metrics, outcome_count=count, result=result, bundled_trials=bundled
     )

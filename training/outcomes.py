@@ -298,6 +298,17 @@ def bundled_trials(obj: ObjectModel, trials_dir: Path = TRIALS_DIR) -> LabelledS
     return combine([load_labelled_csv(p) for p in paths], source=f"{obj.name} (bundled trials)")
 
 
+def with_bundled_trials(
+    obj: ObjectModel, stored: LabelledSet, trials_dir: Path = TRIALS_DIR
+) -> tuple[LabelledSet, int]:
+    """What an evaluator or critic of `obj` learns from: its `bundled_trials` first when it
+    is an unchanged demo object, then its `stored` outcomes; and how many were bundled."""
+    bundled = bundled_trials(obj, trials_dir)
+    if bundled is None:
+        return stored, 0
+    return combine([bundled, stored]), len(bundled)
+
+
 def labelled_from_database(
     session: Session, object_id: str, *, profiles: Sequence[str] = (FULL_PROFILE,)
 ) -> LabelledSet:

@@ -771,18 +771,16 @@ class Trainer:
         `result` as it is and why not (too few trials, none a critic can be fit on, a
         refinement that diverged): the gates then judge the unrefined model."""
         from training.evaluator import default_evaluator_config
-        from training.outcomes import bundled_trials, combine, labelled_from_database
+        from training.outcomes import labelled_from_database, with_bundled_trials
         from training.refine import fit_critic, refine
 
         stored = self._with_database(
             "load outcomes", lambda s: labelled_from_database(s, job.object_id), read=True
         )
-        bundled = bundled_trials(data.obj)
+        labelled, bundled = with_bundled_trials(data.obj, stored)
         counts = f"{len(stored)} stored outcomes"
-        labelled = stored
-        if bundled is not None:
-            counts += f" and {len(bundled)} bundled trials"
-            labelled = combine([bundled, stored])
+        if bundled:
+            counts += f" and {bundled} bundled trials"
         needed = self.settings.refine_min_outcomes
         if len(labelled) < needed:
             return result, f"{counts}; refining needs {needed}"
@@ -792,9 +790,9 @@ class Trainer:
             finger_clearance=plan.finger_clearance,
         )
         critic_info = {
-            "source": "database outcomes" + ("" if bundled is None else " and bundled trials"),
+            "source": "database outcomes" + (" and bundled trials" if bundled else ""),
             "stored_outcomes": len(stored),
-            "bundled_trials": 0 if bundled is None else len(bundled),
+            "bundled_trials": bundled,
             "recipe": plan.source,
         }
         if plan.rounds > 0:  # mining fits each round's critic itself, the first one too
