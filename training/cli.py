@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from training.evaluate import OnnxDecoder
     from training.outcomes import LabelledSet
     from training.train import TrainResult
+    from training.verified import VerifiedGrasps
 
 OBJECT_ID_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 """Object ids (design.md section 9)."""
@@ -186,6 +187,31 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         help="model version (default: UTC time and the data hash prefix)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress output")
+    verified = parser.add_argument_group(
+        "verified grasps",
+        "train on the successful grasps of labelled trials as well as on the primitives "
+        "(training.verified); reconstruction is measured on the primitives alone",
+    )
+    verified.add_argument(
+        "--verified-trials",
+        type=Path,
+        action="append",
+        metavar="CSV",
+        help="labelled trials whose successes (near-copies dropped) join the training rows; "
+        "repeatable",
+    )
+    verified.add_argument(
+        "--primitive-repeat",
+        type=_int_at_least(1),
+        metavar="K",
+        help="times each primitive appears in the training rows beside them (default 6)",
+    )
+    verified.add_argument(
+        "--max-verified",
+        type=_int_at_least(0),
+        metavar="N",
+        help="verified grasps kept at most (default 1500)",
+    )
     refine = parser.add_argument_group(
         "critic refinement",
         "after training, fine-tune the decoder so that its prior samples score well with a "
@@ -280,6 +306,50 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
     except EvaluatorError as exc:
         raise CommandError(f"--critic-trials: no critic can be fitted: {exc}") from None
     return obj, trials
+
+
+def _verified(
+    args: argparse.Namespace, primitives: PrimitiveSet, seed: int
+) -> VerifiedGrasps | None:
+    """The verified grasps of `--verified-trials`, None without that option."""
+    from training.outcomes import LabelledSetError, combine, load_labelled_csv
+    from training.verified import VerifiedConfig, verified_grasps
+
+    options = {"--primitive-repeat": args.primitive_repeat, "--max-verified": args.max_verified}
+    if args.verified_trials is None:
+        given = [name for name, value in options.items() if value is not None]
+        if given:
+            raise CommandError(f"{', '.join(given)} need --verified-trials")
+        return None
+    try:
+        parts = [load_labelled_csv(path) for path in args.verified_trials]
+    except LabelledSetError as exc:
+        raise CommandError(str(exc)) from exc
+    trials = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    config = replace(
+        VerifiedConfig(seed=seed),
+        **{
+            k: v
+            for k, v in {
+                "primitive_repeat": args.primitive_repeat,
+                "max_grasps": args.max_verified,
+            }.items()
+            if v is not None
+        },
+    )
+    verified = verified_grasps(trials, primitives, config)
+    if not len(verified):
+        raise CommandError(
+            f"--verified-trials: no successful trial that is not a near-copy of a primitive "
+            f"({verified.successes} successes in {len(trials)} trials)"
+        )
+    logging.getLogger(__name__).info(
+        "%d verified grasps from %d successful trials of %d",
+        len(verified),
+        verified.successes,
+        len(trials),
+    )
+    return verified
 
 
 def _refined(
@@ -383,6 +453,7 @@ def _run_train(args: argparse.Namespace) -> int:
         raise CommandError("--round-samples and --save-mined need --critic-rounds")
     progress = not args.quiet and sys.stderr.isatty()
     critic_trials = _critic_trials(args) if args.critic_trials else None
+    verified = _verified(args, primitives, config.seed)
     try:
         result = train(
             primitives,
@@ -390,6 +461,7 @@ def _run_train(args: argparse.Namespace) -> int:
             progress=progress,
             # With refinement the checkpoint is written once, after it.
             checkpoint_path=None if critic_trials is not None else args.checkpoint,
+            verified=verified,
         )
         if critic_trials is not None:
             obj, trials = critic_trials
@@ -415,6 +487,7 @@ def _run_train(args: argparse.Namespace) -> int:
         "train_seconds": round(result.train_seconds, 2),
         **result.metrics,
         **({"refinement": result.refinement} if result.refinement is not None else {}),
+        **({"verified": result.verified.record()} if result.verified is not None else {}),
     }
     print(json.dumps(line))
     return 0

@@ -92,6 +92,11 @@ def decoder_metadata(
             if result.refinement is not None
             else {}
         ),
+        **(
+            {"verified": json.dumps(result.verified.record(), sort_keys=True)}
+            if result.verified is not None
+            else {}
+        ),
     }
 
 
@@ -199,6 +204,7 @@ def model_card(
         "model_args": asdict(result.model_args),
         "hyperparameters": asdict(result.config),
         "refinement": result.refinement,
+        "verified": None if result.verified is None else result.verified.record(),
         "normalizer": result.normalizer.to_json(),
         "software": {"torch": torch.__version__, "onnxruntime": ort.__version__},
         "reference": "Rolinat, Grossard, Aloui, Godin, IFAC 2021 (HGG): selected n = 3, "

@@ -41,6 +41,7 @@ from training.evaluator import CalibratedEvaluator, EvaluatorConfig, fit_evaluat
 from training.model import HGG, hgg_loss
 from training.outcomes import LabelledSet
 from training.train import TrainResult, reconstruction_metrics
+from training.verified import training_rows
 
 logger = logging.getLogger(__name__)
 
@@ -260,8 +261,10 @@ def _refine(
     critic.eval()
     for parameter in critic.parameters():
         parameter.requires_grad_(False)
-    grasps = torch.tensor(normalizer.grasps_to_model(primitives.grasps), dtype=torch.float32)
-    prim_planes = torch.tensor(normalizer.planes_to_model(primitives.planes), dtype=torch.float32)
+    # The rows it was trained on: the primitives, and its verified grasps beside them.
+    rows_set = training_rows(primitives, result.verified)
+    grasps = torch.tensor(normalizer.grasps_to_model(rows_set.grasps), dtype=torch.float32)
+    prim_planes = torch.tensor(normalizer.planes_to_model(rows_set.planes), dtype=torch.float32)
     physical_planes = torch.tensor(planes, dtype=torch.float32)
     model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)
     latent = result.model_args.latent_size

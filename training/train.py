@@ -34,6 +34,7 @@ from training.model import (
     kl_per_latent,
     param_count,
 )
+from training.verified import VerifiedGrasps, training_rows
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +68,11 @@ class TrainConfig:
     batch_size: int = 45
     """At most this many rows a step; an epoch is ceil(n / batch_size) near-equal batches
     (135 primitives, the bundled sets: 3 batches of 45)."""
+    max_steps_per_epoch: int = 12
+    """With verified grasps (`training.verified`: 2,000 rows and more) the batches grow
+    instead, so that an epoch stays at most this many steps: 1500 x 12 steps is about 100 s.
+    Measured on the bent pipe's verified set (`evaluate --samples 600 --seed 7`): 6 steps an
+    epoch 3.94 mm and 67.5 %, 12 steps 3.44 mm and 70.5 % (primitives three times)."""
     learning_rate: float = 1e-2
     """Measured on the pulley at 3000 steps: 1e-2 reaches 5.0 mm / 1.1 deg, 3e-3 9.4 mm / 2.1."""
     min_learning_rate: float = 1e-4
@@ -117,6 +123,8 @@ class TrainResult:
     history: list[dict[str, float]] = field(default_factory=list)
     refinement: dict[str, Any] | None = None
     """`training.refine`'s record (config, critic and its scores) when the model was refined."""
+    verified: VerifiedGrasps | None = None
+    """The verified grasps it trained on beside the primitives (a refinement keeps them)."""
 
     @property
     def param_count(self) -> int:
@@ -169,17 +177,22 @@ def train(
     *,
     progress: bool = False,
     checkpoint_path: Path | None = None,
+    verified: VerifiedGrasps | None = None,
 ) -> TrainResult:
-    """Train one HGG on `primitives`; returns the best (held-out) model and its metrics."""
+    """Train one HGG on `primitives` (and `verified` grasps beside them: `training.verified`);
+    returns the best (held-out) model and its metrics, measured on the primitives."""
     config = config or default_train_config()
-    if config.max_epochs < 1 or config.eval_interval < 1 or config.batch_size < 1:
-        raise ValueError("max_epochs, eval_interval and batch_size must be >= 1")
+    if min(config.max_epochs, config.eval_interval, config.batch_size,
+           config.max_steps_per_epoch) < 1:  # fmt: skip
+        raise ValueError(
+            "max_epochs, eval_interval, batch_size and max_steps_per_epoch must be >= 1"
+        )
     started = time.perf_counter()
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     try:
-        return _train(primitives, config, progress, checkpoint_path, started)
+        return _train(primitives, config, progress, checkpoint_path, started, verified)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -191,11 +204,13 @@ def _train(
     progress: bool,
     checkpoint_path: Path | None,
     started: float,
+    verified: VerifiedGrasps | None,
 ) -> TrainResult:
     train_idx, val_idx = split_indices(primitives, config.val_fraction, config.seed)
     train_set, val_set = primitives.subset(train_idx), primitives.subset(val_idx)
-    normalizer = Normalizer.fit(train_set)
-    x_train, p_train = _tensors(train_set, normalizer)
+    rows = training_rows(train_set, verified)
+    normalizer = Normalizer.fit(rows)
+    x_train, p_train = _tensors(rows, normalizer)
     x_val, p_val = _tensors(val_set, normalizer)
     has_val = len(val_set) > 0
 
@@ -206,11 +221,12 @@ def _train(
     # foreach: one fused update for all tensors, about 15 % less time per step on CPU.
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate, foreach=True)
     n = x_train.shape[0]
-    n_batches = math.ceil(n / config.batch_size)
+    n_batches = min(math.ceil(n / config.batch_size), config.max_steps_per_epoch)
     logger.info(
-        "training HGG: %d train / %d held-out primitives, %d parameters, n=%d, beta=%g",
-        n,
+        "training HGG: %d train / %d held-out primitives%s, %d parameters, n=%d, beta=%g",
+        len(train_set),
         len(val_set),
+        f" and {len(verified)} verified grasps" if verified is not None else "",
         param_count(model),
         config.latent_size,
         config.beta,
@@ -291,6 +307,7 @@ def _train(
         "best_val_loss": best_loss,
         "config": asdict(config),
         "primitives_sha256": primitives.sha256,
+        "verified": None if verified is None else verified.record(),
     }
     if checkpoint_path is not None:
         save_checkpoint(checkpoint, checkpoint_path)
@@ -309,6 +326,7 @@ def _train(
         n_train=len(train_set),
         n_val=len(val_set),
         history=history,
+        verified=verified,
     )
 
 
