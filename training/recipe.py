@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from training.refine import RefineConfig
+    from training.verified import VerifiedConfig
 
 REFINE_MODES = ("auto", "always", "never")
 DEFAULT_REFINE_MIN_OUTCOMES = 200
@@ -197,3 +198,43 @@ def refine_plan(
     finger_clearance = bool(values.pop("finger_clearance", True))
     config = check_refine_config(replace(default_refine_config(), **values, seed=seed))
     return RefinePlan(config, ensemble, finger_clearance, source, rounds, round_samples)
+
+
+def verified_record(onnx: bytes | None) -> dict[str, Any] | None:
+    """The verified grasps a decoder's ONNX metadata records (`training.verified`), None
+    when it trained on its primitives alone or its metadata cannot be read."""
+    if onnx is None:
+        return None
+    from training.export import read_metadata
+
+    try:
+        text = read_metadata(onnx).get("verified")
+        record = json.loads(text) if text else None
+    except (ValueError, RuntimeError, OSError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def verified_plan(
+    active: Mapping[str, Any] | None, payload: object, seed: int
+) -> VerifiedConfig | None:
+    """How a retrain uses verified grasps: as the active version did (its recorded config),
+    unless the job's payload says `"verified": false` (not at all), `true` (the active
+    version's config, else the defaults) or an object of `VerifiedConfig` fields over that;
+    the job's seed either way. `ValueError` for a bad payload."""
+    from training.verified import VerifiedConfig, check_verified_config, verified_config_from
+
+    base = verified_config_from(dict(active)) if active is not None else None
+    if payload is None:
+        chosen = base
+    elif payload is False:
+        chosen = None
+    elif payload is True:
+        chosen = base or VerifiedConfig()
+    elif isinstance(payload, Mapping):
+        chosen = replace(
+            base or VerifiedConfig(), **config_overrides(VerifiedConfig, payload, "verified")
+        )
+    else:
+        raise ValueError(f"payload verified must be true, false or an object, got {payload!r}")
+    return None if chosen is None else check_verified_config(replace(chosen, seed=seed))

@@ -9,7 +9,9 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    a diverged run uses the next seed); when the active version was refined with a critic
    (or `HGG_TRAINER_REFINE` / the payload's `refine` say so) it refines the new model the
    same way, with a critic fitted on the object's stored outcomes (`training.recipe`), so
-   that the gate compares like with like; then it exports the decoder's ONNX bytes
+   that the gate compares like with like; when the active version trained on verified grasps
+   as well (`training.verified`; or the payload's `verified` says so) so does the new one,
+   taken from the same labelled trials; then it exports the decoder's ONNX bytes
    (`training.export.decoder_onnx_bytes`, checked in onnxruntime against torch);
 3. evaluates it: the reconstruction metrics of training (`pos_err_m`, `ori_err_deg`, ...) and
    a QUICK sim check: `quick_sim_grasps` grasps decoded from z ~ N(0, I) (a fixed seed),
@@ -113,6 +115,8 @@ from training.recipe import (
     recipe_overrides,
     refine_plan,
     refinement_record,
+    verified_plan,
+    verified_record,
 )
 
 if TYPE_CHECKING:
@@ -121,6 +125,7 @@ if TYPE_CHECKING:
     from training.mining import MinedRound
     from training.outcomes import LabelledSet
     from training.train import TrainConfig, TrainResult
+    from training.verified import VerifiedConfig, VerifiedGrasps
 
 log = logging.getLogger(__name__)
 
@@ -340,6 +345,20 @@ class QuickSim:
     trials: int
     reasons: dict[str, int]
     seconds: float
+
+
+@dataclass(frozen=True)
+class _Labelled:
+    """An object's labelled trials for a retrain's critic and verified grasps."""
+
+    labelled: LabelledSet
+    stored: int
+    """Of them, the stored outcomes (the rest are bundled trial files)."""
+    bundled: int
+
+    def describe(self) -> str:
+        text = f"{self.stored} stored outcomes"
+        return text + (f" and {self.bundled} bundled trials" if self.bundled else "")
 
 
 def store_mined_trials(session: Session, job: ClaimedJob, mined: MinedRound, worker_id: str) -> int:
@@ -763,22 +782,56 @@ class Trainer:
         except ValueError as exc:
             raise JobDataError(str(exc)) from None
 
-    def _refine(
-        self, job: ClaimedJob, data: TrainingData, result: TrainResult, plan: RefinePlan
-    ) -> tuple[TrainResult, str | None]:
-        """`result` refined by `plan` with a critic of the object's labelled trials (its
-        stored outcomes, after the bundled trial files of an unchanged demo object), or
-        `result` as it is and why not (too few trials, none a critic can be fit on, a
-        refinement that diverged): the gates then judge the unrefined model."""
-        from training.evaluator import default_evaluator_config
+    def _verified_plan(
+        self, job: ClaimedJob, active_onnx: bytes | None, seed: int
+    ) -> VerifiedConfig | None:
+        """Whether and how this job trains on verified grasps (`training.recipe`)."""
+        try:
+            return verified_plan(verified_record(active_onnx), job.payload.get("verified"), seed)
+        except ValueError as exc:
+            raise JobDataError(str(exc)) from None
+
+    def _labelled(self, job: ClaimedJob, data: TrainingData) -> _Labelled:
+        """The object's labelled trials: its stored outcomes, after the bundled trial files
+        of an unchanged demo object."""
         from training.outcomes import labelled_from_database, with_bundled_trials
-        from training.refine import fit_critic, refine
 
         stored = self._with_database(
             "load outcomes", lambda s: labelled_from_database(s, job.object_id), read=True
         )
         labelled, bundled = with_bundled_trials(data.obj, stored)
-        counts = f"{len(stored)} stored outcomes"
+        return _Labelled(labelled, len(stored), bundled)
+
+    def _verified(
+        self, data: TrainingData, trials: _Labelled, config: VerifiedConfig
+    ) -> tuple[VerifiedGrasps | None, str | None]:
+        """The verified grasps of the object's successful trials, or None and why not."""
+        from training.verified import verified_grasps
+
+        verified = verified_grasps(trials.labelled, data.primitives, config)
+        if not len(verified):
+            return None, (
+                f"no successful trial that is not a near-copy of a primitive in "
+                f"{trials.describe()} ({verified.successes} successes)"
+            )
+        return verified, None
+
+    def _refine(
+        self,
+        job: ClaimedJob,
+        data: TrainingData,
+        result: TrainResult,
+        plan: RefinePlan,
+        trials: _Labelled,
+    ) -> tuple[TrainResult, str | None]:
+        """`result` refined by `plan` with a critic of the object's labelled `trials`, or
+        `result` as it is and why not (too few trials, none a critic can be fit on, a
+        refinement that diverged): the gates then judge the unrefined model."""
+        from training.evaluator import default_evaluator_config
+        from training.refine import fit_critic, refine
+
+        labelled, bundled = trials.labelled, trials.bundled
+        counts = trials.describe()
         if bundled:
             counts += f" and {bundled} bundled trials"
         needed = self.settings.refine_min_outcomes
@@ -791,7 +844,7 @@ class Trainer:
         )
         critic_info = {
             "source": "database outcomes" + (" and bundled trials" if bundled else ""),
-            "stored_outcomes": len(stored),
+            "stored_outcomes": trials.stored,
             "bundled_trials": bundled,
             "recipe": plan.source,
         }
@@ -909,19 +962,32 @@ class Trainer:
         )
         config = self._train_config(job, data.active_onnx)
         plan = self._refine_plan(job, data.active_onnx, config.seed)
+        verified_config = self._verified_plan(job, data.active_onnx, config.seed)
+        trials = self._labelled(job, data) if plan or verified_config else None
+        verified, verified_skipped = None, None
+        if verified_config is not None and trials is not None:
+            verified, verified_skipped = self._verified(data, trials, verified_config)
+            if verified_skipped is not None:
+                log.warning(
+                    "%s: %s trained on its primitives alone: %s",
+                    self.worker_id,
+                    job.object_id,
+                    verified_skipped,
+                )
         self._check(beat)
         self._progress(job, 0.05)
 
         self.interruptible = True
         self._check(beat)
-        result = train(data.primitives, config)
+        result = train(data.primitives, config, verified=verified)
         self.interruptible = False
         self._check(beat)
         self._progress(job, 0.45 if plan is not None else 0.6)
         refine_skipped: str | None = None
         if plan is not None:
             self.interruptible = True
-            result, refine_skipped = self._refine(job, data, result, plan)
+            assert trials is not None
+            result, refine_skipped = self._refine(job, data, result, plan, trials)
             self.interruptible = False
             self._check(beat)
             if refine_skipped is not None:
@@ -990,6 +1056,8 @@ class Trainer:
                 "refined": result.refinement is not None,
                 "refine_plan": None if plan is None else plan.to_json(),
                 "refine_skipped": refine_skipped,
+                "verified": None if verified is None else verified.record(),
+                "verified_skipped": verified_skipped,
             }
         )
         active_share = None if active_sim is None else active_sim.share

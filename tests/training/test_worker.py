@@ -323,6 +323,35 @@ def test_a_bundled_object_refines_on_its_bundled_trials(
     engine.dispose()
 
 
+def test_a_retrain_trains_on_verified_grasps_as_the_active_version_did(
+    trainer_db: TrainerDatabase,
+) -> None:
+    add_labelled_outcomes(trainer_db, 60)
+    trainer_db.enqueue({"verified": {"primitive_repeat": 2}})
+    assert run_once(trainer_db) == 0
+    (v1,) = trainer_db.versions()
+    record = json.loads(read_metadata(v1.onnx)["verified"])
+    assert record["grasps"] > 0 and record["config"]["primitive_repeat"] == 2
+    assert v1.metrics["verified"] == record and v1.metrics["verified_skipped"] is None
+    assert v1.metrics["n_primitives"] == 48  # the metrics are the primitives'
+
+    trainer_db.enqueue()  # nothing said: the active version's recipe
+    assert run_once(trainer_db, sim_tolerance=1.0) == 0
+    v2 = max(trainer_db.versions(), key=lambda v: v.version)
+    again = json.loads(read_metadata(v2.onnx)["verified"])
+    assert again["config"] == record["config"] and again["sha256"] == record["sha256"]
+
+    trainer_db.enqueue({"verified": False})
+    assert run_once(trainer_db, sim_tolerance=1.0) == 0
+    v3 = max(trainer_db.versions(), key=lambda v: v.version)
+    assert "verified" not in read_metadata(v3.onnx) and v3.metrics["verified"] is None
+
+    bad = trainer_db.enqueue({"verified": {"primitive_repeat": 0}})
+    assert run_once(trainer_db) == 1
+    job = trainer_db.job(bad)
+    assert job.status == "failed" and job.error is not None and "primitive_repeat" in job.error
+
+
 def test_a_bad_refine_payload_fails_the_job_for_good(sqlite_database_url: str) -> None:
     db = make_db(sqlite_database_url)
     job_id = db.enqueue({"refine": {"ensemble": "max"}})
