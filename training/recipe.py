@@ -111,12 +111,18 @@ class RefinePlan:
 def refinement_record(onnx: bytes | None) -> dict[str, Any] | None:
     """The refinement a decoder's ONNX metadata records (`training.export`), None when it
     was not refined or its metadata cannot be read."""
+    return _metadata_record(onnx, "refinement")
+
+
+def _metadata_record(onnx: bytes | None, key: str) -> dict[str, Any] | None:
+    """The JSON object under `key` in a decoder's ONNX metadata, None when there is none or
+    the metadata cannot be read."""
     if onnx is None:
         return None
     from training.export import read_metadata
 
     try:
-        text = read_metadata(onnx).get("refinement")
+        text = read_metadata(onnx).get(key)
         record = json.loads(text) if text else None
     except (ValueError, RuntimeError, OSError):
         return None
@@ -203,16 +209,7 @@ def refine_plan(
 def verified_record(onnx: bytes | None) -> dict[str, Any] | None:
     """The verified grasps a decoder's ONNX metadata records (`training.verified`), None
     when it trained on its primitives alone or its metadata cannot be read."""
-    if onnx is None:
-        return None
-    from training.export import read_metadata
-
-    try:
-        text = read_metadata(onnx).get("verified")
-        record = json.loads(text) if text else None
-    except (ValueError, RuntimeError, OSError):
-        return None
-    return record if isinstance(record, dict) else None
+    return _metadata_record(onnx, "verified")
 
 
 def verified_plan(
