@@ -10,9 +10,16 @@ import pytest
 from pydantic import ValidationError
 
 from training.cli import MODELS_DIR
-from training.recipe import config_overrides, refine_plan, refinement_record
+from training.recipe import (
+    config_overrides,
+    refine_plan,
+    refinement_record,
+    verified_plan,
+    verified_record,
+)
 from training.refine import default_refine_config
 from training.train import TrainConfig
+from training.verified import VerifiedConfig
 from training.worker import TrainerSettings
 
 RECORDED: dict[str, Any] = {  # what `training.refine` writes into a refined decoder's metadata
@@ -93,16 +100,32 @@ def test_config_overrides_check_types_of_any_config() -> None:
         config_overrides(TrainConfig, {"beta": float("nan")}, "x")
 
 
-def test_the_shipped_pulley_is_retrained_the_way_it_was_refined() -> None:
-    shipped = refinement_record((MODELS_DIR / "pulley.onnx").read_bytes())
-    assert shipped is not None  # models_onnx/pulley.onnx is refined (README, session 8)
-    plan = refine_plan("auto", shipped, {}, None, seed=0)
-    assert plan is not None and plan.source == "active version"
-    assert plan.config.critic_weight == shipped["critic_weight"] == 0.004
-    assert (plan.ensemble, plan.finger_clearance) == ("min", True)
-    for name in ("bent_pipe", "cinder_block"):  # unrefined: retrained unrefined
-        assert refinement_record((MODELS_DIR / f"{name}.onnx").read_bytes()) is None
+def test_the_shipped_decoders_are_retrained_the_way_they_were_made() -> None:
+    # models_onnx/pulley.onnx (session 8) and bent_pipe.onnx (session 10) are refined.
+    for name in ("pulley", "bent_pipe"):
+        shipped = refinement_record((MODELS_DIR / f"{name}.onnx").read_bytes())
+        assert shipped is not None, name
+        plan = refine_plan("auto", shipped, {}, None, seed=0)
+        assert plan is not None and plan.source == "active version"
+        assert plan.config.critic_weight == shipped["critic_weight"] == 0.004
+        assert (plan.ensemble, plan.finger_clearance) == ("min", True)
+    # Unrefined: retrained unrefined.
+    assert refinement_record((MODELS_DIR / "cinder_block.onnx").read_bytes()) is None
     assert refine_plan("auto", None, {}, None, seed=0) is None
+    # The bent pipe also trained on verified grasps, and a retrain does too (with its seed).
+    record = verified_record((MODELS_DIR / "bent_pipe.onnx").read_bytes())
+    assert record is not None and record["grasps"] > 0
+    config = verified_plan(record, None, seed=4)
+    assert config is not None and config.primitive_repeat == 6 and config.seed == 4
+    assert verified_plan(record, False, seed=4) is None
+    assert verified_plan(None, None, seed=4) is None
+    assert verified_plan(None, {"max_grasps": 10}, seed=4) == VerifiedConfig(max_grasps=10, seed=4)
+    for name in ("pulley", "cinder_block"):
+        assert verified_record((MODELS_DIR / f"{name}.onnx").read_bytes()) is None
+    with pytest.raises(ValueError, match="unknown verified field 'repeat'"):
+        verified_plan(record, {"repeat": 2}, seed=0)
+    with pytest.raises(ValueError, match="true, false or an object"):
+        verified_plan(record, "yes", seed=0)
 
 
 def test_a_mined_refinement_is_retrained_with_its_rounds() -> None:
