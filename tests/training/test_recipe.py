@@ -101,27 +101,29 @@ def test_config_overrides_check_types_of_any_config() -> None:
 
 
 def test_the_shipped_decoders_are_retrained_the_way_they_were_made() -> None:
-    # models_onnx/pulley.onnx (session 8) and bent_pipe.onnx (session 10) are refined.
-    for name in ("pulley", "bent_pipe"):
+    # models_onnx/pulley.onnx (session 8), bent_pipe.onnx and cinder_block.onnx (session 10)
+    # are refined.
+    for name in ("pulley", "bent_pipe", "cinder_block"):
         shipped = refinement_record((MODELS_DIR / f"{name}.onnx").read_bytes())
         assert shipped is not None, name
         plan = refine_plan("auto", shipped, {}, None, seed=0)
         assert plan is not None and plan.source == "active version"
         assert plan.config.critic_weight == shipped["critic_weight"] == 0.004
         assert (plan.ensemble, plan.finger_clearance) == ("min", True)
-    # Unrefined: retrained unrefined.
-    assert refinement_record((MODELS_DIR / "cinder_block.onnx").read_bytes()) is None
-    assert refine_plan("auto", None, {}, None, seed=0) is None
-    # The bent pipe also trained on verified grasps, and a retrain does too (with its seed).
+    assert refine_plan("auto", None, {}, None, seed=0) is None  # unrefined: retrained so
+    # The bent pipe and the cinder block also trained on verified grasps, and a retrain does
+    # too (with its own seed); the pulley on its primitives alone.
+    for name in ("bent_pipe", "cinder_block"):
+        found = verified_record((MODELS_DIR / f"{name}.onnx").read_bytes())
+        assert found is not None and found["grasps"] > 0, name
     record = verified_record((MODELS_DIR / "bent_pipe.onnx").read_bytes())
-    assert record is not None and record["grasps"] > 0
+    assert record is not None
     config = verified_plan(record, None, seed=4)
     assert config is not None and config.primitive_repeat == 6 and config.seed == 4
     assert verified_plan(record, False, seed=4) is None
     assert verified_plan(None, None, seed=4) is None
     assert verified_plan(None, {"max_grasps": 10}, seed=4) == VerifiedConfig(max_grasps=10, seed=4)
-    for name in ("pulley", "cinder_block"):
-        assert verified_record((MODELS_DIR / f"{name}.onnx").read_bytes()) is None
+    assert verified_record((MODELS_DIR / "pulley.onnx").read_bytes()) is None
     with pytest.raises(ValueError, match="unknown verified field 'repeat'"):
         verified_plan(record, {"repeat": 2}, seed=0)
     with pytest.raises(ValueError, match="true, false or an object"):
