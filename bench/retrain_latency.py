@@ -15,11 +15,13 @@ or when its training job ends without activating it (the gates refused it: the J
 says why). Target: the retrain under 60 s here.
 
 `--demo` measures the retrain of a demo object as `make run` has it instead: the database
-starts with the demo objects and their committed models (the pulley's decoder is refined,
-so its retrain refines too, `training.recipe`), and only the retrain round runs.
+starts with the demo objects and their committed models (the decoders are refined, and the
+bent pipe's and the cinder block's trained on verified grasps, so their retrains do the same,
+`training.recipe`), and only the retrain round runs.
 
 Prints one JSON line: {"object", "primitives", "primitives_source", "demo",
 "first_version_s" (null with --demo), "retrain_s", "retrain_train_s", "refined",
+"verified_grasps" (null when it trained on its primitives alone), "pos_err_m", "ori_err_deg",
 "activated", "reasons"}.
 """
 
@@ -231,6 +233,9 @@ def main() -> int:
                 "retrain_s": round(second["seconds"], 2),
                 "retrain_train_s": metrics.get("train_seconds"),
                 "refined": metrics.get("refined"),
+                "verified_grasps": (metrics.get("verified") or {}).get("grasps"),
+                "pos_err_m": metrics.get("pos_err_m"),
+                "ori_err_deg": metrics.get("ori_err_deg"),
                 "activated": second["activated"],
                 "reasons": second["reasons"],
             }
