@@ -963,7 +963,9 @@ class Trainer:
         config = self._train_config(job, data.active_onnx)
         plan = self._refine_plan(job, data.active_onnx, config.seed)
         verified_config = self._verified_plan(job, data.active_onnx, config.seed)
-        trials = self._labelled(job, data) if plan or verified_config else None
+        trials = (
+            self._labelled(job, data) if plan is not None or verified_config is not None else None
+        )
         verified, verified_skipped = None, None
         if verified_config is not None and trials is not None:
             verified, verified_skipped = self._verified(data, trials, verified_config)
