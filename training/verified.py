@@ -36,9 +36,10 @@ VERIFIED_TYPE = "verified"
 @dataclass(frozen=True)
 class VerifiedConfig:
     primitive_repeat: int = 6
-    """Measured with 933 verified bent-pipe grasps (`train --verified-trials`, then
-    `evaluate --samples 600 --seed 7`): the primitives once in the rows 3.94 mm and
-    1.39 deg, three times 3.44 mm, six times 2.26 mm and 0.90 deg (README)."""
+    """Measured with 933 verified bent-pipe grasps (README, "Verified grasps"): with 6
+    steps an epoch, the primitives three times in the rows reconstruct at 3.94 mm and
+    1.39 deg, six times at 3.12 mm and 1.05 deg; with 12 steps, three times 3.44 mm, six
+    times 2.26 mm and 0.90 deg, with the same raw share (70.5 and 70.2 %)."""
     min_distance_m: float = 0.005
     min_angle_deg: float = 5.0
     max_grasps: int = 1500
