@@ -180,11 +180,15 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
                 active[0].metrics["quick_sim_success_share"], 4
             )
             # The evaluator fit on the calibration outcomes ranks the measured grasps (or,
-            # if the fit was refused, the report says they were not ranked).
+            # if the fit was refused, the report says they were not ranked). The measured
+            # grasps' own outcomes may already have made the trainer fit a later one (it
+            # refits every 60 outcomes here): that one serves then.
             evaluators = client.models(obj.id, kind="evaluator").models
             serving = [m.version for m in evaluators if m.serving]
             if report["evaluator_version"] is not None:
-                assert serving == [report["evaluator_version"]] and report["ranked"] is True
+                assert report["ranked"] is True and len(serving) == 1
+                assert serving[0] >= report["evaluator_version"]
+                assert report["evaluator_version"] in [m.version for m in evaluators]
                 assert evaluators[-1].metrics["outcome_count"] >= 60
             else:
                 assert report["ranked"] is False and not serving
