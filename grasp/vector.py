@@ -156,3 +156,24 @@ def pre_grasp_positions(
 
 def spread_degrees(grasp: Grasp) -> float:
     return math.degrees(grasp.spread)
+
+
+def near_copies(
+    a: ArrayLike, b: ArrayLike, *, min_distance_m: float, min_angle_deg: float
+) -> NDArray[np.bool_]:
+    """`(len(a), len(b))`: which canonical grasps of `a` are near-copies of which of `b`:
+    positions closer than `min_distance_m`, orientations within `min_angle_deg`
+    (`2 acos |<q1, q2>|`) and spreads within `min_angle_deg` of each other. The service's
+    ranking passes over near-copies of better grasps (`service.ranking`), and training
+    keeps no verified grasp that is one of a primitive (`training.verified`)."""
+    from scipy.spatial.distance import cdist
+
+    x = np.asarray(a, dtype=np.float64).reshape(-1, 8)
+    y = np.asarray(b, dtype=np.float64).reshape(-1, 8)
+    cos_half = math.cos(math.radians(min_angle_deg) / 2.0)
+    near: NDArray[np.bool_] = (
+        (cdist(x[:, :3], y[:, :3], "sqeuclidean") < min_distance_m * min_distance_m)
+        & (np.abs(x[:, 3:7] @ y[:, 3:7].T) > cos_half)
+        & (np.abs(x[:, 7, None] - y[None, :, 7]) < math.radians(min_angle_deg))
+    )
+    return near

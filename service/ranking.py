@@ -35,10 +35,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.distance import cdist
 
 from grasp.finger_clearance import CLEARANCE_CAP_M, POINTS_PER_FINGER, point_coefficients
 from grasp.gripper import PRE_GRASP_DISTANCE_M
+from grasp.vector import near_copies
 from service.pipeline import APPROACH_MATRIX, OUTER_LEFT, OUTER_RIGHT, ROTATION_COEFFICIENTS
 
 FloatArray = NDArray[np.float64]
@@ -185,22 +185,17 @@ def _greedy_distinct(
     operations, and a pick one `|=` (a numpy call per row or per pick costs more than the
     whole block)."""
     total = ranked.shape[0]
-    position = np.ascontiguousarray(ranked[:, :3])
-    q = np.ascontiguousarray(ranked[:, 3:7])
-    spread = ranked[:, 7]
-    min_distance2 = min_distance_m * min_distance_m
-    cos_half = math.cos(math.radians(min_angle_deg) / 2.0)
-    max_spread = math.radians(min_angle_deg)
     marked = 0  # bit i: row i is a near-copy of a taken row (a taken row marks itself too)
     taken: list[int] = []
     start = 0
     while start < total and len(taken) < n:
         wanted = max(MIN_BLOCK_ROWS, 2 * (n - len(taken)))
         stop = min(total, start + max(1, min(wanted, NEAR_BLOCK_ENTRIES // (total - start))))
-        near = (
-            (cdist(position[start:stop], position[start:], "sqeuclidean") < min_distance2)
-            & (np.abs(q[start:stop] @ q[start:].T) > cos_half)
-            & (np.abs(spread[start:stop, None] - spread[None, start:]) < max_spread)
+        near = near_copies(
+            ranked[start:stop],
+            ranked[start:],
+            min_distance_m=min_distance_m,
+            min_angle_deg=min_angle_deg,
         )
         packed = np.packbits(near, axis=1, bitorder="little")
         width, rows = packed.shape[1], packed.tobytes()

@@ -282,12 +282,22 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _labelled_files(paths: Sequence[Path], object_id: str) -> LabelledSet:
+    """The labelled trials of `paths`, combined; `CommandError` names a bad file."""
+    from training.outcomes import LabelledSetError, combine, load_labelled_csv
+
+    try:
+        parts = [load_labelled_csv(path) for path in paths]
+    except LabelledSetError as exc:
+        raise CommandError(str(exc)) from exc
+    return combine(parts, source=object_id) if len(parts) > 1 else parts[0]
+
+
 def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
     """The object and the labelled trials of `--critic-trials`, checked before training:
     a file a critic cannot be fitted on fails in seconds, not after training."""
     from grasp.objects import UnknownObjectError, load_asset
     from training.evaluator import EvaluatorError, check_trainable, default_evaluator_config
-    from training.outcomes import LabelledSetError, combine, load_labelled_csv
 
     try:
         obj = load_asset(args.object)
@@ -296,11 +306,7 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
             f"--critic-trials: refinement needs the geometry of {args.object!r}, a bundled "
             f"asset ({exc})"
         ) from None
-    try:
-        parts = [load_labelled_csv(path) for path in args.critic_trials]
-    except LabelledSetError as exc:
-        raise CommandError(str(exc)) from exc
-    trials = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    trials = _labelled_files(args.critic_trials, args.object)
     try:
         check_trainable(trials, default_evaluator_config())
     except EvaluatorError as exc:
@@ -312,7 +318,6 @@ def _verified(
     args: argparse.Namespace, primitives: PrimitiveSet, seed: int
 ) -> VerifiedGrasps | None:
     """The verified grasps of `--verified-trials`, None without that option."""
-    from training.outcomes import LabelledSetError, combine, load_labelled_csv
     from training.verified import VerifiedConfig, verified_grasps
 
     options = {"--primitive-repeat": args.primitive_repeat, "--max-verified": args.max_verified}
@@ -321,11 +326,7 @@ def _verified(
         if given:
             raise CommandError(f"{', '.join(given)} need --verified-trials")
         return None
-    try:
-        parts = [load_labelled_csv(path) for path in args.verified_trials]
-    except LabelledSetError as exc:
-        raise CommandError(str(exc)) from exc
-    trials = combine(parts, source=args.object) if len(parts) > 1 else parts[0]
+    trials = _labelled_files(args.verified_trials, args.object)
     config = replace(
         VerifiedConfig(seed=seed),
         **{

@@ -20,13 +20,13 @@ Pure numpy: no torch here.
 from __future__ import annotations
 
 import hashlib
-import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
 
 from grasp.primitives import PrimitiveSet
+from grasp.vector import near_copies
 from training.outcomes import LabelledSet
 
 VERIFIED_TYPE = "verified"
@@ -103,9 +103,6 @@ def verified_grasps(
     config = check_verified_config(config or VerifiedConfig())
     ok = np.flatnonzero(trials.success)
     order = ok[np.random.default_rng(config.seed).permutation(ok.size)]
-    cos_half = math.cos(math.radians(config.min_angle_deg) / 2.0)
-    max_spread = math.radians(config.min_angle_deg)
-    distance2 = config.min_distance_m**2
     # Per stable pose, its primitives then the grasps kept so far, in a buffer sized for all.
     buffers: dict[int, np.ndarray] = {}
     counts: dict[int, int] = {}
@@ -121,12 +118,10 @@ def verified_grasps(
             break
         g = trials.grasps[i]
         pose = int(trials.stable_poses[i])
-        near = buffers[pose][: counts[pose]]
-        if np.any(
-            (np.sum((near[:, :3] - g[:3]) ** 2, axis=1) < distance2)
-            & (np.abs(near[:, 3:7] @ g[3:7]) > cos_half)
-            & (np.abs(near[:, 7] - g[7]) < max_spread)
-        ):
+        kept = buffers[pose][: counts[pose]]
+        if near_copies(
+            g, kept, min_distance_m=config.min_distance_m, min_angle_deg=config.min_angle_deg
+        ).any():
             continue
         chosen.append(int(i))
         buffers[pose][counts[pose]] = g
