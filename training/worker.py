@@ -832,8 +832,6 @@ class Trainer:
 
         labelled, bundled = trials.labelled, trials.bundled
         counts = trials.describe()
-        if bundled:
-            counts += f" and {bundled} bundled trials"
         needed = self.settings.refine_min_outcomes
         if len(labelled) < needed:
             return result, f"{counts}; refining needs {needed}"

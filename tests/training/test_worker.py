@@ -320,6 +320,15 @@ def test_a_bundled_object_refines_on_its_bundled_trials(
     assert critic["bundled_trials"] == len(expected) and critic["stored_outcomes"] == 0
     assert critic["trials"] == len(expected)
     assert critic["source"] == "database outcomes and bundled trials"
+    # With more trials needed than it has, the version says so, counting each kind once.
+    with db.sessions.begin() as session:
+        enqueue_job(session, "train", "pulley", {"train_config": SHORT_TRAINING, "refine": True})
+    assert run_once(db, refine_min_outcomes=10**6, sim_tolerance=1.0) == 0
+    with db.sessions() as session:
+        latest = max(list_versions(session, "pulley"), key=lambda v: v.version)
+    assert latest.metrics["refine_skipped"] == (
+        f"0 stored outcomes and {len(expected)} bundled trials; refining needs 1000000"
+    )
     engine.dispose()
 
 
