@@ -303,9 +303,13 @@ and the finger points the evaluator holds."""
 SPREAD_SCALE_RAD = math.pi / 2
 DISTANCE_EPS_M = 1e-6
 QUATERNION_EPS = 1e-9
-AGREEMENT = 1e-5
+AGREEMENT = 5e-5
 """Largest score difference accepted between the rewritten graph and the evaluator's own,
-on probe grasps of every table plane (`serving_scorer`)."""
+on probe grasps of every table plane (`serving_scorer`). Both are float32 and sum the same
+terms in another order, so mid-range scores of a steep evaluator differ by rounding: the
+shipped evaluators' worst probe differences are 1e-6 (pulley), 4.4e-6 (bent pipe) and
+1.5e-5 (cinder block, session 11; its session-10 evaluator 8.4e-6), all on the tilted
+table, where the planes' terms are largest. A wrong rewrite differs by orders more."""
 ACTIVATION_OPS = {"relu": "Relu", "tanh": "Tanh"}
 INPUTS_AFTER = 23
 """Columns of the rewritten graph's first product: `q (x) q` (16), position (3), spread,

@@ -14,6 +14,7 @@ import pytest
 
 from grasp import quaternion as quat
 from service.ranking import (
+    AGREEMENT,
     NEAR_BLOCK_ENTRIES,
     ServedEvaluator,
     check_evaluator,
@@ -381,7 +382,7 @@ def test_the_served_evaluator_computes_the_finger_clearances_as_the_exported_one
     grasps = random_grasps(600, 4)
     grasps[:, :3] *= 1.5
     got, expected = served(grasps, plane), evaluator_scorer(session)(grasps, plane)
-    np.testing.assert_allclose(got, expected, atol=1e-5)
+    np.testing.assert_allclose(got, expected, atol=AGREEMENT)
     assert np.ptp(expected) > 0.5
 
     # Without the planes in its metadata the rewrite cannot compute them: served as exported.
@@ -393,3 +394,27 @@ def test_the_served_evaluator_computes_the_finger_clearances_as_the_exported_one
     scorer, note = serving_scorer(stripped, new_session(stripped), new_session, [plane])
     assert not isinstance(scorer, ServedEvaluator) and note is not None and "hull_planes" in note
     np.testing.assert_allclose(scorer(grasps, plane), expected, atol=1e-6)
+
+
+def test_a_rewrite_that_scores_otherwise_is_not_served() -> None:
+    # The agreement check is loose enough for float32 rounding (AGREEMENT) and still
+    # catches a rewritten graph whose largest weight is 0.1 % off.
+    onnx_bytes = EVALUATOR_ONNX.with_name("cinder_block.evaluator.onnx").read_bytes()
+    session = new_session(onnx_bytes)
+    plane = np.array([0.0, 0.0, 1.0, 0.04])
+
+    def skewed_session(graph: bytes) -> ort.InferenceSession:
+        model = onnx.load_from_string(graph)
+        weights = [t for t in model.graph.initializer if t.data_type == onnx.TensorProto.FLOAT]
+        largest = max(weights, key=lambda t: math.prod(t.dims))
+        values = onnx.numpy_helper.to_array(largest) * np.float32(1.001)
+        largest.CopyFrom(onnx.numpy_helper.from_array(values, largest.name))
+        return new_session(model.SerializeToString())
+
+    scorer, note = serving_scorer(onnx_bytes, session, skewed_session, [plane])
+    assert not isinstance(scorer, ServedEvaluator)
+    assert note is not None and "differ from the evaluator's" in note
+    grasps = random_grasps(64, 5)
+    np.testing.assert_array_equal(scorer(grasps, plane), evaluator_scorer(session)(grasps, plane))
+    served, note = serving_scorer(onnx_bytes, session, new_session, [plane])
+    assert isinstance(served, ServedEvaluator) and note is None
