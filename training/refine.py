@@ -262,9 +262,9 @@ def _refine(
     for parameter in critic.parameters():
         parameter.requires_grad_(False)
     # The rows it was trained on: the primitives, and its verified grasps beside them.
-    rows_set = training_rows(primitives, result.verified)
-    grasps = torch.tensor(normalizer.grasps_to_model(rows_set.grasps), dtype=torch.float32)
-    prim_planes = torch.tensor(normalizer.planes_to_model(rows_set.planes), dtype=torch.float32)
+    trained_on = training_rows(primitives, result.verified)
+    grasps = torch.tensor(normalizer.grasps_to_model(trained_on.grasps), dtype=torch.float32)
+    row_planes = torch.tensor(normalizer.planes_to_model(trained_on.planes), dtype=torch.float32)
     physical_planes = torch.tensor(planes, dtype=torch.float32)
     model_planes = torch.tensor(normalizer.planes_to_model(planes), dtype=torch.float32)
     latent = result.model_args.latent_size
@@ -292,7 +292,7 @@ def _refine(
         model.train()
         rows = torch.randint(0, grasps.shape[0], (config.primitive_batch,), generator=generator)
         noise = torch.randn(config.primitive_batch, latent, generator=generator)
-        pred, mean, logvar = model(grasps[rows], prim_planes[rows], noise)
+        pred, mean, logvar = model(grasps[rows], row_planes[rows], noise)
         _, reconstruction, kl = hgg_loss(pred, grasps[rows], mean, logvar, beta)
 
         which = torch.randint(0, planes.shape[0], (config.prior_batch,), generator=generator)
