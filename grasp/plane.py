@@ -43,14 +43,17 @@ def normalize_planes(planes: ArrayLike) -> FloatArray:
         raise PlaneError(f"table planes must be (N, 4), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise PlaneError("table plane has a NaN or infinite value")
-    # The norm of a scaled-down normal: a normal of 1e300 has a norm, not an overflow.
+    # Divide by the largest normal component first: the scaled normal's norm lies in
+    # [1, sqrt 3], so neither it nor the unit normal can overflow, even where the normal's
+    # own norm (up to sqrt 3 x 1.8e308) is not a float.
     scale = np.max(np.abs(arr[:, :3]), axis=1, keepdims=True)
     safe = np.where(scale > 0.0, scale, 1.0)
-    norm = np.linalg.norm(arr[:, :3] / safe, axis=1, keepdims=True) * scale
-    if np.any(norm < 1e-9):
-        raise PlaneError("table plane normal (a, b, c) is zero")
-    with np.errstate(over="ignore"):
-        out = (arr / safe) / (norm / safe)
+    with np.errstate(over="ignore"):  # d / |n| may overflow (refused below); |n| may not
+        scaled = arr / safe
+        scaled_norm = np.linalg.norm(scaled[:, :3], axis=1, keepdims=True)
+        if np.any(scaled_norm * scale < 1e-9):  # an infinite norm is not a zero one
+            raise PlaneError("table plane normal (a, b, c) is zero")
+        out = scaled / scaled_norm
     if not np.all(np.isfinite(out)):
         raise PlaneError("table plane offset d is too large for its normal (|d| / |n| overflows)")
     return np.asarray(out, dtype=np.float64)

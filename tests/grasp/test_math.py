@@ -122,6 +122,13 @@ def test_a_huge_normal_is_scaled_not_overflowed() -> None:
     # all zeros and a later check raised outside the request's validation (a 500).
     np.testing.assert_allclose(normalize_plane([1e308, 1e308, 0.0, 0.0]),
                                [2**-0.5, 2**-0.5, 0.0, 0.0])  # fmt: skip
+    # Nearer the float limit the norm itself (1.41 x 1.7e308) overflowed: found by a longer
+    # schemathesis run after the fix above, the same 500.
+    np.testing.assert_allclose(normalize_plane([1.7e308, 1.7e308, 0.0, 0.0]),
+                               [2**-0.5, 2**-0.5, 0.0, 0.0])  # fmt: skip
+    np.testing.assert_allclose(normalize_plane([1.7e308] * 4), [3**-0.5] * 4)
+    np.testing.assert_allclose(normalize_plane([-1.7e308, 0.0, 1.7e308, -1.0]),
+                               [-(2**-0.5), 0.0, 2**-0.5, 0.0], atol=1e-300)  # fmt: skip
     np.testing.assert_allclose(normalize_plane([0.0, 0.0, -2.0, 0.03]), [0.0, 0.0, -1.0, 0.015])
 
 

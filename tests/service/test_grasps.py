@@ -77,6 +77,14 @@ def test_a_table_plane_is_normalised_and_matched_to_its_stable_pose(api: TestCli
     assert by_index["grasps"] == body["grasps"]
 
 
+def test_a_table_plane_at_the_float_limit_is_normalised_not_a_500(api: TestClient) -> None:
+    # Schemathesis: the norm of (1.7e308, 1.7e308, 0) overflowed, the plane became zeros and
+    # matching it against the stable poses raised outside the request's checks.
+    response = api.post(PULLEY, json={"table_plane": [1.7e308, 1.7e308, 0.0, 0.0], "n": 2})
+    assert response.status_code == 200, response.text
+    np.testing.assert_allclose(response.json()["table_plane"], [2**-0.5, 2**-0.5, 0.0, 0.0])
+
+
 def test_a_tilted_table_is_not_a_stable_pose_but_is_served(api: TestClient) -> None:
     tilted = [0.0, math.sin(0.3), math.cos(0.3), 0.02]
     body = api.post(PULLEY, json={"table_plane": tilted, "n": 8, "seed": 2}).json()
