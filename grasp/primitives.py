@@ -268,14 +268,22 @@ def primitives_from_arrays(
     for i in np.flatnonzero(bad_theta):
         problems.append((label[i], f"theta {theta[i]:.4f} rad outside [0, pi/2]"))
 
-    n_norm = np.linalg.norm(arr[:, 8:11], axis=1)
+    # Plane normals off unit by more than the tolerance are rescaled (design.md section 3),
+    # through the largest component first as `grasp.plane.normalize_planes` does: the norm
+    # of a normal near the float limit overflows.
+    with np.errstate(over="ignore", invalid="ignore"):
+        n_scale = np.max(np.abs(arr[:, 8:11]), axis=1, keepdims=True)
+        scaled = arr[:, 8:12] / np.where(n_scale > 0.0, n_scale, 1.0)
+        scaled_norm = np.linalg.norm(scaled[:, :3], axis=1, keepdims=True)
+        n_norm = (scaled_norm * n_scale)[:, 0]
+        unit = scaled / np.where(scaled_norm > 0.0, scaled_norm, 1.0)
     for i in np.flatnonzero(ok & (n_norm < 1e-9)):
         problems.append((label[i], "table plane normal (a, b, c) is zero"))
-    # Plane normals off unit by more than the tolerance are rescaled (design.md section 3).
-    plane_ok = ok & (n_norm >= 1e-9)
-    planes = np.where(
-        plane_ok[:, None], arr[:, 8:12] / np.where(n_norm > 0, n_norm, 1.0)[:, None], 0
-    )
+    huge = ok & (n_norm >= 1e-9) & ~np.isfinite(unit).all(axis=1)
+    for i in np.flatnonzero(huge):
+        problems.append((label[i], "table plane offset d is too large for its normal"))
+    plane_ok = ok & (n_norm >= 1e-9) & ~huge
+    planes = np.where(plane_ok[:, None], unit, 0.0)
 
     for i in np.flatnonzero(poses < 0):
         problems.append((label[i], f"stable_pose {poses[i]} is negative"))

@@ -121,6 +121,26 @@ def test_zero_plane_normal(tmp_path: Path, rows_factory: Callable[..., Rows]) ->
         load_primitives(_csv(tmp_path, rows))
 
 
+def test_plane_normals_near_the_float_limit_are_scaled_not_zeroed(
+    tmp_path: Path, rows_factory: Callable[..., Rows]
+) -> None:
+    # The norm of (1.7e308, 1.7e308, 0) is no float: dividing by it made the plane zeros.
+    rows = [list(r) for r in rows_factory(40)]
+    for row in rows:
+        row[8:12] = [1.7e308, 1.7e308, 0.0, 0.0]
+    data = load_primitives(_csv(tmp_path, rows))
+    np.testing.assert_allclose(data.planes, [[2**-0.5, 2**-0.5, 0.0, 0.0]] * 40)
+
+
+def test_an_offset_too_large_for_its_normal_names_its_line(
+    tmp_path: Path, rows_factory: Callable[..., Rows]
+) -> None:
+    rows = [list(r) for r in rows_factory(40)]
+    rows[8][8:12] = [1e-5, 0.0, 0.0, 1e308]
+    with pytest.raises(DatasetError, match=r"line 10: table plane offset d is too large"):
+        load_primitives(_csv(tmp_path, rows))
+
+
 def test_plane_inconsistent_with_its_stable_pose(
     tmp_path: Path, rows_factory: Callable[..., Rows]
 ) -> None:
