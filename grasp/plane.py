@@ -43,20 +43,29 @@ def normalize_planes(planes: ArrayLike) -> FloatArray:
         raise PlaneError(f"table planes must be (N, 4), got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         raise PlaneError("table plane has a NaN or infinite value")
-    # Divide by the largest normal component first: the scaled normal's norm lies in
-    # [1, sqrt 3], so neither it nor the unit normal can overflow, even where the normal's
-    # own norm (up to sqrt 3 x 1.8e308) is not a float.
-    scale = np.max(np.abs(arr[:, :3]), axis=1, keepdims=True)
-    safe = np.where(scale > 0.0, scale, 1.0)
-    with np.errstate(over="ignore"):  # d / |n| may overflow (refused below); |n| may not
-        scaled = arr / safe
-        scaled_norm = np.linalg.norm(scaled[:, :3], axis=1, keepdims=True)
-        if np.any(scaled_norm * scale < 1e-9):  # an infinite norm is not a zero one
-            raise PlaneError("table plane normal (a, b, c) is zero")
-        out = scaled / scaled_norm
+    out, norm = unit_planes(arr)
+    if np.any(norm < 1e-9):
+        raise PlaneError("table plane normal (a, b, c) is zero")
     if not np.all(np.isfinite(out)):
         raise PlaneError("table plane offset d is too large for its normal (|d| / |n| overflows)")
     return np.asarray(out, dtype=np.float64)
+
+
+def unit_planes(planes: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """`(N, 4)` finite planes divided by their normals' norms, and those norms `(N,)`, with
+    no checks (a zero normal leaves its row as it is; an offset too large for its normal
+    gives an infinite row).
+
+    The normal is first divided by its largest component: that scaled normal's norm lies in
+    [1, sqrt 3], so neither it nor the unit normal can overflow, even where the normal's own
+    norm (up to sqrt 3 x 1.8e308, returned as inf) is not a float."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        scale = np.max(np.abs(planes[:, :3]), axis=1, keepdims=True)
+        scaled = planes / np.where(scale > 0.0, scale, 1.0)
+        scaled_norm = np.linalg.norm(scaled[:, :3], axis=1, keepdims=True)
+        unit = scaled / np.where(scaled_norm > 0.0, scaled_norm, 1.0)
+        norm = (scaled_norm * scale)[:, 0]
+    return unit, norm
 
 
 def signed_distance(plane: ArrayLike, points: ArrayLike) -> FloatArray:

@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 from grasp import quaternion as quat
 from grasp.gripper import SPREAD_RANGE_RAD
 from grasp.objects import ObjectModel
-from grasp.plane import planes_close
+from grasp.plane import planes_close, unit_planes
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS, POSITION_LIMIT_M, SPREAD_TOLERANCE_RAD
 
 FloatArray = NDArray[np.float64]
@@ -268,15 +268,8 @@ def primitives_from_arrays(
     for i in np.flatnonzero(bad_theta):
         problems.append((label[i], f"theta {theta[i]:.4f} rad outside [0, pi/2]"))
 
-    # Plane normals off unit by more than the tolerance are rescaled (design.md section 3),
-    # through the largest component first as `grasp.plane.normalize_planes` does: the norm
-    # of a normal near the float limit overflows.
-    with np.errstate(over="ignore", invalid="ignore"):
-        n_scale = np.max(np.abs(arr[:, 8:11]), axis=1, keepdims=True)
-        scaled = arr[:, 8:12] / np.where(n_scale > 0.0, n_scale, 1.0)
-        scaled_norm = np.linalg.norm(scaled[:, :3], axis=1, keepdims=True)
-        n_norm = (scaled_norm * n_scale)[:, 0]
-        unit = scaled / np.where(scaled_norm > 0.0, scaled_norm, 1.0)
+    # Plane normals off unit by more than the tolerance are rescaled (design.md section 3).
+    unit, n_norm = unit_planes(np.where(finite.all(axis=1, keepdims=True), arr[:, 8:12], 0.0))
     for i in np.flatnonzero(ok & (n_norm < 1e-9)):
         problems.append((label[i], "table plane normal (a, b, c) is zero"))
     huge = ok & (n_norm >= 1e-9) & ~np.isfinite(unit).all(axis=1)
