@@ -9,6 +9,7 @@ attribute that pytest 9 no longer has.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -29,8 +30,17 @@ from service.app import create_app
 from service.settings import Settings
 from tests.service.factories import add_decoder, add_object
 
-EXAMPLES = {GenerationMode.POSITIVE: 30, GenerationMode.NEGATIVE: 20}
-"""Examples per operation and mode."""
+SCALE = float(os.environ.get("HGG_SCHEMATHESIS_SCALE", "1"))
+"""A longer campaign on demand: `HGG_SCHEMATHESIS_SCALE=60` runs 1,800 valid and 1,200 invalid
+examples per operation (about 5 min on two cores; a run of 2,000 and 1,500 took 5.4 min
+and found the table plane at the float limit that
+`test_a_table_plane_at_the_float_limit_is_normalised_not_a_500` now covers)."""
+
+EXAMPLES = {
+    GenerationMode.POSITIVE: max(1, round(30 * SCALE)),
+    GenerationMode.NEGATIVE: max(1, round(20 * SCALE)),
+}
+"""Examples per operation and mode (30 and 20 in the suite)."""
 
 EXCLUDED_CHECKS = {
     GenerationMode.POSITIVE: [positive_data_acceptance],
@@ -43,7 +53,7 @@ Authorization header (so "missing header" cases are not missing), and unknown qu
 parameters are ignored, as HTTP APIs commonly do. Every other check stays: no 5xx, and
 documented status codes, content types, headers and bodies, for valid and invalid input."""
 
-TIME_CAP_S = 120.0
+TIME_CAP_S = 120.0 * max(1.0, SCALE)
 """Stop starting new operations after this long (the suite's budget), and say so."""
 
 
