@@ -32,9 +32,8 @@ from tests.service.factories import add_decoder, add_object
 
 SCALE = float(os.environ.get("HGG_SCHEMATHESIS_SCALE", "1"))
 """A longer campaign on demand: `HGG_SCHEMATHESIS_SCALE=60` runs 1,800 valid and 1,200 invalid
-examples per operation (about 5 min on two cores; a run of 2,000 and 1,500 took 5.4 min
-and found the table plane at the float limit that
-`test_a_table_plane_at_the_float_limit_is_normalised_not_a_500` now covers)."""
+examples per operation (4.6 min here; a run of 2,000 and 1,500 found the table plane at the
+float limit that `test_a_table_plane_at_the_float_limit_is_normalised_not_a_500` covers)."""
 
 EXAMPLES = {
     GenerationMode.POSITIVE: max(1, round(30 * SCALE)),
