@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.models import Role
 from service.auth import AuthState, Principal, require
-from service.errors import UnsupportedMediaType
+from service.errors import PayloadTooLarge, UnsupportedMediaType
 from service.metrics import Metrics
 from service.registry import ModelRegistry
 from service.sampler import SamplerConfig
@@ -164,12 +164,20 @@ def invalid_body(exc: ValidationError) -> RequestValidationError:
     )
 
 
-async def json_body(request: Request, model: type[Body]) -> Body:
+async def json_body(request: Request, model: type[Body], max_bytes: int | None = None) -> Body:
     """The request's JSON body as `model`, checked as FastAPI checks a declared body (after
-    the 415 of `require_json`); for routes that parse it themselves."""
+    the 415 of `require_json`); for routes that parse it themselves. A body over `max_bytes`
+    is a 413 before it is parsed (validating a megabyte of extra keys costs about 0.5 s)."""
     await require_json(request)
+    raw = await request.body()
+    if max_bytes is not None and len(raw) > max_bytes:
+        raise PayloadTooLarge(
+            f"the request body is {len(raw)} bytes; this operation takes at most {max_bytes}",
+            field="body",
+            max_bytes=max_bytes,
+        )
     try:
-        return model.model_validate_json(await request.body())
+        return model.model_validate_json(raw)
     except ValidationError as exc:
         raise invalid_body(exc) from None
 

@@ -34,6 +34,11 @@ log = logging.getLogger(__name__)
 PROBLEM_JSON = "application/problem+json"
 PROBLEM_TYPE_PREFIX = "/problems/"
 
+MAX_LISTED_ERRORS = 50
+"""Schema violations an `invalid-input` document lists at most (`errors_total` counts them
+all): a 0.9 MB upload of 10,000 bad primitives has 60,000, which listed in full made a
+7.5 MB answer."""
+
 
 class ServiceError(Exception):
     """An error a client can act on. Subclasses fix `status`, `slug` and `title`."""
@@ -132,7 +137,10 @@ class NoActiveModel(ServiceError):
 
 class PayloadTooLarge(ServiceError):
     status, slug, title = 413, "payload-too-large", "Payload too large"
-    description = "The request body is larger than the service accepts (HGG_MAX_UPLOAD_BYTES)."
+    description = (
+        "The request body is larger than the service accepts (HGG_MAX_UPLOAD_BYTES, or the "
+        "operation's own limit)."
+    )
 
 
 class UnsupportedMediaType(ServiceError):
@@ -211,7 +219,7 @@ def _validation_problem(exc: RequestValidationError) -> ServiceError:
             reason = err.get("ctx", {}).get("error", "")
             return MalformedJSON(f"request body is not valid JSON: {reason}".rstrip(": "))
     listed = []
-    for err in errors:
+    for err in errors[:MAX_LISTED_ERRORS]:
         loc = tuple(err.get("loc", ()))
         listed.append(
             {
@@ -224,9 +232,12 @@ def _validation_problem(exc: RequestValidationError) -> ServiceError:
     if not listed:
         return InvalidInput("the request is invalid")
     first = listed[0]
-    more = f" (and {len(listed) - 1} more)" if len(listed) > 1 else ""
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
     return InvalidInput(
-        f"{first['field']}: {first['message']}{more}", field=first["field"], errors=listed
+        f"{first['field']}: {first['message']}{more}",
+        field=first["field"],
+        errors=listed,
+        errors_total=len(errors),
     )
 
 

@@ -17,6 +17,8 @@ MAX_GRASPS_PER_REQUEST = 1024
 MAX_PRIMITIVES_PER_REQUEST = 10_000
 MAX_SEED_COUNT = 5_000
 MAX_PAGE_SIZE = 500
+MAX_SAMPLE_REQUEST_BYTES = 16 * 1024
+"""A sampling request body is a few hundred bytes; a larger one is refused (413) unparsed."""
 DEFAULT_PAGE_SIZE = 100
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -48,7 +50,10 @@ class Problem(BaseModel):
     field: str | None = Field(None, description="the request field at fault, when there is one")
     instance: str | None = Field(None, description="the request path")
     errors: list[dict[str, Any]] | None = Field(
-        None, description="every schema violation, for `invalid-input`"
+        None, description="the schema violations, for `invalid-input` (the first 50)"
+    )
+    errors_total: int | None = Field(
+        None, description="how many schema violations there were, for `invalid-input`"
     )
 
 

@@ -34,6 +34,7 @@ from service.errors import (
 from service.registry import LoadedModel
 from service.sampler import SampleResult, resolve_table, sample
 from service.schemas import (
+    MAX_SAMPLE_REQUEST_BYTES,
     GraspRecord,
     GraspRecordList,
     QueueState,
@@ -113,7 +114,7 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     # path stays on the event loop and off the database: the registry holds the model and
     # the object's planes.
     await authorize(request, Role.CELL.value)
-    body = await json_body(request, SampleRequest)
+    body = await json_body(request, SampleRequest, MAX_SAMPLE_REQUEST_BYTES)
     service = service_of(request)
     db, config, metrics = service.database, service.sampler_config, service.metrics
     model = service.registry.get(object_id)

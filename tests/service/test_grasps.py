@@ -16,6 +16,7 @@ from db.queue import claim_candidates, complete_candidate
 from grasp import quaternion as quat
 from grasp.clearance import clears_table
 from grasp.gripper import PRE_GRASP_DISTANCE_M
+from service.schemas import MAX_SAMPLE_REQUEST_BYTES
 from tests.service.factories import add_object, assert_problem, pulley_model, row_counts
 
 PULLEY = "/objects/pulley/grasps"
@@ -136,6 +137,26 @@ def test_bad_sample_requests_are_problems_that_name_the_field(
         assert_problem(response, status, field)
         validating = payload.replace("{", '{"validate": true, ', 1)
         assert_problem(api.post(PULLEY, content=validating, headers=headers), status)
+    assert row_counts(pulley_db) == before
+
+
+def test_a_sampling_body_over_its_limit_is_a_413_unparsed(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    before = row_counts(pulley_db)
+    padded = '{"stable_pose": 0, "n": 4' + " " * MAX_SAMPLE_REQUEST_BYTES + "}"
+    headers = {"Content-Type": "application/json"}
+    body = assert_problem(api.post(PULLEY, content=padded, headers=headers), 413, "body")
+    assert body["max_bytes"] == MAX_SAMPLE_REQUEST_BYTES
+    assert str(MAX_SAMPLE_REQUEST_BYTES) in body["detail"]
+    # 100,000 extra keys: refused on size, not validated (which took 0.5 s of the event
+    # loop and listed every key in the answer).
+    extra = "".join(f', "k{i}": {i}' for i in range(100_000))
+    flood = api.post(PULLEY, content='{"stable_pose": 0' + extra + "}", headers=headers)
+    assert_problem(flood, 413, "body")
+    # Just under the limit is parsed as usual.
+    fits = '{"stable_pose": 0, "n": 4' + " " * (MAX_SAMPLE_REQUEST_BYTES - 40) + "}"
+    assert api.post(PULLEY, content=fits, headers=headers).status_code == 200
     assert row_counts(pulley_db) == before
 
 

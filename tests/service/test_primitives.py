@@ -12,6 +12,7 @@ from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
 from db.queue import claim_jobs, complete_job
+from service.errors import MAX_LISTED_ERRORS
 from tests.service.factories import assert_problem, pulley_planes, row_counts, synthetic_primitives
 
 
@@ -127,6 +128,21 @@ def test_bad_primitives_are_rejected_whole(api: TestClient, pulley_db: Engine) -
         api.post("/objects/pulley/primitives", content=b"{}", headers={"Content-Type": "text/csv"}),
         415,
     )
+    assert row_counts(pulley_db) == before
+
+
+def test_an_upload_with_thousands_of_violations_lists_the_first_and_counts_them_all(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    before = row_counts(pulley_db)
+    items = [{"position": "x", "quaternion": "y", "spread": "z", "stable_pose": "w"}] * 2000
+    response = api.post("/objects/pulley/primitives", json={"primitives": items})
+    body = assert_problem(response, 422, "primitives[0].position")
+    assert body["errors_total"] == 8000
+    assert len(body["errors"]) == MAX_LISTED_ERRORS
+    assert body["errors"][1]["field"] == "primitives[0].quaternion"
+    assert "(and 7999 more)" in body["detail"]
+    assert len(response.content) < 20_000  # not the 8,000 listed
     assert row_counts(pulley_db) == before
 
 
