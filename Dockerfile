@@ -1,5 +1,5 @@
 # One Dockerfile, three targets (docker-compose.yml builds them):
-#   web     builds the viewer bundle (service/web -> service/web/dist)
+#   web     builds the viewer bundle and copies Swagger UI for /docs (service/web -> service/web/dist)
 #   api     `python -m service`: base dependencies only, no torch or MuJoCo (design.md 2)
 #   worker  `python -m sim_worker --workers N` and `python -m training worker`: + [sim,train]
 # Every process needs only HGG_DATABASE_URL (design.md 10); nothing is kept in the container.
@@ -8,7 +8,9 @@
 FROM node:20-slim AS web
 WORKDIR /web
 COPY service/web/package.json service/web/package-lock.json ./
-RUN npm ci --no-audit --no-fund
+# No install scripts, as `make web`: esbuild's binary ships in its optional dependency, and
+# swagger-ui-dist's telemetry dependency (@scarf/scarf) only phones home in one.
+RUN npm ci --ignore-scripts --no-audit --no-fund
 COPY service/web/ ./
 RUN npm run build
 

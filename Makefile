@@ -53,7 +53,8 @@ assets: install
 	$(PY) assets/build.py
 
 # The web viewer: three.js from the npm registry (lock file), bundled with esbuild into
-# service/web/dist/, which the API serves at /. Chromium is for the browser test.
+# service/web/dist/, which the API serves at /; Swagger UI (swagger-ui-dist) copied beside
+# it for the API's /docs, which so needs no CDN. Chromium is for the browser tests.
 WEB := service/web
 WEB_SOURCES := $(wildcard $(WEB)/src/*.ts $(WEB)/src/*.css) $(WEB)/index.html \
 	$(WEB)/build.mjs $(WEB)/tsconfig.json

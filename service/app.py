@@ -31,6 +31,7 @@ from service.limits import BodyLimitMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import ModelRegistry
 from service.routes import (
+    docs,
     grasps,
     health,
     jobs,
@@ -105,6 +106,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description=API_DESCRIPTION,
         version=_package_version(),
         lifespan=lifespan,
+        # `/docs` is `service.routes.docs` (Swagger UI served from here, not a CDN); no
+        # ReDoc page, which would load from one.
+        docs_url=None,
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.metrics = metrics
@@ -121,7 +126,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)
-    for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer):
+    for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer, docs):
         app.include_router(module.router)
     # Outermost last: metrics see every response, 413s of the body limit included.
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)

@@ -40,6 +40,9 @@ CHROMIUM_FLAGS = (
     # WebGL without a GPU: ANGLE on SwiftShader (CPU).
     "--use-angle=swiftshader",
     "--enable-unsafe-swiftshader",
+    # No host name resolves: a page may load only from the service (a loopback IP), as on a
+    # cell network without internet; a script or stylesheet from a CDN fails in the test.
+    "--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1, EXCLUDE localhost",
 )
 WINDOW_PX = (1400, 860)
 REPO_ROOT = Path(__file__).resolve().parents[2]

@@ -1,5 +1,6 @@
 // Builds the viewer into dist/: index.html, viewer/app.js and viewer/app.css (with source
-// maps). `service/routes/viewer.py` serves dist/ at / and /viewer/.
+// maps), and Swagger UI's bundle and stylesheet into dist/docs/. `service/routes/viewer.py`
+// serves dist/ at / and /viewer/, `service/routes/docs.py` dist/docs/ at /docs/static/.
 import { copyFile, mkdir, rm } from "node:fs/promises";
 import { dirname, join } from "node:path";
 import { fileURLToPath } from "node:url";
@@ -23,4 +24,14 @@ await build({
   logLevel: "warning",
 });
 await copyFile(join(here, "index.html"), join(out, "index.html"));
+// The API's docs page (service/routes/docs.py) serves Swagger UI from here, not a CDN.
+const swagger = join(here, "node_modules", "swagger-ui-dist");
+await mkdir(join(out, "docs"), { recursive: true });
+for (const [from, to] of [
+  ["swagger-ui-bundle.js", "swagger-ui-bundle.js"],
+  ["swagger-ui.css", "swagger-ui.css"],
+  ["LICENSE", "LICENSE.txt"],
+]) {
+  await copyFile(join(swagger, from), join(out, "docs", to));
+}
 console.log(`viewer built in ${out}`);

@@ -178,6 +178,44 @@ def test_page_and_bundle_are_served_with_their_content_types(service: LiveServic
         assert dims["pre_grasp_distance_m"] == gripper.PRE_GRASP_DISTANCE_M
 
 
+def test_the_api_docs_page_renders_every_operation_without_internet(
+    browser: Any, service: LiveService
+) -> None:
+    """`/docs` is Swagger UI from this service (`service.routes.docs`): the browser resolves
+    no host name (`CHROMIUM_FLAGS`), so a page that needed a CDN would stay blank."""
+    with httpx.Client(base_url=service.base_url, timeout=10.0) as http:
+        html = http.get("/docs")
+        assert html.status_code == 200 and "cdn." not in html.text
+        for name, kind in (
+            ("swagger-ui-bundle.js", "text/javascript"),
+            ("swagger-ui.css", "text/css"),
+        ):
+            asset = http.get(f"/docs/static/{name}")
+            assert asset.status_code == 200 and asset.headers["content-type"].startswith(kind)
+        for name in ("index.html", "..%2F..%2Froutes%2Fdocs.py", "nothing.js"):
+            assert http.get(f"/docs/static/{name}").status_code == 404, name
+        assert http.get("/redoc").status_code == 404  # ReDoc would need a CDN
+        spec = http.get("/openapi.json").json()
+    operations = sum(len(methods) for methods in spec["paths"].values())
+    console_errors(browser)
+    browser.get(f"{service.base_url}/docs")
+    shown = wait_until(
+        browser,
+        lambda d: d.execute_script("return document.querySelectorAll('.opblock').length")
+        >= operations and d.execute_script("return document.querySelectorAll('.opblock').length"),
+        PAGE_TIMEOUT_S,
+        f"Swagger UI to list the {operations} operations",
+    )
+    assert shown == operations
+    summaries = browser.execute_script(
+        "return [...document.querySelectorAll('.opblock-summary-path')]"
+        ".map(e => e.getAttribute('data-path'))"
+    )
+    assert "/objects/{object_id}/grasps" in summaries
+    _artifact(browser, "docs.png")
+    assert console_errors(browser) == []
+
+
 def test_an_unbuilt_viewer_answers_with_a_problem_that_says_what_to_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -197,6 +235,30 @@ def test_an_unbuilt_viewer_answers_with_a_problem_that_says_what_to_run(
             assert response.status_code == 503, path
             assert response.headers["content-type"] == "application/problem+json"
             assert "make web" in response.json()["detail"]
+
+
+def test_an_unbuilt_docs_page_falls_back_to_the_cdn_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service import errors
+    from service.routes import docs
+
+    monkeypatch.setattr(docs, "DOCS_DIST", tmp_path / "dist" / "docs")
+    monkeypatch.setattr(docs, "_warned", [])
+    app = FastAPI(docs_url=None, redoc_url=None)
+    errors.install(app)
+    app.include_router(docs.router)
+    with TestClient(app) as client, caplog.at_level("WARNING", logger=docs.__name__):
+        page = client.get("/docs")
+        assert page.status_code == 200
+        assert f"{docs.CDN}/swagger-ui-bundle.js" in page.text
+        assert client.get("/docs").status_code == 200
+        assert client.get("/docs/static/swagger-ui.css").status_code == 404
+    warnings = [r.getMessage() for r in caplog.records if r.name == docs.__name__]
+    assert len(warnings) == 1 and "make web" in warnings[0]  # once, not on every request
 
 
 # ------------------------------------------------------------------------- in a browser
