@@ -116,12 +116,29 @@ def gauge(name: str, documentation: str, labels: list[str]) -> GaugeMetricFamily
 
 
 class MetricsMiddleware:
-    """Counts every HTTP request and times it, labelled by the matched route's template."""
+    """Counts every HTTP request and times it, labelled by the matched route's template.
+
+    FastAPI's routes say which one matched (`scope["route"]`); a plain Starlette route, such
+    as FastAPI's own `/openapi.json`, does not, and is labelled by its path when that is one
+    of the app's fixed paths. Anything else is `unmatched` (404s of unknown paths)."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
         self.metrics = metrics
         self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+        self._fixed_paths: frozenset[str] | None = None
+
+    def _fixed_path(self, scope: Scope) -> str | None:
+        """`scope`'s path when the app has a plain route of exactly that path."""
+        if self._fixed_paths is None:
+            routes = getattr(scope.get("app"), "routes", ())
+            self._fixed_paths = frozenset(
+                path
+                for r in routes
+                if isinstance(path := getattr(r, "path", None), str) and "{" not in path
+            )
+        path = scope.get("path")
+        return path if path in self._fixed_paths else None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -140,7 +157,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_watch)
         finally:
             route: Any = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
+            template = getattr(route, "path", None) or self._fixed_path(scope) or "unmatched"
             key = (str(scope.get("method", "")), template, status)
             children = self._children.get(key)
             if children is None:  # `labels()` costs a few microseconds: look it up once

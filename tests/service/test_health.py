@@ -73,6 +73,19 @@ def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -
     assert metric(text, "hgg_database_up") == 1
 
 
+def test_metrics_label_the_openapi_document_by_its_path_and_unknown_paths_unmatched(
+    api: TestClient,
+) -> None:
+    assert api.get("/openapi.json").status_code == 200
+    assert api.get("/no/such/path").status_code == 404
+    assert api.get("/objects/no-such-object").status_code == 404
+    text = api.get("/metrics").text
+    requests = "hgg_http_requests_total"
+    assert metric(text, requests, method="GET", route="/openapi.json", status="200") == 1
+    assert metric(text, requests, method="GET", route="unmatched", status="404") == 1
+    assert metric(text, requests, method="GET", route="/objects/{object_id}", status="404") == 1
+
+
 def test_problem_types_are_documented(api: TestClient) -> None:
     body = api.get("/problems/unknown-stable-pose").json()
     assert body == {
