@@ -9,6 +9,7 @@ that build still has a docs page: it falls back to the CDN, and says so in its l
 
 from __future__ import annotations
 
+import functools
 import logging
 
 from fastapi import APIRouter, Request
@@ -35,20 +36,21 @@ STATIC_FILES = {
 CDN = "https://cdn.jsdelivr.net/npm/swagger-ui-dist@5"
 """FastAPI's default source of the same files, used only when they are not built here."""
 
-_warned: list[bool] = []
+@functools.cache
+def _warn_unbuilt() -> None:
+    """Say once that `/docs` needs the CDN here."""
+    log.warning(
+        "the docs page's Swagger UI is not built (%s is missing): /docs loads it from %s, "
+        "which needs internet; run `make web`",
+        DOCS_DIST,
+        CDN,
+    )
 
 
 def _asset_url(name: str) -> str:
     if (DOCS_DIST / name).is_file():
         return f"/docs/static/{name}"
-    if not _warned:
-        _warned.append(True)
-        log.warning(
-            "the docs page's Swagger UI is not built (%s is missing): /docs loads it from %s, "
-            "which needs internet; run `make web`",
-            DOCS_DIST / name,
-            CDN,
-        )
+    _warn_unbuilt()
     return f"{CDN}/{name}"
 
 

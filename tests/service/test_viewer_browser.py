@@ -247,7 +247,7 @@ def test_an_unbuilt_docs_page_falls_back_to_the_cdn_and_says_so(
     from service.routes import docs
 
     monkeypatch.setattr(docs, "DOCS_DIST", tmp_path / "dist" / "docs")
-    monkeypatch.setattr(docs, "_warned", [])
+    docs._warn_unbuilt.cache_clear()
     app = FastAPI(docs_url=None, redoc_url=None)
     errors.install(app)
     app.include_router(docs.router)
