@@ -210,11 +210,15 @@ def asset_names(root: Path = OBJECTS_DIR) -> list[str]:
 
 
 def load_asset(name: str, root: Path = OBJECTS_DIR) -> ObjectModel:
-    """Load a bundled object by name; `UnknownObjectError` names the known ones."""
+    """Load a bundled object by name; `UnknownObjectError` names the known ones.
+
+    Only the names `asset_names` lists are bundled objects: a path (`/tmp/x`, `../x`) never
+    reaches the file system, whatever it points to."""
+    known = asset_names(root)
+    if name not in known:
+        listed = ", ".join(known) or "none"
+        raise UnknownObjectError(f"unknown object {name!r} (bundled objects: {listed})")
     folder = root / name
-    if not (folder / "object.json").is_file():
-        known = ", ".join(asset_names(root)) or "none"
-        raise UnknownObjectError(f"unknown object {name!r} (bundled objects: {known})")
     import trimesh  # local: heavy import
 
     metadata = json.loads((folder / "object.json").read_text())

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import io
+import os
+import shutil
 import struct
+import tempfile
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +16,7 @@ import trimesh
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
-from grasp.objects import load_asset
+from grasp.objects import OBJECTS_DIR, load_asset
 from tests.service.factories import assert_problem, row_counts
 
 
@@ -51,6 +55,30 @@ def test_register_a_bundled_asset_and_read_it_back(
                             headers={"Content-Type": "text/plain"}), 415, "Content-Type")
     assert row_counts(engine) == before
     assert_problem(api.get("/objects/nothing"), 404, "object_id")
+
+
+def test_an_asset_is_a_bundled_name_never_a_path(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    """A folder laid out like a bundled asset, named by an absolute or a relative path, is
+    not registered (it used to be, and a folder holding only `object.json` was a 500)."""
+    source = OBJECTS_DIR / "pulley"
+    tmp_path = Path(tempfile.mkdtemp(prefix="a", dir="/tmp"))  # short: names are <= 64
+    copy = tmp_path / "evil"
+    copy.mkdir()
+    for name in ("object.json", "mesh.stl", "hulls.npz"):
+        (copy / name).write_bytes((source / name).read_bytes())
+    partial = tmp_path / "partial"
+    partial.mkdir()
+    (partial / "object.json").write_bytes((source / "object.json").read_bytes())
+    api = make_client()
+    before = row_counts(engine)
+    relative = os.path.relpath(copy, OBJECTS_DIR)
+    for asset in (str(copy), relative, str(partial), "../objects/pulley", "pulley/", "."):
+        problem = assert_problem(api.post("/objects", json={"asset": asset, "id": "evil"}), 404)
+        assert problem["field"] == "asset" and "pulley" in problem["detail"], problem
+    assert row_counts(engine) == before
+    shutil.rmtree(tmp_path)
 
 
 def test_list_objects_a_page_at_a_time(make_client: Callable[..., TestClient]) -> None:
