@@ -12,7 +12,7 @@ from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
 from db.queue import add_candidates
 from grasp.vector import approach_vectors, pre_grasp_positions
 from service.errors import InvalidInput, UnknownGrasp
-from service.pagination import decode_cursor, encode_cursor
+from service.pagination import decode_cursor, encode_cursor, invalid_cursor
 from service.sampler import SampleResult
 from service.schemas import GraspRecord, OutcomeOut
 
@@ -83,11 +83,13 @@ def list_records(
             raise InvalidInput(f"unknown status {status!r}", field="status")
         query = query.where(Candidate.status == status)
     if cursor is not None:
-        created, after = decode_cursor(cursor, (str, str))
+        created, after = decode_cursor(cursor, f"grasps:{object_id}", (str, str))
         try:
             created_at = datetime.fromisoformat(created)
         except ValueError:
-            raise InvalidInput("cursor is not one this service returned", field="cursor") from None
+            created_at = None
+        if created_at is None or created_at.tzinfo is None:  # ours are UTC, with the offset
+            raise invalid_cursor()
         query = query.where(
             sa.or_(
                 Candidate.created_at > created_at,
@@ -105,6 +107,8 @@ def list_records(
         outcomes = {o.candidate_id: o for o in session.scalars(found)}
     page = [record(r, outcomes.get(r.id)) for r in rows]
     next_cursor = (
-        encode_cursor(rows[-1].created_at.isoformat(), rows[-1].id) if more and rows else None
+        encode_cursor(f"grasps:{object_id}", rows[-1].created_at.isoformat(), rows[-1].id)
+        if more and rows
+        else None
     )
     return page, next_cursor

@@ -123,14 +123,14 @@ def list_objects(
 ) -> tuple[list[ObjectOut], str | None]:
     query = sa.select(ObjectRecord).options(*_HEAVY_COLUMNS).order_by(ObjectRecord.id)
     if cursor is not None:
-        (after,) = decode_cursor(cursor, (str,))
+        (after,) = decode_cursor(cursor, "objects", (str,))
         query = query.where(ObjectRecord.id > after)
     rows = list(session.scalars(query.limit(limit + 1)))
     more = len(rows) > limit
     rows = rows[:limit]
     active = active_versions(session, [r.id for r in rows])
     page = [object_out(r, active.get(r.id)) for r in rows]
-    return page, encode_cursor(rows[-1].id) if more and rows else None
+    return page, encode_cursor("objects", rows[-1].id) if more and rows else None
 
 
 def planes_of(row: ObjectRecord) -> dict[int, FloatArray]:
@@ -349,12 +349,15 @@ def list_primitives(
 ) -> tuple[list[PrimitiveOut], str | None]:
     query = sa.select(Primitive).where(Primitive.object_id == object_id).order_by(Primitive.id)
     if cursor is not None:
-        (after,) = decode_cursor(cursor, (int,))
+        (after,) = decode_cursor(cursor, f"primitives:{object_id}", (int,))
         query = query.where(Primitive.id > after)
     rows = list(session.scalars(query.limit(limit + 1)))
     more = len(rows) > limit
     rows = rows[:limit]
-    return [primitive_out(r) for r in rows], encode_cursor(rows[-1].id) if more and rows else None
+    next_cursor = (
+        encode_cursor(f"primitives:{object_id}", rows[-1].id) if more and rows else None
+    )
+    return [primitive_out(r) for r in rows], next_cursor
 
 
 def read_primitives_csv(path: Path) -> list[PrimitiveIn]:

@@ -14,29 +14,55 @@ from typing import Any
 
 from service.errors import InvalidInput
 
+INT64 = (-(1 << 63), (1 << 63) - 1)
+"""Integer keys are row ids, which both databases hold in 64 bits: a larger one in a cursor
+is no cursor of ours (SQLite's driver would raise OverflowError on it)."""
 
-def encode_cursor(*key: Any) -> str:
-    raw = json.dumps(list(key), separators=(",", ":")).encode()
+
+def encode_cursor(listing: str, *key: Any) -> str:
+    """A cursor of `listing` (`"objects"`, `"primitives:pulley"`: the listing and its
+    object) positioned after the row whose sort key is `key`."""
+    raw = json.dumps([listing, *key], separators=(",", ":")).encode()
     return base64.urlsafe_b64encode(raw).rstrip(b"=").decode()
 
 
-def decode_cursor(cursor: str, types: tuple[type, ...]) -> tuple[Any, ...]:
+def _is_key(value: Any, kind: type) -> bool:
+    if isinstance(value, bool) or not isinstance(value, kind):
+        return False
+    return not isinstance(value, int) or INT64[0] <= value <= INT64[1]
+
+
+def decode_cursor(cursor: str, listing: str, types: tuple[type, ...]) -> tuple[Any, ...]:
     """The key in `cursor`, checked against `types`; `InvalidInput` names `cursor` if it is
-    not one this service made."""
+    not one this service made for `listing` (another object's or another listing's cursor
+    would page through the wrong rows without an error)."""
     try:
         padded = cursor + "=" * (-len(cursor) % 4)
-        key = json.loads(base64.urlsafe_b64decode(padded.encode()))
+        decoded = json.loads(base64.urlsafe_b64decode(padded.encode()))
     except (binascii.Error, ValueError, UnicodeDecodeError):
-        key = None
-    if not (
-        isinstance(key, list)
-        and len(key) == len(types)
-        and all(
-            isinstance(v, t) and not isinstance(v, bool) for v, t in zip(key, types, strict=True)
-        )
+        decoded = None
+    if isinstance(decoded, list) and decoded and decoded[0] != listing and isinstance(
+        decoded[0], str
     ):
         raise InvalidInput(
-            "cursor is not one this service returned: pass next_cursor back unchanged",
+            f"cursor belongs to another listing ({decoded[0]!r}, not {listing!r}): pass "
+            "this listing's next_cursor back unchanged",
             field="cursor",
         )
+    key = decoded[1:] if isinstance(decoded, list) else None
+    if not (
+        key is not None
+        and len(key) == len(types)
+        and all(_is_key(v, t) for v, t in zip(key, types, strict=True))
+    ):
+        raise invalid_cursor()
     return tuple(key)
+
+
+def invalid_cursor() -> InvalidInput:
+    """The error for a cursor this service did not make (also for a key `decode_cursor`
+    passed that its listing cannot use)."""
+    return InvalidInput(
+        "cursor is not one this service returned: pass next_cursor back unchanged",
+        field="cursor",
+    )

@@ -16,6 +16,7 @@ from db.queue import claim_candidates, complete_candidate
 from grasp import quaternion as quat
 from grasp.clearance import clears_table
 from grasp.gripper import PRE_GRASP_DISTANCE_M
+from service.pagination import encode_cursor
 from service.schemas import MAX_SAMPLE_REQUEST_BYTES
 from tests.service.factories import add_object, assert_problem, pulley_model, row_counts
 
@@ -247,4 +248,15 @@ def test_grasp_lookups_that_fail(api: TestClient) -> None:
     assert_problem(api.get("/grasps/no-such-grasp"), 404, "grasp_id")
     assert_problem(api.get("/objects/pulley/grasps", params={"status": "lost"}), 422, "status")
     assert_problem(api.get("/objects/pulley/grasps", params={"cursor": "garbage"}), 422, "cursor")
+    # Cursors that decode but are not ours: each was a 500 before it was checked.
+    for forged in (
+        encode_cursor("grasps:pulley", "2026-01-01", "x"),  # no UTC offset
+        encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", 10**30),
+        encode_cursor("primitives:pulley", 10**40),  # another listing's, and too large
+        encode_cursor("grasps:bent_pipe", "2026-01-01T00:00:00+00:00", "x"),  # another object's
+    ):
+        problem = assert_problem(
+            api.get("/objects/pulley/grasps", params={"cursor": forged}), 422, "cursor"
+        )
+        assert "next_cursor" in problem["detail"]
     assert_problem(api.get("/objects/nothing/grasps"), 404, "object_id")

@@ -13,6 +13,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.queue import claim_jobs, complete_job
 from service.errors import MAX_LISTED_ERRORS
+from service.pagination import decode_cursor, encode_cursor
 from tests.service.factories import assert_problem, pulley_planes, row_counts, synthetic_primitives
 
 
@@ -57,6 +58,15 @@ def test_primitives_are_stored_with_one_pending_training_job(
     ).json()
     stored = listed["primitives"] + rest["primitives"]
     assert len(stored) == 8 and rest["next_cursor"] is None
+    for elsewhere in ("primitives:cinder_block", "objects"):  # another listing's cursor
+        forged = encode_cursor(
+            elsewhere, decode_cursor(listed["next_cursor"], "primitives:pulley", (int,))[0]
+        )
+        assert_problem(
+            api.get("/objects/pulley/primitives", params={"cursor": forged}), 422, "cursor"
+        )
+    huge = encode_cursor("primitives:pulley", 10**30)  # a SQLite OverflowError, was a 500
+    assert_problem(api.get("/objects/pulley/primitives", params={"cursor": huge}), 422, "cursor")
     first = stored[0]
     np.testing.assert_allclose(first["position"], items[0]["position"])
     assert first["source"] == "api" and first["grasp_type"] == items[0]["grasp_type"]
