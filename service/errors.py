@@ -135,6 +135,15 @@ class NoActiveModel(ServiceError):
     )
 
 
+class ModelUnloadable(ServiceError):
+    status, slug, title = 409, "model-unloadable", "Model cannot be served"
+    description = (
+        "That model version does not load in this service (its ONNX bytes, inputs or "
+        "metadata are not what the service serves), so it was not activated; the active "
+        "version is unchanged."
+    )
+
+
 class PayloadTooLarge(ServiceError):
     status, slug, title = 413, "payload-too-large", "Payload too large"
     description = (

@@ -337,6 +337,13 @@ class ModelRegistry:
             return False
         return all(key in self._models for key in self._failed)
 
+    def failure(
+        self, object_id: str, kind: str = ModelKind.DECODER.value
+    ) -> tuple[int, str] | None:
+        """`(version, error)` of the object's active version if it failed to load."""
+        failed = self._failed.get((object_id, kind))
+        return (failed[0], failed[2]) if failed is not None else None
+
     def failures(self) -> dict[str, str]:
         return {
             f"{obj}/{kind} v{version}": error
@@ -433,6 +440,24 @@ class ModelRegistry:
         if report.loaded or report.dropped:
             self._models = new_models  # one assignment: readers see the old or the new map
         return report
+
+    def try_load(self, object_id: str, kind: str, version: int) -> None:
+        """Load a stored version as a refresh would, and throw it away: `ModelLoadError`
+        says why it cannot serve (so that it is never made the active one)."""
+        with self._read() as session:
+            sha256 = session.scalar(
+                sa.select(ModelVersion.sha256).where(
+                    ModelVersion.object_id == object_id,
+                    ModelVersion.kind == kind,
+                    ModelVersion.version == version,
+                )
+            )
+        if sha256 is None:
+            raise ModelLoadError(f"{object_id} has no {kind} version {version}")
+        loaded = self.get(object_id, kind)
+        if loaded is not None and (loaded.version, loaded.sha256) == (version, sha256):
+            return  # it serves already
+        self._load(ActiveRow(object_id, kind, version, sha256))
 
     def _load(self, row: ActiveRow) -> LoadedModel:
         with self._read() as session:

@@ -31,7 +31,7 @@ from service.errors import (
     NoActiveModel,
     problem_responses,
 )
-from service.registry import LoadedModel
+from service.registry import LoadedModel, ModelRegistry
 from service.sampler import SampleResult, resolve_table, sample
 from service.schemas import (
     MAX_SAMPLE_REQUEST_BYTES,
@@ -46,11 +46,20 @@ router = APIRouter(tags=["grasps"])
 EVALUATOR = ModelKind.EVALUATOR.value
 
 
-def _missing_model(db: Database, object_id: str) -> NoActiveModel:
+def _missing_model(db: Database, registry: ModelRegistry, object_id: str) -> NoActiveModel:
     """The error for an object the registry does not serve (raises `UnknownObject` when
     there is no such object at all)."""
     with db.read() as session:
         catalog.get_object(session, object_id)
+    failed = registry.failure(object_id)
+    if failed is not None:
+        version, error = failed
+        return NoActiveModel(
+            f"object {object_id!r}: its active decoder, version {version}, does not load in "
+            f"this service ({error}); activate another version "
+            f"(GET /objects/{object_id}/models)",
+            field="object_id",
+        )
     return NoActiveModel(
         f"object {object_id!r} has no active decoder yet: add primitives "
         f"(POST /objects/{object_id}/primitives) or seed them, wait for the training job, "
@@ -119,7 +128,7 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     db, config, metrics = service.database, service.sampler_config, service.metrics
     model = service.registry.get(object_id)
     if model is None:
-        raise await run_in_threadpool(_missing_model, db, object_id)
+        raise await run_in_threadpool(_missing_model, db, service.registry, object_id)
     if body.n > service.settings.max_grasps:
         raise InvalidInput(
             f"n is {body.n}; this service returns at most {service.settings.max_grasps} "

@@ -12,8 +12,8 @@ from db.model_versions import UnknownModelVersionError, activate, list_versions
 from db.models import ModelVersion
 from service import catalog
 from service.deps import CellRole, DatabaseDep, ObjectIdPath, OperatorRole, RegistryDep
-from service.errors import AUTH_PROBLEMS, UnknownModelVersion, problem_responses
-from service.registry import ModelRegistry
+from service.errors import AUTH_PROBLEMS, ModelUnloadable, UnknownModelVersion, problem_responses
+from service.registry import ModelLoadError, ModelRegistry
 from service.schemas import ModelList, ModelOut
 
 router = APIRouter(tags=["models"])
@@ -60,7 +60,7 @@ def list_models(
 @router.post(
     "/objects/{object_id}/models/{version}/activate",
     response_model=ModelOut,
-    responses=problem_responses(*AUTH_PROBLEMS, 404, 422),
+    responses=problem_responses(*AUTH_PROBLEMS, 404, 409, 422),
 )
 def activate_model(
     object_id: ObjectIdPath,
@@ -70,9 +70,23 @@ def activate_model(
     registry: RegistryDep,
     kind: ModelKindQuery = "decoder",
 ) -> ModelOut:
-    """Make a version the active one (roll forward or back); this process swaps at once."""
-    with db.write() as session:
+    """Make a version the active one (roll forward or back); this process swaps at once.
+
+    A version this service cannot load (corrupt or foreign ONNX bytes) is refused with a
+    409 before anything changes: activating it would leave this replica serving the old
+    version and every replica started later serving none."""
+    with db.read() as session:
         catalog.get_object(session, object_id)
+        known = {r.version for r in list_versions(session, object_id, kind)}
+    if version in known:
+        try:
+            registry.try_load(object_id, kind, version)
+        except ModelLoadError as exc:
+            raise ModelUnloadable(
+                f"{object_id} {kind} version {version} cannot be served: {exc}",
+                field="version",
+            ) from None
+    with db.write() as session:
         try:
             row = activate(session, object_id, kind, version)
         except UnknownModelVersionError as exc:

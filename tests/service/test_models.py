@@ -14,7 +14,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.model_versions import activate
 from service.registry import ModelRegistry
-from tests.service.factories import add_decoder, assert_problem
+from tests.service.factories import add_decoder, assert_problem, row_counts
 
 PULLEY = "/objects/pulley/grasps"
 REQUEST = {"stable_pose": 0, "n": 8, "seed": 5}
@@ -76,18 +76,40 @@ def test_requests_during_swaps_all_succeed(
     assert {v for _, v in results} == {1, 2}
 
 
-def test_a_version_that_fails_to_load_leaves_the_old_one_serving(
+def test_a_version_that_does_not_load_is_not_activated(
     api: TestClient, pulley_db: Engine
 ) -> None:
     broken = add_decoder(pulley_db, b"this is not an onnx graph", activate=False)
-    response = api.post(f"/objects/pulley/models/{broken}/activate")
-    assert response.status_code == 200
-    assert response.json()["active"] is True and response.json()["serving"] is False
+    before = row_counts(pulley_db)
+    problem = assert_problem(api.post(f"/objects/pulley/models/{broken}/activate"), 409, "version")
+    assert problem["type"].endswith("/model-unloadable") and "cannot load the graph" in problem[
+        "detail"
+    ]
+    listed = {m["version"]: m for m in api.get("/objects/pulley/models").json()["models"]}
+    assert listed[1]["active"] and listed[1]["serving"] and not listed[broken]["active"]
+    assert row_counts(pulley_db) == before
+    assert api.post(PULLEY, json=REQUEST).json()["model_version"] == 1
+    assert api.post("/objects/pulley/models/2/activate").json()["serving"]
+
+
+def test_an_active_version_that_fails_to_load_leaves_the_old_one_serving(
+    api: TestClient, pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """Made active behind the API's back (an older service, or bytes this replica's
+    onnxruntime cannot read): the replica that served keeps serving, a new one says why."""
+    broken = add_decoder(pulley_db, b"this is not an onnx graph", activate=False)
+    with session_factory(pulley_db).begin() as session:
+        activate(session, "pulley", "decoder", broken)
+    registry: ModelRegistry = api.app.state.registry  # type: ignore[attr-defined]
+    registry.refresh()
     assert api.post(PULLEY, json=REQUEST).json()["model_version"] == 1
     ready = api.get("/readyz")
     assert ready.status_code == 200 and ready.json()["models"] == {"pulley": 1}
-    registry: ModelRegistry = api.app.state.registry  # type: ignore[attr-defined]
     assert "cannot load the graph" in next(iter(registry.failures().values()))
+
+    fresh = make_client()
+    problem = assert_problem(fresh.post(PULLEY, json=REQUEST), 409, "object_id")
+    assert f"version {broken}, does not load" in problem["detail"], problem
     # Fixing it (activating a good version) clears the failure.
     assert api.post("/objects/pulley/models/2/activate").json()["serving"]
     assert registry.failures() == {}
