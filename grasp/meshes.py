@@ -39,6 +39,13 @@ BarrettHand-sized gripper cannot hold anything smaller or larger."""
 UNIT_SCALES_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 """`units_hint` values and the factor that turns them into metres."""
 
+MAX_MESH_FACES = 20_000
+"""Meshes with more triangles are refused before any work: preparing one grows faster than
+linearly with its tessellation (this machine, one core: a torus of 20,000 faces prepares,
+CoACD included, in 7.3 s; a puck of 16,384 in 4.9 s, of 65,536 in 162 s, most of it in
+trimesh's stable-pose graph). A part needs no more for grasping: the simulator collides with
+at most 16 convex pieces of at most 128 vertices each."""
+
 MIN_VOLUME_FRACTION = 1e-5
 """A mesh whose volume is below this fraction of the cube on its largest side is treated as
 flat or degenerate (a 0.1 m sheet thinner than 1 micrometre; a 5 mm rod 0.5 m long passes)."""
@@ -56,6 +63,10 @@ quasi-static model also finds 'poses' on a few facets of a tessellated curve (a 
 standing on the rims of its two socket mouths, really two points: about 2.4 deg of margin);
 they fall over in simulation under contact softness alone, so they are dropped. Edges that
 only rock the object onto a neighbouring facet of the same curved bottom do not count."""
+
+SUPPORT_EDGE_BLOCK = 256
+"""Support polygon edges tested against every support point at once (a block's array is
+this many times the support points)."""
 
 SAME_POSE_ANGLE_RAD = np.radians(10.0)
 """Resting faces whose normals are this close are one pose: neighbouring facets of a curved
@@ -118,6 +129,7 @@ def prepare_object(
     properties: dict[str, Any] | None = None,
     max_hulls: int = 16,
     units_hint: str | None = None,
+    max_faces: int = MAX_MESH_FACES,
 ) -> ObjectModel:
     """Check, repair and measure `mesh` (a `trimesh.Trimesh` in `F_obj`) into an `ObjectModel`.
 
@@ -125,6 +137,8 @@ def prepare_object(
       mesh that is only plausible in millimetres is then rejected with that hint.
     - `hulls`: exact convex collision pieces (vertex arrays in `F_obj`) for objects built from
       simple shapes; without them CoACD decomposes the mesh into at most `max_hulls` pieces.
+    - `max_faces`: a mesh with more triangles is a `MeshError` before any work
+      (`MAX_MESH_FACES`).
 
     The vertices are rounded to float32 first (what STL stores), so the object that comes
     back and the one `grasp.objects.load_asset` reads from the written files are identical.
@@ -160,6 +174,13 @@ def prepare_object(
     bad = ~np.all(np.isfinite(vertices), axis=1)
     if bad.any():
         raise MeshError(f"mesh has {int(bad.sum())} vertices with NaN or infinite coordinates")
+    if len(faces) > max_faces:
+        raise MeshError(
+            f"mesh has {len(faces):,} triangles, more than the {max_faces:,} this service "
+            "prepares; decimate it first (MeshLab: Filters > Remeshing > Quadric Edge Collapse "
+            "Decimation; Blender: the Decimate modifier) to a few thousand, which keeps a "
+            "part's shape within a fraction of a millimetre"
+        )
     if faces.min() < 0 or faces.max() >= len(vertices):
         raise MeshError("mesh faces refer to vertices that do not exist")
 
@@ -346,7 +367,13 @@ def _stable_poses(mesh: Any, com: FloatArray) -> tuple[tuple[StablePose, ...], l
     edge in degrees."""
     import trimesh
 
-    transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, center_mass=com)
+    # `threshold`: trimesh places (copies and transforms the hull for) only the poses above
+    # it, the ones kept below; every facet of a finely tessellated curve is a candidate
+    # pose, so placing them all cost O(facets^2): 19 s for a 16,384-face puck, against
+    # 0.4 s with the threshold. Strictly below the floor, so a pose AT it stays.
+    transforms, probabilities = trimesh.poses.compute_stable_poses(
+        mesh, center_mass=com, threshold=np.nextafter(STABLE_POSE_MIN_PROBABILITY, 0.0)
+    )
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     toppling = _Toppling(mesh, com)
     groups: list[list[Any]] = []  # [probability, world_from_obj, tipping, down, COM height]
@@ -421,6 +448,19 @@ class _Toppling:
         self.com = com
         self.faces = np.asarray(self.hull.faces)
         self.normals = np.asarray(self.hull.face_normals)
+        # Vertex-by-face incidence: a support edge's neighbouring faces in O(their degree),
+        # not a pass over every face per edge (a 4,096-gon support of a finely tessellated
+        # puck: 7.6 s of `np.isin` over 16,380 hull faces).
+        from scipy.sparse import csr_matrix
+
+        n_faces = len(self.faces)
+        self._incidence = csr_matrix(
+            (
+                np.ones(3 * n_faces),
+                (self.faces.ravel(), np.repeat(np.arange(n_faces), 3)),
+            ),
+            shape=(len(self.hull.vertices), n_faces),
+        )
         graph = _create_topple_graph(self.hull, com)
         n = len(self.faces)
         sink = np.full(n, -1, dtype=np.int64)
@@ -466,7 +506,12 @@ class _Toppling:
         return escape
 
     def _support_edges(self, world_from_obj: FloatArray) -> list[tuple[float, NDArray[np.int64]]]:
-        """(tipping angle, hull faces across the edge) for each edge of the support polygon."""
+        """(tipping angle, hull faces across the edge) for each edge of the support polygon.
+
+        Vectorised over the edges (a finely tessellated flat bottom is a support polygon of
+        thousands of edges): which support points lie on each edge, in blocks, then the
+        faces with two or more corners on it through the incidence matrix."""
+        from scipy.sparse import csr_matrix
         from scipy.spatial import ConvexHull, QhullError
 
         rotation, translation = world_from_obj[:3, :3], world_from_obj[:3, 3]
@@ -479,14 +524,28 @@ class _Toppling:
             support = ConvexHull(points)
         except (QhullError, ValueError):  # fewer than 3 contacts, or all on a line
             return []
+        normals, offsets = support.equations[:, :2], support.equations[:, 2]
+        angles = np.arctan2(-(normals @ com[:2] + offsets), com[2])
+        edge_rows: list[NDArray[np.int64]] = []
+        vertex_cols: list[NDArray[np.int64]] = []
+        for start in range(0, len(normals), SUPPORT_EDGE_BLOCK):
+            block = slice(start, start + SUPPORT_EDGE_BLOCK)
+            first = points[support.simplices[block, 0]]
+            across = points @ normals[block].T - np.sum(first * normals[block], axis=1)
+            point, edge = np.nonzero(np.abs(across) < SUPPORT_TOLERANCE_M)
+            edge_rows.append(edge + start)
+            vertex_cols.append(ids[point])
+        rows, cols = np.concatenate(edge_rows), np.concatenate(vertex_cols)
+        on_edge = csr_matrix(
+            (np.ones(len(rows)), (rows, cols)), shape=(len(normals), self._incidence.shape[0])
+        )
+        corners = (on_edge @ self._incidence).tocsr()  # (edges, faces): corners on the edge
+        may_land = self.normals @ down < 1 - 1e-9
         out = []
-        for simplex, eq in zip(support.simplices, support.equations, strict=True):
-            margin = -float(eq[:2] @ com[:2] + eq[2])
-            on_edge = ids[np.abs((points - points[simplex[0]]) @ eq[:2]) < SUPPORT_TOLERANCE_M]
-            landing = np.flatnonzero(
-                (np.isin(self.faces, on_edge).sum(axis=1) >= 2) & (self.normals @ down < 1 - 1e-9)
-            )
-            out.append((float(np.arctan2(margin, com[2])), landing))
+        for e, angle in enumerate(angles):
+            span = slice(corners.indptr[e], corners.indptr[e + 1])
+            faces = corners.indices[span][corners.data[span] >= 2]
+            out.append((float(angle), np.sort(faces[may_land[faces]]).astype(np.int64)))
         return out
 
 

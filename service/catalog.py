@@ -35,7 +35,13 @@ from db.models import (
     validate_object_id,
 )
 from db.queue import enqueue_job
-from grasp.meshes import MESH_FILE_TYPES, MeshError, load_mesh_bytes, prepare_object
+from grasp.meshes import (
+    MAX_MESH_FACES,
+    MESH_FILE_TYPES,
+    MeshError,
+    load_mesh_bytes,
+    prepare_object,
+)
 from grasp.objects import OBJECTS_DIR, ObjectModel, UnknownObjectError, load_asset
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS, GraspError, validate_grasp_array
 from service.errors import BadGrasp, BadMesh, InvalidInput, ObjectExists, UnknownObject
@@ -158,6 +164,7 @@ def prepare_upload(
     friction: float | None,
     material: str | None,
     units: str | None,
+    max_faces: int = MAX_MESH_FACES,
 ) -> tuple[ObjectModel, str]:
     """Read and prepare an uploaded mesh (slow: repair, stable poses, decomposition) into an
     `ObjectModel` and its file type; `BadMesh` says what is wrong with it."""
@@ -178,6 +185,7 @@ def prepare_upload(
             material=material or "unspecified",
             units_hint=units,
             properties={"uploaded_as": filename or f"mesh.{kind}"},
+            max_faces=max_faces,
         )
     except MeshError as exc:
         raise BadMesh(str(exc), field="mesh") from None

@@ -12,6 +12,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from db.engine import DEFAULT_DATABASE_URL, DatabaseURLError, normalize_url
+from grasp.meshes import MAX_MESH_FACES
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 
@@ -34,6 +35,13 @@ class Settings(BaseSettings):
         default=32 * 1024 * 1024,
         ge=1024,
         description="largest request body accepted (mesh uploads, primitive lists); 413 above",
+    )
+    max_mesh_faces: int = Field(
+        default=MAX_MESH_FACES,
+        ge=4,
+        le=1_000_000,
+        description="mesh uploads with more triangles are refused (422, before any work): "
+        "preparing a mesh grows faster than linearly with its faces (grasp.meshes)",
     )
     max_grasps: int = Field(
         default=1024, ge=1, le=1024, description="largest n of one sample request (1..1024)"

@@ -23,6 +23,7 @@ from service.deps import (
     ObjectIdPath,
     OperatorRole,
     invalid_body,
+    service_of,
 )
 from service.errors import (
     AUTH_PROBLEMS,
@@ -48,7 +49,8 @@ class UploadForm(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, pattern=r"\S")
+    """Not blank: it is what operators and the viewer list the object by."""
     id: str | None = Field(None, pattern=OBJECT_ID_REGEX)
     density_kg_m3: float | None = Field(None, gt=0.0, le=25_000.0)
     friction: float | None = Field(None, gt=0.0, le=5.0)
@@ -139,6 +141,7 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
         friction=upload.friction,
         material=upload.material,
         units=upload.units,
+        max_faces=service_of(request).settings.max_mesh_faces,
     )
 
     def store() -> ObjectOut:

@@ -290,3 +290,25 @@ def test_a_dome_rocks_on_its_facets_as_one_pose() -> None:
     assert flat.plane == pytest.approx((0.0, 0.0, -1.0, 0.0), abs=1e-9)
     assert dome.plane[2] > 0.99  # the table touches the pole of the dome (z = -0.04)
     assert obj.properties["stable_pose_support_tipping_deg"][0] < 5.0
+
+
+def test_a_finely_tessellated_puck_rests_on_its_faces_with_their_true_margin() -> None:
+    # 1,024 rim sections: every rim facet is a candidate pose (each far below the floor)
+    # and each flat face a support polygon of 1,024 edges, the cases that used to cost
+    # O(facets^2) (a 16,384-face puck took 19 s, a 81,920-face sphere over 9 min).
+    radius, height = 0.04, 0.03
+    obj = prepare(trimesh.creation.cylinder(radius=radius, height=height, sections=1024))
+    planes = sorted(p.plane for p in obj.stable_poses)
+    assert len(planes) == 2
+    assert planes[0] == pytest.approx((0.0, 0.0, -1.0, height / 2), abs=1e-6)
+    assert planes[1] == pytest.approx((0.0, 0.0, 1.0, height / 2), abs=1e-6)
+    # Tipping over the rim: atan(r cos(pi / 1024) / (h / 2)) seen from the centre of mass.
+    expected = np.degrees(np.arctan2(radius * np.cos(np.pi / 1024), height / 2))
+    for tipping in obj.properties["stable_pose_support_tipping_deg"]:
+        assert tipping == pytest.approx(expected, abs=0.01)
+
+
+def test_a_mesh_with_more_triangles_than_the_cap_is_refused_before_any_work() -> None:
+    with pytest.raises(MeshError, match=r"320 triangles, more than the 319.*decimate"):
+        prepare(trimesh.creation.icosphere(subdivisions=2, radius=0.05), max_faces=319)
+    assert len(prepare(box(), max_faces=12).stable_poses) == 6

@@ -145,8 +145,13 @@ def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
 def test_bad_uploads_are_problems_and_store_nothing(
     make_client: Callable[..., TestClient], engine: Engine
 ) -> None:
-    api = make_client(max_upload_bytes=64 * 1024)
+    api = make_client(max_upload_bytes=64 * 1024, max_mesh_faces=300)
     before = row_counts(engine)
+    fine = trimesh.creation.icosphere(subdivisions=2, radius=0.05).export(file_type="stl")
+    too_fine = api.post("/objects", files={"mesh": ("ball.stl", fine)}, data={"name": "ball"})
+    assert "320 triangles, more than the 300" in assert_problem(too_fine, 422, "mesh")["detail"]
+    blank = api.post("/objects", files={"mesh": ("a.stl", box_stl())}, data={"name": "   "})
+    assert_problem(blank, 422, "name")
     corrupt = api.post(
         "/objects", files={"mesh": ("part.stl", b"solid x\n not really facets\n", "model/stl")},
         data={"name": "broken"},
