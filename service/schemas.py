@@ -35,9 +35,13 @@ PULLEY_TOP_GRASP: dict[str, Any] = {
 
 class RequestBody(BaseModel):
     """Request bodies: unknown fields are errors (a typo must not be silently ignored), and
-    NaN or infinite numbers are refused where the schema does not check them further."""
+    NaN or infinite numbers are refused where the schema does not check them further.
 
-    model_config = ConfigDict(extra="forbid")
+    Strict types, as /openapi.json declares them: `"validate": "yes"` or `1`, `"n": true`,
+    `"stable_pose": "1"` are 422s, not quietly converted (a cell sending strings has a bug
+    the service must not hide). An integer is still a number where a float is declared."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 class Problem(BaseModel):

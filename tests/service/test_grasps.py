@@ -122,6 +122,13 @@ BAD_SAMPLE_REQUESTS = [
     ('{"stable_pose": 0, "seed": -3}', 422, "seed"),
     ('{"stable_pose": 0,', 400, None),
     ("[1, 2]", 422, "body"),
+    # Strict types (these were converted: "yes" queued a validation).
+    ('{"stable_pose": 0, "validate": "yes"}', 422, "validate"),
+    ('{"stable_pose": 0, "validate": 1}', 422, "validate"),
+    ('{"stable_pose": 0, "n": true}', 422, "n"),
+    ('{"stable_pose": "1"}', 422, "stable_pose"),
+    ('{"table_plane": ["0", "0", "1", "0.015"]}', 422, "table_plane[0]"),
+    ('{"stable_pose": 0, "seed": "7"}', 422, "seed"),
 ]
 """(body, status, field named): each also sent with `validate: true`, which must not store
 anything either."""
