@@ -296,7 +296,23 @@ def validate_primitives(
         if match:
             field = f"primitives[{match.group(1)}].{_GRASP_FIELDS.get(match.group(2), 'position')}"
         raise BadGrasp(str(exc).replace("row ", "primitive ", 1), field=field) from None
-    rows = np.column_stack([canonical, np.asarray([t.plane for t in tables])])
+    planes_of_rows = np.asarray([t.plane for t in tables])
+    heights = np.sum(canonical[:, :3] * planes_of_rows[:, :3], axis=1) + planes_of_rows[:, 3]
+    below = np.flatnonzero(~(heights > 0.0))
+    if below.size:
+        i = int(below[0])
+        where = (
+            f"stable pose {tables[i].stable_pose}"
+            if tables[i].stable_pose is not None
+            else "its table_plane"
+        )
+        raise BadGrasp(
+            f"primitive {i}: its position is {-heights[i]:.3g} m below the table of {where} "
+            f"({below.size} of {len(items)} primitives are): F_grip's origin, between the "
+            "fingers, must be above the table (design.md section 3); check the frame and units",
+            field=f"primitives[{i}].position",
+        )
+    rows = np.column_stack([canonical, planes_of_rows])
     return PrimitiveRows(
         rows=rows,
         stable_poses=[t.stable_pose for t in tables],

@@ -148,7 +148,9 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     )
     ids: list[str] | None = None
     batch_id: str | None = None
-    if body.validate_:
+    if body.validate_ and result.grasps.shape[0] == 0:
+        ids = []  # nothing to validate: no batch either (an id no grasp belongs to)
+    elif body.validate_:
 
         def queue() -> tuple[list[str], str]:
             with db.write() as session:

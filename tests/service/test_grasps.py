@@ -104,6 +104,10 @@ def test_a_table_no_grasp_can_clear_returns_none_and_says_why(api: TestClient) -
     body = response.json()
     assert body["grasps"] == [] and body["complete"] is False and body["requested"] == 64
     assert "only 0 of 64 grasps cleared the table after 4 rounds" in body["detail"]
+    validating = api.post(
+        PULLEY, json={"table_plane": [0.0, 0.0, 1.0, -0.5], "n": 8, "seed": 0, "validate": True}
+    ).json()
+    assert validating["grasps"] == [] and validating["batch_id"] is None  # no empty batch
 
 
 BAD_SAMPLE_REQUESTS = [

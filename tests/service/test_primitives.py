@@ -113,6 +113,9 @@ def bad_primitives() -> list[tuple[list[dict[str, Any]], int, str]]:
         (no_table, 422, "primitives[0].stable_pose"),
         (with_(1, position=[0.0, 0.0]), 422, "primitives[1].position"),
         (with_(0, grip="firm"), 422, "primitives[0].grip"),
+        # Under the table (pose 0's normal is -z, 15 mm from the centre): were stored.
+        (with_(0, position=[0.0, 0.0, 1.0]), 422, "primitives[0].position"),
+        (with_(2, position=[0.0, 0.0, 0.015]), 422, "primitives[2].position"),
         ([], 422, "primitives"),
     ]
 
