@@ -18,6 +18,7 @@ import argparse
 import logging
 import math
 import os
+import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -103,37 +104,67 @@ def _configure_logging(level: int) -> None:
     )
 
 
-def serve(host: str | None, port: int | None) -> int:
-    import uvicorn
-
+def prepare_database(settings: Settings) -> None:
+    """Migrate, check the start-up rules (tokens off loopback) and, on an empty database,
+    register the demo objects. Replicas starting together on one empty database both try
+    the demo bootstrap; it is one transaction, so the loser finds the winner's whole set."""
     from db.engine import make_engine, redact
     from db.migrate import upgrade
-    from service.app import create_app
     from service.auth import StartupRefused, check_startup
     from service.bootstrap import bootstrap_demo, database_is_empty
+    from service.errors import ObjectExists
 
-    settings = _settings(host, port)
-    _configure_logging(settings.log_level_number)
     log.info("database %s", redact(settings.database_url))
     upgrade(settings.database_url)
     engine = make_engine(settings.database_url)
     try:
         check_startup(engine, settings.host, settings.loopback, announce=False)
         if settings.bootstrap_demo and database_is_empty(engine):
-            bootstrap_demo(engine)
+            try:
+                bootstrap_demo(engine)
+            except ObjectExists:
+                log.info("demo bootstrap: another process registered the demo objects first")
     except StartupRefused as exc:
         raise UsageError(str(exc)) from None
     finally:
         engine.dispose()
+
+
+def _listening_socket(host: str, port: int, base: str) -> socket.socket:
+    """The server's socket, bound before the service says where it listens: a port in use
+    is one line and exit 2, not the banner followed by uvicorn's error and exit 3."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise UsageError(
+            f"cannot listen on {base}: {exc.strerror or exc} (HGG_HOST, HGG_PORT; another "
+            "service there?)"
+        ) from None
+    return sock
+
+
+def serve(host: str | None, port: int | None) -> int:
+    import uvicorn
+
+    from service.app import create_app
+
+    settings = _settings(host, port)
+    _configure_logging(settings.log_level_number)
     shown_host = f"[{settings.host}]" if ":" in settings.host else settings.host
     base = f"http://{shown_host}:{settings.port}"
+    prepare_database(settings)
+    sock = _listening_socket(settings.host, settings.port, base)
     print(f"HGG grasp service on {base} (docs: {base}/docs)", flush=True)
     print(
         f"  try: curl -s -X POST {base}/objects/pulley/grasps -H 'Content-Type: "
         "application/json' -d '{\"stable_pose\": 0, \"n\": 4}'",
         flush=True,
     )
-    uvicorn.run(
+    config = uvicorn.Config(
         create_app(settings),
         host=settings.host,
         port=settings.port,
@@ -141,6 +172,7 @@ def serve(host: str | None, port: int | None) -> int:
         access_log=settings.access_log,
         lifespan="on",
     )
+    uvicorn.Server(config).run(sockets=[sock])
     return 0
 
 

@@ -258,3 +258,44 @@ def test_bad_configuration_exits_2_with_one_line(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60, check=False,
     )
     assert bad_port.returncode == 2 and len(bad_port.stderr.strip().splitlines()) == 1
+
+
+def test_a_port_in_use_is_one_line_before_any_banner(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        env = dict(
+            os.environ, HGG_DATABASE_URL=f"sqlite:///{tmp_path / 'x.db'}", HGG_PORT=str(port),
+            HGG_BOOTSTRAP_DEMO="false",
+        )
+        busy = subprocess.run(
+            [sys.executable, "-m", "service"], cwd=ROOT, env=env, capture_output=True,
+            text=True, timeout=60, check=False,
+        )
+    assert busy.returncode == 2, busy.stderr
+    assert "HGG grasp service on" not in busy.stdout  # it never said it listens
+    last = busy.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"python -m service: error: cannot listen on http://127.0.0.1:{port}")
+    assert "Traceback" not in busy.stderr
+
+
+def test_replicas_bootstrapping_one_empty_database_together_both_start(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Both saw the database empty; the second one's bootstrap then finds the first one's
+    objects (the interleaving of two replicas, made certain: the check answers 'empty')."""
+    from service import bootstrap
+    from service.cli import prepare_database
+    from service.settings import Settings
+
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'hgg.db'}")
+    prepare_database(settings)
+    monkeypatch.setattr(bootstrap, "database_is_empty", lambda engine: True)
+    prepare_database(settings)  # raised ObjectExists: one replica exited 1
+    engine = make_engine(settings.database_url)
+    with session_factory(engine)() as session:
+        from db.models import ObjectRecord
+
+        assert session.query(ObjectRecord).count() == 3
+    engine.dispose()
