@@ -349,7 +349,10 @@ def claim(
     for r in rows:
         if r.status == FAILED:
             log.warning(
-                "queue item failed for good",
+                "%s %s failed for good: %s",
+                model.__tablename__,
+                r.id,
+                r.last_error,
                 extra={"table": model.__tablename__, "id": r.id, "error": r.last_error},
             )
     claimed.sort(key=lambda r: (r.run_after, r.id))
@@ -665,7 +668,10 @@ def _finish_failed(session: Session, row: Candidate | Job, error: str, *, now: d
         execution_options={"synchronize_session": False},
     )
     log.warning(
-        "queue item failed for good",
+        "%s %s failed for good: %s",
+        model.__tablename__,
+        row.id,
+        error,
         extra={"table": model.__tablename__, "id": row.id, "error": error},
     )
 
