@@ -294,7 +294,7 @@ def _positive_float(text: str) -> float:
 def onboard_command(args: argparse.Namespace) -> int:
     import json
 
-    from service.client import GraspClient, ProblemError, ServiceUnreachable
+    from service.client import BadResponse, GraspClient, ProblemError, ServiceUnreachable
     from service.onboard import MeshUpload, OnboardConfig, OnboardError, OnboardInputError, onboard
 
     mesh: Path = args.mesh
@@ -333,7 +333,11 @@ def onboard_command(args: argparse.Namespace) -> int:
         units=args.units,
     )
     try:
-        with GraspClient(args.url, token=args.token) as client:
+        client = GraspClient(args.url, token=args.token)
+    except ValueError as exc:
+        raise UsageError(f"--url: {exc}") from None
+    try:
+        with client:
             report = onboard(client, upload, config, progress=not args.quiet)
     except OnboardInputError as exc:
         raise UsageError(str(exc)) from None
@@ -343,6 +347,8 @@ def onboard_command(args: argparse.Namespace) -> int:
         raise OnboardError(f"the service answered {exc}") from None
     except ServiceUnreachable as exc:
         raise OnboardError(f"cannot reach the service: {exc}") from None
+    except BadResponse as exc:
+        raise OnboardError(f"{args.url} is not this service: {exc}") from None
     print(json.dumps(report.line()), flush=True)
     return 0
 

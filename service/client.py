@@ -8,20 +8,26 @@
 
 Every call has a timeout. Connection failures (refused, reset before the request was sent,
 connect timeouts) are retried with exponential backoff; requests that change nothing are
-also retried on read timeouts and on 503. An error response raises `ProblemError` carrying
-the problem+json document; giving up on the connection raises `ServiceUnreachable`.
+also retried on read timeouts, dropped connections and 503. An error response raises
+`ProblemError` carrying the problem+json document; giving up on the connection, or losing
+it during a request that changes something (which is then not retried: it may or may not
+have been applied), raises `ServiceUnreachable`; a success whose body is not the API's
+document raises `BadResponse`. Ids are escaped into the paths (an object id `../healthz`
+is an unknown object, not another route).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar
+from urllib.parse import quote, urlsplit
 
 import httpx
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from service.schemas import (
     GraspRecord,
@@ -63,7 +69,23 @@ class ProblemError(Exception):
 
 
 class ServiceUnreachable(ConnectionError):
-    """No answer from the service after the retries."""
+    """No answer from the service after the retries, or the connection lost mid-request."""
+
+
+class BadResponse(Exception):
+    """A success status whose body is not the document this API answers with (a proxy's
+    page, a different service on that port)."""
+
+    def __init__(self, status: int, model: str, body: bytes) -> None:
+        self.status = status
+        shown = body[:200].decode("utf-8", "replace").replace("\n", " ")
+        super().__init__(f"{status} answer is not a {model} document: {shown!r}")
+
+
+def _segment(value: str | int) -> str:
+    """One path segment: `/`, `..` and the rest escaped."""
+    text = quote(str(value), safe="")
+    return text.replace(".", "%2E") if text in (".", "..") else text
 
 
 class GraspClient:
@@ -77,6 +99,11 @@ class GraspClient:
         backoff_s: float = 0.2,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
+        parts = urlsplit(base_url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(
+                f"base URL {base_url!r} is not http(s)://HOST[:PORT] (e.g. {DEFAULT_URL})"
+            )
         headers = {"Accept": "application/json"}
         if token:
             headers["Authorization"] = f"Bearer {token}"
@@ -118,6 +145,11 @@ class GraspClient:
                         f"{method} {self._http.base_url}{path}: {type(exc).__name__}: {exc} "
                         f"(after {self.retries + 1} attempts)"
                     ) from exc
+            except httpx.TransportError as exc:  # not retried: it may have been applied
+                raise ServiceUnreachable(
+                    f"{method} {self._http.base_url}{path}: {type(exc).__name__}: {exc} "
+                    "(not retried: the service may or may not have applied it)"
+                ) from exc
             else:
                 if not (idempotent and response.status_code == 503 and not last):
                     return response
@@ -129,7 +161,10 @@ class GraspClient:
     ) -> T:
         response = self._request(method, path, idempotent=idempotent, **kwargs)
         _raise_for_problem(response)
-        return model.model_validate_json(response.content)
+        try:
+            return model.model_validate_json(response.content)
+        except ValidationError:
+            raise BadResponse(response.status_code, model.__name__, response.content) from None
 
     # --------------------------------------------------------------------------- grasps
 
@@ -148,7 +183,10 @@ class GraspClient:
         if stable_pose is not None:
             body["stable_pose"] = stable_pose
         if table_plane is not None:
-            body["table_plane"] = [float(v) for v in table_plane]
+            plane = [float(v) for v in table_plane]
+            if len(plane) != 4 or not all(math.isfinite(v) for v in plane):
+                raise ValueError(f"table_plane must be 4 finite numbers [a, b, c, d], got {plane}")
+            body["table_plane"] = plane
         if seed is not None:
             body["seed"] = seed
         if min_score is not None:
@@ -157,7 +195,7 @@ class GraspClient:
         return self._call(
             SampleResponse,
             "POST",
-            f"/objects/{object_id}/grasps",
+            f"/objects/{_segment(object_id)}/grasps",
             json=body,
             idempotent=not validate,
         )
@@ -169,12 +207,15 @@ class GraspClient:
         table_plane: Sequence[float] | None = None,
         n: int = 8,
         seed: int | None = None,
+        min_score: float | None = None,
     ) -> SampleResponse:
         """Sample and queue the grasps for simulated trials; each grasp has an `id`."""
-        return self.sample(object_id, stable_pose, table_plane, n, validate=True, seed=seed)
+        return self.sample(
+            object_id, stable_pose, table_plane, n, validate=True, seed=seed, min_score=min_score
+        )
 
     def grasp(self, grasp_id: str) -> GraspRecord:
-        return self._call(GraspRecord, "GET", f"/grasps/{grasp_id}")
+        return self._call(GraspRecord, "GET", f"/grasps/{_segment(grasp_id)}")
 
     def wait(
         self, ids: Iterable[str], timeout_s: float = 120.0, poll_s: float = 0.25
@@ -211,7 +252,9 @@ class GraspClient:
             params["status"] = status
         if cursor:
             params["cursor"] = cursor
-        return self._call(GraspRecordList, "GET", f"/objects/{object_id}/grasps", params=params)
+        return self._call(
+            GraspRecordList, "GET", f"/objects/{_segment(object_id)}/grasps", params=params
+        )
 
     # ------------------------------------------------------------- objects, primitives
 
@@ -222,7 +265,7 @@ class GraspClient:
         return self._call(ObjectList, "GET", "/objects", params=params)
 
     def get_object(self, object_id: str) -> ObjectOut:
-        return self._call(ObjectOut, "GET", f"/objects/{object_id}")
+        return self._call(ObjectOut, "GET", f"/objects/{_segment(object_id)}")
 
     def register_asset(self, asset: str, object_id: str | None = None) -> ObjectOut:
         body: dict[str, Any] = {"asset": asset}
@@ -271,7 +314,7 @@ class GraspClient:
         return self._call(
             PrimitivesAccepted,
             "POST",
-            f"/objects/{object_id}/primitives",
+            f"/objects/{_segment(object_id)}/primitives",
             json={"primitives": items},
             idempotent=False,
         )
@@ -283,11 +326,16 @@ class GraspClient:
         params: dict[str, Any] = {"limit": limit}
         if cursor:
             params["cursor"] = cursor
-        return self._call(PrimitiveList, "GET", f"/objects/{object_id}/primitives", params=params)
+        return self._call(
+            PrimitiveList, "GET", f"/objects/{_segment(object_id)}/primitives", params=params
+        )
 
     def seed(self, object_id: str, count: int = 150) -> SeedAccepted:
         return self._call(
-            SeedAccepted, "POST", f"/objects/{object_id}/seed", json={"count": count},
+            SeedAccepted,
+            "POST",
+            f"/objects/{_segment(object_id)}/seed",
+            json={"count": count},
             idempotent=False,
         )
 
@@ -296,15 +344,17 @@ class GraspClient:
     def models(self, object_id: str, kind: str = "decoder") -> ModelList:
         """The object's versions of `kind` (`decoder` or `evaluator`), oldest first."""
         return self._call(
-            ModelList, "GET", f"/objects/{object_id}/models", params={"kind": kind}
+            ModelList, "GET", f"/objects/{_segment(object_id)}/models", params={"kind": kind}
         )
 
     def activate(self, object_id: str, version: int) -> ModelOut:
         # Activating the same version twice is harmless: safe to retry.
-        return self._call(ModelOut, "POST", f"/objects/{object_id}/models/{version}/activate")
+        return self._call(
+            ModelOut, "POST", f"/objects/{_segment(object_id)}/models/{_segment(version)}/activate"
+        )
 
     def get_job(self, job_id: str) -> JobOut:
-        return self._call(JobOut, "GET", f"/jobs/{job_id}")
+        return self._call(JobOut, "GET", f"/jobs/{_segment(job_id)}")
 
     def wait_job(self, job_id: str, timeout_s: float = 900.0, poll_s: float = 1.0) -> JobOut:
         """Poll a job until it is `done` or `failed`; `TimeoutError` otherwise."""

@@ -89,6 +89,16 @@ def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
     assert done.stdout == ""
 
 
+def test_a_url_that_is_not_http_is_a_one_line_usage_error(tmp_path: Path) -> None:
+    mesh = tmp_path / "part.stl"
+    mesh.write_bytes(b"solid x\nendsolid x\n")
+    for url in ("notaurl", "ftp://x"):
+        done = _onboard_cli("--mesh", str(mesh), "--url", url, "--quiet")
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.strip().count("\n") == 0 and "--url" in done.stderr
+        assert "Traceback" not in done.stderr
+
+
 def test_a_mesh_without_stable_pose_is_refused_at_upload(
     service_url: str, tmp_path: Path
 ) -> None:

@@ -17,7 +17,7 @@ import pytest
 
 from db.engine import make_engine, session_factory
 from db.queue import claim_candidates, claim_jobs, complete_candidate, complete_job
-from service.client import GraspClient, ProblemError, ServiceUnreachable
+from service.client import BadResponse, GraspClient, ProblemError, ServiceUnreachable
 from tests.service.factories import add_decoder, pulley_planes, synthetic_primitives
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -239,6 +239,80 @@ def test_an_unreachable_service_is_reported_after_retries() -> None:
         with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
             client.objects()
         assert time.monotonic() - started < 5
+
+
+class MisbehavingServer:
+    """A real TCP server on loopback that reads each request and answers `reply` (None:
+    closes the connection without a word), for what a proxy or a dying service does."""
+
+    def __init__(self, reply: bytes | None) -> None:
+        self.reply = reply
+        self.requests = 0
+        self._sock = socket.socket()
+        self._sock.bind(("127.0.0.1", 0))
+        self._sock.listen()
+        self.url = f"http://127.0.0.1:{self._sock.getsockname()[1]}"
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self._sock.accept()
+            except OSError:
+                return
+            with conn:
+                conn.settimeout(5)
+                data = b""
+                while b"\r\n\r\n" not in data:
+                    chunk = conn.recv(65536)
+                    if not chunk:
+                        break
+                    data += chunk
+                self.requests += 1
+                if self.reply is not None:
+                    conn.sendall(self.reply)
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def test_the_client_reports_lost_connections_and_foreign_answers_by_its_own_errors() -> None:
+    with pytest.raises(ValueError, match="not http"):
+        GraspClient("notaurl")
+    dropping = MisbehavingServer(None)
+    try:
+        with GraspClient(dropping.url, retries=2, backoff_s=0.01) as client:
+            with pytest.raises(ServiceUnreachable, match="may or may not have applied"):
+                client.validate("pulley", stable_pose=0, n=2)  # changes data: not retried
+            assert dropping.requests == 1
+            with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
+                client.sample("pulley", stable_pose=0, n=2)  # changes nothing: retried
+            assert dropping.requests == 4
+    finally:
+        dropping.close()
+    page = b"<html>proxy says hello</html>"
+    foreign = MisbehavingServer(
+        b"HTTP/1.1 200 OK\r\nContent-Type: text/html\r\nContent-Length: "
+        + str(len(page)).encode() + b"\r\nConnection: close\r\n\r\n" + page
+    )
+    try:
+        with GraspClient(foreign.url, retries=0) as client:
+            with pytest.raises(BadResponse, match="not a SampleResponse document.*proxy"):
+                client.sample("pulley", stable_pose=0, n=2)
+            with pytest.raises(ValueError, match="4 finite numbers"):
+                client.sample("pulley", table_plane=[float("nan"), 0.0, 1.0, 0.0])
+    finally:
+        foreign.close()
+
+
+def test_ids_are_escaped_into_the_path(server: Server) -> None:
+    with server.client() as client:
+        for sneaky in ("../healthz", "..", "a/b"):
+            with pytest.raises(ProblemError) as error:  # not GET /healthz's 200
+                client.sample(sneaky, stable_pose=0, n=1)
+            assert error.value.status in (404, 422), error.value
+            with pytest.raises(ProblemError):
+                client.grasp(sneaky)
 
 
 def test_bad_configuration_exits_2_with_one_line(tmp_path: Path) -> None:
