@@ -140,7 +140,7 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
         "as FILE.json",
     )
     parser.add_argument(
-        "--latent", type=_int_at_least(1), metavar="N", help="latent variables n (default 2)"
+        "--latent", type=_int_at_least(1), metavar="N", help="latent variables n (default 3)"
     )
     parser.add_argument(
         "--beta",
@@ -525,6 +525,8 @@ def _run_kpca(args: argparse.Namespace) -> int:
         raise CommandError(f"--variance must be in (0, 1], got {args.variance}")
     if args.gamma is not None and args.gamma <= 0.0:
         raise CommandError("--gamma must be > 0")
+    if args.out is not None and args.out.is_dir():
+        raise CommandError(f"--out {args.out} is a directory; give the result file's name")
     source = primitives_path(args)
     primitives = load_primitives(source)
     result = primitives_dimension(primitives, args.variance, args.gamma)
@@ -820,6 +822,14 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     else:
         obj = load_asset(args.object)
 
+    needed = default_evaluator_config().min_trials
+    given = sum(len(part) for part in parts)
+    if parts or samples > 0:
+        if given + samples < needed:  # known now: say so before any trial runs
+            raise CommandError(
+                f"{given} labelled trials and --samples {samples} make {given + samples}; "
+                f"an evaluator needs at least {needed}"
+            )
     simulate_s = 0.0
     simulated = 0
     if samples > 0:
@@ -1084,6 +1094,9 @@ def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
             decoder = OnnxDecoder.load(candidate)
         except EvaluationError as exc:
             raise CommandError(str(exc)) from exc
+        trained_for = decoder.metadata.get("object_id")
+        if trained_for and trained_for != args.object:
+            raise CommandError(f"{candidate} is a decoder for {trained_for!r}, not {args.object!r}")
         if decoder.latent_size == 2:
             return decoder
         log.info("%s has %d latents: training a 2-latent decoder", candidate, decoder.latent_size)

@@ -87,6 +87,13 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
         (["kpca", "--object", "x", "--primitives", "/nonexistent.csv"], "does not exist"),
         (["frobnicate"], "invalid choice"),
         ([], "required"),
+        # Known before any work (they ran trials, rendered or failed late, with exit 1 or 0):
+        (["fit-evaluator", "--object", "pulley", "--samples", "8", "--out", "/tmp/x.onnx"],
+         "make 8; an evaluator needs at least 60"),
+        (["kpca", "--object", "pulley", "--out", "/tmp"], "is a directory"),
+        (["latent-grid", "--object", "pulley", "--out", "/tmp/grid.png",
+          "--model", str(ROOT / "models_onnx" / "bent_pipe.onnx")],
+         "is a decoder for 'bent_pipe', not 'pulley'"),
     ],
 )
 def test_usage_errors_exit_2_with_one_line(
