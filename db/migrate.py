@@ -10,6 +10,7 @@ The URL defaults to `HGG_DATABASE_URL`, then to `db.engine.DEFAULT_DATABASE_URL`
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy.engine import URL, Connection
 
-from db.engine import DatabaseURLError, make_engine, redact
+from db.engine import DatabaseURLError, make_engine, normalize_url, redact
 from db.models import Base
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
@@ -70,6 +71,39 @@ def current_revision(url: str | URL | None = None) -> str | None:
         engine.dispose()
 
 
+class SchemaNotReady(RuntimeError):
+    """The database is there but is not this code's schema (`require_schema`)."""
+
+
+def require_schema(url: str | URL | None = None) -> None:
+    """For processes that do not migrate (the pool, the trainer): `SchemaNotReady` when the
+    database is not at this code's revision, or is a SQLite file that does not exist (a
+    mistyped path would otherwise become a new, empty database the process polls forever).
+    A database that cannot be reached returns quietly: the caller retries, it may come up."""
+    target = normalize_url(database_url(url))
+    shown = redact(target)
+    if target.get_backend_name() == "sqlite" and target.database not in (None, "", ":memory:"):
+        if not Path(target.database).expanduser().is_file():
+            raise SchemaNotReady(
+                f"{shown}: no database file there; start the API first (it creates and "
+                "migrates it) or run `python -m db.migrate upgrade`, or fix HGG_DATABASE_URL"
+            )
+    quiet = logging.getLogger("alembic.runtime.migration")  # "Context impl ..." at INFO
+    level = quiet.level
+    quiet.setLevel(logging.WARNING)
+    try:
+        current = current_revision(target)
+    except sa.exc.OperationalError:
+        return
+    finally:
+        quiet.setLevel(level)
+    if current != head_revision():
+        raise SchemaNotReady(
+            f"{shown}: at revision {current or 'none (not migrated)'}, this code needs "
+            f"{head_revision()}: run `python -m db.migrate upgrade` (the API does at start)"
+        )
+
+
 def schema_differences(connection: Connection) -> list[Any]:
     """What Alembic's autogenerate sees between the live schema and `db.models` (empty when
     the migrations and the models agree)."""
@@ -80,6 +114,24 @@ def schema_differences(connection: Connection) -> list[Any]:
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+MAX_LISTED_DIFFERENCES = 5
+
+
+def _describe(diff: Any) -> str:
+    """One schema difference of `schema_differences` in a few words: the operation and the
+    names of what it touches (an Alembic diff holds whole Table and Column objects, whose
+    repr is kilobytes)."""
+    items = diff if isinstance(diff, tuple) else (diff,)
+    if items and isinstance(items[0], tuple):  # modify_* diffs come as a list of tuples
+        items = items[0]
+    words = [
+        str(getattr(item, "name", item))
+        for item in items
+        if isinstance(item, str) or getattr(item, "name", None) is not None
+    ]
+    return " ".join(words)[:120]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,7 +167,16 @@ def main(argv: list[str] | None = None) -> int:
             finally:
                 engine.dispose()
             if diffs:
-                print(f"{shown}: schema differs from the models: {diffs}")
+                if current_revision(url) is None:
+                    print(f"{shown}: not migrated (no tables of this service): run "
+                          "`python -m db.migrate upgrade`")
+                    return 1
+                listed = "; ".join(_describe(d) for d in diffs[:MAX_LISTED_DIFFERENCES])
+                more = len(diffs) - MAX_LISTED_DIFFERENCES
+                print(
+                    f"{shown}: schema differs from the models in {len(diffs)} place(s): "
+                    f"{listed}{f'; and {more} more' if more > 0 else ''}"
+                )
                 return 1
             print(f"{shown}: schema matches the models")
     except DatabaseURLError as exc:

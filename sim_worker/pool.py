@@ -288,10 +288,20 @@ class Backoff:
         self.failures = 0
 
 
+NOT_MIGRATED_HINT = (
+    " (the database has no tables of this service: run `python -m db.migrate upgrade`, or "
+    "start the API, which migrates; or HGG_DATABASE_URL names the wrong database)"
+)
+
+
 def describe_error(exc: BaseException) -> str:
-    """One line: the exception type and the first line of its message."""
+    """One line: the exception type and the first line of its message, with what to do
+    when the database is not migrated (SQLite 'no such table', Postgres UndefinedTable)."""
     text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+    line = f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+    if "no such table" in line or "UndefinedTable" in line:
+        line += NOT_MIGRATED_HINT
+    return line
 
 
 def trial_stable_pose(obj: ObjectModel, stable_pose: int | None, plane: Iterable[float]) -> int:
@@ -1002,6 +1012,7 @@ def settings_from_args(args: argparse.Namespace) -> PoolSettings:
 
 def run_pool_command(args: argparse.Namespace) -> int:
     """`python -m sim_worker [--workers N ...]`: run the pool (one-line error for bad input)."""
+    from db.migrate import SchemaNotReady, require_schema
     from sim_worker.cli import CliError
 
     try:
@@ -1009,4 +1020,10 @@ def run_pool_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     configure_logging(settings.log_level)
+    try:
+        require_schema(settings.database_url)
+    except SchemaNotReady as exc:
+        if settings.exit_when_idle:  # a batch run: waiting for a schema would never end
+            raise CliError(str(exc)) from None
+        log.warning("pool: %s; waiting for it", exc)  # a service: the API may migrate it
     return run_pool(settings)

@@ -1235,6 +1235,7 @@ def settings_from_args(args: argparse.Namespace) -> TrainerSettings:
 
 def run_worker_command(args: argparse.Namespace) -> int:
     """`python -m training worker`: the trainer loop."""
+    from db.migrate import SchemaNotReady, require_schema
     from training.cli import CommandError
 
     try:
@@ -1242,6 +1243,12 @@ def run_worker_command(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CommandError(str(exc)) from None
     configure_logging(settings.log_level)
+    try:
+        require_schema(settings.database_url)
+    except SchemaNotReady as exc:
+        if args.once:  # one job and exit: waiting for a schema would never end
+            raise CommandError(str(exc)) from None
+        log.warning("trainer: %s; waiting for it", exc)  # a service: the API may migrate it
     trainer = Trainer(settings)
     trainer.install_signal_handlers()
     return trainer.run(once=args.once)

@@ -17,7 +17,14 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from db.engine import DatabaseURLError, make_engine, normalize_url, session_factory
-from db.migrate import current_revision, head_revision, schema_differences, upgrade
+from db.migrate import (
+    SchemaNotReady,
+    current_revision,
+    head_revision,
+    require_schema,
+    schema_differences,
+    upgrade,
+)
 from db.model_versions import (
     UnknownModelVersionError,
     activate,
@@ -79,6 +86,33 @@ def test_migrate_cli_bad_arguments_give_one_line_and_exit_2() -> None:
         assert run.returncode == 2
         assert len(run.stderr.strip().splitlines()) == 1, run.stderr
         assert "Traceback" not in run.stderr
+
+
+def test_workers_refuse_a_database_that_is_not_this_codes_schema(tmp_path: Path) -> None:
+    """The pool and the trainer do not migrate: a mistyped SQLite path (which used to become
+    a new empty file, polled forever with 'no such table') or an unmigrated database is one
+    line and exit 2; a migrated one passes `require_schema`."""
+    empty = tmp_path / "empty.db"
+    empty.touch()
+    missing = tmp_path / "typo" / "hgg.db"
+    commands = (["sim_worker", "pool", "--workers", "1", "--exit-when-idle"],
+                ["training", "worker", "--once"])
+    for url, says in ((f"sqlite:///{missing}", "no database file there"),
+                      (f"sqlite:///{empty}", "not migrated")):
+        for command in commands:
+            run = subprocess.run(
+                [sys.executable, "-m", *command, "--database-url", url], cwd=REPO,
+                capture_output=True, text=True, timeout=60,
+            )
+            assert run.returncode == 2, (command, run.stderr)
+            lines = run.stderr.strip().splitlines()
+            assert len(lines) == 1 and says in lines[0], (command, run.stderr)
+    assert not missing.parent.exists()  # nothing created on the way
+    good = f"sqlite:///{tmp_path / 'good.db'}"
+    upgrade(good)
+    require_schema(good)
+    with pytest.raises(SchemaNotReady, match="not migrated"):
+        require_schema(f"sqlite:///{empty}")
 
 
 def test_url_normalisation() -> None:
