@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import NoReturn
 
-from grasp.objects import ObjectModel, UnknownObjectError, UnknownStablePoseError, load_asset
+from grasp.objects import ObjectModel, UnknownObjectError, UnknownStablePoseError
 from grasp.vector import Grasp, GraspError
 
 EXIT_BAD_INPUT = 2
@@ -81,8 +81,11 @@ DEMO_GRASPS: dict[str, DemoGrasp] = {
 
 
 def load_object(name: str) -> ObjectModel:
-    """A bundled asset by name (`assets/objects/<name>`)."""
-    return load_asset(name)
+    """`--object NAME`: the object of `HGG_DATABASE_URL` when that is set and holds it, else
+    the bundled asset (`assets/objects/<name>`); design.md section 11."""
+    from db.lookup import database_url_from_env, resolve_object
+
+    return resolve_object(name, database_url_from_env())
 
 
 def _render_path(text: str) -> Path:

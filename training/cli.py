@@ -15,10 +15,11 @@ import logging
 import os
 import re
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from grasp.objects import PRIMITIVES_DIR
 
@@ -113,18 +114,71 @@ def add_object_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def object_model(name: str) -> ObjectModel:
+    """`--object NAME`: the object of `HGG_DATABASE_URL` when that is set and holds it, else
+    the bundled asset (design.md section 11)."""
+    from db.lookup import database_url_from_env, resolve_object
+
+    return resolve_object(name, database_url_from_env())
+
+
+_DATABASE_FILES: list[tempfile.TemporaryDirectory[str]] = []
+"""Where a database object's primitives or decoder are written for the commands that read
+files; removed at exit."""
+
+
+def _database_file(name: str) -> Path:
+    if not _DATABASE_FILES:
+        _DATABASE_FILES.append(tempfile.TemporaryDirectory(prefix="hgg-db-"))
+    return Path(_DATABASE_FILES[0].name) / name
+
+
+def _stored_training_data(object_id: str) -> Any:
+    """The object's primitives and active decoder in `HGG_DATABASE_URL` (a
+    `training.worker.TrainingData`), or None when that is unset or lacks the object."""
+    from db.lookup import database_url_from_env
+
+    url = database_url_from_env()
+    if not url:
+        return None
+    from db.engine import make_engine, session_factory
+    from db.models import ObjectRecord
+    from training.worker import JobDataError, load_training_data
+
+    engine = make_engine(url)
+    try:
+        with session_factory(engine, read_only=True)() as session:
+            if session.get(ObjectRecord, object_id) is None:
+                return None
+            try:
+                return load_training_data(session, object_id)
+            except JobDataError as exc:
+                raise CommandError(f"HGG_DATABASE_URL: {exc}") from None
+    finally:
+        engine.dispose()
+
+
 def primitives_path(args: argparse.Namespace) -> Path:
+    """`--primitives`, else the committed `assets/primitives/NAME.csv`, else (with
+    `HGG_DATABASE_URL`) the object's stored primitives, written to a temporary CSV."""
     if args.primitives is not None:
         if not args.primitives.is_file():
             raise CommandError(f"primitives file {args.primitives} does not exist")
         return Path(args.primitives)
     default = PRIMITIVES_DIR / f"{args.object}.csv"
-    if not default.is_file():
+    if default.is_file():
+        return default
+    stored = _stored_training_data(args.object)
+    if stored is None:
         raise CommandError(
             f"no primitives for object {args.object!r}: {default} does not exist "
-            "(give --primitives CSV)"
+            "(give --primitives CSV, or set HGG_DATABASE_URL to the service's database)"
         )
-    return default
+    from grasp.primitives import write_primitives
+
+    path = _database_file(f"{args.object}.primitives.csv")
+    write_primitives(path, stored.primitives)
+    return path
 
 
 # ---- train -------------------------------------------------------------------------------
@@ -296,15 +350,14 @@ def _labelled_files(paths: Sequence[Path], object_id: str) -> LabelledSet:
 def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
     """The object and the labelled trials of `--critic-trials`, checked before training:
     a file a critic cannot be fitted on fails in seconds, not after training."""
-    from grasp.objects import UnknownObjectError, load_asset
+    from grasp.objects import UnknownObjectError
     from training.evaluator import EvaluatorError, check_trainable, default_evaluator_config
 
     try:
-        obj = load_asset(args.object)
+        obj = object_model(args.object)
     except UnknownObjectError as exc:
         raise CommandError(
-            f"--critic-trials: refinement needs the geometry of {args.object!r}, a bundled "
-            f"asset ({exc})"
+            f"--critic-trials: refinement needs the geometry of {args.object!r} ({exc})"
         ) from None
     trials = _labelled_files(args.critic_trials, args.object)
     try:
@@ -616,12 +669,19 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
 
 
 def model_path(args: argparse.Namespace) -> Path:
-    """`--model`, or the committed decoder `models_onnx/NAME.onnx`; it must exist."""
+    """`--model`, or the committed decoder `models_onnx/NAME.onnx`, or (with
+    `HGG_DATABASE_URL`) the object's active decoder there; it must exist."""
     path = args.model if args.model is not None else MODELS_DIR / f"{args.object}.onnx"
-    if not Path(path).is_file():
-        hint = "" if args.model is not None else " (train one, or give --model FILE.onnx)"
-        raise CommandError(f"decoder {path} does not exist{hint}")
-    return Path(path)
+    if Path(path).is_file():
+        return Path(path)
+    if args.model is None:
+        stored = _stored_training_data(args.object)
+        if stored is not None and stored.active_onnx is not None:
+            out = _database_file(f"{args.object}.v{stored.active_version}.onnx")
+            out.write_bytes(stored.active_onnx)
+            return out
+    hint = "" if args.model is not None else " (train one, or give --model FILE.onnx)"
+    raise CommandError(f"decoder {path} does not exist{hint}")
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -629,7 +689,6 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         from training.served import run_served_command
 
         return run_served_command(args)
-    from grasp.objects import load_asset
     from training.dataset import load_primitives
     from training.evaluate import (
         EvaluationError,
@@ -645,7 +704,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     card = onnx_path.with_suffix(".json")
     if args.update_card and not card.is_file():
         raise CommandError(f"--update-card: no model card {card} beside the decoder")
-    obj = load_asset(args.object)
+    obj = object_model(args.object)
     primitives = load_primitives(source)
     try:
         decoder = OnnxDecoder.load(onnx_path)
@@ -774,7 +833,6 @@ def _configure_fit_evaluator(parser: argparse.ArgumentParser) -> None:
 def _run_fit_evaluator(args: argparse.Namespace) -> int:
     import time
 
-    from grasp.objects import load_asset
     from training.evaluator import (
         EvaluatorError,
         default_evaluator_config,
@@ -820,7 +878,7 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
         obj, stored, outcome_total = _database_outcomes(args.database_url, args.object)
         parts.append(stored)
     else:
-        obj = load_asset(args.object)
+        obj = object_model(args.object)
 
     needed = default_evaluator_config().min_trials
     given = sum(len(part) for part in parts)
@@ -1002,14 +1060,13 @@ def _configure_sweep(parser: argparse.ArgumentParser) -> None:
 
 
 def _run_sweep(args: argparse.Namespace) -> int:
-    from grasp.objects import load_asset
     from training.dataset import load_primitives
     from training.evaluate import EvaluationError
     from training.sweep import default_sweep_config, format_table, quick_sweep_config, run_sweep
 
     source = primitives_path(args)
     out = args.out if args.out is not None else SWEEP_DIR / f"{args.object}.json"
-    obj = load_asset(args.object)
+    obj = object_model(args.object)
     primitives = load_primitives(source)
     base = quick_sweep_config() if args.quick else default_sweep_config()
     overrides = {
@@ -1130,13 +1187,13 @@ def _run_latent_grid(args: argparse.Namespace) -> int:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
-    from grasp.objects import UnknownStablePoseError, load_asset
+    from grasp.objects import UnknownStablePoseError
 
     if args.out.suffix.lower() != ".png":
         raise CommandError(f"--out {args.out}: the image must end in .png")
     if not args.out.parent.is_dir():
         raise CommandError(f"--out {args.out}: directory {args.out.parent} does not exist")
-    obj = load_asset(args.object)
+    obj = object_model(args.object)
     try:
         obj.stable_pose(args.stable_pose)
     except UnknownStablePoseError as exc:

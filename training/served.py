@@ -474,27 +474,9 @@ def add_served_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _object_model(object_id: str) -> ObjectModel:
     """The bundled asset, or the object in `HGG_DATABASE_URL` when that is set."""
-    from grasp.objects import UnknownObjectError, asset_names, load_asset
+    from db.lookup import database_url_from_env, resolve_object
 
-    url = os.environ.get("HGG_DATABASE_URL")
-    if url:
-        from db.engine import make_engine, session_factory
-        from db.models import ObjectRecord
-
-        engine = make_engine(url)
-        try:
-            with session_factory(engine, read_only=True)() as session:
-                row = session.get(ObjectRecord, object_id)
-                if row is not None:
-                    return row.to_model()
-        finally:
-            engine.dispose()
-    if object_id in asset_names():
-        return load_asset(object_id)
-    raise UnknownObjectError(
-        f"object {object_id!r} is neither a bundled asset nor in HGG_DATABASE_URL (local "
-        "validation needs its model; or use --validate pool)"
-    )
+    return resolve_object(object_id, database_url_from_env())
 
 
 def _primitives(args: argparse.Namespace, api: Api) -> PrimitiveSet:

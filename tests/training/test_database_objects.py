@@ -1,0 +1,88 @@
+"""Offline commands on an object that lives only in the service's database (design.md
+section 11: `--object NAME` is a bundled asset or, with HGG_DATABASE_URL, an object there).
+A copy of the pulley registered under another id, with the pulley's primitives and a small
+decoder trained for it, in a migrated SQLite file; the commands run as processes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from db.engine import make_engine, session_factory
+from db.migrate import upgrade
+from db.models import PrimitiveSource
+from grasp.objects import PRIMITIVES_DIR, load_asset
+from service import catalog
+from tests.service.factories import add_decoder, pulley_planes, tiny_decoder_onnx
+
+ROOT = Path(__file__).resolve().parents[2]
+OBJECT_ID = "pulley-copy"
+
+
+@pytest.fixture(scope="module")
+def database_url(tmp_path_factory: pytest.TempPathFactory) -> str:
+    url = f"sqlite:///{tmp_path_factory.mktemp('db') / 'hgg.db'}"
+    upgrade(url)
+    engine = make_engine(url)
+    model = load_asset("pulley")
+    with session_factory(engine).begin() as session:
+        row = catalog.register_asset(session, model, OBJECT_ID)
+        items = catalog.read_primitives_csv(PRIMITIVES_DIR / "pulley.csv")
+        rows = catalog.validate_primitives(OBJECT_ID, catalog.planes_of(row), items)
+        catalog.add_primitives(
+            session, OBJECT_ID, rows, source=PrimitiveSource.EXPERT, queue_training=False
+        )
+    add_decoder(engine, tiny_decoder_onnx(OBJECT_ID, pulley_planes()), OBJECT_ID)
+    engine.dispose()
+    return url
+
+
+def run(module: str, *args: str, url: str | None) -> subprocess.CompletedProcess[str]:
+    env = {k: v for k, v in os.environ.items() if k != "HGG_DATABASE_URL"}
+    if url is not None:
+        env["HGG_DATABASE_URL"] = url
+    return subprocess.run(
+        [sys.executable, "-m", module, *args], cwd=ROOT, env=env, capture_output=True,
+        text=True, timeout=300, check=False,
+    )
+
+
+def test_kpca_and_a_trial_read_the_object_from_the_database(
+    database_url: str, tmp_path: Path
+) -> None:
+    kpca = run("training", "kpca", "--object", OBJECT_ID, "--json", "--out",
+               str(tmp_path / "k.json"), url=database_url)
+    assert kpca.returncode == 0, kpca.stderr
+    line = json.loads(kpca.stdout.strip().splitlines()[-1])
+    assert line["object"] == OBJECT_ID and line["n_samples"] == 135
+    first = next(csv.DictReader((PRIMITIVES_DIR / "pulley.csv").open()))
+    grasp = ",".join(first[k] for k in ("x", "y", "z", "qx", "qy", "qz", "qw", "theta"))
+    trial = run("sim_worker", "trial", "--object", OBJECT_ID, "--stable-pose",
+                first["stable_pose"], f"--grasp={grasp}", url=database_url)
+    assert trial.returncode == 0, trial.stderr
+    assert json.loads(trial.stdout.strip().splitlines()[-1])["reason"]
+
+
+def test_evaluate_uses_the_stored_primitives_and_active_decoder(database_url: str) -> None:
+    done = run("training", "evaluate", "--object", OBJECT_ID, "--samples", "4", "--workers",
+               "1", "--json", url=database_url)
+    assert done.returncode == 0, done.stderr
+    line = json.loads(done.stdout.strip().splitlines()[-1])
+    assert line["object"] == OBJECT_ID and line["n_trials"] == 4
+
+
+def test_without_the_database_the_object_is_unknown_in_one_line() -> None:
+    for module, args in (
+        ("training", ["kpca", "--object", OBJECT_ID]),
+        ("sim_worker", ["trial", "--object", OBJECT_ID, "--stable-pose", "0",
+                        "--grasp=0,0,0.1,0,0,0,1,0"]),
+    ):
+        done = run(module, *args, url=None)
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.strip().count("\n") == 0 and "HGG_DATABASE_URL" in done.stderr
