@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.models import Role
 from service.auth import AuthState, Principal, require
-from service.errors import PayloadTooLarge, UnsupportedMediaType
+from service.errors import MalformedJSON, PayloadTooLarge, UnsupportedMediaType
 from service.metrics import Metrics
 from service.registry import ModelRegistry
 from service.sampler import SamplerConfig
@@ -127,11 +127,14 @@ AdminRole = Annotated[Principal, Depends(_role(Role.ADMIN.value))]
 
 
 async def require_json(request: Request) -> None:
-    """415 unless the body is declared JSON (`application/json` or `application/*+json`)."""
+    """415 unless the body is declared JSON (`application/json` or `application/*+json`);
+    then 400 when it is empty, as on the routes that parse their body themselves (FastAPI
+    would answer an empty declared body with a 422 'Field required')."""
     content_type = request.headers.get("content-type")
     if content_type == "application/json" or (
         content_type is not None and content_type.startswith("application/json;")
     ):
+        await _require_some_body(request)
         return
     if content_type is None:
         raise UnsupportedMediaType(
@@ -148,6 +151,12 @@ async def require_json(request: Request) -> None:
             "'Content-Type: application/json'",
             field="Content-Type",
         )
+    await _require_some_body(request)
+
+
+async def _require_some_body(request: Request) -> None:
+    if not (await request.body()).strip():
+        raise MalformedJSON("the request body is empty: send a JSON object", field="body")
 
 
 JsonBody = Depends(require_json)

@@ -170,3 +170,16 @@ def test_seeding_queues_a_seed_job(api: TestClient, pulley_db: Engine) -> None:
     assert_problem(api.post("/objects/nothing/seed", json={"count": 10}), 404, "object_id")
     assert row_counts(pulley_db) == before
     assert_problem(api.get("/jobs/not-a-job"), 404, "job_id")
+
+
+def test_an_empty_json_body_is_a_400_on_every_json_route(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    before = row_counts(pulley_db)
+    headers = {"Content-Type": "application/json"}
+    for path in ("/objects/pulley/primitives", "/objects/pulley/seed", "/objects/pulley/grasps",
+                 "/objects"):
+        problem = assert_problem(api.post(path, content=b"", headers=headers), 400)
+        assert problem["type"].endswith("/malformed-json"), (path, problem)
+    assert row_counts(pulley_db) == before
+
