@@ -27,6 +27,7 @@ from db.queue import queue_counts
 from service import errors
 from service.auth import AuthState, check_startup
 from service.deps import Database, Service
+from service.head import HeadAsGetMiddleware
 from service.limits import BodyLimitMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.registry import ModelRegistry
@@ -128,7 +129,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer, docs):
         app.include_router(module.router)
-    # Outermost last: metrics see every response, 413s of the body limit included.
+    # Outermost last: metrics see every response, 413s of the body limit included, and
+    # HEAD requests as HEAD (they become GETs innermost).
+    app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 

@@ -373,3 +373,17 @@ def test_replicas_bootstrapping_one_empty_database_together_both_start(
 
         assert session.query(ObjectRecord).count() == 3
     engine.dispose()
+
+
+def test_head_is_served_wherever_get_is(server: Server) -> None:
+    import httpx
+
+    with httpx.Client(base_url=server.url, timeout=10.0) as http:
+        for path in ("/healthz", "/readyz", "/objects", "/metrics", "/objects/pulley",
+                     "/objects/pulley/mesh", "/docs", "/"):
+            got, head = http.get(path), http.head(path)
+            assert head.status_code == got.status_code == 200, (path, head.status_code)
+            assert head.content == b"", path
+            assert head.headers["content-type"] == got.headers["content-type"], path
+        assert http.head("/objects/nothing").status_code == 404
+        assert http.head("/jobs/nothing").status_code == 404
