@@ -684,11 +684,26 @@ def model_path(args: argparse.Namespace) -> Path:
     raise CommandError(f"decoder {path} does not exist{hint}")
 
 
+SERVED_ONLY_OPTIONS = {
+    "url": None, "per_request": 20, "unseeded": False, "min_score": None, "validate": "local",
+    "save_trials": None, "timeout_s": 900.0,
+}
+"""`evaluate`'s options that only --served reads, with their defaults (`--token` defaults to
+$HGG_TOKEN, so it is not checked)."""
+
+
 def _run_evaluate(args: argparse.Namespace) -> int:
     if args.served:
         from training.served import run_served_command
 
         return run_served_command(args)
+    given = [
+        "--" + name.replace("_", "-")
+        for name, default in SERVED_ONLY_OPTIONS.items()
+        if getattr(args, name, default) != default
+    ]
+    if given:
+        raise CommandError(f"{', '.join(given)} only apply with --served")
     from training.dataset import load_primitives
     from training.evaluate import (
         EvaluationError,

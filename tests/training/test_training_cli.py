@@ -91,6 +91,8 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
         (["fit-evaluator", "--object", "pulley", "--samples", "8", "--out", "/tmp/x.onnx"],
          "make 8; an evaluator needs at least 60"),
         (["kpca", "--object", "pulley", "--out", "/tmp"], "is a directory"),
+        (["evaluate", "--object", "pulley", "--samples", "8", "--min-score", "2"],
+         "--min-score only apply with --served"),
         (["latent-grid", "--object", "pulley", "--out", "/tmp/grid.png",
           "--model", str(ROOT / "models_onnx" / "bent_pipe.onnx")],
          "is a decoder for 'bent_pipe', not 'pulley'"),
