@@ -12,6 +12,11 @@ and the reasons are recorded in the job result and the version's notes):
   lose 4 of 48 to trial noise before it is refused. Without an active version (the first
   model of an object) only the reconstruction gates apply.
 
+A decoder whose every latent carries under 0.1 nats (`used_latents` 0) ignores z, so every
+sample is the same grasp: near-identical primitives train one, and it passes the gates by
+reproducing them. It is not refused (a short training also leaves the latents unused, and a
+first model serves better than none) but the notes and the job result say so.
+
 Pure: the trainer measures, `decide` judges.
 """
 
@@ -107,6 +112,15 @@ def decide(
     samples (None when no version is active)."""
     config = config or default_gate_config()
     checks = list(reconstruction_checks(metrics, config))
+    used = _number(metrics, "used_latents")
+    if used is not None and used < 1:
+        checks.append(
+            GateCheck(
+                "used_latents", used, 1.0, True,
+                "warning: used_latents 0, the decoder ignores its latents and every sample is "
+                "the same grasp (are the primitives nearly all alike? add varied ones)",
+            )
+        )
     share = _number(metrics, QUICK_SIM_METRIC)
     if active_sim_share is None:
         checks.append(

@@ -130,6 +130,14 @@ def test_gates_refuse_with_the_reason(
     assert decision.notes().startswith("not activated")
 
 
+def test_a_decoder_that_ignores_its_latents_is_flagged_in_the_notes() -> None:
+    metrics = {"pos_err_m": 0.0001, "ori_err_deg": 0.01, "used_latents": 0,
+               QUICK_SIM_METRIC: 0.5}
+    decision = decide(metrics, None)
+    assert decision.passed and "warning: used_latents 0" in decision.notes()
+    assert "used_latents" not in decide({**metrics, "used_latents": 2}, None).notes()
+
+
 def test_first_version_needs_only_the_reconstruction_gates() -> None:
     metrics = {"pos_err_m": 0.002, "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.0}
     assert decide(metrics, None).passed
