@@ -152,7 +152,19 @@ def session_factory(engine: Engine, *, read_only: bool = False) -> sessionmaker[
     return sessionmaker(bind=bind, expire_on_commit=False)
 
 
+class DatabaseFileGone(RuntimeError):
+    """The SQLite file an engine opened is no longer at its path (`ping`)."""
+
+
 def ping(engine: Engine) -> None:
-    """Run `SELECT 1`; raises `sqlalchemy.exc.OperationalError` when the database is down."""
+    """Run `SELECT 1`; raises `sqlalchemy.exc.OperationalError` when the database is down,
+    and `DatabaseFileGone` when a SQLite file was deleted or moved under the process (its
+    open connections keep working on the unlinked file, whose writes a restart loses)."""
+    database = engine.url.database
+    if engine.url.get_backend_name() == "sqlite" and database not in (None, "", ":memory:"):
+        if not Path(database).expanduser().is_file():
+            raise DatabaseFileGone(
+                f"the SQLite file {database} is gone (deleted or moved): writes would be lost"
+            )
     with engine.connect().execution_options(**{READ_ONLY_OPTION: True}) as conn:
         conn.execute(sa.text("SELECT 1"))

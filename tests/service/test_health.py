@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import re
 from collections.abc import Callable
+from pathlib import Path
 
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
 from db.engine import make_engine, session_factory
+from db.migrate import upgrade
 from service.deps import Database
 from tests.service.factories import assert_problem
 
@@ -50,6 +52,20 @@ def test_readyz_and_routes_answer_503_when_the_database_is_gone(
     assert "does not answer" in body["detail"]
     assert_problem(api.get("/objects"), 503)
     dead.dispose()
+
+
+def test_readyz_says_when_the_sqlite_file_was_deleted_under_the_service(
+    make_client: Callable[..., TestClient], tmp_path: Path
+) -> None:
+    """Open connections keep working on an unlinked file, so SELECT 1 still answers; the
+    writes would be lost at the next start."""
+    url = f"sqlite:///{tmp_path / 'moving.db'}"
+    upgrade(url)
+    api = make_client(database_url=url)
+    assert api.get("/readyz").status_code == 200
+    (tmp_path / "moving.db").rename(tmp_path / "elsewhere.db")
+    body = assert_problem(api.get("/readyz"), 503, "database")
+    assert "is gone" in body["detail"]
 
 
 def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -> None:
