@@ -82,12 +82,11 @@ def require_schema(url: str | URL | None = None) -> None:
     A database that cannot be reached returns quietly: the caller retries, it may come up."""
     target = normalize_url(database_url(url))
     shown = redact(target)
-    if target.get_backend_name() == "sqlite" and target.database not in (None, "", ":memory:"):
-        if not Path(target.database).expanduser().is_file():
-            raise SchemaNotReady(
-                f"{shown}: no database file there; start the API first (it creates and "
-                "migrates it) or run `python -m db.migrate upgrade`, or fix HGG_DATABASE_URL"
-            )
+    if _missing_sqlite_file(target):
+        raise SchemaNotReady(
+            f"{shown}: no database file there; start the API first (it creates and "
+            "migrates it) or run `python -m db.migrate upgrade`, or fix HGG_DATABASE_URL"
+        )
     quiet = logging.getLogger("alembic.runtime.migration")  # "Context impl ..." at INFO
     level = quiet.level
     quiet.setLevel(logging.WARNING)
@@ -114,6 +113,16 @@ def schema_differences(connection: Connection) -> list[Any]:
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _missing_sqlite_file(url: str | URL | None) -> bool:
+    target = normalize_url(url)
+    database = target.database
+    return (
+        target.get_backend_name() == "sqlite"
+        and database not in (None, "", ":memory:")
+        and not Path(database).expanduser().is_file()
+    )
 
 
 MAX_LISTED_DIFFERENCES = 5
@@ -157,6 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.action == "upgrade":
             upgrade(url)
             print(f"{shown}: at revision {head_revision()}")
+        elif _missing_sqlite_file(url):  # reading must not create it
+            print(f"{shown}: no database file there (`upgrade` creates and migrates it)")
+            return 1
         elif args.action == "current":
             print(f"{shown}: at revision {current_revision(url) or 'none (empty database)'}")
         else:

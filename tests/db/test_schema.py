@@ -107,6 +107,12 @@ def test_workers_refuse_a_database_that_is_not_this_codes_schema(tmp_path: Path)
             assert run.returncode == 2, (command, run.stderr)
             lines = run.stderr.strip().splitlines()
             assert len(lines) == 1 and says in lines[0], (command, run.stderr)
+    for action in ("current", "check"):  # reading a missing file does not create it
+        run = subprocess.run(
+            [sys.executable, "-m", "db.migrate", action, "--url", f"sqlite:///{missing}"],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )
+        assert run.returncode == 1 and "no database file there" in run.stdout, run
     assert not missing.parent.exists()  # nothing created on the way
     good = f"sqlite:///{tmp_path / 'good.db'}"
     upgrade(good)
