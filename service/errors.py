@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from http import HTTPStatus
 from typing import Any, ClassVar
 
@@ -250,6 +251,24 @@ def _validation_problem(exc: RequestValidationError) -> ServiceError:
     )
 
 
+def _allowed_methods(request: Request, given: str | None) -> list[str]:
+    """Every method of every operation whose path template matches the request's path, from
+    the app's OpenAPI document, with Starlette's own `Allow` (`given`, which names only the
+    first matching route's: `POST` on `/objects`, which also has GET). HEAD is served
+    wherever GET is (`service.head`)."""
+    methods = {m.strip().upper() for m in (given or "").split(",") if m.strip()}
+    path = request.url.path
+    for template, operations in request.app.openapi().get("paths", {}).items():
+        if re.fullmatch(re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)), path):
+            methods |= {m.upper() for m in operations if m.upper() in _HTTP_METHODS}
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
+
+
+_HTTP_METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers that make every error a problem+json document."""
 
@@ -273,8 +292,15 @@ def install(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
         if exc.status_code == 404 and detail == phrase:
             detail = f"no route {request.method} {request.url.path} (see /docs)"
-        elif exc.status_code == 405:
-            detail = f"method {request.method} is not allowed on {request.url.path}"
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            allowed = _allowed_methods(request, headers.get("allow") or headers.get("Allow"))
+            headers.pop("allow", None)
+            headers["Allow"] = ", ".join(allowed)
+            detail = (
+                f"method {request.method} is not allowed on {request.url.path} "
+                f"(allowed: {headers['Allow']})"
+            )
         body = {
             "type": "about:blank",
             "title": phrase,
@@ -282,7 +308,7 @@ def install(app: FastAPI) -> None:
             "detail": detail,
             "instance": request.url.path,
         }
-        return problem_response(body, dict(exc.headers or {}))
+        return problem_response(body, headers)
 
     async def on_database_down(request: Request, exc: Exception) -> JSONResponse:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__

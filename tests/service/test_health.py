@@ -116,6 +116,11 @@ def test_problem_types_are_documented(api: TestClient) -> None:
 def test_unknown_routes_and_methods_are_problems(api: TestClient) -> None:
     assert assert_problem(api.get("/no/such/route"), 404)["type"] == "about:blank"
     assert "not allowed" in assert_problem(api.delete("/objects"), 405)["detail"]
+    # Allow names every route of the path (it said POST alone for /objects and for the
+    # sampling route, which share their paths with GET routes).
+    assert api.delete("/objects").headers["allow"] == "GET, HEAD, POST"
+    assert api.put("/objects/pulley/grasps").headers["allow"] == "GET, HEAD, POST"
+    assert api.delete("/healthz").headers["allow"] == "GET, HEAD"
 
 
 def test_openapi_documents_errors_as_problem_json(api: TestClient) -> None:
