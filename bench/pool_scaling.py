@@ -23,7 +23,6 @@ included) tells whether the pool itself costs more with two workers.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -37,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import sqlalchemy as sa
+from cli_args import Parser, at_least, database_url  # bench/, beside this script
 
 from db.engine import make_engine, redact, session_factory
 from db.migrate import upgrade
@@ -114,17 +114,19 @@ def drain(
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/pool_scaling.py", description=__doc__.splitlines()[0])
     parser.add_argument("--object", default="cinder_block", choices=sorted(DEMO_GRASPS))
-    parser.add_argument("--trials", type=int, default=240, help="candidates (default 240)")
-    parser.add_argument("--batch", type=int, default=4, help="claim size (default 4)")
+    parser.add_argument(
+        "--trials", type=at_least(int, 10), default=240, help="candidates (default 240)"
+    )
+    parser.add_argument("--batch", type=at_least(int, 1), default=4, help="claim size (default 4)")
     parser.add_argument(
         "--trial-profile", default="full", choices=("full", "fast"), help="default full"
     )
-    parser.add_argument("--database-url", help="default: a temporary SQLite file")
+    parser.add_argument(
+        "--database-url", type=database_url, help="default: a temporary SQLite file"
+    )
     args = parser.parse_args()
-    if args.trials < 10 or args.batch < 1:
-        parser.error("--trials must be >= 10 and --batch >= 1")
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
 
     with tempfile.TemporaryDirectory(prefix="hgg-pool-bench-") as scratch:

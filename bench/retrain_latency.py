@@ -27,7 +27,6 @@ Prints one JSON line: {"object", "primitives", "primitives_source", "demo",
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import logging
@@ -44,6 +43,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+from cli_args import Parser, database_url, positive  # bench/, beside this script
 
 from grasp import quaternion as quat
 from grasp.objects import PRIMITIVES_DIR
@@ -166,10 +166,12 @@ def round_trip(
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/retrain_latency.py", description=__doc__.splitlines()[0])
     parser.add_argument("--object", default="cinder_block", choices=sorted(DEMO_GRASPS))
-    parser.add_argument("--database-url", help="default: a temporary SQLite file")
-    parser.add_argument("--timeout", type=float, default=300.0, help="per round (s)")
+    parser.add_argument(
+        "--database-url", type=database_url, help="default: a temporary SQLite file"
+    )
+    parser.add_argument("--timeout", type=positive(float), default=300.0, help="per round (s)")
     parser.add_argument(
         "--demo",
         action="store_true",

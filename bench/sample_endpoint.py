@@ -42,7 +42,9 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
+
+from cli_args import Parser, positive  # bench/, beside this script
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # run as a script from anywhere
@@ -52,24 +54,6 @@ OBJECT_ID = "pulley"
 TARGET_THROUGHPUT_RATIO = 0.8
 TARGET_P99_MS = 10.0
 START_TIMEOUT_S = 90.0
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
-def _positive(kind: type) -> Any:
-    def parse(text: str) -> Any:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"must be positive, got {text}")
-        return value
-
-    return parse
 
 
 # ------------------------------------------------------------------------ the database
@@ -476,18 +460,18 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = _Parser(
+    parser = Parser(
         prog="bench/sample_endpoint.py",
         description="Throughput and latency of POST /objects/pulley/grasps against GET "
         "/healthz of the same running service; prints one JSON line.",
     )
-    parser.add_argument("--duration", type=_positive(float), default=5.0,
+    parser.add_argument("--duration", type=positive(float), default=5.0,
                         help="seconds per measurement (default 5)")
-    parser.add_argument("--rounds", type=_positive(int), default=3,
+    parser.add_argument("--rounds", type=positive(int), default=3,
                         help="alternating rounds per endpoint; medians are reported (default 3)")
-    parser.add_argument("--connections", type=_positive(int), default=16,
+    parser.add_argument("--connections", type=positive(int), default=16,
                         help="requests in flight (default 16)")
-    parser.add_argument("--n", type=_positive(int), default=32, help="grasps per request")
+    parser.add_argument("--n", type=positive(int), default=32, help="grasps per request")
     parser.add_argument("--python-load", action="store_true",
                         help="use the Python load generator even when wrk is installed")
     args = parser.parse_args(argv)

@@ -15,7 +15,6 @@ Prints one JSON line: {"trials_per_s", "raw_steps_per_s", "steps_per_trial", "ra
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -24,6 +23,7 @@ from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
+from cli_args import Parser, at_least  # bench/, beside this script
 from numpy.typing import NDArray
 
 from grasp.objects import load_asset
@@ -107,10 +107,14 @@ def grasp_set(object_name: str, count: int) -> tuple[int, list[Grasp]]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/trial_throughput.py", description=__doc__.splitlines()[0])
     parser.add_argument("--object", default="pulley", choices=sorted(DEMO_GRASPS))
-    parser.add_argument("--grasps", type=int, default=12, help="distinct grasps in the set")
-    parser.add_argument("--repeat", type=int, default=5, help="timed passes (best counts)")
+    parser.add_argument(
+        "--grasps", type=at_least(int, 1), default=12, help="distinct grasps in the set"
+    )
+    parser.add_argument(
+        "--repeat", type=at_least(int, 1), default=5, help="timed passes (best counts)"
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, stream=sys.stderr, format="%(message)s")
 
