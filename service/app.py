@@ -71,7 +71,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        engine = make_engine(settings.database_url)
+        engine = make_engine(
+            settings.database_url, sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s
+        )
         try:
             open_mode = await asyncio.to_thread(
                 check_startup, engine, settings.host, settings.loopback

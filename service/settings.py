@@ -11,7 +11,12 @@ import logging
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from db.engine import DEFAULT_DATABASE_URL, DatabaseURLError, normalize_url
+from db.engine import (
+    DEFAULT_DATABASE_URL,
+    SQLITE_BUSY_TIMEOUT_S,
+    DatabaseURLError,
+    normalize_url,
+)
 from grasp.meshes import MAX_MESH_FACES
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
@@ -35,6 +40,13 @@ class Settings(BaseSettings):
         default=32 * 1024 * 1024,
         ge=1024,
         description="largest request body accepted (mesh uploads, primitive lists); 413 above",
+    )
+    sqlite_busy_timeout_s: float = Field(
+        default=SQLITE_BUSY_TIMEOUT_S,
+        gt=0.0,
+        le=600.0,
+        description="how long a SQLite write waits for the lock before the request is a 503 "
+        "(the pool and the trainer read the same variable)",
     )
     max_mesh_faces: int = Field(
         default=MAX_MESH_FACES,

@@ -6,6 +6,7 @@ import re
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
@@ -66,6 +67,17 @@ def test_readyz_says_when_the_sqlite_file_was_deleted_under_the_service(
     (tmp_path / "moving.db").rename(tmp_path / "elsewhere.db")
     body = assert_problem(api.get("/readyz"), 503, "database")
     assert "is gone" in body["detail"]
+
+
+def test_the_api_takes_the_sqlite_busy_timeout_the_workers_take(
+    make_client: Callable[..., TestClient], database_url: str
+) -> None:
+    if not database_url.startswith("sqlite"):
+        pytest.skip("a SQLite setting")
+    api = make_client(sqlite_busy_timeout_s=2.5)  # HGG_SQLITE_BUSY_TIMEOUT_S
+    engine = api.app.state.database.engine  # type: ignore[attr-defined]
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 2500
 
 
 def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -> None:
