@@ -96,6 +96,7 @@ def conformance_run(
     return run
 
 
+@pytest.mark.timeout(max(600.0, TIME_CAP_S + 300.0))  # a longer campaign outlasts the default
 def test_every_operation_conforms_to_the_schema(running_app: tuple[Any, str]) -> None:
     app, token = running_app
     schema = schemathesis.openapi.from_asgi("/openapi.json", app)
