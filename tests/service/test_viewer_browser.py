@@ -14,6 +14,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -295,6 +296,34 @@ def test_viewer_shows_the_pulley_and_draws_n_sampled_grasps(
     assert "#3" in text and "position" in text and "spread" in text and "approach" in text
 
 
+def test_grasps_of_a_request_overtaken_by_a_pose_change_are_not_drawn(
+    page: Any, service: LiveService
+) -> None:
+    """They were drawn in the new pose's frame (and, after an object change, around the new
+    object). The pose changes in the same task as the submit, while the request is out."""
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    page.execute_script(
+        "window.samplesAnswered = 0; const real = window.fetch;"
+        "window.fetch = async (input, init) => { const r = await real(input, init);"
+        " if (String(input).endsWith('/grasps')) window.samplesAnswered += 1; return r; };"
+        "document.getElementById('sample-n').value = '64';"
+        "document.getElementById('sample-form').requestSubmit();"
+        "const pose = document.getElementById('pose-select'); pose.value = '1';"
+        "pose.dispatchEvent(new Event('change'));"
+    )
+    wait_until(
+        page,
+        lambda d: d.execute_script("return window.samplesAnswered") == 1
+        and body_data(d, "sampling") is None,
+        PAGE_TIMEOUT_S,
+        "the pose 0 request to be answered",
+    )
+    assert body_data(page, "grasps") == "0"
+    assert page.execute_script("return location.hash").endswith("pose=1")
+    assert sample_grasps(page, 4, PAGE_TIMEOUT_S) == 4  # a request of the new pose is drawn
+    assert page_errors(page) == []
+
+
 def test_the_object_rests_on_the_table_in_each_stable_pose(page: Any, service: LiveService) -> None:
     open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
     poses = Select(page.find_element(By.ID, "pose-select"))
@@ -432,6 +461,19 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
     wait_until(page, lambda d: d.find_elements(*status), PAGE_TIMEOUT_S, "the training job")
     assert f"{len(rows)} primitives stored" in page.find_element(By.ID, "job-status").text
     assert _job_status(page) == "pending"
+    # Two more uploads while the job is pending: one watch (each upload started another
+    # loop, 15 job polls in 3 s instead of about 3).
+    page.execute_script(
+        "window.jobPolls = 0; const real = window.fetch;"
+        "window.fetch = (input, init) => { if (String(input).includes('/jobs/'))"
+        " window.jobPolls += 1; return real(input, init); };"
+    )
+    for _ in range(2):
+        upload.send_keys(str(good))
+        button.click()
+    time.sleep(3.0)
+    polls = int(page.execute_script("return window.jobPolls"))
+    assert polls <= 6, f"{polls} job polls in 3 s: more than one watch"
 
     with (tmp_path / "train.log").open("wb") as sink:
         trainer = subprocess.run(

@@ -54,6 +54,8 @@ interface State {
   selected: number | null;
   /** Bumped when the grasps on screen are replaced, so stale polls stop. */
   generation: number;
+  /** Bumped by each primitives upload: only the newest one's job is followed. */
+  jobWatch: number;
 }
 
 declare global {
@@ -76,6 +78,7 @@ const state: State = {
   response: null,
   selected: null,
   generation: 0,
+  jobWatch: 0,
 };
 
 function $<T extends HTMLElement>(id: string): T {
@@ -261,7 +264,17 @@ function renderFacts(object: ObjectInfo): void {
 async function selectObject(id: string, pose: number | null): Promise<void> {
   document.body.dataset.mesh = "loading";
   clearGrasps();
-  const object = await api.object(id);
+  let object: ObjectInfo;
+  try {
+    object = await api.object(id);
+  } catch (err) {
+    // The picker must keep naming the object the page shows (and samples).
+    if (state.object !== null) {
+      ui.objectSelect.value = state.object.id;
+      document.body.dataset.mesh = "ready";
+    }
+    throw err;
+  }
   state.object = object;
   renderFacts(object);
   ui.poseSelect.replaceChildren(
@@ -304,7 +317,14 @@ function sampleRequest(): SampleRequest {
   const n = Number(ui.sampleN.value);
   if (!Number.isInteger(n) || n < 1) throw new Error("n must be a whole number of grasps, 1 or more");
   const body: SampleRequest = { stable_pose: state.pose, n, validate: ui.sampleValidate.checked };
-  if (ui.sampleSeed.value !== "") body.seed = Number(ui.sampleSeed.value);
+  if (ui.sampleSeed.value !== "") {
+    const seed = Number(ui.sampleSeed.value);
+    if (!Number.isSafeInteger(seed) || seed < 0) {
+      // Larger ones would be rounded by the page's numbers and sent as another seed.
+      throw new Error(`seed must be a whole number from 0 to ${Number.MAX_SAFE_INTEGER} here`);
+    }
+    body.seed = seed;
+  }
   if (ui.sampleMinScore.value !== "") body.min_score = Number(ui.sampleMinScore.value);
   return body;
 }
@@ -313,10 +333,12 @@ async function sample(): Promise<void> {
   if (state.object === null || scene === null) return;
   const objectId = state.object.id;
   const body = sampleRequest();
+  const asked = state.generation; // a pose or object picked meanwhile bumps it
   ui.sampleButton.disabled = true;
   document.body.dataset.sampling = "1";
   try {
     const response = await api.sample(objectId, body);
+    if (state.generation !== asked) return; // these grasps belong to another pose or object
     clearGrasps();
     state.response = response;
     state.grasps = response.grasps.map((grasp, index) => ({ index, grasp, record: null }));
@@ -494,7 +516,8 @@ async function uploadPrimitives(): Promise<void> {
   const accepted = await api.addPrimitives(objectId, primitives);
   const stored = `${accepted.stored} primitives stored for ${objectId}; training queued`;
   ui.jobStatus.replaceChildren(el("p", { class: "summary" }, stored));
-  await watchJob(accepted.training_job, objectId, stored);
+  state.jobWatch += 1; // an earlier upload's watch stops (it is often the same job)
+  await watchJob(accepted.training_job, objectId, stored, state.jobWatch);
 }
 
 function renderJob(job: Job, note: string): void {
@@ -521,9 +544,10 @@ function renderJob(job: Job, note: string): void {
   );
 }
 
-async function watchJob(jobId: string, objectId: string, note: string): Promise<void> {
-  for (;;) {
+async function watchJob(jobId: string, objectId: string, note: string, watch: number): Promise<void> {
+  while (watch === state.jobWatch) {
     const job = await api.job(jobId);
+    if (watch !== state.jobWatch) return;
     renderJob(job, note);
     if (job.status === "done" || job.status === "failed") {
       if (state.object?.id === objectId) {
