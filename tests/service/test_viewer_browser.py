@@ -324,6 +324,15 @@ def test_grasps_of_a_request_overtaken_by_a_pose_change_are_not_drawn(
     assert page_errors(page) == []
 
 
+def test_an_unknown_object_in_the_address_is_said_not_silently_replaced(
+    page: Any, service: LiveService
+) -> None:
+    page.get(f"{service.base_url}/#object=nope&pose=1")
+    wait_until(page, lambda d: body_data(d, "mesh") == "ready", PAGE_TIMEOUT_S, "an object")
+    shown = page_errors(page)
+    assert len(shown) == 1 and 'no object "nope"' in shown[0], shown
+
+
 def test_the_object_rests_on_the_table_in_each_stable_pose(page: Any, service: LiveService) -> None:
     open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
     poses = Select(page.find_element(By.ID, "pose-select"))

@@ -247,6 +247,9 @@ async function loadObjects(): Promise<void> {
   }
   const wanted = readHash();
   const start = state.objects.find((o) => o.id === wanted.object) ?? state.objects[0];
+  if (wanted.object !== null && wanted.object !== start.id) {
+    showError(new Error(`no object "${wanted.object}" (from the address) is registered; showing ${start.id}`));
+  }
   ui.objectSelect.value = start.id;
   await selectObject(start.id, wanted.object === start.id ? wanted.pose : null);
 }
