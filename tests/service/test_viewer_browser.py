@@ -333,6 +333,26 @@ def test_an_unknown_object_in_the_address_is_said_not_silently_replaced(
     assert len(shown) == 1 and 'no object "nope"' in shown[0], shown
 
 
+def test_a_narrow_window_frames_the_object_and_its_grasps_in_width_too(
+    page: Any, service: LiveService
+) -> None:
+    """Framing used the vertical field of view alone and was not redone on a resize: in a
+    tall, narrow view the hands ran off both sides."""
+    size = page.get_window_size()
+    try:
+        page.set_window_size(700, 900)
+        open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+        assert sample_grasps(page, 16, PAGE_TIMEOUT_S) == 16
+        for width in (700, 560):
+            page.set_window_size(width, 900)
+            time.sleep(0.5)  # the resize observer, then a frame
+            bounds = page.execute_script("return window.hggViewer.framedNdcBounds()")
+            low, high = bounds["min"], bounds["max"]
+            assert min(low) >= -1.0 and max(high) <= 1.0, (width, bounds)
+    finally:
+        page.set_window_size(size["width"], size["height"])
+
+
 def test_the_object_rests_on_the_table_in_each_stable_pose(page: Any, service: LiveService) -> None:
     open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
     poses = Select(page.find_element(By.ID, "pose-select"))

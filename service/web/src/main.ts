@@ -66,6 +66,7 @@ declare global {
       fingerBases(spreadRad: number): FingerBase[];
       frames(): number;
       objectBounds(): { min: number[]; max: number[] } | null;
+      framedNdcBounds(): { min: number[]; max: number[] } | null;
     };
   }
 }
@@ -608,6 +609,7 @@ async function boot(): Promise<void> {
     fingerBases: (spreadRad: number) => fingerBases(dims, spreadRad),
     frames: () => scene?.frameCount ?? 0,
     objectBounds: () => scene?.objectBounds() ?? null,
+    framedNdcBounds: () => scene?.framedNdcBounds() ?? null,
   };
   await loadObjects();
   document.body.dataset.ready = "1";

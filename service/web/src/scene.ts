@@ -125,6 +125,29 @@ export class GraspScene {
     return { min: box.min.toArray(), max: box.max.toArray() };
   }
 
+  /** Where the object and the drawn grasps land on screen: the corners of their box in
+   * normalised device coordinates (inside [-1, 1] when all of it is in view). */
+  framedNdcBounds(): { min: number[]; max: number[] } | null {
+    if (this.mesh === null) return null;
+    this.scene.updateMatrixWorld(true);
+    const box = new THREE.Box3().setFromObject(this.mesh, true);
+    if (this.entries.length > 0) box.union(new THREE.Box3().setFromObject(this.graspLayer, true));
+    const min = [Infinity, Infinity];
+    const max = [-Infinity, -Infinity];
+    for (const x of [box.min.x, box.max.x]) {
+      for (const y of [box.min.y, box.max.y]) {
+        for (const z of [box.min.z, box.max.z]) {
+          const p = new THREE.Vector3(x, y, z).project(this.camera);
+          min[0] = Math.min(min[0], p.x);
+          min[1] = Math.min(min[1], p.y);
+          max[0] = Math.max(max[0], p.x);
+          max[1] = Math.max(max[1], p.y);
+        }
+      }
+    }
+    return { min, max };
+  }
+
   onPick(handler: (index: number | null) => void): void {
     this.pickHandler = handler;
   }
@@ -244,8 +267,11 @@ export class GraspScene {
       margin = 0;
     }
     const sphere = box.getBoundingSphere(new THREE.Sphere());
+    // The narrower of the two fields of view: a tall, narrow view (a phone, a split
+    // window) cut the hands off left and right when only the vertical one counted.
     const halfFov = THREE.MathUtils.degToRad(this.camera.fov / 2);
-    const distance = (sphere.radius + margin) / Math.sin(halfFov);
+    const halfWidth = Math.atan(Math.tan(halfFov) * this.camera.aspect);
+    const distance = (sphere.radius + margin) / Math.sin(Math.min(halfFov, halfWidth));
     const direction = new THREE.Vector3(0.75, -1.0, 0.8).normalize();
     this.controls.target.copy(sphere.center);
     this.camera.position.copy(sphere.center).addScaledVector(direction, distance);
@@ -262,7 +288,8 @@ export class GraspScene {
     this.renderer.setSize(width, height);
     this.camera.aspect = width / height;
     this.camera.updateProjectionMatrix();
-    this.requestRender();
+    if (!this.userMoved) this.frame(); // the framing depends on the aspect
+    else this.requestRender();
   }
 
   private listenForPicks(): void {
