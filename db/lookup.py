@@ -36,8 +36,12 @@ def resolve_object(object_id: str, url: str | None = None) -> ObjectModel:
     if object_id in asset_names():
         return load_asset(object_id)
     bundled = ", ".join(asset_names()) or "none"
-    where = "in HGG_DATABASE_URL nor " if url else ""
-    hint = "" if url else "; set HGG_DATABASE_URL for an object of the service's database"
+    if url:
+        raise UnknownObjectError(
+            f"unknown object {object_id!r}: neither in HGG_DATABASE_URL nor a bundled asset "
+            f"({bundled})"
+        )
     raise UnknownObjectError(
-        f"unknown object {object_id!r}: not {where}a bundled asset ({bundled}){hint}"
+        f"unknown object {object_id!r}: not a bundled asset ({bundled}); set "
+        "HGG_DATABASE_URL for an object of the service's database"
     )
