@@ -353,6 +353,27 @@ def test_a_narrow_window_frames_the_object_and_its_grasps_in_width_too(
         page.set_window_size(size["width"], size["height"])
 
 
+def test_the_status_pill_follows_an_outage_and_the_recovery(
+    page: Any, service: LiveService
+) -> None:
+    """It was set at start only, and said 'ready' while every request failed. The outage is
+    the browser's: its fetch rejects, as it does when the service is down."""
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    pill = "return document.getElementById('service-status').textContent"
+    assert page.execute_script(pill).startswith("ready")
+    page.execute_script(
+        "window.realFetch = window.fetch;"
+        "window.fetch = () => Promise.reject(new TypeError('Failed to fetch'));"
+        "document.getElementById('sample-form').requestSubmit();"
+    )
+    wait_until(page, lambda d: d.execute_script(pill) == "service unreachable", PAGE_TIMEOUT_S,
+               "the pill to say the service is unreachable")
+    page.execute_script("window.fetch = window.realFetch;")
+    assert sample_grasps(page, 2, PAGE_TIMEOUT_S) == 2
+    wait_until(page, lambda d: d.execute_script(pill).startswith("ready"), PAGE_TIMEOUT_S,
+               "the pill to say ready again")
+
+
 def test_the_object_rests_on_the_table_in_each_stable_pose(page: Any, service: LiveService) -> None:
     open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
     poses = Select(page.find_element(By.ID, "pose-select"))
@@ -477,6 +498,17 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
     assert "header lacks qx" in page_errors(page)[0]
 
     rows, poses, types = synthetic_primitives(pulley_planes(), per_plane=20, seed=3)
+    # A row the service refuses (a quaternion far from unit) after a blank line: the page
+    # names the file's line, not the service's array index (primitives[1]).
+    header = "x,y,z,qx,qy,qz,qw,theta,a,b,c,d,stable_pose"
+    first = ",".join(str(v) for v in [*rows[0].tolist(), poses[0]])
+    refused = tmp_path / "refused.csv"
+    refused.write_text(f"{header}\n{first}\n\n0,0,-0.1,0,0,0,3,0,0,0,0,0,0\n")
+    upload.send_keys(str(refused))
+    button.click()
+    wait_until(page, lambda d: len(page_errors(d)) == 2, PAGE_TIMEOUT_S, "the service's refusal")
+    assert "refused.csv line 4:" in page_errors(page)[0], page_errors(page)
+
     good = tmp_path / "pulley.csv"
     with good.open("w", newline="") as f:
         writer = csv.writer(f)

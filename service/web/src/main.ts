@@ -134,6 +134,7 @@ function showError(err: unknown): void {
   let extra = "";
   if (err instanceof ApiError) {
     const p = err.problem;
+    if (p.status === 0 || p.status === 503) void refreshStatus(); // the pill must not say ready
     title = p.status ? `${p.status} ${p.title}` : p.title;
     detail = p.detail;
     extra = [p.field ? `field: ${p.field}` : "", p.instance ? `at ${p.instance}` : ""]
@@ -215,8 +216,11 @@ async function refreshStatus(): Promise<void> {
     ui.status.textContent = `ready, ${ready.auth === "open" ? "open mode (no token needed)" : "tokens required"}`;
     ui.status.className = "pill ok";
   } catch (err) {
+    // A network failure is an ApiError of status 0 too (`api.send`).
     ui.status.textContent =
-      err instanceof ApiError ? `not ready: ${err.problem.detail}` : "service unreachable";
+      err instanceof ApiError && err.problem.status !== 0
+        ? `not ready: ${err.problem.detail}`
+        : "service unreachable";
     ui.status.className = "pill bad";
   }
 }
@@ -342,6 +346,7 @@ async function sample(): Promise<void> {
   document.body.dataset.sampling = "1";
   try {
     const response = await api.sample(objectId, body);
+    if (ui.status.classList.contains("bad")) void refreshStatus(); // it answers again
     if (state.generation !== asked) return; // these grasps belong to another pose or object
     clearGrasps();
     state.response = response;
@@ -515,9 +520,20 @@ async function uploadPrimitives(): Promise<void> {
   if (state.object === null) return;
   const file = ui.primitivesFile.files?.[0];
   if (file === undefined) throw new CsvError("choose a CSV file first");
-  const primitives = parsePrimitivesCsv(await file.text());
+  const { primitives, lines } = parsePrimitivesCsv(await file.text());
   const objectId = state.object.id;
-  const accepted = await api.addPrimitives(objectId, primitives);
+  let accepted: Awaited<ReturnType<typeof api.addPrimitives>>;
+  try {
+    accepted = await api.addPrimitives(objectId, primitives);
+  } catch (err) {
+    // The service names primitives[i]; the operator has the file: say which line.
+    const row = err instanceof ApiError ? /^primitives\[(\d+)\]/.exec(err.problem.field ?? "") : null;
+    const line = row === null ? undefined : lines[Number(row[1])];
+    if (err instanceof ApiError && line !== undefined) {
+      throw new ApiError({ ...err.problem, detail: `${file.name} line ${line}: ${err.problem.detail}` });
+    }
+    throw err;
+  }
   const stored = `${accepted.stored} primitives stored for ${objectId}; training queued`;
   ui.jobStatus.replaceChildren(el("p", { class: "summary" }, stored));
   state.jobWatch += 1; // an earlier upload's watch stops (it is often the same job)

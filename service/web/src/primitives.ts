@@ -57,7 +57,13 @@ function finite(text: string | undefined, column: string, lineNo: number): numbe
   return value;
 }
 
-export function parsePrimitivesCsv(text: string): PrimitiveIn[] {
+/** The primitives of a CSV, and the file line each came from (1-based). */
+export interface CsvPrimitives {
+  primitives: PrimitiveIn[];
+  lines: number[];
+}
+
+export function parsePrimitivesCsv(text: string): CsvPrimitives {
   const lines = text.replace(/^\uFEFF/, "").split(/\r?\n/);
   const headerAt = lines.findIndex((line) => line.trim() !== "");
   if (headerAt < 0) throw new CsvError("the file is empty");
@@ -72,6 +78,7 @@ export function parsePrimitivesCsv(text: string): PrimitiveIn[] {
   }
   const at = (name: string) => header.indexOf(name);
   const out: PrimitiveIn[] = [];
+  const outLines: number[] = [];
   for (let i = headerAt + 1; i < lines.length; i++) {
     if (lines[i].trim() === "") continue;
     const lineNo = i + 1;
@@ -98,7 +105,8 @@ export function parsePrimitivesCsv(text: string): PrimitiveIn[] {
     const type = at("grasp_type") >= 0 ? cells[at("grasp_type")] : "";
     if (type) primitive.grasp_type = type;
     out.push(primitive);
+    outLines.push(lineNo);
   }
   if (out.length === 0) throw new CsvError("the file has a header but no rows");
-  return out;
+  return { primitives: out, lines: outLines };
 }
