@@ -96,11 +96,22 @@ def is_sqlite(engine: Engine | Connection) -> bool:
     return engine.dialect.name == "sqlite"
 
 
+def sqlite_file(url: str | URL | None) -> Path | None:
+    """The file of a SQLite URL, or None for Postgres and in-memory SQLite."""
+    parsed = normalize_url(url)
+    database = parsed.database or ""
+    if parsed.get_backend_name() != "sqlite":
+        return None
+    if database in ("", ":memory:") or database.startswith("file::memory:"):
+        return None
+    return Path(database).expanduser()
+
+
 def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any) -> Engine:
-    database = url.database or ""
-    in_memory = database in ("", ":memory:") or database.startswith("file::memory:")
-    if not in_memory:
-        Path(database).expanduser().resolve().parent.mkdir(parents=True, exist_ok=True)
+    file = sqlite_file(url)
+    in_memory = file is None
+    if file is not None:
+        file.resolve().parent.mkdir(parents=True, exist_ok=True)
     connect_args = dict(kwargs.pop("connect_args", {}))
     connect_args["timeout"] = busy_timeout_s
     # Connections may be handed between threads by the pool (FastAPI runs sync routes in a
@@ -160,11 +171,10 @@ def ping(engine: Engine) -> None:
     """Run `SELECT 1`; raises `sqlalchemy.exc.OperationalError` when the database is down,
     and `DatabaseFileGone` when a SQLite file was deleted or moved under the process (its
     open connections keep working on the unlinked file, whose writes a restart loses)."""
-    database = engine.url.database
-    if engine.url.get_backend_name() == "sqlite" and database not in (None, "", ":memory:"):
-        if not Path(database).expanduser().is_file():
-            raise DatabaseFileGone(
-                f"the SQLite file {database} is gone (deleted or moved): writes would be lost"
-            )
+    file = sqlite_file(engine.url)
+    if file is not None and not file.is_file():
+        raise DatabaseFileGone(
+            f"the SQLite file {file} is gone (deleted or moved): writes would be lost"
+        )
     with engine.connect().execution_options(**{READ_ONLY_OPTION: True}) as conn:
         conn.execute(sa.text("SELECT 1"))

@@ -24,7 +24,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy.engine import URL, Connection
 
-from db.engine import DatabaseURLError, make_engine, normalize_url, redact
+from db.engine import DatabaseURLError, make_engine, normalize_url, redact, sqlite_file
 from db.models import Base
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
@@ -116,13 +116,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _missing_sqlite_file(url: str | URL | None) -> bool:
-    target = normalize_url(url)
-    database = target.database
-    return (
-        target.get_backend_name() == "sqlite"
-        and database not in (None, "", ":memory:")
-        and not Path(database).expanduser().is_file()
-    )
+    file = sqlite_file(url)
+    return file is not None and not file.is_file()
 
 
 MAX_LISTED_DIFFERENCES = 5
