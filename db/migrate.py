@@ -103,6 +103,18 @@ def require_schema(url: str | URL | None = None) -> None:
         )
 
 
+def check_schema_at_start(url: str | URL | None, *, batch: bool, who: str) -> None:
+    """`require_schema` for a worker starting: a batch run (one job, or until the queue is
+    empty) raises `SchemaNotReady`, as waiting would never end; a service logs why it waits
+    (the API may migrate the database meanwhile) and carries on."""
+    try:
+        require_schema(url)
+    except SchemaNotReady as exc:
+        if batch:
+            raise
+        logging.getLogger(__name__).warning("%s: %s; waiting for it", who, exc)
+
+
 def schema_differences(connection: Connection) -> list[Any]:
     """What Alembic's autogenerate sees between the live schema and `db.models` (empty when
     the migrations and the models agree)."""

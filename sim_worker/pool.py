@@ -1012,7 +1012,7 @@ def settings_from_args(args: argparse.Namespace) -> PoolSettings:
 
 def run_pool_command(args: argparse.Namespace) -> int:
     """`python -m sim_worker [--workers N ...]`: run the pool (one-line error for bad input)."""
-    from db.migrate import SchemaNotReady, require_schema
+    from db.migrate import SchemaNotReady, check_schema_at_start
     from sim_worker.cli import CliError
 
     try:
@@ -1021,9 +1021,7 @@ def run_pool_command(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     configure_logging(settings.log_level)
     try:
-        require_schema(settings.database_url)
+        check_schema_at_start(settings.database_url, batch=settings.exit_when_idle, who="pool")
     except SchemaNotReady as exc:
-        if settings.exit_when_idle:  # a batch run: waiting for a schema would never end
-            raise CliError(str(exc)) from None
-        log.warning("pool: %s; waiting for it", exc)  # a service: the API may migrate it
+        raise CliError(str(exc)) from None
     return run_pool(settings)

@@ -1235,7 +1235,7 @@ def settings_from_args(args: argparse.Namespace) -> TrainerSettings:
 
 def run_worker_command(args: argparse.Namespace) -> int:
     """`python -m training worker`: the trainer loop."""
-    from db.migrate import SchemaNotReady, require_schema
+    from db.migrate import SchemaNotReady, check_schema_at_start
     from training.cli import CommandError
 
     try:
@@ -1244,11 +1244,9 @@ def run_worker_command(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     configure_logging(settings.log_level)
     try:
-        require_schema(settings.database_url)
+        check_schema_at_start(settings.database_url, batch=args.once, who="trainer")
     except SchemaNotReady as exc:
-        if args.once:  # one job and exit: waiting for a schema would never end
-            raise CommandError(str(exc)) from None
-        log.warning("trainer: %s; waiting for it", exc)  # a service: the API may migrate it
+        raise CommandError(str(exc)) from None
     trainer = Trainer(settings)
     trainer.install_signal_handlers()
     return trainer.run(once=args.once)
