@@ -10,6 +10,7 @@ Results go to stdout; progress and logs go to stderr.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import os
@@ -22,6 +23,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from grasp.objects import PRIMITIVES_DIR
+from sim_worker.cli import load_object  # --object: bundled, or in HGG_DATABASE_URL
 
 if TYPE_CHECKING:
     from grasp.objects import ObjectModel
@@ -114,14 +116,6 @@ def add_object_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def object_model(name: str) -> ObjectModel:
-    """`--object NAME`: the object of `HGG_DATABASE_URL` when that is set and holds it, else
-    the bundled asset (design.md section 11)."""
-    from db.lookup import database_url_from_env, resolve_object
-
-    return resolve_object(name, database_url_from_env())
-
-
 _DATABASE_FILES: list[tempfile.TemporaryDirectory[str]] = []
 """Where a database object's primitives or decoder are written for the commands that read
 files; removed at exit."""
@@ -139,8 +133,12 @@ def _stored_training_data(object_id: str) -> Any:
     from db.lookup import database_url_from_env
 
     url = database_url_from_env()
-    if not url:
-        return None
+    return _read_training_data(url, object_id) if url else None
+
+
+@functools.cache
+def _read_training_data(url: str, object_id: str) -> Any:
+    """Read once per command: `primitives_path` and `model_path` both ask."""
     from db.engine import make_engine, session_factory
     from db.models import ObjectRecord
     from training.worker import JobDataError, load_training_data
@@ -354,7 +352,7 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
     from training.evaluator import EvaluatorError, check_trainable, default_evaluator_config
 
     try:
-        obj = object_model(args.object)
+        obj = load_object(args.object)
     except UnknownObjectError as exc:
         raise CommandError(
             f"--critic-trials: refinement needs the geometry of {args.object!r} ({exc})"
@@ -719,7 +717,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     card = onnx_path.with_suffix(".json")
     if args.update_card and not card.is_file():
         raise CommandError(f"--update-card: no model card {card} beside the decoder")
-    obj = object_model(args.object)
+    obj = load_object(args.object)
     primitives = load_primitives(source)
     try:
         decoder = OnnxDecoder.load(onnx_path)
@@ -893,7 +891,7 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
         obj, stored, outcome_total = _database_outcomes(args.database_url, args.object)
         parts.append(stored)
     else:
-        obj = object_model(args.object)
+        obj = load_object(args.object)
 
     needed = default_evaluator_config().min_trials
     given = sum(len(part) for part in parts)
@@ -1081,7 +1079,7 @@ def _run_sweep(args: argparse.Namespace) -> int:
 
     source = primitives_path(args)
     out = args.out if args.out is not None else SWEEP_DIR / f"{args.object}.json"
-    obj = object_model(args.object)
+    obj = load_object(args.object)
     primitives = load_primitives(source)
     base = quick_sweep_config() if args.quick else default_sweep_config()
     overrides = {
@@ -1208,7 +1206,7 @@ def _run_latent_grid(args: argparse.Namespace) -> int:
         raise CommandError(f"--out {args.out}: the image must end in .png")
     if not args.out.parent.is_dir():
         raise CommandError(f"--out {args.out}: directory {args.out.parent} does not exist")
-    obj = object_model(args.object)
+    obj = load_object(args.object)
     try:
         obj.stable_pose(args.stable_pose)
     except UnknownStablePoseError as exc:

@@ -472,13 +472,6 @@ def add_served_arguments(parser: argparse.ArgumentParser) -> None:
                        help="with --validate pool: how long to wait for outcomes (default 900)")
 
 
-def _object_model(object_id: str) -> ObjectModel:
-    """The bundled asset, or the object in `HGG_DATABASE_URL` when that is set."""
-    from db.lookup import database_url_from_env, resolve_object
-
-    return resolve_object(object_id, database_url_from_env())
-
-
 def _primitives(args: argparse.Namespace, api: Api) -> PrimitiveSet:
     """`--primitives CSV`, the bundled file, or else the service's stored primitives."""
     from grasp.objects import PRIMITIVES_DIR
@@ -544,7 +537,9 @@ def run_served_command(args: argparse.Namespace) -> int:
         workers=args.workers,
         timeout_s=args.timeout_s,
     )
-    obj = _object_model(args.object) if config.validation == "local" else None
+    from sim_worker.cli import load_object  # bundled, or in HGG_DATABASE_URL
+
+    obj = load_object(args.object) if config.validation == "local" else None
     try:
         with _service(args) as url:
             api = Api(url, args.token)
