@@ -443,7 +443,8 @@ class ModelRegistry:
 
     def try_load(self, object_id: str, kind: str, version: int) -> None:
         """Load a stored version as a refresh would, and throw it away: `ModelLoadError`
-        says why it cannot serve (so that it is never made the active one)."""
+        says why it cannot serve (so that it is never made the active one). A version that
+        does not exist passes: `db.model_versions.activate` names the ones there are."""
         with self._read() as session:
             sha256 = session.scalar(
                 sa.select(ModelVersion.sha256).where(
@@ -453,7 +454,7 @@ class ModelRegistry:
                 )
             )
         if sha256 is None:
-            raise ModelLoadError(f"{object_id} has no {kind} version {version}")
+            return
         loaded = self.get(object_id, kind)
         if loaded is not None and (loaded.version, loaded.sha256) == (version, sha256):
             return  # it serves already

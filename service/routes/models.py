@@ -77,15 +77,12 @@ def activate_model(
     version and every replica started later serving none."""
     with db.read() as session:
         catalog.get_object(session, object_id)
-        known = {r.version for r in list_versions(session, object_id, kind)}
-    if version in known:
-        try:
-            registry.try_load(object_id, kind, version)
-        except ModelLoadError as exc:
-            raise ModelUnloadable(
-                f"{object_id} {kind} version {version} cannot be served: {exc}",
-                field="version",
-            ) from None
+    try:
+        registry.try_load(object_id, kind, version)
+    except ModelLoadError as exc:
+        raise ModelUnloadable(
+            f"{object_id} {kind} version {version} cannot be served: {exc}", field="version"
+        ) from None
     with db.write() as session:
         try:
             row = activate(session, object_id, kind, version)
