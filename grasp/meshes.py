@@ -453,16 +453,12 @@ class _Toppling:
         # puck: 7.6 s of `np.isin` over 16,380 hull faces).
         from scipy.sparse import csr_matrix
 
-        n_faces = len(self.faces)
+        n = len(self.faces)
         self._incidence = csr_matrix(
-            (
-                np.ones(3 * n_faces),
-                (self.faces.ravel(), np.repeat(np.arange(n_faces), 3)),
-            ),
-            shape=(len(self.hull.vertices), n_faces),
+            (np.ones(3 * n), (self.faces.ravel(), np.repeat(np.arange(n), 3))),
+            shape=(len(self.hull.vertices), n),
         )
         graph = _create_topple_graph(self.hull, com)
-        n = len(self.faces)
         sink = np.full(n, -1, dtype=np.int64)
         for face in range(n):
             path: list[int] = []

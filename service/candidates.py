@@ -77,13 +77,14 @@ def list_records(
     limit: int,
 ) -> tuple[list[GraspRecord], str | None]:
     """The object's candidates, oldest first, optionally of one status."""
+    listing = f"grasps:{object_id}"
     query = sa.select(Candidate).where(Candidate.object_id == object_id)
     if status is not None:
         if status not in {s.value for s in QueueStatus}:
             raise InvalidInput(f"unknown status {status!r}", field="status")
         query = query.where(Candidate.status == status)
     if cursor is not None:
-        created, after = decode_cursor(cursor, f"grasps:{object_id}", (str, str))
+        created, after = decode_cursor(cursor, listing, (str, str))
         try:
             created_at = datetime.fromisoformat(created)
         except ValueError:
@@ -107,7 +108,7 @@ def list_records(
         outcomes = {o.candidate_id: o for o in session.scalars(found)}
     page = [record(r, outcomes.get(r.id)) for r in rows]
     next_cursor = (
-        encode_cursor(f"grasps:{object_id}", rows[-1].created_at.isoformat(), rows[-1].id)
+        encode_cursor(listing, rows[-1].created_at.isoformat(), rows[-1].id)
         if more and rows
         else None
     )

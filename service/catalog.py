@@ -371,16 +371,15 @@ def primitive_out(row: Primitive) -> PrimitiveOut:
 def list_primitives(
     session: Session, object_id: str, cursor: str | None, limit: int
 ) -> tuple[list[PrimitiveOut], str | None]:
+    listing = f"primitives:{object_id}"
     query = sa.select(Primitive).where(Primitive.object_id == object_id).order_by(Primitive.id)
     if cursor is not None:
-        (after,) = decode_cursor(cursor, f"primitives:{object_id}", (int,))
+        (after,) = decode_cursor(cursor, listing, (int,))
         query = query.where(Primitive.id > after)
     rows = list(session.scalars(query.limit(limit + 1)))
     more = len(rows) > limit
     rows = rows[:limit]
-    next_cursor = (
-        encode_cursor(f"primitives:{object_id}", rows[-1].id) if more and rows else None
-    )
+    next_cursor = encode_cursor(listing, rows[-1].id) if more and rows else None
     return [primitive_out(r) for r in rows], next_cursor
 
 
