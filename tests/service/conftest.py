@@ -31,7 +31,7 @@ def make_client(database_url: str) -> Iterator[Callable[..., TestClient]]:
     opened: list[TestClient] = []
 
     def make(**overrides: Any) -> TestClient:
-        settings = Settings(**{"database_url": database_url, **overrides})
+        settings = Settings(database_url=database_url, **overrides)
         client = TestClient(create_app(settings), raise_server_exceptions=False)
         client.__enter__()
         opened.append(client)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -12,7 +13,9 @@ from sqlalchemy.engine import Engine
 
 from db.engine import make_engine, session_factory
 from db.migrate import upgrade
+from service.app import create_app
 from service.deps import Database
+from service.settings import Settings
 from tests.service.factories import assert_problem
 
 
@@ -55,26 +58,42 @@ def test_readyz_and_routes_answer_503_when_the_database_is_gone(
     dead.dispose()
 
 
+@pytest.fixture
+def sqlite_app(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """`sqlite_app(**settings)`: a started app on a migrated SQLite file of its own (these
+    cases are about SQLite whichever database the rest of the module runs on)."""
+    url = f"sqlite:///{tmp_path / 'own.db'}"
+    upgrade(url)
+    opened: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        settings = Settings(database_url=url, bootstrap_demo=False, **overrides)
+        client = TestClient(create_app(settings), raise_server_exceptions=False)
+        client.__enter__()
+        opened.append(client)
+        return client
+
+    yield make
+    for client in opened:
+        client.__exit__(None, None, None)
+
+
 def test_readyz_says_when_the_sqlite_file_was_deleted_under_the_service(
-    make_client: Callable[..., TestClient], tmp_path: Path
+    sqlite_app: Callable[..., TestClient], tmp_path: Path
 ) -> None:
     """Open connections keep working on an unlinked file, so SELECT 1 still answers; the
     writes would be lost at the next start."""
-    url = f"sqlite:///{tmp_path / 'moving.db'}"
-    upgrade(url)
-    api = make_client(database_url=url)
+    api = sqlite_app()
     assert api.get("/readyz").status_code == 200
-    (tmp_path / "moving.db").rename(tmp_path / "elsewhere.db")
+    (tmp_path / "own.db").rename(tmp_path / "elsewhere.db")
     body = assert_problem(api.get("/readyz"), 503, "database")
     assert "is gone" in body["detail"]
 
 
 def test_the_api_takes_the_sqlite_busy_timeout_the_workers_take(
-    make_client: Callable[..., TestClient], database_url: str
+    sqlite_app: Callable[..., TestClient],
 ) -> None:
-    if not database_url.startswith("sqlite"):
-        pytest.skip("a SQLite setting")
-    api = make_client(sqlite_busy_timeout_s=2.5)  # HGG_SQLITE_BUSY_TIMEOUT_S
+    api = sqlite_app(sqlite_busy_timeout_s=2.5)  # HGG_SQLITE_BUSY_TIMEOUT_S
     engine = api.app.state.database.engine  # type: ignore[attr-defined]
     with engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 2500
