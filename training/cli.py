@@ -663,7 +663,7 @@ def _configure_evaluate(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress output")
     from training.served import add_served_arguments
 
-    add_served_arguments(parser)
+    parser.set_defaults(served_only_defaults=add_served_arguments(parser))
 
 
 def model_path(args: argparse.Namespace) -> Path:
@@ -682,14 +682,6 @@ def model_path(args: argparse.Namespace) -> Path:
     raise CommandError(f"decoder {path} does not exist{hint}")
 
 
-SERVED_ONLY_OPTIONS = {
-    "url": None, "per_request": 20, "unseeded": False, "min_score": None, "validate": "local",
-    "save_trials": None, "timeout_s": 900.0,
-}
-"""`evaluate`'s options that only --served reads, with their defaults (`--token` defaults to
-$HGG_TOKEN, so it is not checked)."""
-
-
 def _run_evaluate(args: argparse.Namespace) -> int:
     if args.served:
         from training.served import run_served_command
@@ -697,7 +689,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         return run_served_command(args)
     given = [
         "--" + name.replace("_", "-")
-        for name, default in SERVED_ONLY_OPTIONS.items()
+        for name, default in args.served_only_defaults.items()
         if getattr(args, name, default) != default
     ]
     if given:

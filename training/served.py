@@ -438,38 +438,45 @@ def evaluate_served(
 # ------------------------------------------------------------------------------- CLI
 
 
-def add_served_arguments(parser: argparse.ArgumentParser) -> None:
-    """The `--served` flags of `python -m training evaluate`."""
+def add_served_arguments(parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """The `--served` flags of `python -m training evaluate`; returns the defaults of those
+    that only `--served` reads (`--token`, from $HGG_TOKEN, aside), by destination."""
     group = parser.add_argument_group(
         "served grasps (--served)",
         "measure what POST /objects/{id}/grasps returns instead of the decoder's raw samples",
     )
-    group.add_argument(
+    actions: list[argparse.Action] = []
+
+    def add(*flags: str, **options: Any) -> None:
+        actions.append(group.add_argument(*flags, **options))
+
+    add(
         "--served", action="store_true",
         help="request SAMPLES grasps from the service (evenly over the stable poses) and "
         "report served_success_share, coverage, novelty_mm",
     )
-    group.add_argument(
+    add(
         "--url", metavar="URL",
         help="a running service (default: start one on a fresh demo database for the run)",
     )
-    group.add_argument("--token", default=os.environ.get("HGG_TOKEN"),
-                       help="bearer token for --url (default $HGG_TOKEN)")
-    group.add_argument("--per-request", type=int, default=20, metavar="N",
-                       help="grasps per request, 1..1024 (default 20)")
-    group.add_argument("--unseeded", action="store_true",
-                       help="requests without a seed (default: seeded SEED, SEED+1, ...)")
-    group.add_argument("--min-score", type=float, metavar="X",
-                       help="min_score of every request (ranked objects only)")
-    group.add_argument("--validate", choices=VALIDATIONS, default="local",
-                       help="local: trials here (run_trials); pool: validate=true and wait for "
-                       "the sim workers of the service's database (needs --url)")
-    group.add_argument("--save-trials", type=Path, metavar="CSV",
-                       help="write the served grasps and their trial outcomes as a labelled "
-                       "trials file (origin sample), e.g. for fit-evaluator --trials; use "
-                       "other seeds than the ones a measurement runs on")
-    group.add_argument("--timeout-s", type=float, default=900.0, metavar="S",
-                       help="with --validate pool: how long to wait for outcomes (default 900)")
+    add("--token", default=os.environ.get("HGG_TOKEN"),
+        help="bearer token for --url (default $HGG_TOKEN)")
+    add("--per-request", type=int, default=20, metavar="N",
+        help="grasps per request, 1..1024 (default 20)")
+    add("--unseeded", action="store_true",
+        help="requests without a seed (default: seeded SEED, SEED+1, ...)")
+    add("--min-score", type=float, metavar="X",
+        help="min_score of every request (ranked objects only)")
+    add("--validate", choices=VALIDATIONS, default="local",
+        help="local: trials here (run_trials); pool: validate=true and wait for "
+        "the sim workers of the service's database (needs --url)")
+    add("--save-trials", type=Path, metavar="CSV",
+        help="write the served grasps and their trial outcomes as a labelled "
+        "trials file (origin sample), e.g. for fit-evaluator --trials; use "
+        "other seeds than the ones a measurement runs on")
+    add("--timeout-s", type=float, default=900.0, metavar="S",
+        help="with --validate pool: how long to wait for outcomes (default 900)")
+    return {a.dest: a.default for a in actions if a.dest not in ("served", "token")}
 
 
 def _primitives(args: argparse.Namespace, api: Api) -> PrimitiveSet:
