@@ -11,6 +11,7 @@ import {
   type Grasp,
   type Job,
   type ObjectInfo,
+  type PrimitivesAccepted,
   type SampleRequest,
   type SampleResponse,
   storedToken,
@@ -522,15 +523,16 @@ async function uploadPrimitives(): Promise<void> {
   if (file === undefined) throw new CsvError("choose a CSV file first");
   const { primitives, lines } = parsePrimitivesCsv(await file.text());
   const objectId = state.object.id;
-  let accepted: Awaited<ReturnType<typeof api.addPrimitives>>;
+  let accepted: PrimitivesAccepted;
   try {
     accepted = await api.addPrimitives(objectId, primitives);
   } catch (err) {
     // The service names primitives[i]; the operator has the file: say which line.
-    const row = err instanceof ApiError ? /^primitives\[(\d+)\]/.exec(err.problem.field ?? "") : null;
-    const line = row === null ? undefined : lines[Number(row[1])];
-    if (err instanceof ApiError && line !== undefined) {
-      throw new ApiError({ ...err.problem, detail: `${file.name} line ${line}: ${err.problem.detail}` });
+    if (err instanceof ApiError) {
+      const row = /^primitives\[(\d+)\]/.exec(err.problem.field ?? "");
+      const line = row === null ? undefined : lines[Number(row[1])];
+      const detail = `${file.name} line ${line}: ${err.problem.detail}`;
+      if (line !== undefined) throw new ApiError({ ...err.problem, detail });
     }
     throw err;
   }
