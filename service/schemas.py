@@ -235,7 +235,11 @@ class SampleRequest(RequestBody):
         None, ge=0, le=2**63 - 1, description="the same seed gives the same grasps"
     )
     min_score: float | None = Field(
-        None, ge=0.0, le=1.0, description="drop grasps scored below this (ranked objects only)"
+        None,
+        ge=0.0,
+        le=1.0,
+        allow_inf_nan=False,  # a NaN is "not finite", not "should be <= 1"
+        description="drop grasps scored below this (ranked objects only)",
     )
 
 

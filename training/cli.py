@@ -1299,7 +1299,9 @@ def build_parser(commands: Sequence[Command] = COMMANDS) -> argparse.ArgumentPar
         prog="python -m training",
         description="HGG training, export and the paper's analyses.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    # Not `required=True`: argparse would then report a missing COMMAND before an unknown
+    # option (`python -m training --bogus`); `main` asks for a command itself.
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for command in commands:
         child = sub.add_parser(
             command.name, help=command.help, description=command.description or command.help
@@ -1313,7 +1315,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     from grasp.objects import UnknownObjectError
     from training.dataset import DatasetError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.error(f"choose a command: {', '.join(c.name for c in COMMANDS)}")
     logging.basicConfig(
         level=logging.WARNING if getattr(args, "quiet", False) else logging.INFO,
         format="%(message)s",

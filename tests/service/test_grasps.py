@@ -152,6 +152,15 @@ def test_bad_sample_requests_are_problems_that_name_the_field(
     assert row_counts(pulley_db) == before
 
 
+def test_a_nan_min_score_is_refused_as_not_finite(api: TestClient) -> None:
+    # It was refused as "should be less than or equal to 1", which a NaN is not.
+    headers = {"Content-Type": "application/json"}
+    for value in ("NaN", "Infinity"):
+        body = f'{{"stable_pose": 0, "min_score": {value}}}'
+        problem = assert_problem(api.post(PULLEY, content=body, headers=headers), 422, "min_score")
+        assert "finite" in problem["detail"], problem
+
+
 def test_a_sampling_body_over_its_limit_is_a_413_unparsed(
     api: TestClient, pulley_db: Engine
 ) -> None:

@@ -86,7 +86,9 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
         (["train", "--object", "x", "--beta", "-1"], "--beta: must be a finite number >= 0"),
         (["kpca", "--object", "x", "--primitives", "/nonexistent.csv"], "does not exist"),
         (["frobnicate"], "invalid choice"),
-        ([], "required"),
+        ([], "choose a command: train, kpca"),
+        # An unknown option is named, not hidden behind the missing command:
+        (["--bogus"], "unrecognized arguments: --bogus"),
         # Known before any work (they ran trials, rendered or failed late, with exit 1 or 0):
         (["fit-evaluator", "--object", "pulley", "--samples", "8", "--out", "/tmp/x.onnx"],
          "make 8; an evaluator needs at least 60"),
