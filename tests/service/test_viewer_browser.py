@@ -333,6 +333,55 @@ def test_an_unknown_object_in_the_address_is_said_not_silently_replaced(
     assert len(shown) == 1 and 'no object "nope"' in shown[0], shown
 
 
+def test_an_address_changed_on_a_loaded_page_changes_the_view(
+    page: Any, service: LiveService
+) -> None:
+    """Only the address at load time was read: editing it (or going back) changed nothing."""
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    assert sample_grasps(page, 4, PAGE_TIMEOUT_S) == 4
+
+    def pose_shown(d: Any) -> str:
+        return str(d.execute_script("return document.getElementById('pose-select').value"))
+
+    page.execute_script("location.hash = '#object=pulley&pose=1'")
+    wait_until(page, lambda d: pose_shown(d) == "1", PAGE_TIMEOUT_S, "pose 1 from the address")
+    assert body_data(page, "grasps") == "0"  # pose 0's grasps are gone with it
+    # A pose or an object the address cannot have: said or undone, the view unchanged.
+    page.execute_script("location.hash = '#object=pulley&pose=9'")
+    wait_until(
+        page,
+        lambda d: d.execute_script("return location.hash").endswith("pose=1"),
+        PAGE_TIMEOUT_S,
+        "the address to name the shown pose again",
+    )
+    page.execute_script("location.hash = '#object=nope&pose=0'")
+    wait_until(page, lambda d: len(page_errors(d)) == 1, PAGE_TIMEOUT_S, "the error")
+    assert 'no object "nope"' in page_errors(page)[0]
+    assert pose_shown(page) == "1"
+    assert "object=pulley" in page.execute_script("return location.hash")
+
+
+def test_a_phone_width_window_stacks_the_panel_over_a_usable_view(
+    page: Any, service: LiveService
+) -> None:
+    """At 420 px the panel took 360 of them: the view was 60 px wide, the page scrolled."""
+    size = page.get_window_size()
+    try:
+        page.set_window_size(420, 900)
+        open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+        layout = page.execute_script(
+            "const v = document.getElementById('view').getBoundingClientRect();"
+            "const root = document.documentElement;"
+            "return {w: v.width, h: v.height, scroll: root.scrollWidth - root.clientWidth}"
+        )
+        assert layout["scroll"] <= 0, layout  # nothing off to the side
+        assert layout["w"] >= 380 and layout["h"] >= 300, layout
+        assert sample_grasps(page, 4, PAGE_TIMEOUT_S) == 4
+        _artifact(page, "viewer-420px.png")
+    finally:
+        page.set_window_size(size["width"], size["height"])
+
+
 def test_a_narrow_window_frames_the_object_and_its_grasps_in_width_too(
     page: Any, service: LiveService
 ) -> None:

@@ -260,6 +260,29 @@ async function loadObjects(): Promise<void> {
   await selectObject(start.id, wanted.object === start.id ? wanted.pose : null);
 }
 
+/** The address changed on a loaded page (edited, back or forward, a link): show what it
+ *  names. `writeHash` replaces the entry without a `hashchange`, so only those come here. */
+async function followHash(): Promise<void> {
+  const wanted = readHash();
+  if (wanted.object === null || state.object === null) return;
+  if (!state.objects.some((o) => o.id === wanted.object)) {
+    writeHash(); // the address names what is shown again
+    throw new Error(`no object "${wanted.object}" (from the address) is registered; showing ${state.object.id}`);
+  }
+  if (wanted.object !== state.object.id) {
+    ui.objectSelect.value = wanted.object;
+    await selectObject(wanted.object, wanted.pose);
+    return;
+  }
+  const known = state.object.stable_poses.some((p) => p.index === wanted.pose);
+  if (known && wanted.pose !== state.pose && wanted.pose !== null) {
+    state.pose = wanted.pose;
+    ui.poseSelect.value = String(state.pose);
+    clearGrasps();
+  }
+  applyPose(); // an unknown pose: the address goes back to the shown one
+}
+
 function renderFacts(object: ObjectInfo): void {
   const rows: [string, string][] = [
     ["material", object.material],
@@ -605,6 +628,7 @@ async function boot(): Promise<void> {
   );
   ui.objectSelect.addEventListener("change", guarded(() => selectObject(ui.objectSelect.value, null)));
   ui.detailsClose.addEventListener("click", () => select(null));
+  window.addEventListener("hashchange", guarded(followHash));
   ui.poseSelect.addEventListener("change", () => {
     state.pose = Number(ui.poseSelect.value);
     clearGrasps();
