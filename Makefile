@@ -41,7 +41,7 @@ run: install
 
 lint: install
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy grasp db training sim_worker service bench
+	$(VENV)/bin/mypy grasp db training sim_worker service bench tests
 
 test: install lint
 	$(PY) -m pytest -q

@@ -42,7 +42,7 @@ def record(candidate: Candidate, outcome: Outcome | None) -> GraspRecord:
     return GraspRecord(
         id=candidate.id,
         object_id=candidate.object_id,
-        status=candidate.status,  # type: ignore[arg-type]
+        status=candidate.status,
         origin=candidate.origin,
         model_version=candidate.model_version,
         stable_pose=candidate.stable_pose,

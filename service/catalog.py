@@ -105,7 +105,7 @@ def object_out(row: ObjectRecord, active_version: int | None) -> ObjectOut:
     return ObjectOut(
         id=row.id,
         name=row.name,
-        source=row.source,  # type: ignore[arg-type]
+        source=row.source,
         mesh_format=row.mesh_format,
         stable_poses=[
             StablePoseOut(index=p["index"], plane=p["plane"], probability=p["probability"])

@@ -29,7 +29,7 @@ Without scores (no evaluator) `select` keeps the first n in the sampler's order:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -259,7 +259,7 @@ WARMUP_GRASP = (0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0, 0.0)
 """A grasp for the warm-up inference: 10 cm up the object frame's z, approaching down."""
 
 
-def check_evaluator(session: Any, planes: list[FloatArray]) -> None:
+def check_evaluator(session: Any, planes: Sequence[ArrayLike]) -> None:
     """`ValueError` unless `session` is an evaluator graph (`grasp [N, 8]`, `plane [N, 4]`
     -> `score [N]`) giving finite scores in [0, 1]; its one inference per table plane is
     also the warm-up, for the registry to call before it serves the evaluator."""
@@ -645,7 +645,7 @@ def serving_scorer(
     onnx_bytes: bytes,
     session: Any,
     make_session: Callable[[bytes], Any],
-    planes: list[FloatArray],
+    planes: Sequence[ArrayLike],
 ) -> tuple[Callable[[FloatArray, FloatArray], FloatArray], str | None]:
     """The scorer to serve an evaluator with: `ServedEvaluator` on `compile_evaluator`'s
     graph when it agrees with the evaluator's own `session` within AGREEMENT on probe

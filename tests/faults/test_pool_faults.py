@@ -74,6 +74,7 @@ def test_kill_9_mid_batch_loses_nothing_and_duplicates_nothing(
             return None
 
         worker = wait_until(victim, 90, interval_s=0.02, what="a worker mid-batch")
+        assert worker is not None  # wait_until returns only a truthy value
         pid = int(worker.split(":")[1])
         assert pid in child_pids(command.pid)  # one of this test's processes
         os.kill(pid, signal.SIGKILL)

@@ -190,7 +190,7 @@ def test_sampling_never_fails_while_a_retrained_model_is_activated(
     assert hammer.failures() == []
     assert hammer.versions() == {1, 2}
     for responses in hammer.results:  # each client moves from 1 to 2 once, never back
-        versions = [v for _, _, v, _ in sorted(responses)]
+        versions = [v for _, _, v, _ in sorted(responses, key=lambda r: r[0]) if v is not None]
         assert versions == sorted(versions)
     assert hammer.count() >= 100
 

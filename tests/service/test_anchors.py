@@ -96,7 +96,7 @@ def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
     again = sample(model, table, 400, seed=3, scorer=flat)
     np.testing.assert_array_equal(anchored.grasps, again.grasps)
     unseeded = [sample(model, table, 50, scorer=flat).grasps for _ in range(2)]
-    assert not np.array_equal(*unseeded)
+    assert not np.array_equal(unseeded[0], unseeded[1])
     # A plane that is no stable pose has no anchors: the prior.
     other = TablePlane(plane=np.array([0.0, np.sin(0.2), -np.cos(0.2), 0.03]), stable_pose=None)
     prior_other = sample(model, other, 50, seed=4, scorer=flat,

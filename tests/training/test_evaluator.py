@@ -224,7 +224,8 @@ def test_onnx_export_matches_torch_and_documents_itself(
         g, p = fresh.grasps.astype(np.float32), fresh.planes.astype(np.float32)
         (got,) = session.run(["score"], {"grasp": g, "plane": p})
         assert got.shape == (n,) and np.all((got >= 0.0) & (got <= 1.0))
-        np.testing.assert_allclose(got, rule_result.score(g, p), atol=1e-5, rtol=0)
+        expected = rule_result.score(g.astype(np.float64), p.astype(np.float64))
+        np.testing.assert_allclose(np.asarray(got, np.float64), expected, atol=1e-5, rtol=0)
 
     meta = read_metadata(exported.path)
     assert meta["kind"] == "evaluator" and meta["object_id"] == "thing"
@@ -555,6 +556,7 @@ def test_the_trainer_queues_a_refit_and_serves_the_evaluator_it_fits(database_ur
         with sessions() as session:
             job = session.scalars(sa.select(Job)).one()
             assert job.kind == "fit_evaluator" and job.status == "done"
+            assert job.result is not None
             assert job.result["evaluator_version"] == 1 and job.result["outcome_count"] == 300
             assert job.result["bundled_trials"] == 0  # the box is no demo object
             row = active_version(session, "box", ModelKind.EVALUATOR)

@@ -87,7 +87,7 @@ def test_trainer_settings_check_the_refine_fields_at_start() -> None:
     with pytest.raises(ValidationError, match="unknown refine_overrides field"):
         TrainerSettings(refine_overrides={"bogus": 1})
     with pytest.raises(ValidationError, match="refine"):
-        TrainerSettings(refine="sometimes")  # type: ignore[arg-type]
+        TrainerSettings(refine="sometimes")
     assert TrainerSettings().refine == "auto"
 
 
