@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -614,10 +615,31 @@ def run_trial(
 
 _worker_runner: TrialRunner | None = None
 
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
 
 def _init_worker(obj: ObjectModel, config: TrialConfig | None) -> None:
     global _worker_runner
+    # Ctrl-C and a stop sent to the whole process group (`timeout`, systemd) are for the
+    # process that started these to act on: a pool worker finishes the batch in flight and
+    # gives its seeding job back. Dying here instead broke the batch (BrokenProcessPool, the
+    # job's attempt counted). Without their parent they end on their queue's EOF. They
+    # start with the signals blocked (`run_trials`): one sent while they import is dropped.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
     _worker_runner = TrialRunner(obj, config)
+
+
+def _end_now(pool: ProcessPoolExecutor) -> None:
+    """Stop `pool`'s processes without finishing their work (they ignore SIGINT and SIGTERM:
+    `_init_worker`). Python 3.14 has `terminate_workers()`; 3.11 only the private map."""
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        process.kill()
+    for process in workers:
+        process.join(timeout=5.0)
 
 
 def _worker_trial(item: tuple[int, Grasp]) -> TrialOutcome:
@@ -644,13 +666,25 @@ def run_trials(
             for pose, grasp in tqdm(items, desc=f"trials {obj.name}", disable=not progress)
         ]
     chunk = max(1, len(items) // (processes * 8))
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         max_workers=processes,
         mp_context=get_context("spawn"),
         initializer=_init_worker,
         initargs=(obj, config),
-    ) as pool:
-        results = pool.map(_worker_trial, items, chunksize=chunk)
+    )
+    try:
+        # The processes start inside `map`; blocked signals stay blocked across their
+        # fork and exec, until `_init_worker` ignores them.
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            results = pool.map(_worker_trial, items, chunksize=chunk)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         bar = tqdm(results, total=len(items), desc=f"trials {obj.name}", disable=not progress)
-        return list(bar)
+        outcomes = list(bar)
+    except BaseException:  # Ctrl-C of a command, a broken pool: nothing more is wanted
+        _end_now(pool)
+        raise
+    pool.shutdown(wait=True)
+    return outcomes
 

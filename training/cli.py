@@ -1334,3 +1334,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (RunError, OSError) as exc:
         print(f"{prog}: failed: {exc}", file=sys.stderr)
         return EXIT_FAILURE
+    except KeyboardInterrupt:  # Ctrl-C: the trial processes are ended (`run_trials`)
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130

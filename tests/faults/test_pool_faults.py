@@ -11,7 +11,10 @@ from __future__ import annotations
 import os
 import re
 import signal
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 from datetime import datetime
 from pathlib import Path
 
@@ -19,9 +22,12 @@ import pytest
 import sqlalchemy as sa
 from sqlalchemy.orm import selectinload
 
-from db.models import Candidate
+from db.engine import make_engine, session_factory
+from db.models import Candidate, Job, JobKind
+from db.queue import enqueue_job
 from tests.faults.conftest import QueueDatabase
-from tests.faults.processes import child_pids, pool, wait_until
+from tests.faults.factories import OBJECT_ID, add_demo_object
+from tests.faults.processes import ROOT, child_pids, pool, wait_until
 
 FAST = ("--trial-profile", "fast")
 BATCH_LINE = re.compile(r"(\S+:\d+:sim-\d+): batch of (\d+): (\d+) trials, (\d+) succeeded")
@@ -105,3 +111,55 @@ def held_rows(db: QueueDatabase, worker: str) -> dict[str, datetime]:
             )
         )
         return {cid: lease for cid, lease in rows if lease is not None}
+
+
+def test_ctrl_c_to_the_process_group_gives_a_running_seeding_job_back(
+    tmp_path: Path, fresh_database_url: Callable[[str], str]
+) -> None:
+    """Ctrl-C on `make run` reaches every process of its group, the seeding job's trial
+    processes too: they died of KeyboardInterrupt, the batch broke (BrokenProcessPool) and the
+    job was retried with its attempt counted (three Ctrl-Cs failed it for good). They now leave
+    the stop to the worker, which finishes the batch and gives the job back."""
+    url = fresh_database_url("sqlite")
+    engine = make_engine(url)
+    sessions = session_factory(engine)
+    with sessions.begin() as session:
+        add_demo_object(session)
+        job_id = str(enqueue_job(session, JobKind.SEED, OBJECT_ID, {"count": 6}).id)
+    log_path = tmp_path / "pool.log"
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "MUJOCO_GL": "egl",
+        "PYTHONUNBUFFERED": "1",
+        "HGG_DATABASE_URL": url,
+        "HGG_SIM_SEED_PROCESSES": "2",
+        "HGG_SIM_SEED_OVERRIDES": '{"batch_size": 16, "max_trials": 800, "time_budget_s": 300}',
+    }
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "sim_worker", "--workers", "1", *FAST],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own group, as a terminal's foreground job is
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )  # fmt: skip
+    try:
+        wait_until(
+            lambda: "16/800 trials" in log_path.read_text(errors="replace"),
+            120,
+            what="the seeding job's first batch",
+        )
+        assert len(child_pids(process.pid)) >= 1
+        os.killpg(process.pid, signal.SIGINT)  # what the terminal does on Ctrl-C
+        assert process.wait(timeout=60) == 0, log_path.read_text()[-3000:]
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(10)
+    text = log_path.read_text(errors="replace")
+    assert "Traceback" not in text and "BrokenProcessPool" not in text, text[-3000:]
+    with sessions() as session:
+        job = session.get(Job, job_id)
+        assert job is not None
+        assert (job.status, job.attempts, job.claimed_by) == ("pending", 0, None), job.last_error
+    engine.dispose()

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -130,3 +133,34 @@ def test_kpca_prints_and_writes_json(
     assert main(argv) == 0
     text = capsys.readouterr().out
     assert f"grasp-space dimension {line['dimension']}" in text and "paper: 3" in text
+
+
+def test_ctrl_c_ends_an_evaluation_and_its_trial_processes_at_once(tmp_path: Path) -> None:
+    """The trial processes ignore Ctrl-C (a pool worker's seeding batch must finish); the
+    command that started them ends them instead of waiting for its 400 trials."""
+    err = (tmp_path / "err.txt").open("w")
+    process = subprocess.Popen(
+        [sys.executable, "-m", "training", "evaluate", "--object", "pulley",
+         "--samples", "400", "--workers", "2"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, text=True,
+        start_new_session=True,  # its own group, as a terminal's foreground job is
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while "trials pulley" not in (tmp_path / "err.txt").read_text():
+            assert time.monotonic() < deadline and process.poll() is None
+            time.sleep(0.2)
+        time.sleep(1.0)  # trials under way in both processes
+        os.killpg(process.pid, signal.SIGINT)
+        assert process.wait(timeout=15) == 130
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        err.close()
+    last = (tmp_path / "err.txt").read_text().strip().splitlines()[-1]
+    assert last == "python -m training evaluate: interrupted"
+    deadline = time.monotonic() + 10  # multiprocessing's resource tracker ends after it
+    while subprocess.run(["pgrep", "-g", str(process.pid)], capture_output=True).stdout:
+        assert time.monotonic() < deadline, "trial processes outlived the command"
+        time.sleep(0.2)
