@@ -44,11 +44,24 @@ def alembic_config(connection: Connection | None = None) -> Config:
     return config
 
 
+MIGRATION_LOCK_KEY = 0x4867_6701
+"""Postgres advisory lock held by a migration ("Hgg" 01): replicas starting together on an
+empty database take turns. Without it both created the schema at once and one failed
+(`UniqueViolation` on `pg_type`), whatever Alembic's version table said."""
+
+
 def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
-    """Migrate the database at `url` to `revision` (creating a SQLite file if needed)."""
+    """Migrate the database at `url` to `revision` (creating a SQLite file if needed).
+
+    One migration at a time per database: on Postgres under a transaction-scoped advisory
+    lock taken before Alembic reads its version table (the next one then finds the schema
+    current and does nothing); SQLite's `BEGIN IMMEDIATE` serialises them already."""
     engine = make_engine(database_url(url))
     try:
         with engine.connect() as conn:
+            if conn.dialect.name == "postgresql":
+                lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
+                conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
             command.upgrade(alembic_config(conn), revision)
             conn.commit()
     finally:

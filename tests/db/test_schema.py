@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
 import time
+import uuid
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -43,6 +46,7 @@ from db.models import (
 )
 from db.queue import enqueue_job
 from db.tokens import create_token, has_tokens, lookup_token, revoke_token
+from tests.conftest import TEST_DB_PREFIX, postgres_reachable
 from tests.db.factories import add_box, box_model
 
 REPO = Path(__file__).resolve().parents[2]
@@ -72,6 +76,53 @@ def test_upgrade_is_idempotent_and_works_from_any_directory(
     assert run.returncode == 0, run.stderr
     assert target.is_file()
     assert current_revision(f"sqlite:///{target}") == head_revision()
+
+
+@pytest.mark.postgres
+def test_replicas_migrating_one_empty_postgres_database_at_once_all_succeed(
+    migrated_templates: Any,
+) -> None:
+    """Two API replicas starting together on an empty database: one of them failed 3 times in
+    4 (`UniqueViolation` on `pg_type`: both created the tables at once). SQLite's
+    `BEGIN IMMEDIATE` already made them take turns; Postgres takes an advisory lock."""
+    if not postgres_reachable():
+        pytest.skip("PostgreSQL is not reachable at 127.0.0.1:5432")
+    admin = migrated_templates.admin()
+    for round_ in range(3):
+        name = f"{TEST_DB_PREFIX}{os.getpid()}_{uuid.uuid4().hex[:8]}_race"
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+        try:
+            url = migrated_templates.postgres_url(name)
+            start = threading.Barrier(3)
+            errors: list[BaseException] = []
+
+            def replica(
+                start: threading.Barrier = start,
+                url: str = url,
+                errors: list[BaseException] = errors,
+            ) -> None:
+                start.wait()
+                try:
+                    upgrade(url)
+                except BaseException as exc:  # reported below, with the round
+                    errors.append(exc)
+
+            threads = [threading.Thread(target=replica) for _ in range(3)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join(60)
+            assert errors == [], f"round {round_}: {errors[0]!r}"
+            assert current_revision(url) == head_revision()
+            engine = make_engine(url)
+            try:
+                with engine.connect() as conn:
+                    assert schema_differences(conn) == []
+            finally:
+                engine.dispose()
+        finally:
+            migrated_templates.drop_postgres(name)
 
 
 def test_migrate_cli_bad_arguments_give_one_line_and_exit_2() -> None:
