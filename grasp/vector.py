@@ -66,7 +66,8 @@ def validate_grasp_array(values: ArrayLike) -> FloatArray:
     if out_of_range.any():
         row = int(np.argmax(out_of_range))
         raise GraspError(
-            f"row {row}: theta {spread[row]:.6f} rad is outside [0, pi/2] (the spread range)"
+            f"row {row}: theta {spread[row]:.6g} rad ({math.degrees(spread[row]):.1f} deg) is "
+            f"outside [{math.degrees(low):g}, {math.degrees(high):g}] deg (the spread range)"
         )
     arr[:, 3:7] = quat.canonical(arr[:, 3:7] / norms[:, None])
     arr[:, 7] = np.clip(spread, low, high)

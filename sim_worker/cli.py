@@ -61,23 +61,30 @@ DEMO_GRASPS: dict[str, DemoGrasp] = {
     "pulley": DemoGrasp(
         0,
         "-0.012,0,-0.055,0,0,0,1,0.785398",
-        "from above (approach along the axle), spread pi/4: fingers 1 and 2 close on the rim "
+        "from above (approach along the axle), spread 45 deg: fingers 1 and 2 close on the rim "
         "from either side, finger 3 from behind; the hand is 12 mm off the axle so that "
         "finger 3 clears the rim",
     ),
     "cinder_block": DemoGrasp(
         0,
         "0,0,0.035,1,0,0,0,1.570796",
-        "from above, spread pi/2: fingers 1 and 2 squeeze the two side walls, finger 3 goes "
+        "from above, spread 90 deg: fingers 1 and 2 squeeze the two side walls, finger 3 goes "
         "down one of the holes and hooks the middle web",
     ),
     "bent_pipe": DemoGrasp(
         0,
         "0.026299,0.026299,0.0624204,0.380084,-0.917603,0.0445312,0.107508,0",
-        "from above over the middle of the bend, spread 0: finger 3 in the crook of the "
+        "from above over the middle of the bend, spread 0 deg: finger 3 in the crook of the "
         "elbow, fingers 1 and 2 on the outside of the bend, closing across the 42 mm body",
     ),
 }
+
+
+OBJECT_HELP = (
+    "a bundled object (assets/objects/NAME) or, when HGG_DATABASE_URL is set, an object in "
+    "that database"
+)
+"""`--object NAME` of every command, as `load_object` resolves it."""
 
 
 def load_object(name: str) -> ObjectModel:
@@ -103,7 +110,7 @@ def _render_path(text: str) -> Path:
 
 
 def _add_trial_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--object", required=True, metavar="NAME", help="bundled object name")
+    p.add_argument("--object", required=True, metavar="NAME", help=OBJECT_HELP)
     p.add_argument(
         "--stable-pose",
         required=True,
@@ -199,6 +206,10 @@ def _add_seed_arguments(p: argparse.ArgumentParser) -> None:
     from sim_worker.seed import add_seed_arguments
 
     add_seed_arguments(p)
+    # seed.py's own help for --object names only the bundled assets, but `run_seed_command`
+    # resolves it with `load_object` too; argparse has no public setter for an added
+    # option's help.
+    p._option_string_actions["--object"].help = OBJECT_HELP
 
 
 def _run_seed(args: argparse.Namespace) -> int:

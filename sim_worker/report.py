@@ -1,13 +1,17 @@
 """What a primitive set holds and whether it still works: `python -m sim_worker
 primitives-report --object NAME [--csv CSV] [--out PNG] [--rerun | --sample K]`.
 
-- A table per stable pose and grasp type: the rows, the spreads they use and, when the trials
-  are re-run (all rows with `--rerun`, or `--sample K` rows spread over the groups), the share
-  that succeeds and the failure reasons.
+- A table per stable pose and grasp type: the rows, the spreads they use (in degrees) and,
+  when the trials are re-run (all rows with `--rerun`, or `--sample K` rows spread over the
+  groups), the share that succeeds and the failure reasons.
 - A PNG contact sheet (default `assets/images/primitives_<name>.png`): one row per grasp type,
   labelled with its name and row count, a few of its variants side by side (spread over its
   stable poses and over the variants by farthest-point sampling), each rendered at the end of
   closing with its pose, spread and trial outcome.
+
+Without `--csv` the primitives are the committed `assets/primitives/NAME.csv` or, for an
+object of `HGG_DATABASE_URL` that has none, its stored primitives (as the training commands
+read them, `training.cli.primitives_path`).
 
 The trials are the real ones (`sim_worker.trial.run_trials`, in parallel over `--workers`);
 each picture runs its trial again while it renders (`sim_worker.render.FrameRecorder`).
@@ -21,7 +25,7 @@ import os
 import tempfile
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from grasp.objects import ASSETS_DIR, PRIMITIVES_DIR, ObjectModel
@@ -48,15 +52,10 @@ BACKGROUND_RGB = (255, 255, 255)
 TEXT_RGB = (20, 20, 20)
 FAIL_RGB = (170, 20, 20)
 
-SPREAD_NAMES = {0.0: "0", math.pi / 6: "pi/6", math.pi / 4: "pi/4", math.pi / 2: "pi/2"}
-
-
-def spread_name(theta: float) -> str:
-    """`pi/4` for the paper's four values, else degrees."""
-    for value, name in SPREAD_NAMES.items():
-        if abs(theta - value) < 1e-6:
-            return name
-    return f"{math.degrees(theta):.0f}deg"
+def spread_degrees(theta: float) -> str:
+    """A spread (rad) as people read it: degrees to 0.1 without trailing zeros (`45`, `17.2`);
+    design.md section 3."""
+    return f"{round(math.degrees(theta), 1) + 0.0:g}"  # + 0.0: no "-0"
 
 
 @dataclass(frozen=True)
@@ -118,7 +117,9 @@ def group_reports(
     out = []
     for (pose, kind), members in sorted(primitives.groups().items()):
         ran = [outcomes[i] for i in members if i in outcomes]
-        spreads = sorted({spread_name(float(primitives.grasps[i, 7])) for i in members})
+        spreads = sorted(
+            {spread_degrees(float(primitives.grasps[i, 7])) for i in members}, key=float
+        )
         out.append(
             GroupReport(
                 stable_pose=pose,
@@ -140,7 +141,7 @@ def format_table(obj: ObjectModel, primitives: PrimitiveSet, groups: list[GroupR
         f"{len({g.grasp_type for g in groups})} grasp types, "
         f"stable poses {sorted({g.stable_pose for g in groups})} of "
         f"{[p.index for p in obj.stable_poses]}",
-        f"{'pose':>4}  {'grasp type':<22} {'rows':>4}  {'spreads':<20} {'re-run':>6}  "
+        f"{'pose':>4}  {'grasp type':<22} {'rows':>4}  {'spreads (deg)':<20} {'re-run':>6}  "
         f"{'success':>7}  failures",
     ]
     for g in groups:
@@ -233,7 +234,7 @@ def render_contact_sheet(
                 sheet.paste(Image.fromarray(pixels), (left, top))
                 draw.text(
                     (left + 4, top + height + 2),
-                    f"pose {pose}, spread {spread_name(grasp.spread)}, {outcome.reason}",
+                    f"pose {pose}, spread {spread_degrees(grasp.spread)} deg, {outcome.reason}",
                     fill=TEXT_RGB if outcome.success else FAIL_RGB,
                 )
     finally:
@@ -271,10 +272,13 @@ def rerun(
 
 
 def add_report_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--object", required=True, metavar="NAME", help="bundled object name")
+    from sim_worker.cli import OBJECT_HELP
+
+    parser.add_argument("--object", required=True, metavar="NAME", help=OBJECT_HELP)
     parser.add_argument(
         "--csv", type=Path, metavar="CSV",
-        help="primitives to report on (default assets/primitives/NAME.csv)",
+        help="primitives to report on (default assets/primitives/NAME.csv, else a database "
+        "object's stored primitives)",
     )
     parser.add_argument(
         "--out", type=Path, metavar="PNG",
@@ -307,6 +311,29 @@ def _png_out(path: Path) -> Path:
     return path
 
 
+def report_primitives(obj: ObjectModel, csv_path: Path | None) -> PrimitiveSet:
+    """`--csv`, else the committed `assets/primitives/NAME.csv`, else (with
+    `HGG_DATABASE_URL`) the object's stored primitives, as the training commands read them."""
+    from db.lookup import database_url_from_env
+    from sim_worker.cli import CliError
+
+    committed = PRIMITIVES_DIR / f"{obj.name}.csv"
+    stored = csv_path is None and not committed.is_file() and database_url_from_env() is not None
+    if stored:
+        from training.cli import CommandError, primitives_path
+
+        try:
+            csv_path = primitives_path(argparse.Namespace(object=obj.name, primitives=None))
+        except CommandError as exc:
+            raise CliError(str(exc)) from None
+    try:
+        primitives = read_primitives(csv_path or committed, obj=obj)
+    except PrimitivesError as exc:
+        raise CliError(str(exc)) from None
+    # The table and sheet name the database, not the temporary CSV it was copied to.
+    return replace(primitives, source=f"{obj.name} (database)") if stored else primitives
+
+
 def run_report_command(args: argparse.Namespace) -> int:
     """`python -m sim_worker primitives-report ...`: print the table, write the PNG."""
     from sim_worker.cli import CliError, load_object
@@ -318,12 +345,8 @@ def run_report_command(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     obj = load_object(args.object)
-    csv_path = args.csv or PRIMITIVES_DIR / f"{obj.name}.csv"
     out = _png_out(args.out or IMAGES_DIR / f"primitives_{obj.name}.png")
-    try:
-        primitives = read_primitives(csv_path, obj=obj)
-    except PrimitivesError as exc:
-        raise CliError(str(exc)) from None
+    primitives = report_primitives(obj, args.csv)
     indices: list[int] = []
     if args.rerun:
         indices = list(range(len(primitives)))

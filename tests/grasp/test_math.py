@@ -251,8 +251,9 @@ def test_grasp_accepts_spaces_and_keeps_the_pre_grasp_behind_the_approach(
         ("0,0,0,0,0,inf,1,0", "qz is not a finite number"),
         ("0,0,0,0,0,0,2,0", "quaternion is not unit"),
         ("0,0,0,0,0,0,0,0", "quaternion is not unit"),
-        ("0,0,0,0,0,0,1,1.6", "outside \\[0, pi/2\\]"),
-        ("0,0,0,0,0,0,1,-0.01", "outside \\[0, pi/2\\]"),
+        # The value as sent (rad) and in degrees, the range in degrees (design.md section 3).
+        ("0,0,0,0,0,0,1,1.6", "theta 1.6 rad \\(91.7 deg\\) is outside \\[0, 90\\] deg"),
+        ("0,0,0,0,0,0,1,-0.01", "theta -0.01 rad \\(-0.6 deg\\) is outside \\[0, 90\\] deg"),
         ("11,0,0,0,0,0,1,0", "x is beyond"),
     ],
 )

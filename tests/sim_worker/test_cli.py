@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from sim_worker.cli import DEMO_GRASPS, main
+from sim_worker.cli import DEMO_GRASPS, OBJECT_HELP, main
 from sim_worker.render import FRAME_SIZE_PX
 from sim_worker.trial import PHASES
 from tests.sim_worker.conftest import require_asset
@@ -52,6 +52,8 @@ def test_demo_runs_and_says_what_it_did(tmp_path: Path) -> None:
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout)["reason"] == "success"
     assert "demo: pulley" in done.stderr and "outcome success" in done.stderr
+    # Angles people read are in degrees (design.md section 3); the JSON line stays in radians.
+    assert "spread 45 deg" in done.stderr and "pi/" not in done.stderr
     with Image.open(out) as image:
         width, height = FRAME_SIZE_PX
         assert image.size[0] == width * len(PHASES)
@@ -76,7 +78,7 @@ def test_bad_input_is_one_line_and_exit_2_end_to_end() -> None:
         (["--grasp", "0,0,0.1,0,0,0,one,0"], "qw is not a number"),
         (["--grasp", "nan,0,0.1,0,0,0,1,0"], "not a finite number"),
         (["--grasp", "0,0,0.1,0,0,0,2,0"], "not unit"),
-        (["--grasp", "0,0,0.1,0,0,0,1,2.5"], "outside [0, pi/2]"),
+        (["--grasp", "0,0,0.1,0,0,0,1,2.5"], "theta 2.5 rad (143.2 deg) is outside [0, 90] deg"),
         (["--grasp", PULLEY_GRASP, "--stable-pose", "7"], "no stable pose 7"),
         (["--grasp", PULLEY_GRASP, "--object", "teapot"], "unknown object 'teapot'"),
         (["--grasp", PULLEY_GRASP, "--render", "/no/such/dir/out.png"], "does not exist"),
@@ -126,3 +128,15 @@ def test_help_explains_the_trial_command(capsys: pytest.CaptureFixture[str]) -> 
     assert exit_info.value.code == 0
     text = capsys.readouterr().out
     assert "--stable-pose" in text and "--render" in text and "--demo" in text
+
+
+@pytest.mark.parametrize("command", ["trial", "primitives-report", "seed"])
+def test_help_says_the_object_may_come_from_the_database(
+    command: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([command, "--help"])
+    assert exit_info.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    assert "HGG_DATABASE_URL" in OBJECT_HELP
+    assert f"--object NAME {OBJECT_HELP}" in text

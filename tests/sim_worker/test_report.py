@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -20,8 +21,12 @@ from sim_worker.report import (
     TITLE_HEIGHT_PX,
 )
 from tests.sim_worker.conftest import require_asset
+from tests.training import test_database_objects as database_objects
 
 ROOT = Path(__file__).resolve().parents[2]
+
+database_url = database_objects.database_url
+"""A migrated SQLite file holding `pulley-copy`, a copy of the pulley with its primitives."""
 
 
 def cli(*args: str) -> subprocess.CompletedProcess[str]:
@@ -44,10 +49,14 @@ def test_report_prints_the_table_and_writes_the_contact_sheet(tmp_path: Path) ->
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
     groups = prims.groups()
-    # One line per (stable pose, grasp type) with its row count, then the totals.
+    # One line per (stable pose, grasp type) with its row count and its spreads in degrees
+    # (design.md section 3), then the totals.
+    assert "spreads (deg)" in lines[1] and "pi/" not in done.stdout
     for (pose, kind), members in groups.items():
         row = next(line for line in lines if line.split()[:2] == [str(pose), kind])
         assert int(row.split()[2]) == len(members)
+        degrees = sorted({round(math.degrees(prims.grasps[i, 7])) for i in members})
+        assert row.split()[3 : 3 + len(degrees)] == [str(d) for d in degrees]
     total = next(line for line in lines if line.split()[0] == "all")
     assert total.split()[1:4] == [str(len(prims)), "4", "100.0"]
     # The 4 sampled rows come from 4 different groups, each re-run at 100 %; the other
@@ -85,3 +94,25 @@ def test_a_bad_csv_exits_2_naming_the_line(
     assert "line 4: theta 2.5000 rad outside [0, pi/2]" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_a_database_object_is_reported_on_its_stored_primitives(
+    database_url: str, tmp_path: Path
+) -> None:
+    """design.md section 11: without --csv, an object that lives only in HGG_DATABASE_URL
+    (a copy of the pulley with its primitives) is reported on the primitives stored there."""
+    require_asset("pulley")
+    prims = read_primitives(PRIMITIVES_DIR / "pulley.csv", obj=load_asset("pulley"))
+    out = tmp_path / "sheet.png"
+    name = database_objects.OBJECT_ID
+    done = database_objects.run(
+        "sim_worker", "primitives-report", "--object", name, "--columns", "1",
+        "--out", str(out), url=database_url,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert lines[0].startswith(f"{name}: {len(prims)} primitives from {name} (database)")
+    for (pose, kind), members in prims.groups().items():
+        row = next(line for line in lines if line.split()[:2] == [str(pose), kind])
+        assert int(row.split()[2]) == len(members)
+    assert f"contact sheet: {out}" in done.stdout and out.is_file()
