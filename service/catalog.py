@@ -35,6 +35,7 @@ from db.models import (
     validate_object_id,
 )
 from db.queue import enqueue_job
+from grasp.gripper import HAND_BOUNDING_RADIUS_M
 from grasp.meshes import (
     MAX_MESH_FACES,
     MESH_FILE_TYPES,
@@ -42,12 +43,25 @@ from grasp.meshes import (
     load_mesh_bytes,
     prepare_object,
 )
-from grasp.objects import OBJECTS_DIR, ObjectModel, UnknownObjectError, load_asset
+from grasp.objects import (
+    OBJECTS_DIR,
+    ObjectModel,
+    UnknownObjectError,
+    hulls_from_bytes,
+    load_asset,
+)
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS, GraspError, validate_grasp_array
-from service.errors import BadGrasp, BadMesh, InvalidInput, ObjectExists, UnknownObject
+from service.errors import (
+    BadGrasp,
+    BadMesh,
+    BadPlane,
+    InvalidInput,
+    ObjectExists,
+    UnknownObject,
+)
 from service.pagination import decode_cursor, encode_cursor
 from service.registry import stable_planes
-from service.sampler import resolve_table
+from service.sampler import TablePlane, resolve_table
 from service.schemas import ObjectOut, PrimitiveIn, PrimitiveOut, StablePoseOut
 
 log = logging.getLogger(__name__)
@@ -274,17 +288,48 @@ _GRASP_FIELDS = {
 }
 
 
+PRIMITIVE_REACH_M = HAND_BOUNDING_RADIUS_M + 0.05
+"""Farthest a primitive's F_grip origin may be from the part's bounding box: the whole open
+hand lies within HAND_BOUNDING_RADIUS_M of it, so a grasp beyond cannot touch the part (a
+position in cm sent as m, a grasp of another part), with a margin for the box's corners."""
+
+
+def part_bounds(row: ObjectRecord) -> FloatArray:
+    """`(2, 3)` corners of the box around the object's collision hulls, in F_obj."""
+    points = np.concatenate(hulls_from_bytes(row.hulls))
+    return np.stack([points.min(axis=0), points.max(axis=0)])
+
+
 def validate_primitives(
-    object_id: str, planes: Mapping[int, FloatArray], items: Sequence[PrimitiveIn]
+    object_id: str,
+    planes: Mapping[int, FloatArray],
+    items: Sequence[PrimitiveIn],
+    bounds: FloatArray | None = None,
 ) -> PrimitiveRows:
-    """Check primitives against the object (its stable poses) and the grasp rules; errors
-    name the field, e.g. `primitives[3].quaternion`."""
-    tables = [
-        resolve_table(
+    """Check primitives against the object (its stable poses and, given `bounds`, its size)
+    and the grasp rules; errors name the field, e.g. `primitives[3].quaternion`.
+
+    A primitive is a grasp of the object resting in one of its stable poses (design.md
+    section 7): a `table_plane` must be one of theirs, and is stored as that pose's own
+    plane. A plane matching none was stored as given and made every later training of the
+    object fail (its set must have one plane per stable pose)."""
+    tables = []
+    for i, item in enumerate(items):
+        table = resolve_table(
             object_id, planes, item.stable_pose, item.table_plane, field_prefix=f"primitives[{i}]."
         )
-        for i, item in enumerate(items)
-    ]
+        if table.stable_pose is None:
+            known = "; ".join(f"{k}: {np.round(p, 4).tolist()}" for k, p in sorted(planes.items()))
+            raise BadPlane(
+                f"primitive {i}: table_plane {np.round(table.plane, 4).tolist()} is the plane "
+                f"of none of the stable poses of {object_id!r} ({known or 'none'}); a "
+                "primitive is a grasp of the object resting in one of them: give its "
+                "stable_pose",
+                field=f"primitives[{i}].table_plane",
+            )
+        tables.append(
+            TablePlane(plane=np.asarray(planes[table.stable_pose]), stable_pose=table.stable_pose)
+        )
     grasps = np.array(
         [[*item.position, *item.quaternion, item.spread] for item in items], dtype=np.float64
     )
@@ -296,6 +341,24 @@ def validate_primitives(
         if match:
             field = f"primitives[{match.group(1)}].{_GRASP_FIELDS.get(match.group(2), 'position')}"
         raise BadGrasp(str(exc).replace("row ", "primitive ", 1), field=field) from None
+    if bounds is not None:
+        low, high = np.asarray(bounds)[0], np.asarray(bounds)[1]
+        gap = np.linalg.norm(
+            np.maximum(low - canonical[:, :3], 0.0) + np.maximum(canonical[:, :3] - high, 0.0),
+            axis=1,
+        )
+        far = np.flatnonzero(gap > PRIMITIVE_REACH_M)
+        if far.size:
+            i = int(far[0])
+            raise BadGrasp(
+                f"primitive {i}: its position is {gap[i]:.3g} m from {object_id!r} "
+                f"({far.size} of {len(items)} primitives are farther than "
+                f"{PRIMITIVE_REACH_M:.2f} m): the open hand lies within "
+                f"{HAND_BOUNDING_RADIUS_M:.3f} m of F_grip's origin, so it cannot touch the part; "
+                "positions are in metres, "
+                "in the object's frame",
+                field=f"primitives[{i}].position",
+            )
     planes_of_rows = np.asarray([t.plane for t in tables])
     heights = np.sum(canonical[:, :3] * planes_of_rows[:, :3], axis=1) + planes_of_rows[:, 3]
     below = np.flatnonzero(~(heights > 0.0))

@@ -35,7 +35,9 @@ def add_primitives(
     """Store primitive grasps and queue the object's training (one pending job at most)."""
     with db.write() as session:
         row = catalog.get_object(session, object_id)
-        rows = catalog.validate_primitives(object_id, catalog.planes_of(row), body.primitives)
+        rows = catalog.validate_primitives(
+            object_id, catalog.planes_of(row), body.primitives, catalog.part_bounds(row)
+        )
         stored, job_id = catalog.add_primitives(
             session, object_id, rows, source=PrimitiveSource.API
         )

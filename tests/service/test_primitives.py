@@ -77,6 +77,24 @@ def test_primitives_are_stored_with_one_pending_training_job(
     np.testing.assert_allclose(np.linalg.norm(first["quaternion"]), 1.0)
 
 
+def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A plane within the matching tolerance was stored as given: the object's set then held
+    two planes for one stable pose, and every later training failed ("table plane differs
+    from stable pose 0's plane")."""
+    pose = pulley_planes()[0]
+    tilt = 0.015  # rad, inside the tolerance (0.02)
+    c, s = math.cos(tilt), math.sin(tilt)
+    near = [pose[0], c * pose[1] - s * pose[2], s * pose[1] + c * pose[2], pose[3]]
+    item = {**primitive_items(1)[0], "table_plane": near}
+    item.pop("stable_pose", None)
+    assert api.post("/objects/pulley/primitives", json={"primitives": [item]}).status_code == 202
+    (stored,) = api.get("/objects/pulley/primitives").json()["primitives"][-1:]
+    assert stored["stable_pose"] == 0
+    np.testing.assert_allclose(stored["table_plane"], pose, atol=1e-12)
+
+
 def test_once_the_trainer_has_the_job_new_primitives_queue_another(
     api: TestClient, pulley_db: Engine
 ) -> None:
@@ -116,6 +134,11 @@ def bad_primitives() -> list[tuple[list[dict[str, Any]], int, str]]:
         # Under the table (pose 0's normal is -z, 15 mm from the centre): were stored.
         (with_(0, position=[0.0, 0.0, 1.0]), 422, "primitives[0].position"),
         (with_(2, position=[0.0, 0.0, 0.015]), 422, "primitives[2].position"),
+        # A plane of no stable pose: stored, it failed every later training of the object.
+        (with_(1, stable_pose=None, table_plane=[0.0, 0.05, -1.0, 0.015]), 422,
+         "primitives[1].table_plane"),
+        # 5 m from a 10 cm pulley (centimetres sent as metres): stored and trained on.
+        (with_(2, position=[5.0, 0.0, -0.065]), 422, "primitives[2].position"),
         ([], 422, "primitives"),
     ]
 
