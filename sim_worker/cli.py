@@ -205,11 +205,7 @@ POOL = Command(
 def _add_seed_arguments(p: argparse.ArgumentParser) -> None:
     from sim_worker.seed import add_seed_arguments
 
-    add_seed_arguments(p)
-    # seed.py's own help for --object names only the bundled assets, but `run_seed_command`
-    # resolves it with `load_object` too; argparse has no public setter for an added
-    # option's help.
-    p._option_string_actions["--object"].help = OBJECT_HELP
+    add_seed_arguments(p, object_help=OBJECT_HELP)
 
 
 def _run_seed(args: argparse.Namespace) -> int:

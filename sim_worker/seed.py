@@ -601,10 +601,10 @@ surface, about 0.4-0.7 in common friction tables (an estimate; the API's upload 
 _NAME_CHARACTERS = re.compile(r"[^a-z0-9_-]+")
 
 
-def add_seed_arguments(parser: argparse.ArgumentParser) -> None:
-    """`python -m sim_worker seed` flags."""
+def add_seed_arguments(parser: argparse.ArgumentParser, *, object_help: str) -> None:
+    """`python -m sim_worker seed` flags; `object_help` says what `--object` resolves to."""
     which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--object", metavar="NAME", help="bundled object (assets/objects/NAME)")
+    which.add_argument("--object", metavar="NAME", help=object_help)
     which.add_argument(
         "--mesh", metavar="FILE", type=Path,
         help="a mesh file (STL, OBJ or PLY, metres unless --units) prepared like an upload",
