@@ -100,8 +100,11 @@ DATABASE_ERRORS: tuple[type[Exception], ...] = (
     sa.exc.InterfaceError,
     sa.exc.DisconnectionError,
     sa.exc.TimeoutError,
+    sa.exc.ProgrammingError,
 )
-"""Errors that mean "the database is not reachable right now" (logged without traceback)."""
+"""Errors that mean "the database is not usable right now" (logged without traceback): not
+reachable, or not migrated yet, which is an OperationalError on SQLite ('no such table') and
+a ProgrammingError (UndefinedTable) on Postgres; there each retry logged 80 lines of it."""
 
 TRIAL_SEED = 0
 """Every pool trial uses seed 0, like `run_trials`: a candidate's outcome is reproducible."""

@@ -8,6 +8,8 @@ import sys
 import threading
 import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -170,6 +172,46 @@ def test_workers_refuse_a_database_that_is_not_this_codes_schema(tmp_path: Path)
     require_schema(good)
     with pytest.raises(SchemaNotReady, match="not migrated"):
         require_schema(f"sqlite:///{empty}")
+
+
+@contextmanager
+def empty_postgres_database(templates: Any) -> Iterator[str]:
+    """The URL of a new Postgres database without any table, dropped afterwards."""
+    if not postgres_reachable():
+        pytest.skip("PostgreSQL is not reachable at 127.0.0.1:5432")
+    name = f"{TEST_DB_PREFIX}{os.getpid()}_{uuid.uuid4().hex[:8]}_empty"
+    with templates.admin().connect() as conn:
+        conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield templates.postgres_url(name)
+    finally:
+        templates.drop_postgres(name)
+
+
+@pytest.mark.postgres
+def test_workers_waiting_for_an_unmigrated_postgres_database_say_so_in_one_line(
+    migrated_templates: Any, tmp_path: Path
+) -> None:
+    """As services (not batch runs) they wait for the migration; on Postgres each retry
+    logged an 'unexpected error' and 80 lines of UndefinedTable traceback, not the SQLite
+    case's one line saying to migrate."""
+    commands = (["sim_worker", "pool", "--workers", "1"], ["training", "worker"])
+    with empty_postgres_database(migrated_templates) as url:
+        for command in commands:
+            log_path = tmp_path / f"{command[0]}.log"
+            with log_path.open("wb") as log:
+                process = subprocess.Popen(
+                    [sys.executable, "-m", *command, "--database-url", url], cwd=REPO,
+                    stdout=log, stderr=subprocess.STDOUT,
+                )  # fmt: skip
+                try:
+                    time.sleep(6.0)  # the start check, then a few retries
+                finally:
+                    process.terminate()
+                    process.wait(30)
+            text = log_path.read_text()
+            assert "Traceback" not in text and "unexpected error" not in text, text[-3000:]
+            assert "db.migrate upgrade" in text, text[-3000:]
 
 
 def test_url_normalisation() -> None:
