@@ -174,7 +174,8 @@ def main(argv: list[str] | None = None) -> int:
         default="upgrade",
         choices=("upgrade", "current", "check"),
         help="upgrade: migrate to the newest revision (default); current: print the "
-        "database's revision; check: exit 1 when the schema differs from the models",
+        "database's revision; check: exit 1 when the schema differs from the models or "
+        "the recorded revision is not this code's",
     )
     parser.add_argument(
         "--url", help="database URL (default: $HGG_DATABASE_URL, else sqlite:///data/hgg.db)"
@@ -208,6 +209,15 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{shown}: schema differs from the models in {len(diffs)} place(s): "
                     f"{listed}{f'; and {more} more' if more > 0 else ''}"
+                )
+                return 1
+            recorded = current_revision(url)
+            if recorded != head_revision():  # what the pool and the trainer refuse
+                print(
+                    f"{shown}: the schema matches the models, but the database records "
+                    f"revision {recorded or 'none'}, not {head_revision()}: the pool and the "
+                    "trainer refuse it (an older revision: run `python -m db.migrate upgrade`; "
+                    "one this code does not know: a newer release's database)"
                 )
                 return 1
             print(f"{shown}: schema matches the models")

@@ -174,6 +174,31 @@ def test_workers_refuse_a_database_that_is_not_this_codes_schema(tmp_path: Path)
         require_schema(f"sqlite:///{empty}")
 
 
+def test_migrate_check_holds_the_recorded_revision_to_this_code_s(tmp_path: Path) -> None:
+    """`check` said "schema matches the models" (exit 0) for a database recording another
+    revision, which the pool and the trainer refuse: a health check passed while they idled."""
+    url = f"sqlite:///{tmp_path / 'hgg.db'}"
+    upgrade(url)
+
+    def check() -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "db.migrate", "check", "--url", url],
+            cwd=REPO, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+
+    run = check()
+    assert run.returncode == 0 and "schema matches the models" in run.stdout, run
+    engine = make_engine(url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(sa.text("UPDATE alembic_version SET version_num = 'zzz'"))
+    finally:
+        engine.dispose()
+    run = check()
+    assert run.returncode == 1, run
+    assert "records revision zzz, not " + head_revision() in run.stdout, run.stdout
+
+
 @contextmanager
 def empty_postgres_database(templates: Any) -> Iterator[str]:
     """The URL of a new Postgres database without any table, dropped afterwards."""
