@@ -64,7 +64,7 @@ from grasp.finger_clearance import (
     point_coefficients,
 )
 from grasp.gripper import PRE_GRASP_DISTANCE_M
-from grasp.objects import TRIALS_DIR
+from grasp.objects import TRIALS_DIR, ObjectModel
 from training.export import ExportedModel, _write_atomic, default_model_version
 from training.outcomes import LabelledSet
 
@@ -1197,41 +1197,38 @@ def active_uses_finger_clearance(onnx: bytes | str | Path) -> bool:
     return isinstance(features, list) and GEOMETRY_FEATURE_NAMES[0] in features
 
 
-def fit_from_database(
+@dataclass(frozen=True)
+class StoredOutcomes:
+    """What a fit of an object's evaluator reads from the database (`load_stored_outcomes`),
+    so that the fit itself (`fit_stored_outcomes`) runs with no transaction open."""
+
+    obj: ObjectModel
+    labelled: LabelledSet
+    outcome_count: int
+    model_version: str
+    config: EvaluatorConfig
+
+
+def load_stored_outcomes(
     session: Session,
     object_id: str,
     config: EvaluatorConfig | None = None,
     *,
     model_version: str | None = None,
-    trials_dir: Path = TRIALS_DIR,
-) -> DatabaseFit:
-    """Fit `object_id`'s evaluator on its stored full-profile outcomes and export the ONNX
-    bytes (metadata `model_version`, default: the next evaluator version number). Raises
-    `EvaluatorError` when the outcomes cannot make one (too few, one outcome only) and
-    `LookupError` for an unknown object. Reads only: the caller registers the result in its
-    own transaction, so a long fit holds no write lock.
-
-    A demo object that is its bundled asset unchanged learns from the trial files bundled
-    with it first (`training.outcomes.bundled_trials`, what its shipped evaluator was fit
-    on), then from its outcomes: a refit after a few hundred validations adds them to those
-    thousands of trials instead of starting over from them alone.
-
-    A refit keeps the active evaluator's features: with or without the finger clearances
-    (`active_uses_finger_clearance`), so an automatic refit never changes what a request
-    costs; an object's first evaluator follows `config`."""
+) -> StoredOutcomes:
+    """`object_id`'s stored full-profile outcomes, with the metadata `model_version` (default:
+    the next evaluator version number) and `config` with the active evaluator's features
+    (see `fit_from_database`). Raises `LookupError` for an unknown object."""
     import sqlalchemy as sa
 
     from db.model_versions import active_version
     from db.models import ModelKind, ModelVersion, ObjectRecord
-    from training.outcomes import labelled_from_database, outcome_count, with_bundled_trials
+    from training.outcomes import labelled_from_database, outcome_count
 
     row = session.get(ObjectRecord, object_id)
     if row is None:
         raise LookupError(f"object {object_id!r} does not exist")
-    obj = row.to_model()
-    labelled, bundled = with_bundled_trials(
-        obj, labelled_from_database(session, object_id), trials_dir
-    )
+    labelled = labelled_from_database(session, object_id)
     count = outcome_count(session, object_id)
     if model_version is None:
         latest = session.scalar(
@@ -1245,9 +1242,19 @@ def fit_from_database(
     active = active_version(session, object_id, ModelKind.EVALUATOR)
     if active is not None:
         config = replace(config, finger_clearance=active_uses_finger_clearance(active.onnx))
-    result = fit_evaluator(labelled, config, centre=obj.center_of_mass, hulls=obj.hulls)
+    return StoredOutcomes(row.to_model(), labelled, count, model_version, config)
+
+
+def fit_stored_outcomes(stored: StoredOutcomes, trials_dir: Path = TRIALS_DIR) -> DatabaseFit:
+    """Fit and export the evaluator of `stored` (see `fit_from_database`); raises
+    `EvaluatorError` when the outcomes cannot make one."""
+    from training.outcomes import with_bundled_trials
+
+    obj = stored.obj
+    labelled, bundled = with_bundled_trials(obj, stored.labelled, trials_dir)
+    result = fit_evaluator(labelled, stored.config, centre=obj.center_of_mass, hulls=obj.hulls)
     created_at = datetime.now(UTC).replace(microsecond=0)
-    metadata = evaluator_metadata(result, object_id, model_version, created_at)
+    metadata = evaluator_metadata(result, obj.name, stored.model_version, created_at)
     onnx = evaluator_onnx_bytes(result, metadata)
     metrics = {
         **result.metrics,
@@ -1257,5 +1264,37 @@ def fit_from_database(
         "bundled_trials": bundled,
     }
     return DatabaseFit(
-        onnx=onnx, metrics=metrics, outcome_count=count, result=result, bundled_trials=bundled
+        onnx=onnx,
+        metrics=metrics,
+        outcome_count=stored.outcome_count,
+        result=result,
+        bundled_trials=bundled,
     )
+
+
+def fit_from_database(
+    session: Session,
+    object_id: str,
+    config: EvaluatorConfig | None = None,
+    *,
+    model_version: str | None = None,
+    trials_dir: Path = TRIALS_DIR,
+) -> DatabaseFit:
+    """Fit `object_id`'s evaluator on its stored full-profile outcomes and export the ONNX
+    bytes (metadata `model_version`, default: the next evaluator version number). Raises
+    `EvaluatorError` when the outcomes cannot make one (too few, one outcome only) and
+    `LookupError` for an unknown object. Reads only: the caller registers the result in its
+    own transaction, so a long fit holds no write lock. A caller that must not keep a
+    transaction open for the fit's minute (the trainer: Postgres may end one left idle that
+    long) calls `load_stored_outcomes` in one and `fit_stored_outcomes` after it.
+
+    A demo object that is its bundled asset unchanged learns from the trial files bundled
+    with it first (`training.outcomes.bundled_trials`, what its shipped evaluator was fit
+    on), then from its outcomes: a refit after a few hundred validations adds them to those
+    thousands of trials instead of starting over from them alone.
+
+    A refit keeps the active evaluator's features: with or without the finger clearances
+    (`active_uses_finger_clearance`), so an automatic refit never changes what a request
+    costs; an object's first evaluator follows `config`."""
+    stored = load_stored_outcomes(session, object_id, config, model_version=model_version)
+    return fit_stored_outcomes(stored, trials_dir)

@@ -92,11 +92,12 @@ from sim_worker.pool import (
 from training.dataset import DatasetError, PrimitiveSet, primitives_from_arrays
 from training.evaluator import (
     DEFAULT_REFIT_NEW_OUTCOMES,
-    DatabaseFit,
     EvaluatorError,
+    StoredOutcomes,
     enqueue_due_evaluator_jobs,
     evaluator_gates,
-    fit_from_database,
+    fit_stored_outcomes,
+    load_stored_outcomes,
     register_evaluator,
 )
 from training.gates import (
@@ -1082,20 +1083,29 @@ class Trainer:
 
     def _run_fit_evaluator(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
         """Fit the object's success evaluator on its stored outcomes, after its bundled trial
-        files when it is an unchanged demo object (`fit_from_database`, read-only), then
-        store it as the next evaluator version, activated if it passes `evaluator_gates`, and
-        complete the job, in one transaction."""
-        self._progress(job, 0.05)
-        self.interruptible = True
-        self._check(beat)
+        files when it is an unchanged demo object (`fit_from_database`), then store it as the
+        next evaluator version, activated if it passes `evaluator_gates`, and complete the
+        job, in one transaction.
 
-        def fit(session: Session) -> DatabaseFit:
+        The outcomes are read in a short transaction of their own and the fit (up to a
+        minute) runs outside any: a transaction left idle that long is ended by a Postgres
+        with `idle_in_transaction_session_timeout`, and one the database drops meanwhile
+        would only fail at its commit, after the whole fit."""
+        self._progress(job, 0.05)
+
+        def load(session: Session) -> StoredOutcomes:
             try:
-                return fit_from_database(session, job.object_id)
-            except (EvaluatorError, LookupError) as exc:
+                return load_stored_outcomes(session, job.object_id)
+            except LookupError as exc:
                 raise JobDataError(str(exc)) from None
 
-        fitted = self._with_database("fit evaluator", fit, read=True)
+        stored = self._with_database("load outcomes", load, read=True)
+        self.interruptible = True
+        self._check(beat)
+        try:
+            fitted = fit_stored_outcomes(stored)
+        except EvaluatorError as exc:
+            raise JobDataError(str(exc)) from None
         self.interruptible = False
         self._check(beat)
         self._progress(job, 0.9)

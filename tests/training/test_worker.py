@@ -7,14 +7,14 @@ from __future__ import annotations
 import json
 import signal
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import sqlalchemy as sa
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.engine import make_engine, session_factory
@@ -22,6 +22,7 @@ from db.model_versions import active_version, list_versions
 from db.models import (
     Candidate,
     Job,
+    ModelKind,
     ModelVersion,
     ObjectRecord,
     ObjectSource,
@@ -456,6 +457,45 @@ def test_unknown_train_config_field_fails_for_good(sqlite_database_url: str) -> 
     assert run_once(db) == 1
     job = db.job(job_id)
     assert job.status == "failed" and job.error is not None and "epochz" in job.error
+    db.engine.dispose()
+
+
+IDLE_IN_TRANSACTION_TIMEOUT_S = 1
+
+
+@pytest.mark.postgres
+def test_an_evaluator_refit_holds_no_transaction_open_while_it_fits(
+    fresh_database_url: Callable[[str], str],
+) -> None:
+    """The fit takes seconds, more than a database allows a session to sit idle in a
+    transaction: the refit reads its outcomes, fits with no transaction open and stores the
+    version in a new one, so a database that ends idle transactions does not fail it."""
+    url = fresh_database_url("postgres")
+    admin = make_engine(url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.exec_driver_sql(
+            f'ALTER DATABASE "{make_url(url).database}" SET idle_in_transaction_session_timeout'
+            f" = '{IDLE_IN_TRANSACTION_TIMEOUT_S}s'"
+        )
+    admin.dispose()
+    db = make_db(url, primitives=0)
+    add_labelled_outcomes(db, 2000)  # fewer fit in a second once torch is warm
+    with db.sessions.begin() as session:
+        job_id = enqueue_job(session, "fit_evaluator", OBJECT_ID).id
+    trainer = Trainer(TrainerSettings(database_url=url))
+    try:
+        report = trainer.step()
+    finally:
+        trainer.engine.dispose()
+    assert report is not None and report.status == "done", report
+    assert report.seconds > 2 * IDLE_IN_TRANSACTION_TIMEOUT_S  # else this proves nothing
+    job = db.job(job_id)
+    assert job.status == "done" and job.attempts == 1 and job.result is not None
+    assert job.result["evaluator_version"] == 1 and job.result["activated"] is True
+    assert job.result["outcome_count"] == 2000
+    with db.sessions() as session:
+        row = active_version(session, OBJECT_ID, ModelKind.EVALUATOR)
+        assert row is not None and row.version == 1 and row.training_job_id == job_id
     db.engine.dispose()
 
 
