@@ -139,21 +139,17 @@ def _stored_training_data(object_id: str) -> Any:
 @functools.cache
 def _read_training_data(url: str, object_id: str) -> Any:
     """Read once per command: `primitives_path` and `model_path` both ask."""
-    from db.engine import make_engine, session_factory
+    from db.lookup import reading
     from db.models import ObjectRecord
     from training.worker import JobDataError, load_training_data
 
-    engine = make_engine(url)
-    try:
-        with session_factory(engine, read_only=True)() as session:
-            if session.get(ObjectRecord, object_id) is None:
-                return None
-            try:
-                return load_training_data(session, object_id)
-            except JobDataError as exc:
-                raise CommandError(f"HGG_DATABASE_URL: {exc}") from None
-    finally:
-        engine.dispose()
+    with reading(url) as session:
+        if session.get(ObjectRecord, object_id) is None:
+            return None
+        try:
+            return load_training_data(session, object_id)
+        except JobDataError as exc:
+            raise CommandError(f"HGG_DATABASE_URL: {exc}") from None
 
 
 def primitives_path(args: argparse.Namespace) -> Path:

@@ -86,3 +86,31 @@ def test_without_the_database_the_object_is_unknown_in_one_line() -> None:
         done = run(module, *args, url=None)
         assert done.returncode == 2, done.stderr
         assert done.stderr.strip().count("\n") == 0 and "HGG_DATABASE_URL" in done.stderr
+
+
+def test_a_database_that_cannot_be_read_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    """A missing SQLite file (created, empty, on the way), an unmigrated one and a server
+    that is not there: `train`, `evaluate` and `latent-grid` printed a 72-line SQLAlchemy
+    traceback and exited 1, the sim_worker commands exited 1."""
+    empty = tmp_path / "empty.db"
+    empty.touch()
+    missing = tmp_path / "typo" / "hgg.db"
+    cases = (
+        (f"sqlite:///{missing}", "no database file there"),
+        (f"sqlite:///{empty}", "not migrated"),
+        ("postgresql+psycopg://postgres@127.0.0.1:1/none", "cannot be read"),
+    )
+    commands = (
+        ("training", ["evaluate", "--object", OBJECT_ID, "--samples", "4"]),
+        ("training", ["latent-grid", "--object", "pulley", "--out", str(tmp_path / "g.png")]),
+        ("sim_worker", ["trial", "--object", "pulley", "--stable-pose", "0", "--demo"]),
+    )
+    for url, says in cases:
+        for module, args in commands:
+            done = run(module, *args, url=url)
+            assert done.returncode == 2, (module, args, done.stderr)
+            lines = done.stderr.strip().splitlines()
+            assert len(lines) == 1 and says in lines[0] and "HGG_DATABASE_URL" in lines[0], (
+                module, args, done.stderr,
+            )
+    assert not missing.parent.exists()
