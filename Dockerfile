@@ -1,6 +1,7 @@
 # One Dockerfile, three targets (docker-compose.yml builds them):
 #   web     builds the viewer bundle and copies Swagger UI for /docs (service/web -> service/web/dist)
-#   api     `python -m service`: base dependencies only, no torch or MuJoCo (design.md 2)
+#   api     `python -m service`: base dependencies and CoACD for uploads ([mesh]), no torch or
+#           MuJoCo (design.md 2)
 #   worker  `python -m sim_worker --workers N` and `python -m training worker`: + [sim,train]
 # Every process needs only HGG_DATABASE_URL (design.md 10); nothing is kept in the container.
 
@@ -36,7 +37,8 @@ COPY models_onnx/ models_onnx/
 
 # ---- the API -----------------------------------------------------------------------------
 FROM base AS api
-RUN pip install -c constraints.txt -e . && rm -rf service/web/node_modules
+# [mesh]: an upload's convex decomposition is made here, in the API (CoACD, design.md 5).
+RUN pip install -c constraints.txt -e '.[mesh]' && rm -rf service/web/node_modules
 COPY --from=web /web/dist/ service/web/dist/
 USER hgg
 # Bound to all interfaces, so the service refuses to start without API tokens

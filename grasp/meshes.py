@@ -606,6 +606,12 @@ def _decompose(mesh: Any, max_hulls: int) -> tuple[tuple[FloatArray, ...], str]:
         if not hulls:
             raise RuntimeError("CoACD returned no pieces")
         return _check_hulls(hulls), "coacd"
+    except ImportError:
+        log.error(
+            "CoACD is not installed (the [mesh] extra): an uploaded part is simulated as its "
+            "single convex hull, holes and grooves filled"
+        )
+        return (np.asarray(mesh.convex_hull.vertices, dtype=np.float64),), "convex_hull"
     except Exception as exc:  # CoACD is a native library; any failure falls back
         log.warning(
             "CoACD failed, using the single convex hull for collision",

@@ -156,6 +156,19 @@ def test_dockerfile_targets_and_commands_match_compose(
         for stage in stages[1:]
     }
     assert cmds["api"] == ["python", "-m", "service"] == services["api"]["command"]
+    # The API decomposes uploads itself: its image has CoACD (it had none, and every uploaded
+    # part with a hole was simulated as its solid convex hull), and neither torch nor MuJoCo.
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    api_stage = next(s for s in stages if s.startswith("base AS api"))
+    (api_install,) = re.findall(r"pip install [^&\n]*-e (\S+)", api_stage)
+    wanted = re.findall(r"\[(.*)\]", api_install)
+    api_extras = [e.strip() for e in wanted[0].split(",")] if wanted else []
+    packages = {re.split(r"[<>=]", p)[0] for e in api_extras for p in extras[e]}
+    assert "coacd" in packages and not packages & {"torch", "mujoco"}, api_install
     assert cmds["worker"] == ["python", "-m", "sim_worker"]
     pyproject = (ROOT / "pyproject.toml").read_text()
     (torch_pin,) = re.findall(r"torch==[\d.]+", text)
