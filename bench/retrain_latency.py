@@ -8,9 +8,11 @@ registered over HTTP (`POST /objects {"asset": ...}`). Its primitives are the bu
 (`assets/primitives/<object>.csv`) when there is one, else variants of the object's demo
 grasp (+-3 mm in x and y, +-2 deg about the vertical) in its demo stable pose.
 
-Two rounds, both timed from the POST: the first version (the primitives, no model yet), then
-a retrain (the same primitives posted again, a version is active: the quick check compares
-against it). A round ends when `GET /objects/<id>/models` shows the new version `serving`,
+Two rounds, both timed from the POST: the first version (all primitives but the last
+RETRAIN_SHARE of them, no model yet), then a retrain (those last ones posted, a version is
+active: the quick check compares against it). The service stores no primitive twice, so
+posting the same set again would queue nothing after a training that succeeded. A round
+ends when `GET /objects/<id>/models` shows the new version `serving`,
 or when its training job ends without activating it (the gates refused it: the JSON line
 says why). Target: the retrain under 60 s here.
 
@@ -49,6 +51,9 @@ from grasp import quaternion as quat
 from grasp.objects import PRIMITIVES_DIR
 from grasp.vector import Grasp
 from sim_worker.cli import DEMO_GRASPS
+
+RETRAIN_SHARE = 0.1
+"""Share of the primitives held back from the first version, to be the retrain's new ones."""
 
 log = logging.getLogger("bench.retrain_latency")
 
@@ -216,8 +221,12 @@ def main() -> int:
             created = client.post("/objects", json={"asset": args.object})
             created.raise_for_status()
             object_id = created.json()["id"]
-            first = round_trip(client, object_id, body, args.timeout)
+            held = max(1, round(RETRAIN_SHARE * len(items)))
+            first = round_trip(client, object_id, {"primitives": items[:-held]}, args.timeout)
             log.info("first version: %.1f s (activated %s)", first["seconds"], first["activated"])
+            body = {"primitives": items[-held:]}
+        # With --demo, the demo's own primitives (stored at start, never trained on there):
+        # nothing new is stored, and the training they ask for is the retrain timed.
         second = round_trip(client, object_id, body, args.timeout)
         log.info("retrain: %.1f s (activated %s)", second["seconds"], second["activated"])
         if trainer.poll() is not None:

@@ -181,11 +181,11 @@ def bootstrap_demo(
             catalog.register_asset(session, demo.model, object_id=name)
             report.objects.append(name)
             if demo.primitives is not None:
-                stored, _ = catalog.add_primitives(
+                added = catalog.add_primitives(
                     session, name, demo.primitives, source=PrimitiveSource.EXPERT,
                     queue_training=False,
                 )
-                report.primitives[name] = stored
+                report.primitives[name] = added.stored
             if demo.onnx is not None:
                 row = add_model_version(
                     session,

@@ -24,12 +24,14 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
 from db.models import (
+    Job,
     JobKind,
     ModelKind,
     ModelVersion,
     ObjectRecord,
     ObjectSource,
     Primitive,
+    QueueStatus,
     make_object_id,
     utcnow,
     validate_object_id,
@@ -50,7 +52,12 @@ from grasp.objects import (
     hulls_from_bytes,
     load_asset,
 )
-from grasp.vector import GRASP_WITH_PLANE_COLUMNS, GraspError, validate_grasp_array
+from grasp.vector import (
+    GRASP_COLUMNS,
+    GRASP_WITH_PLANE_COLUMNS,
+    GraspError,
+    validate_grasp_array,
+)
 from service.errors import (
     BadGrasp,
     BadMesh,
@@ -383,6 +390,20 @@ def validate_primitives(
     )
 
 
+@dataclass(frozen=True)
+class StoredPrimitives:
+    stored: int
+    duplicates: int
+    """Rows left out: the same grasp and stable pose as a stored one or an earlier row."""
+    training_job: str | None
+
+
+def _grasp_key(values: Sequence[float], stable_pose: int | None) -> tuple[Any, ...]:
+    """Identity of a primitive: its grasp to 1e-9 (a float's round trip through JSON or a
+    database) and its stable pose (which fixes the plane)."""
+    return (*(round(float(v), 9) for v in values[:8]), stable_pose)
+
+
 def add_primitives(
     session: Session,
     object_id: str,
@@ -390,30 +411,58 @@ def add_primitives(
     *,
     source: str,
     queue_training: bool = True,
-) -> tuple[int, str | None]:
-    """Store primitives and queue the object's training (one pending job at most); returns
-    the number stored and the training job's id (None without `queue_training`)."""
-    now = utcnow()
-    values: list[dict[str, Any]] = [
-        {
-            **dict(zip(GRASP_WITH_PLANE_COLUMNS, map(float, row), strict=True)),
-            "object_id": object_id,
-            "source": str(source),
-            "stable_pose": pose,
-            "grasp_type": kind,
-            "created_at": now,
-        }
-        for row, pose, kind in zip(
-            primitives.rows, primitives.stable_poses, primitives.grasp_types, strict=True
+) -> StoredPrimitives:
+    """Store the primitives the object does not have yet and queue its training (one pending
+    job at most).
+
+    Duplicates are left out: a client retrying a timed-out upload doubled the set, and ten
+    primitives sent twice passed the trainer's minimum of twenty. With nothing new the
+    training job is the one that covers them: the pending or running one, else the last one
+    if it succeeded; after a failed one (or none) a new one is queued, so sending the set
+    again is how training is asked for again."""
+    columns = [getattr(Primitive, c) for c in GRASP_COLUMNS]
+    known = {
+        _grasp_key(row[:8], row[8])
+        for row in session.execute(
+            sa.select(*columns, Primitive.stable_pose).where(Primitive.object_id == object_id)
         )
-    ]
-    session.execute(sa.insert(Primitive), values)
+    }
+    now = utcnow()
+    values: list[dict[str, Any]] = []
+    for row, pose, kind in zip(
+        primitives.rows, primitives.stable_poses, primitives.grasp_types, strict=True
+    ):
+        key = _grasp_key(row, pose)
+        if key in known:
+            continue
+        known.add(key)
+        values.append(
+            {
+                **dict(zip(GRASP_WITH_PLANE_COLUMNS, map(float, row), strict=True)),
+                "object_id": object_id,
+                "source": str(source),
+                "stable_pose": pose,
+                "grasp_type": kind,
+                "created_at": now,
+            }
+        )
+    duplicates = len(primitives.rows) - len(values)
+    if values:
+        session.execute(sa.insert(Primitive), values)
     if not queue_training:
-        return len(values), None
-    job = enqueue_job(
-        session, JobKind.TRAIN, object_id, {"reason": f"{len(values)} primitives added"}
-    )
-    return len(values), job.id
+        return StoredPrimitives(len(values), duplicates, None)
+    if not values:
+        last = session.scalars(
+            sa.select(Job)
+            .where(Job.object_id == object_id, Job.kind == JobKind.TRAIN.value)
+            .order_by(Job.created_at.desc())
+            .limit(1)
+        ).first()
+        if last is not None and last.status != QueueStatus.FAILED.value:
+            return StoredPrimitives(0, duplicates, last.id)
+    reason = f"{len(values)} primitives added" if values else "primitives sent again"
+    job = enqueue_job(session, JobKind.TRAIN, object_id, {"reason": reason})
+    return StoredPrimitives(len(values), duplicates, job.id)
 
 
 def primitive_out(row: Primitive) -> PrimitiveOut:

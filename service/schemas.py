@@ -167,11 +167,21 @@ class PrimitivesRequest(RequestBody):
 
 class PrimitivesAccepted(BaseModel):
     model_config = ConfigDict(
-        json_schema_extra={"examples": [{"stored": 128, "training_job": "6f1c..."}]}
+        json_schema_extra={
+            "examples": [{"stored": 128, "duplicates": 0, "training_job": "6f1c..."}]
+        }
     )
 
-    stored: int
-    training_job: str = Field(description="the object's pending training job (one at most)")
+    stored: int = Field(description="primitives added")
+    duplicates: int = Field(
+        0,
+        description="primitives left out: the same grasp and stable pose as one the object "
+        "has (a retried upload stores nothing twice)",
+    )
+    training_job: str = Field(
+        description="the object's pending training job (one at most); when nothing new was "
+        "stored, the job that covers the primitives (a failed one is queued again)"
+    )
 
 
 class PrimitiveOut(BaseModel):

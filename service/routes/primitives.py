@@ -38,11 +38,11 @@ def add_primitives(
         rows = catalog.validate_primitives(
             object_id, catalog.planes_of(row), body.primitives, catalog.part_bounds(row)
         )
-        stored, job_id = catalog.add_primitives(
-            session, object_id, rows, source=PrimitiveSource.API
-        )
-    assert job_id is not None
-    return PrimitivesAccepted(stored=stored, training_job=job_id)
+        added = catalog.add_primitives(session, object_id, rows, source=PrimitiveSource.API)
+    assert added.training_job is not None
+    return PrimitivesAccepted(
+        stored=added.stored, duplicates=added.duplicates, training_job=added.training_job
+    )
 
 
 @router.get(

@@ -11,6 +11,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
+from db.models import Job
 from db.queue import claim_jobs, complete_job
 from service.errors import MAX_LISTED_ERRORS
 from service.pagination import decode_cursor, encode_cursor
@@ -39,13 +40,16 @@ def primitive_items(n: int = 6) -> list[dict[str, Any]]:
 def test_primitives_are_stored_with_one_pending_training_job(
     api: TestClient, pulley_db: Engine
 ) -> None:
-    items = primitive_items(6)
-    response = api.post("/objects/pulley/primitives", json={"primitives": items})
+    items = primitive_items(8)
+    response = api.post("/objects/pulley/primitives", json={"primitives": items[:6]})
     assert response.status_code == 202, response.text
     accepted = response.json()
-    assert accepted["stored"] == 6
-    again = api.post("/objects/pulley/primitives", json={"primitives": items[:2]}).json()
-    assert again["training_job"] == accepted["training_job"]  # no pile-up of retrains
+    assert accepted["stored"] == 6 and accepted["duplicates"] == 0
+    # Two sent again (a retried upload) are not stored twice; two new ones are.
+    again = api.post("/objects/pulley/primitives", json={"primitives": items[:2] + items[6:]})
+    assert again.json() == {
+        "stored": 2, "duplicates": 2, "training_job": accepted["training_job"]
+    }  # no pile-up of retrains
     assert row_counts(pulley_db)["jobs"] == 1
 
     job = api.get(f"/jobs/{accepted['training_job']}").json()
@@ -95,15 +99,39 @@ def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
     np.testing.assert_allclose(stored["table_plane"], pose, atol=1e-12)
 
 
+def test_primitives_sent_again_point_at_their_training_or_ask_for_it_again(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """Ten primitives sent twice were stored twice (twenty rows passed the trainer's minimum
+    of twenty); and after a failed training only new primitives could queue another."""
+    items = primitive_items(4)
+    first = api.post("/objects/pulley/primitives", json={"primitives": items + items}).json()
+    assert (first["stored"], first["duplicates"]) == (4, 4)  # within one request too
+    job_id = first["training_job"]
+    with session_factory(pulley_db).begin() as session:
+        (job,) = claim_jobs(session, "trainer-1", kinds=["train"])
+        complete_job(session, job.id, "trainer-1", {"version": 2})
+    done = api.post("/objects/pulley/primitives", json={"primitives": items}).json()
+    assert done == {"stored": 0, "duplicates": 4, "training_job": job_id}  # the job that did
+    assert row_counts(pulley_db)["jobs"] == 1
+    with session_factory(pulley_db).begin() as session:
+        session.get(Job, job_id).status = "failed"  # type: ignore[union-attr]
+    retry = api.post("/objects/pulley/primitives", json={"primitives": items}).json()
+    assert retry["stored"] == 0 and retry["training_job"] != job_id
+    assert api.get(f"/jobs/{retry['training_job']}").json()["status"] == "pending"
+    assert row_counts(pulley_db)["primitives"] == 4
+
+
 def test_once_the_trainer_has_the_job_new_primitives_queue_another(
     api: TestClient, pulley_db: Engine
 ) -> None:
-    first = api.post("/objects/pulley/primitives", json={"primitives": primitive_items(2)}).json()
+    items = primitive_items(4)
+    first = api.post("/objects/pulley/primitives", json={"primitives": items[:2]}).json()
     with session_factory(pulley_db).begin() as session:
         (job,) = claim_jobs(session, "trainer-1", kinds=["train"])
         assert job.id == first["training_job"]
     assert api.get(f"/jobs/{job.id}").json()["status"] == "running"
-    second = api.post("/objects/pulley/primitives", json={"primitives": primitive_items(2)}).json()
+    second = api.post("/objects/pulley/primitives", json={"primitives": items[2:]}).json()
     assert second["training_job"] != first["training_job"]
     with session_factory(pulley_db).begin() as session:
         complete_job(session, job.id, "trainer-1", {"version": 3})

@@ -91,6 +91,7 @@ export interface PrimitiveIn {
 
 export interface PrimitivesAccepted {
   stored: number;
+  duplicates: number;
   training_job: string;
 }
 

@@ -559,7 +559,8 @@ async function uploadPrimitives(): Promise<void> {
     }
     throw err;
   }
-  const stored = `${accepted.stored} primitives stored for ${objectId}; training queued`;
+  const again = accepted.duplicates > 0 ? ` (${accepted.duplicates} it had already, left out)` : "";
+  const stored = `${accepted.stored} primitives stored for ${objectId}${again}; training queued`;
   ui.jobStatus.replaceChildren(el("p", { class: "summary" }, stored));
   state.jobWatch += 1; // an earlier upload's watch stops (it is often the same job)
   await watchJob(accepted.training_job, objectId, stored, state.jobWatch);
