@@ -30,6 +30,7 @@ from service.deps import Database, Service
 from service.head import HeadAsGetMiddleware
 from service.limits import BodyLimitMiddleware
 from service.metrics import Metrics, MetricsMiddleware
+from service.query import EmptyQueryValuesMiddleware
 from service.registry import ModelRegistry
 from service.routes import (
     docs,
@@ -134,6 +135,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Outermost last: metrics see every response, 413s of the body limit included, and
     # HEAD requests as HEAD (they become GETs innermost).
     app.add_middleware(HeadAsGetMiddleware)
+    app.add_middleware(EmptyQueryValuesMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
 

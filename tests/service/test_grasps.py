@@ -262,6 +262,13 @@ def test_validate_stores_candidates_and_follows_them_to_their_outcome(
         ).json()
         seen += [g["id"] for g in page["grasps"]]
     assert sorted(seen) == sorted(ids)
+    # design.md writes the listing `?status=&cursor=&limit=`: values left empty are absent
+    # (`status=` was a 422, "" being no status).
+    blank = api.get("/objects/pulley/grasps?status=&cursor=&limit=")
+    assert blank.status_code == 200, blank.text
+    assert sorted(g["id"] for g in blank.json()["grasps"]) == sorted(ids)
+    some = api.get("/objects/pulley/grasps?status=running&cursor=&limit=").json()
+    assert {g["id"] for g in some["grasps"]} == set(ids[1:])
 
 
 def test_grasp_lookups_that_fail(api: TestClient) -> None:
