@@ -20,8 +20,12 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    so the comparison is paired;
 4. stores the new `model_versions` row (ONNX bytes, sha256, metrics, notes) and marks the
    job done, in one transaction that also checks the trainer still holds the job; the
-   version is activated in that transaction only if it passes `training.gates`. Otherwise the
-   active version keeps serving and the reasons go to the job result and the version notes.
+   version is activated in that transaction only if it passes `training.gates`, judged
+   against the version active at that moment (another trainer may have activated one
+   meanwhile: its quick sim check is then taken and the store tried again), and never over
+   an active version trained on newer primitives (`primitives_up_to_id`, the newest
+   primitive a version trained on). Otherwise the active version keeps serving and the
+   reasons go to the job result and the version notes.
 
 It also claims `fit_evaluator` jobs: the object's success evaluator is fit on its stored
 full-profile outcomes (`training.evaluator.fit_from_database`: primitives, seeding trials,
@@ -74,7 +78,7 @@ from db.engine import (
     redact,
     session_factory,
 )
-from db.model_versions import active_version, add_model_version
+from db.model_versions import activate, active_version, add_model_version
 from db.models import Job, JobKind, ModelKind, ModelVersion, ObjectRecord, Primitive
 from grasp.objects import ObjectModel
 from grasp.plane import closest_plane
@@ -102,6 +106,7 @@ from training.evaluator import (
 )
 from training.gates import (
     QUICK_SIM_METRIC,
+    GateCheck,
     GateConfig,
     GateDecision,
     decide,
@@ -296,6 +301,10 @@ class TrainingData:
     active_onnx: bytes | None
     latest_version: int
     active_metrics: Mapping[str, Any] = field(default_factory=dict)
+    last_primitive_id: int = 0
+    """The newest primitive trained on (ids only grow): stored as the version's
+    `PRIMITIVES_UP_TO` metric, so that a version trained on older primitives never replaces
+    one trained on newer ones (`trained_on_newer`)."""
 
 
 def load_training_data(session: Session, object_id: str) -> TrainingData:
@@ -331,6 +340,27 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
         active_onnx=None if active is None else active.onnx,
         latest_version=int(latest or 0),
         active_metrics={} if active is None else dict(active.metrics or {}),
+        last_primitive_id=max(p.id for p in prims),
+    )
+
+
+PRIMITIVES_UP_TO = "primitives_up_to_id"
+"""Metric of a decoder version: the id of the newest primitive it was trained on."""
+
+
+def trained_on_newer(active: ModelVersion | None, last_primitive_id: int) -> str | None:
+    """Why `active` must not be replaced by a version trained on the primitives up to
+    `last_primitive_id` (it was trained on newer ones: another trainer's job read them
+    later), or None. A version that does not record its primitives (trained before they
+    were recorded, or loaded from a file) is not known to be newer."""
+    if active is None:
+        return None
+    up_to = (active.metrics or {}).get(PRIMITIVES_UP_TO)
+    if isinstance(up_to, bool) or not isinstance(up_to, int) or up_to <= last_primitive_id:
+        return None
+    return (
+        f"active version {active.version} was trained on newer primitives (up to id {up_to}) "
+        f"than this one (up to id {last_primitive_id}); it keeps serving"
     )
 
 
@@ -454,6 +484,26 @@ class Shutdown(BaseException):
 
 class JobLost(Exception):
     """Another trainer took the job over (this one's lease expired)."""
+
+
+class _ActiveChanged(Exception):
+    """Another version became active since the gate's comparison was made; judge again."""
+
+
+@dataclass(frozen=True)
+class _Compared:
+    """The active decoder version a new one is compared with (None: no active version)."""
+
+    version: int | None
+    onnx: bytes | None
+    metrics: Mapping[str, Any]
+
+    @classmethod
+    def read(cls, session: Session, object_id: str) -> _Compared:
+        row = active_version(session, object_id, ModelKind.DECODER)
+        if row is None:
+            return cls(None, None, {})
+        return cls(row.version, row.onnx, dict(row.metrics or {}))
 
 
 class _VersionTaken(Exception):
@@ -1015,24 +1065,8 @@ class Trainer:
         n = self.settings.quick_sim_grasps
         new_sim = quick_sim(runner, onnx, n, should_stop=lambda: self._check(beat))
         self._progress(job, 0.8)
-        active_sim: QuickSim | None = stored_quick_sim(
-            data.active_metrics, n, self.settings.trial_profile, sim_version()
-        )
-        if active_sim is None and data.active_onnx is not None:
-            try:
-                active_sim = quick_sim(
-                    runner, data.active_onnx, n, should_stop=lambda: self._check(beat)
-                )
-            except (Shutdown, JobLost):
-                raise
-            except Exception as exc:  # a broken active model must not block its replacement
-                log.warning(
-                    "%s: active version %s of %s cannot be checked: %s",
-                    self.worker_id,
-                    data.active_version,
-                    job.object_id,
-                    describe_error(exc),
-                )
+        active = _Compared(data.active_version, data.active_onnx, data.active_metrics)
+        active_sim = self._active_quick_sim(job, runner, active, beat)
         self.interruptible = False
         self._check(beat)
         self._progress(job, 0.95)
@@ -1046,9 +1080,8 @@ class Trainer:
                 "quick_sim_profile": self.settings.trial_profile,
                 "quick_sim_seed": QUICK_SIM_SEED,
                 "quick_sim_sim_version": sim_version(),
-                "active_version": data.active_version,
-                "active_quick_sim_success_share": None if active_sim is None else active_sim.share,
                 "n_primitives": len(data.primitives),
+                PRIMITIVES_UP_TO: data.last_primitive_id,
                 "epochs": result.epochs,
                 "best_epoch": int(result.checkpoint["epoch"]),
                 "train_seconds": round(result.train_seconds, 2),
@@ -1061,25 +1094,71 @@ class Trainer:
                 "verified_skipped": verified_skipped,
             }
         )
-        active_share = None if active_sim is None else active_sim.share
-        decision = decide(metrics, active_share, self.settings.gates)
-        metrics["gates"] = decision.to_json()
-
+        # The gate is judged, in the store's transaction, against the version active then:
+        # another trainer may have activated one since this job read the active version.
         for _ in range(5):
+            active_share = None if active_sim is None else active_sim.share
 
-            def store(session: Session, onnx: bytes = onnx, version: int = version) -> int:
-                return self._store(session, job, onnx, version, metrics, decision, result)
+            def store(
+                session: Session,
+                onnx: bytes = onnx,
+                version: int = version,
+                compared: tuple[int | None, float | None] = (active.version, active_share),
+            ) -> tuple[int, GateDecision]:
+                return self._store(
+                    session, job, onnx, version, metrics, compared, result, data.last_primitive_id
+                )
 
             try:
-                stored = self._with_database("store model version", store)
+                stored, decision = self._with_database("store model version", store)
             except _VersionTaken as taken:
                 version = taken.version
                 onnx = export(version)
                 continue
+            except _ActiveChanged:
+                log.info(
+                    "%s: the active version of %s changed during job %s; judging it again",
+                    self.worker_id,
+                    job.object_id,
+                    job.id,
+                )
+                active = self._with_database(
+                    "read active version", lambda s: _Compared.read(s, job.object_id), read=True
+                )
+                self.interruptible = True
+                active_sim = self._active_quick_sim(job, runner, active, beat)
+                self.interruptible = False
+                self._check(beat)
+                continue
             report.version, report.activated = stored, decision.passed
             report.reasons = decision.reasons
             return
-        raise RuntimeError("model version numbers kept moving; giving up this attempt")
+        raise RuntimeError("model versions kept changing; giving up this attempt")
+
+    def _active_quick_sim(
+        self, job: ClaimedJob, runner: TrialRunner, active: _Compared, beat: JobHeartbeat
+    ) -> QuickSim | None:
+        """The quick sim check of the active version `active`: its stored one when run the
+        same way, else run now; None without an active version or when it cannot run."""
+        from sim_worker.trial import sim_version
+
+        n = self.settings.quick_sim_grasps
+        stored = stored_quick_sim(active.metrics, n, self.settings.trial_profile, sim_version())
+        if stored is not None or active.onnx is None:
+            return stored
+        try:
+            return quick_sim(runner, active.onnx, n, should_stop=lambda: self._check(beat))
+        except (Shutdown, JobLost):
+            raise
+        except Exception as exc:  # a broken active model must not block its replacement
+            log.warning(
+                "%s: active version %s of %s cannot be checked: %s",
+                self.worker_id,
+                active.version,
+                job.object_id,
+                describe_error(exc),
+            )
+            return None
 
     def _run_fit_evaluator(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
         """Fit the object's success evaluator on its stored outcomes, after its bundled trial
@@ -1154,27 +1233,50 @@ class Trainer:
         onnx: bytes,
         version: int,
         metrics: dict[str, Any],
-        decision: GateDecision,
+        compared: tuple[int | None, float | None],
         result: TrainResult,
-    ) -> int:
+        last_primitive_id: int,
+    ) -> tuple[int, GateDecision]:
         """The version row and the job's completion, atomically, if this trainer still holds
-        the job (the heartbeat's UPDATE also locks the job row on Postgres)."""
+        the job (the heartbeat's UPDATE also locks the job row on Postgres), and the gates'
+        decision. `compared` is the active version the quick sim share was compared with,
+        and its share: `_ActiveChanged` when another version is active by now. A version
+        active by now that was trained on newer primitives is never replaced (this one is
+        stored inactive, saying why)."""
         held = queue.heartbeat(session, Job, [job.id], self.worker_id, self.settings.lease_s)
         if job.id not in held:
             raise JobLost()
+        # Stored inactive first: add_model_version locks the object's versions, so the
+        # active version read next stays the active one until this transaction ends.
         row = add_model_version(
             session,
             job.object_id,
             onnx,
             kind=ModelKind.DECODER,
-            metrics=json.loads(json.dumps(metrics, allow_nan=False)),
-            notes=decision.notes(),
             primitives_sha256=result.primitives_sha256,
             training_job_id=job.id,
-            activate_it=decision.passed,
         )
         if row.version != version:
             raise _VersionTaken(row.version)  # rolls the transaction back
+        current = active_version(session, job.object_id, ModelKind.DECODER)
+        newer = trained_on_newer(current, last_primitive_id)
+        compared_version, compared_share = compared
+        if newer is None and (None if current is None else current.version) != compared_version:
+            raise _ActiveChanged()  # rolls back; judged again against the one active now
+        metrics = {
+            **metrics,
+            "active_version": compared_version,
+            "active_quick_sim_success_share": compared_share,
+        }
+        decision = decide(metrics, compared_share, self.settings.gates)
+        if newer is not None:
+            refused = GateCheck(PRIMITIVES_UP_TO, float(last_primitive_id), None, False, newer)
+            decision = GateDecision(passed=False, checks=(*decision.checks, refused))
+        metrics["gates"] = decision.to_json()
+        row.metrics = json.loads(json.dumps(metrics, allow_nan=False))
+        row.notes = decision.notes()
+        if decision.passed:
+            activate(session, job.object_id, ModelKind.DECODER, row.version)
         queue.complete_job(
             session,
             job.id,
@@ -1199,7 +1301,7 @@ class Trainer:
                 "onnx_sha256": row.sha256,
             },
         )
-        return row.version
+        return row.version, decision
 
 
 # --------------------------------------------------------------------------------- CLI

@@ -540,3 +540,70 @@ def test_once_on_an_empty_queue_exits_0_and_bad_settings_exit_2(
         assert bad.wait(60) == 2
     lines = bad.log().strip().splitlines()
     assert len(lines) == 1 and "quick_sim_grasps" in lines[0], lines
+
+
+class PausingTrainer(Trainer):
+    """A trainer that, about to store its version (progress 0.95), first runs `pause`: the
+    other trainers' work that happens while a slow one is still checking its model."""
+
+    def __init__(self, settings: TrainerSettings, pause: Callable[[], None]) -> None:
+        super().__init__(settings)
+        self.pause: Callable[[], None] | None = pause
+
+    def _progress(self, job: object, value: float) -> None:
+        super()._progress(job, value)  # type: ignore[arg-type]
+        if value >= 0.95 and self.pause is not None:
+            pause, self.pause = self.pause, None
+            pause()
+
+
+def run_paused(db: TrainerDatabase, pause: Callable[[], None]) -> int:
+    settings = TrainerSettings(
+        database_url=db.url, quick_sim_grasps=8, trial_profile="fast", sim_tolerance=1.0,
+        **LENIENT,  # type: ignore[arg-type]
+    )  # fmt: skip
+    return PausingTrainer(settings, pause).run(once=True)
+
+
+def test_a_version_of_older_primitives_never_replaces_one_of_newer_ones(
+    trainer_db: TrainerDatabase,
+) -> None:
+    trainer_db.enqueue()
+    assert run_once(trainer_db) == 0  # version 1, on the 48 primitives
+    slow = trainer_db.enqueue()
+
+    def meanwhile() -> None:  # primitives arrive; another trainer trains on them first
+        with trainer_db.sessions.begin() as session:
+            add_demo_primitives(session, demo_object(), 8, seed=5)
+        trainer_db.enqueue()
+        assert run_once(trainer_db, sim_tolerance=1.0) == 0
+
+    assert run_paused(trainer_db, meanwhile) == 0
+    v3, v2, v1 = trainer_db.versions()
+    assert (v2.active, v2.metrics["n_primitives"]) == (True, 56)  # keeps serving
+    assert (v3.version, v3.active, v3.metrics["n_primitives"]) == (3, False, 48)
+    assert v3.metrics["primitives_up_to_id"] < v2.metrics["primitives_up_to_id"]
+    job = trainer_db.job(slow)
+    assert job.status == "done" and job.result is not None and job.result["activated"] is False
+    assert any("newer primitives" in r for r in job.result["reasons"]), job.result
+    assert "newer primitives" in v3.notes and v3.notes.startswith("not activated")
+
+
+def test_the_gate_compares_with_the_version_active_when_the_new_one_is_stored(
+    trainer_db: TrainerDatabase,
+) -> None:
+    trainer_db.enqueue()
+    assert run_once(trainer_db) == 0
+    slow = trainer_db.enqueue()
+
+    def meanwhile() -> None:  # another trainer activates a version of the same primitives
+        trainer_db.enqueue()
+        assert run_once(trainer_db, sim_tolerance=1.0) == 0
+
+    assert run_paused(trainer_db, meanwhile) == 0
+    v3, v2, _ = trainer_db.versions()
+    assert v3.metrics["active_version"] == 2
+    assert v3.metrics["active_quick_sim_success_share"] == v2.metrics[QUICK_SIM_METRIC]
+    assert v3.active and not v2.active  # same primitives: the gates decide, and they pass
+    job = trainer_db.job(slow)
+    assert job.result is not None and job.result["activated"] is True
