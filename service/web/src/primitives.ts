@@ -1,6 +1,8 @@
 // Primitive CSV files (design.md section 7) into the body of `POST /objects/{id}/primitives`.
 // Header: x,y,z,qx,qy,qz,qw,theta,a,b,c,d,stable_pose,grasp_type. A row with a stable pose
-// names its table by index; a row without one sends its plane [a, b, c, d].
+// names its table by index, and sends its plane [a, b, c, d] too when it has one, for the
+// service to check that they agree (a row's plane was dropped unchecked); a row without a
+// stable pose sends its plane alone.
 
 import type { PrimitiveIn, Vec3, Vec4 } from "./api";
 
@@ -99,7 +101,9 @@ export function parsePrimitivesCsv(text: string): CsvPrimitives {
         throw new CsvError(`line ${lineNo}: stable_pose must be an index >= 0, got '${pose}'`);
       }
       primitive.stable_pose = index;
-    } else {
+    }
+    const planeGiven = PLANE_COLUMNS.some((name) => cells[at(name)].trim() !== "");
+    if (pose === "" || planeGiven) {
       primitive.table_plane = [num("a"), num("b"), num("c"), num("d")] as Vec4;
     }
     const type = at("grasp_type") >= 0 ? cells[at("grasp_type")] : "";
