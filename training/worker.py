@@ -6,13 +6,14 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    table plane and no stable pose is assigned the stable pose with the closest plane);
 2. trains the HGG (`training.train.train`, the defaults of `default_train_config()`, then the
    `HGG_TRAINER_TRAIN_OVERRIDES` setting, then the job payload's `train_config`; a retry after
-   a diverged run uses the next seed); when the active version was refined with a critic
-   (or `HGG_TRAINER_REFINE` / the payload's `refine` say so) it refines the new model the
-   same way, with a critic fitted on the object's stored outcomes (`training.recipe`), so
-   that the gate compares like with like; when the active version trained on verified grasps
-   as well (`training.verified`; or the payload's `verified` says so) so does the new one,
-   taken from the same labelled trials; then it exports the decoder's ONNX bytes
-   (`training.export.decoder_onnx_bytes`, checked in onnxruntime against torch);
+   a diverged run uses the next seed, `Diverged`, any other retry the same one); when the
+   active version was refined with a critic (or `HGG_TRAINER_REFINE` / the payload's
+   `refine` say so) it refines the new model the same way, with a critic fitted on the
+   object's stored outcomes (`training.recipe`), so that the gate compares like with like;
+   when the active version trained on verified grasps as well (`training.verified`; or the
+   payload's `verified` says so) so does the new one, taken from the same labelled trials;
+   then it exports the decoder's ONNX bytes (`training.export.decoder_onnx_bytes`, checked
+   in onnxruntime against torch);
 3. evaluates it: the reconstruction metrics of training (`pos_err_m`, `ori_err_deg`, ...) and
    a QUICK sim check: `quick_sim_grasps` grasps decoded from z ~ N(0, I) (a fixed seed),
    spread evenly over the object's stable poses, each run once through the trial
@@ -51,6 +52,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import socket
 import threading
@@ -486,6 +488,33 @@ class JobLost(Exception):
     """Another trainer took the job over (this one's lease expired)."""
 
 
+DIVERGED_ERROR = re.compile(r"^training diverged at seed (-?\d+): ")
+"""A job's `last_error` after a diverged attempt (`Diverged.error`); the next attempt trains
+with the next seed."""
+
+
+class Diverged(Exception):
+    """Training diverged with `seed`: retried with the next one (the same would diverge
+    again). Every other failure is retried with the same seed, so a crash, an expired lease
+    or a database error does not change the model."""
+
+    def __init__(self, seed: int, message: str) -> None:
+        super().__init__(seed, message)
+        self.seed, self.message = seed, message
+
+    @property
+    def error(self) -> str:
+        """The job's `last_error`, which `DIVERGED_ERROR` reads back."""
+        return f"training diverged at seed {self.seed}: {self.message}"
+
+
+def retry_seed(seed: int, last_error: str | None) -> int:
+    """The seed of a job's attempt: `seed`, or after an attempt that diverged (its
+    `last_error` is `Diverged.error`) the seed after the one it diverged with."""
+    found = DIVERGED_ERROR.match(last_error or "")
+    return seed if found is None else int(found.group(1)) + 1
+
+
 class _ActiveChanged(Exception):
     """Another version became active since the gate's comparison was made; judge again."""
 
@@ -522,12 +551,14 @@ class ClaimedJob:
     attempts: int
     max_attempts: int
     kind: str = JobKind.TRAIN.value
+    last_error: str | None = None
+    """The previous attempt's error (`Diverged.error` after a diverged one)."""
 
     @classmethod
     def from_row(cls, row: Job) -> ClaimedJob:
         return cls(
             row.id, row.object_id, dict(row.payload or {}), row.attempts, row.max_attempts,
-            str(row.kind),
+            str(row.kind), row.last_error,
         )
 
 
@@ -743,6 +774,10 @@ class Trainer:
             self.interruptible = False
             report.status, report.reasons = "failed", [str(exc)]
             self._settle(job, "fail", str(exc), retry=False)
+        except Diverged as exc:
+            self.interruptible = False
+            report.status, report.reasons = "retry", [exc.error]
+            self._settle(job, "fail", exc.error, retry=True)
         except Exception as exc:
             self.interruptible = False
             log.exception("%s: job %s failed", self.worker_id, job.id)
@@ -815,8 +850,9 @@ class Trainer:
         except ValueError as exc:
             raise JobDataError(str(exc)) from None
         config = replace(default_train_config(), **overrides)
-        # A retry of a diverged run would diverge again with the same seed.
-        return replace(config, seed=config.seed + max(job.attempts - 1, 0))
+        # A retry of a diverged run would diverge again with the same seed; any other retry
+        # trains exactly as the first attempt would have.
+        return replace(config, seed=retry_seed(config.seed, job.last_error))
 
     def _refine_plan(
         self, job: ClaimedJob, active_onnx: bytes | None, seed: int
@@ -1003,7 +1039,7 @@ class Trainer:
     def _run_job(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
         from sim_worker.trial import sim_version
         from training.export import decoder_metadata, decoder_onnx_bytes
-        from training.train import train
+        from training.train import TrainingError, train
 
         self._progress(job, 0.02)
         data = self._with_database(
@@ -1030,7 +1066,10 @@ class Trainer:
 
         self.interruptible = True
         self._check(beat)
-        result = train(data.primitives, config, verified=verified)
+        try:
+            result = train(data.primitives, config, verified=verified)
+        except TrainingError as exc:
+            raise Diverged(config.seed, str(exc)) from exc
         self.interruptible = False
         self._check(beat)
         self._progress(job, 0.45 if plan is not None else 0.6)

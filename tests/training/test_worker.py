@@ -30,7 +30,7 @@ from db.models import (
     Primitive,
     utcnow,
 )
-from db.queue import add_candidates, complete_candidate, enqueue_job
+from db.queue import add_candidates, claim_jobs, complete_candidate, enqueue_job
 from grasp.objects import PRIMITIVES_DIR, load_asset
 from tests.db.factories import trial_record
 from tests.faults.factories import (
@@ -607,3 +607,32 @@ def test_the_gate_compares_with_the_version_active_when_the_new_one_is_stored(
     assert v3.active and not v2.active  # same primitives: the gates decide, and they pass
     job = trainer_db.job(slow)
     assert job.result is not None and job.result["activated"] is True
+
+
+def test_only_a_diverged_attempt_changes_the_seed_of_the_retry(
+    sqlite_database_url: str,
+) -> None:
+    db = make_db(sqlite_database_url)
+    # A trainer that died holding the job: its lease expires, and the retry trains as the
+    # first attempt would have, with the same seed.
+    crashed = db.enqueue()
+    with db.sessions.begin() as session:
+        (row,) = claim_jobs(session, "dead-trainer", lease_s=0.01)
+    assert row.id == crashed
+    time.sleep(0.05)
+    assert run_once(db) == 0
+    job = db.job(crashed)
+    assert job.status == "done" and job.attempts == 2
+    (version,) = db.versions()
+    assert version.metrics["seed"] == 0
+
+    # A run that diverges is retried with the next seed, and the one after with the next.
+    diverging = db.enqueue({"train_config": {**SHORT_TRAINING, "learning_rate": 1e30}})
+    for seed in (0, 1):
+        assert run_once(db) == 1
+        job = db.job(diverging)
+        assert job.status == "pending" and job.last_error is not None
+        assert job.last_error.startswith(f"training diverged at seed {seed}: "), job.last_error
+        with db.sessions.begin() as session:  # no backoff wait in a test
+            session.execute(sa.update(Job).where(Job.id == diverging).values(run_after=utcnow()))
+    db.engine.dispose()
