@@ -95,6 +95,17 @@ def default_train_config() -> TrainConfig:
     return TrainConfig()
 
 
+def check_train_config(config: TrainConfig) -> TrainConfig:
+    """`config` if it can train, else `ValueError` (the trainer checks its settings' overrides
+    with it at start-up)."""
+    if min(config.max_epochs, config.eval_interval, config.batch_size,
+           config.max_steps_per_epoch) < 1:  # fmt: skip
+        raise ValueError(
+            "max_epochs, eval_interval, batch_size and max_steps_per_epoch must be >= 1"
+        )
+    return config
+
+
 def learning_rate(epoch: int, config: TrainConfig) -> float:
     """Linear warm-up, then cosine decay to `min_learning_rate` at `max_epochs`."""
     if epoch < config.warmup_epochs:
@@ -181,12 +192,7 @@ def train(
 ) -> TrainResult:
     """Train one HGG on `primitives` (and `verified` grasps beside them: `training.verified`);
     returns the best (held-out) model and its metrics, measured on the primitives."""
-    config = config or default_train_config()
-    if min(config.max_epochs, config.eval_interval, config.batch_size,
-           config.max_steps_per_epoch) < 1:  # fmt: skip
-        raise ValueError(
-            "max_epochs, eval_interval, batch_size and max_steps_per_epoch must be >= 1"
-        )
+    config = check_train_config(config or default_train_config())
     started = time.perf_counter()
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(config.threads)

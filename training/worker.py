@@ -226,7 +226,11 @@ class TrainerSettings(BaseSettings):
     @field_validator("train_overrides")
     @classmethod
     def _known_fields(cls, value: dict[str, Any]) -> dict[str, Any]:
-        train_config_overrides(value)
+        """Known fields, and values the config they make can train with (checked at start-up
+        rather than by every job's attempts)."""
+        from training.train import check_train_config, default_train_config
+
+        check_train_config(replace(default_train_config(), **train_config_overrides(value)))
         return value
 
     @field_validator("refine_overrides")
@@ -777,12 +781,14 @@ class Trainer:
         except Diverged as exc:
             self.interruptible = False
             report.status, report.reasons = "retry", [exc.error]
-            self._settle(job, "fail", exc.error, retry=True)
+            if not self._settle(job, "fail", exc.error, retry=True):
+                report.status = "failed"
         except Exception as exc:
             self.interruptible = False
             log.exception("%s: job %s failed", self.worker_id, job.id)
             report.status, report.reasons = "retry", [describe_error(exc)]
-            self._settle(job, "fail", describe_error(exc), retry=True)
+            if not self._settle(job, "fail", describe_error(exc), retry=True):
+                report.status = "failed"  # its last attempt: the queue gave up
         finally:
             beat.stop()
         report.seconds = time.perf_counter() - started
@@ -808,19 +814,22 @@ class Trainer:
         )
         return report
 
-    def _settle(self, job: ClaimedJob, action: str, error: str = "", retry: bool = True) -> None:
-        def apply(session: Session) -> None:
+    def _settle(self, job: ClaimedJob, action: str, error: str = "", retry: bool = True) -> bool:
+        """Release or fail the job; whether it will run again (the queue's retry decision;
+        True too when it could not be settled: it runs again after its lease)."""
+
+        def apply(session: Session) -> bool:
             if action == "release":
                 queue.release(session, Job, [job.id], self.worker_id)
-            else:
-                queue.fail_job(session, job.id, self.worker_id, error, retry=retry)
+                return True
+            decision = queue.fail_job(session, job.id, self.worker_id, error, retry=retry)
+            return decision is None or decision.retry
 
         try:
             if self.stop.is_set():  # one try: the lease expiring does the same, later
                 with self.sessions.begin() as session:
-                    apply(session)
-            else:
-                self._with_database(f"{action} job", apply)
+                    return apply(session)
+            return self._with_database(f"{action} job", apply)
         except Shutdown as exc:
             log.error("%s: stopped before job %s was settled (%s)", self.worker_id, job.id, exc)
         except DATABASE_ERRORS as exc:
@@ -831,12 +840,13 @@ class Trainer:
                 job.id,
                 describe_error(exc),
             )
+        return True
 
     def _train_config(self, job: ClaimedJob, active_onnx: bytes | None = None) -> TrainConfig:
         """`default_train_config()`, with the active version's latent size and beta (a
         retrain keeps the architecture and the loss that serve), then
         `HGG_TRAINER_TRAIN_OVERRIDES`, then the job's `train_config`."""
-        from training.train import default_train_config
+        from training.train import check_train_config, default_train_config
 
         payload = job.payload.get("train_config") or {}
         if not isinstance(payload, Mapping):
@@ -847,9 +857,9 @@ class Trainer:
                 **train_config_overrides(self.settings.train_overrides),
                 **train_config_overrides(payload),
             }
+            config = check_train_config(replace(default_train_config(), **overrides))
         except ValueError as exc:
             raise JobDataError(str(exc)) from None
-        config = replace(default_train_config(), **overrides)
         # A retry of a diverged run would diverge again with the same seed; any other retry
         # trains exactly as the first attempt would have.
         return replace(config, seed=retry_seed(config.seed, job.last_error))

@@ -636,3 +636,35 @@ def test_only_a_diverged_attempt_changes_the_seed_of_the_retry(
         with db.sessions.begin() as session:  # no backoff wait in a test
             session.execute(sa.update(Job).where(Job.id == diverging).values(run_after=utcnow()))
     db.engine.dispose()
+
+
+def test_out_of_range_train_overrides_exit_2_at_start(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    bad = Command(
+        "training", ["worker"], tmp_path / "bad.log",
+        {"HGG_DATABASE_URL": sqlite_database_url,
+         "HGG_TRAINER_TRAIN_OVERRIDES": '{"max_epochs": 0}'},
+    )  # fmt: skip
+    with bad:
+        assert bad.wait(60) == 2
+    lines = bad.log().strip().splitlines()
+    assert len(lines) == 1 and "train_overrides" in lines[0] and "max_epochs" in lines[0], lines
+
+
+def test_the_last_attempt_is_logged_as_failed_for_good(
+    sqlite_database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    db = make_db(sqlite_database_url)
+    with db.sessions.begin() as session:
+        job_id = enqueue_job(
+            session, "train", OBJECT_ID,
+            {"train_config": {**SHORT_TRAINING, "learning_rate": 1e30}}, max_attempts=1,
+        ).id  # fmt: skip
+    caplog.set_level("INFO")
+    assert run_once(db) == 1
+    assert db.job(job_id).status == "failed"
+    lines = [r.getMessage() for r in caplog.records if job_id in r.getMessage()]
+    (worker_line,) = [line for line in lines if f"train job {job_id}" in line]
+    assert "failed for good" in worker_line and "will retry" not in worker_line, lines
+    db.engine.dispose()
