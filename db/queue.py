@@ -37,7 +37,7 @@ Semantics every worker relies on:
 - **Release** (`release`, at graceful shutdown) puts a worker's running rows back to
   `pending` at once and gives the attempt back (`attempts - 1`): the work was interrupted
   by the worker, not by the row. A crash does not release, so a poison row still runs out
-  of attempts.
+  of attempts. A job going back to `pending` (released or retried) has its progress reset.
 - A `train` job going back to `pending` while another `train` job of the object is already
   pending (new primitives arrived meanwhile) would make two: it is marked `failed` with
   "superseded by pending train job <id>" instead, since that job trains on newer data.
@@ -641,6 +641,8 @@ def _requeue(
     )
     if refund:
         values["attempts"] = max(row.attempts - 1, 0)
+    if isinstance(row, Job):
+        values["progress"] = 0.0  # the next attempt starts over
     stmt = sa.update(model).where(model.id == row.id).values(values)
     if not (isinstance(row, Job) and row.kind == JobKind.TRAIN):
         session.execute(stmt, execution_options={"synchronize_session": False})

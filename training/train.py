@@ -13,6 +13,7 @@ import copy
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -189,16 +190,18 @@ def train(
     progress: bool = False,
     checkpoint_path: Path | None = None,
     verified: VerifiedGrasps | None = None,
+    on_epoch: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     """Train one HGG on `primitives` (and `verified` grasps beside them: `training.verified`);
-    returns the best (held-out) model and its metrics, measured on the primitives."""
+    returns the best (held-out) model and its metrics, measured on the primitives.
+    `on_epoch(done, max_epochs)` is called after each epoch (the trainer's job progress)."""
     config = check_train_config(config or default_train_config())
     started = time.perf_counter()
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     try:
-        return _train(primitives, config, progress, checkpoint_path, started, verified)
+        return _train(primitives, config, progress, checkpoint_path, started, verified, on_epoch)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -211,6 +214,7 @@ def _train(
     checkpoint_path: Path | None,
     started: float,
     verified: VerifiedGrasps | None,
+    on_epoch: Callable[[int, int], None] | None = None,
 ) -> TrainResult:
     train_idx, val_idx = split_indices(primitives, config.val_fraction, config.seed)
     train_set, val_set = primitives.subset(train_idx), primitives.subset(val_idx)
@@ -264,6 +268,8 @@ def _train(
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()
             step += 1
+        if on_epoch is not None:
+            on_epoch(epoch + 1, config.max_epochs)
 
         if (epoch + 1) % config.eval_interval == 0 or epoch + 1 == config.max_epochs:
             train_loss = evaluate_loss(model, x_train, p_train, config.beta)

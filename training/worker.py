@@ -37,7 +37,8 @@ object with `evaluator_refit_outcomes` (default 200) outcomes more than its eval
 fit on (`enqueue_due_evaluator_jobs`), so evaluators follow the outcomes the sim workers
 store.
 
-Progress goes to the job (`set_progress`) at each stage; a heartbeat thread extends the lease
+Progress goes to the job (`set_progress`) at each stage and, during training and
+refinement, at most once a second (`_ProgressReport`); a heartbeat thread extends the lease
 every `lease_s / 4`. SIGTERM / SIGINT abandon the job in progress (it is released at once
 for another trainer) and exit 0. The database being unavailable is logged and retried with a
 capped back-off, forever. Bad data (unknown object, too few or invalid primitives) fails the
@@ -610,10 +611,10 @@ class JobHeartbeat(threading.Thread):
 
 
 class _ProgressReport:
-    """Steps of long work as job progress from `start` to `start + span`, at most every 5 s
-    (each report also extends the job's lease)."""
+    """Steps of long work (training epochs, refinement steps) as job progress from `start`
+    to `start + span`, at most one write a second (each also extends the job's lease)."""
 
-    INTERVAL_S = 5.0
+    INTERVAL_S = 1.0
 
     def __init__(self, trainer: Trainer, job: ClaimedJob, start: float, span: float) -> None:
         self.trainer, self.job, self.start, self.span = trainer, job, start, span
@@ -1076,8 +1077,9 @@ class Trainer:
 
         self.interruptible = True
         self._check(beat)
+        trained = _ProgressReport(self, job, 0.05, (0.45 if plan is not None else 0.6) - 0.05)
         try:
-            result = train(data.primitives, config, verified=verified)
+            result = train(data.primitives, config, verified=verified, on_epoch=trained.step)
         except TrainingError as exc:
             raise Diverged(config.seed, str(exc)) from exc
         self.interruptible = False

@@ -361,3 +361,22 @@ def test_tried_candidates_are_stored_done_with_their_outcomes(database_url: str)
             assert claim_candidates(s, "w", limit=10, lease_s=30) == []  # none left pending
     finally:
         engine.dispose()
+
+
+def test_a_job_back_to_pending_starts_its_progress_over(session: Session) -> None:
+    add_box(session)
+    job = enqueue_job(session, "train", "test-box", now=at(0))
+    session.commit()
+    for attempt, settle in enumerate(("release", "fail"), start=1):
+        (claimed,) = claim_jobs(session, "worker-a", now=at(10 * attempt))
+        assert set_progress(session, job.id, "worker-a", 0.45, now=at(10 * attempt + 1))
+        if settle == "release":
+            assert release(session, Job, [job.id], "worker-a", now=at(10 * attempt + 2))
+        else:
+            decision = fail_job(session, job.id, "worker-a", "boom", now=at(10 * attempt + 2))
+            assert decision is not None and decision.retry
+        session.commit()
+        row = reload(session, Job, job.id)
+        assert (row.status, row.progress) == ("pending", 0.0), settle
+        session.execute(sa.update(Job).values(run_after=at(0)))  # no backoff wait
+        session.commit()

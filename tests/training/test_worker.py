@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
@@ -667,4 +668,28 @@ def test_the_last_attempt_is_logged_as_failed_for_good(
     lines = [r.getMessage() for r in caplog.records if job_id in r.getMessage()]
     (worker_line,) = [line for line in lines if f"train job {job_id}" in line]
     assert "failed for good" in worker_line and "will retry" not in worker_line, lines
+    db.engine.dispose()
+
+
+def test_training_reports_its_progress_as_it_goes(sqlite_database_url: str) -> None:
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue({"train_config": {**SHORT_TRAINING, "max_epochs": 1200, "patience": 1200}})
+    seen: set[float] = set()
+    done = threading.Event()
+
+    def watch() -> None:
+        while not done.is_set():
+            seen.add(db.job(job_id).progress)
+            time.sleep(0.05)
+
+    watcher = threading.Thread(target=watch)
+    watcher.start()
+    try:
+        assert run_once(db) == 0
+    finally:
+        done.set()
+        watcher.join()
+    assert db.job(job_id).status == "done"
+    during = sorted(p for p in seen if 0.05 < p < 0.6)
+    assert len(during) >= 2, sorted(seen)  # several reports during training
     db.engine.dispose()
