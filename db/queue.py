@@ -40,7 +40,9 @@ Semantics every worker relies on:
   of attempts. A job going back to `pending` (released or retried) has its progress reset.
 - A `train` job going back to `pending` while another `train` job of the object is already
   pending (new primitives arrived meanwhile) would make two: it is marked `failed` with
-  "superseded by pending train job <id>" instead, since that job trains on newer data.
+  "superseded by pending train job <id>" instead, since that job trains on newer data. So is
+  a train job claimed again after its lease expired when a newer train job of the object was
+  queued meanwhile (`claim_jobs`).
 
 All functions run in the caller's session and transaction and do not commit: commit soon
 (on SQLite the write lock is held until then). Times are timezone-aware UTC; every function
@@ -384,9 +386,42 @@ def claim_jobs(
     lease_s: float = DEFAULT_LEASE_S,
     now: datetime | None = None,
 ) -> list[Job]:
-    """`claim` on `jobs`, optionally only of some kinds (a trainer claims `train`)."""
+    """`claim` on `jobs`, optionally only of some kinds (a trainer claims `train`).
+
+    A `train` job claimed again (after its worker's lease expired) that a newer train job of
+    its object was queued after (pending, running or done: it trains on the same primitives
+    or newer ones) is marked `failed`, superseded, instead of being handed out again."""
+    now = _now(now)
     where = [] if kinds is None else [Job.kind.in_([JobKind(k).value for k in kinds])]
-    return claim(session, Job, worker_id, limit=limit, lease_s=lease_s, where=where, now=now)
+    claimed = claim(session, Job, worker_id, limit=limit, lease_s=lease_s, where=where, now=now)
+    kept = []
+    for row in claimed:
+        newer = _newer_train_job(session, row) if row.kind == JobKind.TRAIN else None
+        if newer is None:
+            kept.append(row)
+            continue
+        note = f"superseded by train job {newer.id} ({newer.status}), queued since"
+        _finish_failed(session, row, f"{note}; {row.last_error}" if row.last_error else note,
+                       now=now)  # fmt: skip
+        session.refresh(row)
+    return kept
+
+
+def _newer_train_job(session: Session, row: Job) -> Job | None:
+    """A train job of `row`'s object queued after it and not failed, the newest, or None."""
+    return session.scalars(
+        sa.select(Job)
+        .where(
+            Job.object_id == row.object_id,
+            Job.kind == JobKind.TRAIN,
+            Job.id != row.id,
+            Job.created_at > row.created_at,
+            Job.status.in_([PENDING, RUNNING, DONE]),
+        )
+        .order_by(Job.created_at.desc())
+        .limit(1)
+        .execution_options(populate_existing=True)
+    ).first()
 
 
 # ----------------------------------------------------------------------- while running

@@ -380,3 +380,25 @@ def test_a_job_back_to_pending_starts_its_progress_over(session: Session) -> Non
         assert (row.status, row.progress) == ("pending", 0.0), settle
         session.execute(sa.update(Job).values(run_after=at(0)))  # no backoff wait
         session.commit()
+
+
+def test_a_train_job_reclaimed_after_a_newer_one_trained_is_superseded(session: Session) -> None:
+    add_box(session)
+    old = enqueue_job(session, "train", "test-box", now=at(0))
+    session.commit()
+    (claimed,) = claim_jobs(session, "worker-a", lease_s=10, now=at(1))  # then worker-a dies
+    newer = enqueue_job(session, "train", "test-box", now=at(2))  # new primitives meanwhile
+    assert newer.id != old.id
+    session.commit()
+    assert [r.id for r in claim_jobs(session, "worker-b", lease_s=10, now=at(3))] == [newer.id]
+    assert complete_job(session, newer.id, "worker-b", {"model_version": 2}, now=at(4))
+    session.commit()
+    assert claim_jobs(session, "worker-c", lease_s=10, now=at(20)) == []  # old's lease is over
+    session.commit()
+    row = reload(session, Job, old.id)
+    assert row.status == "failed" and row.error is not None
+    assert row.error.startswith(f"superseded by train job {newer.id} (done)"), row.error
+    # A fit_evaluator job is never superseded so.
+    fit = enqueue_job(session, "fit_evaluator", "test-box", now=at(21))
+    session.commit()
+    assert [r.id for r in claim_jobs(session, "worker-c", now=at(22))] == [fit.id]
