@@ -84,7 +84,7 @@ from db.engine import (
 from db.model_versions import activate, active_version, add_model_version
 from db.models import Job, JobKind, ModelKind, ModelVersion, ObjectRecord, Primitive
 from grasp.objects import ObjectModel
-from grasp.plane import closest_plane
+from grasp.plane import closest_plane, planes_close
 from grasp.vector import Grasp, GraspError
 from sim_worker.pool import (
     DATABASE_ERRORS,
@@ -329,6 +329,18 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
         raise JobDataError(f"object {object_id!r} has no primitives to train on")
     vectors = np.array([p.vector() for p in prims], dtype=np.float64).reshape(-1, 12)
     poses = [stable_pose_of(obj, p.stable_pose, v[8:]) for p, v in zip(prims, vectors, strict=True)]
+    # A set has one plane per stable pose. Rows stored before the API kept the pose's own
+    # plane carry the one given, within the matching tolerance: they train on the pose's.
+    for i, (prim, pose) in enumerate(zip(prims, poses, strict=True)):
+        own = np.asarray(obj.stable_pose(pose).plane, dtype=np.float64)
+        if planes_close(vectors[i, 8:], own):
+            vectors[i, 8:] = own
+        else:
+            raise JobDataError(
+                f"primitive {prim.id} of {object_id!r}: its table plane "
+                f"{np.round(vectors[i, 8:], 4).tolist()} is not the plane of stable pose "
+                f"{pose} ({np.round(own, 4).tolist()}) nor of any other"
+            )
     types = [p.grasp_type or UNSPECIFIED_GRASP_TYPE for p in prims]
     try:
         primitives = primitives_from_arrays(vectors, poses, types, source=f"{object_id} (database)")

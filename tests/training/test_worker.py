@@ -693,3 +693,42 @@ def test_training_reports_its_progress_as_it_goes(sqlite_database_url: str) -> N
     during = sorted(p for p in seen if 0.05 < p < 0.6)
     assert len(during) >= 2, sorted(seen)  # several reports during training
     db.engine.dispose()
+
+
+def _tilted(plane: np.ndarray, angle: float) -> np.ndarray:
+    """`plane` with its normal turned by `angle` (rad) about an axis across it."""
+    n = plane[:3]
+    axis = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    turned = n * np.cos(angle) + np.cross(axis, n) * np.sin(angle)
+    return np.array([*turned, plane[3]])
+
+
+def test_stored_planes_near_their_stable_pose_s_train_on_it_and_a_stray_one_is_named(
+    trainer_db: TrainerDatabase,
+) -> None:
+    """Rows stored with a plane within the matching tolerance of their stable pose's (the
+    API kept the given plane until session 15) failed every training of the object ("row
+    136: table plane differs from stable pose 0's plane"), naming a row index the operator
+    could not find."""
+    from training.worker import JobDataError, load_training_data
+
+    with trainer_db.sessions.begin() as session:
+        first = session.scalars(
+            sa.select(Primitive).where(Primitive.object_id == OBJECT_ID).order_by(Primitive.id)
+        ).first()
+        assert first is not None
+        own = np.array([first.a, first.b, first.c, first.d])
+        first.a, first.b, first.c = map(float, _tilted(own, 0.015)[:3])  # inside 0.02 rad
+        first_id = first.id
+    with trainer_db.sessions() as session:
+        data = load_training_data(session, OBJECT_ID)
+    planes = data.primitives.planes
+    np.testing.assert_allclose(planes[0], own, atol=1e-12)  # the pose's own plane
+    with trainer_db.sessions.begin() as session:
+        row = session.get(Primitive, first_id)
+        assert row is not None
+        row.a, row.b, row.c = map(float, _tilted(own, 0.5)[:3])
+    with trainer_db.sessions() as session, pytest.raises(JobDataError) as raised:
+        load_training_data(session, OBJECT_ID)
+    assert f"primitive {first_id} of {OBJECT_ID!r}" in str(raised.value)
