@@ -46,6 +46,7 @@ import math
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
@@ -633,6 +634,7 @@ def _train_member(
     config: EvaluatorConfig,
     seed: int,
     progress: bool,
+    on_epoch: Callable[[int], None] | None = None,
 ) -> tuple[int, int, list[dict[str, float]]]:
     """Train one member on standardised features with early stopping on the validation
     AUC (ranking is the member's job; Platt scaling sets the scale afterwards, and the
@@ -679,6 +681,8 @@ def _train_member(
             best_auc, best_epoch = val_auc, epoch + 1
             best_state = copy.deepcopy(mlp.state_dict())
         bar.set_postfix(train=f"{train_loss:.4f}", val_auc=f"{val_auc:.4f}", best=best_epoch)
+        if on_epoch is not None:
+            on_epoch(epoch + 1)
         if epoch + 1 - best_epoch >= config.patience:
             break
     bar.close()
@@ -694,11 +698,13 @@ def fit_evaluator(
     centre: tuple[float, float, float] = (0.0, 0.0, 0.0),
     hulls: tuple[FloatArray, ...] | None = None,
     progress: bool = False,
+    on_epoch: Callable[[int, int], None] | None = None,
 ) -> EvaluatorResult:
     """Train, calibrate and measure an evaluator on `labelled` (see the module docstring).
     `centre` is the object's centre in F_obj (its centre of mass), the origin of the
     distance features; with `hulls` (`ObjectModel.hulls`), the fingers' clearances to them
-    are features too (GEOMETRY_FEATURE_NAMES). Same data, config and seed -> same weights."""
+    are features too (GEOMETRY_FEATURE_NAMES). Same data, config and seed -> same weights.
+    `on_epoch(done, total)` follows the members' epochs (early stopping skips ahead)."""
     config = config or default_evaluator_config()
     check_trainable(labelled, config)
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
@@ -710,7 +716,7 @@ def fit_evaluator(
             if hulls is not None and config.finger_clearance
             else None
         )
-        return _fit(labelled, config, centre, planes, progress)
+        return _fit(labelled, config, centre, planes, progress, on_epoch)
     finally:
         torch.set_num_threads(threads)
         torch.use_deterministic_algorithms(deterministic)
@@ -722,6 +728,7 @@ def _fit(
     centre: tuple[float, float, float],
     planes: Tensor | None,
     progress: bool,
+    on_epoch: Callable[[int, int], None] | None = None,
 ) -> EvaluatorResult:
     started = time.perf_counter()
     train_idx, val_idx, test_idx = split_labelled(
@@ -774,9 +781,16 @@ def _fit(
     history: list[dict[str, float]] = []
     epochs: list[int] = []
     best_epochs: list[int] = []
+    total = len(net.members) * config.max_epochs
     for k, member in enumerate(net.members):
+
+        def member_epoch(epoch: int, k: int = k) -> None:
+            if on_epoch is not None:
+                on_epoch(k * config.max_epochs + epoch, total)
+
         fitted = _train_member(
-            member, f_train, y_train, f_val, y_val, loss_fn, config, config.seed + k, progress
+            member, f_train, y_train, f_val, y_val, loss_fn, config, config.seed + k, progress,
+            member_epoch,
         )
         epochs.append(fitted[0])
         best_epochs.append(fitted[1])

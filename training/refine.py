@@ -123,12 +123,18 @@ class EnsembleCritic(torch.nn.Module):
 
 
 def fit_critic(
-    trials: LabelledSet, obj: ObjectModel, config: EvaluatorConfig, reduction: str = "min"
+    trials: LabelledSet,
+    obj: ObjectModel,
+    config: EvaluatorConfig,
+    reduction: str = "min",
+    on_epoch: Callable[[int, int], None] | None = None,
 ) -> tuple[EnsembleCritic, dict[str, Any]]:
     """A success evaluator fitted on `trials` of `obj` (with its hulls when `config` asks for
     the finger clearances), pooled by `reduction`, and what a refinement records of it.
-    `EvaluatorError` when these trials cannot make one."""
-    fitted = fit_evaluator(trials, config, centre=obj.center_of_mass, hulls=obj.hulls)
+    `EvaluatorError` when these trials cannot make one. `on_epoch` as `fit_evaluator`'s."""
+    fitted = fit_evaluator(
+        trials, config, centre=obj.center_of_mass, hulls=obj.hulls, on_epoch=on_epoch
+    )
     info = {
         "ensemble": reduction,
         "trials": len(trials),

@@ -958,8 +958,11 @@ class Trainer:
         }
         if plan.rounds > 0:  # mining fits each round's critic itself, the first one too
             return self._mine(job, data, result, plan, labelled, evaluator_config, critic_info)
+        fitting = _ProgressReport(self, job, 0.4, 0.05)  # training ends at 0.4 when refined
         try:
-            critic, info = fit_critic(labelled, data.obj, evaluator_config, plan.ensemble)
+            critic, info = fit_critic(
+                labelled, data.obj, evaluator_config, plan.ensemble, on_epoch=fitting.step
+            )
         except EvaluatorError as exc:
             return result, f"no critic can be fitted on {counts}: {exc}"
         critic_info = {**info, **critic_info}
@@ -1089,7 +1092,8 @@ class Trainer:
 
         self.interruptible = True
         self._check(beat)
-        trained = _ProgressReport(self, job, 0.05, (0.45 if plan is not None else 0.6) - 0.05)
+        # Refined: training to 0.4, the critic's fit to 0.45, refinement to 0.6.
+        trained = _ProgressReport(self, job, 0.05, (0.4 if plan is not None else 0.6) - 0.05)
         try:
             result = train(data.primitives, config, verified=verified, on_epoch=trained.step)
         except TrainingError as exc:

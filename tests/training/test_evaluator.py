@@ -195,6 +195,19 @@ def test_same_data_and_seed_give_the_same_evaluator() -> None:
     )
 
 
+def test_the_fit_reports_its_epochs_for_a_job_s_progress() -> None:
+    """A refined retrain's critic fit (about 28 s) showed no progress at all."""
+    config = replace(default_evaluator_config(), max_epochs=40, seed=5)
+    seen: list[tuple[int, int]] = []
+    result = fit_evaluator(rule_set(400, seed=2), config, on_epoch=lambda d, t: seen.append((d, t)))
+    members = result.args.members
+    total = members * config.max_epochs
+    assert {t for _, t in seen} == {total}
+    done = [d for d, _ in seen]
+    assert done == sorted(done) and len(done) >= members
+    assert done[-1] > (members - 1) * config.max_epochs  # the last member reported too
+
+
 def test_too_few_successes_are_refused_with_the_counts() -> None:
     labelled = rule_set(300)
     few = labelled_from_arrays(
