@@ -551,22 +551,22 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
     # names the file's line, not the service's array index (primitives[1]).
     header = "x,y,z,qx,qy,qz,qw,theta,a,b,c,d,stable_pose"
     first = ",".join(str(v) for v in [*rows[0].tolist(), poses[0]])
-    refused = tmp_path / "refused.csv"
+
+    def refused(name: str, lines: str, shown: int, says: str) -> None:
+        path = tmp_path / name
+        path.write_text(f"{header}\n{first}\n{lines}")
+        upload.send_keys(str(path))
+        button.click()
+        wait_until(page, lambda d: len(page_errors(d)) == shown, PAGE_TIMEOUT_S, says)
+        assert says in page_errors(page)[0], page_errors(page)
+
     plane = ",".join(str(v) for v in pulley_planes()[0])  # sent beside its stable pose
-    refused.write_text(f"{header}\n{first}\n\n0,0,-0.1,0,0,0,3,0,{plane},0\n")
-    upload.send_keys(str(refused))
-    button.click()
-    wait_until(page, lambda d: len(page_errors(d)) == 2, PAGE_TIMEOUT_S, "the service's refusal")
-    assert "refused.csv line 4:" in page_errors(page)[0], page_errors(page)
+    refused("refused.csv", f"\n0,0,-0.1,0,0,0,3,0,{plane},0\n", 2, "refused.csv line 4:")
     assert "quaternion" in page_errors(page)[0], page_errors(page)
     # A row whose plane is not its stable pose's: checked by the service (it was dropped).
     other = ",".join(str(v) for v in pulley_planes()[1])
-    mismatched = tmp_path / "mismatched.csv"
-    mismatched.write_text(f"{header}\n{first}\n{','.join(str(v) for v in rows[0][:8])},{other},0\n")
-    upload.send_keys(str(mismatched))
-    button.click()
-    wait_until(page, lambda d: len(page_errors(d)) == 3, PAGE_TIMEOUT_S, "the plane's refusal")
-    assert "mismatched.csv line 3:" in page_errors(page)[0], page_errors(page)
+    grasp = ",".join(str(v) for v in rows[0][:8])
+    refused("mismatched.csv", f"{grasp},{other},0\n", 3, "mismatched.csv line 3:")
     assert "is not the plane of stable pose 0" in page_errors(page)[0], page_errors(page)
 
     good = tmp_path / "pulley.csv"
