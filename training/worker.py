@@ -1100,7 +1100,7 @@ class Trainer:
             raise Diverged(config.seed, str(exc)) from exc
         self.interruptible = False
         self._check(beat)
-        self._progress(job, 0.45 if plan is not None else 0.6)
+        self._progress(job, 0.4 if plan is not None else 0.6)
         refine_skipped: str | None = None
         if plan is not None:
             self.interruptible = True
