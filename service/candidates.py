@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-
 import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -12,7 +10,7 @@ from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
 from db.queue import add_candidates
 from grasp.vector import approach_vectors, pre_grasp_positions
 from service.errors import InvalidInput, UnknownGrasp
-from service.pagination import decode_cursor, encode_cursor, invalid_cursor
+from service.pagination import decode_time_cursor, encode_cursor
 from service.sampler import SampleResult
 from service.schemas import GraspRecord, OutcomeOut
 
@@ -84,13 +82,7 @@ def list_records(
             raise InvalidInput(f"unknown status {status!r}", field="status")
         query = query.where(Candidate.status == status)
     if cursor is not None:
-        created, after = decode_cursor(cursor, listing, (str, str))
-        try:
-            created_at = datetime.fromisoformat(created)
-        except ValueError:
-            created_at = None
-        if created_at is None or created_at.tzinfo is None:  # ours are UTC, with the offset
-            raise invalid_cursor()
+        created_at, after = decode_time_cursor(cursor, listing)
         query = query.where(
             sa.or_(
                 Candidate.created_at > created_at,

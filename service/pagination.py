@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import binascii
 import json
+from datetime import datetime
 from typing import Any
 
 from service.errors import InvalidInput
@@ -57,6 +58,19 @@ def decode_cursor(cursor: str, listing: str, types: tuple[type, ...]) -> tuple[A
     ):
         raise invalid_cursor()
     return tuple(key)
+
+
+def decode_time_cursor(cursor: str, listing: str) -> tuple[datetime, str]:
+    """The `(created_at, id)` key of a listing ordered by creation time; a time without its
+    UTC offset (ours have one) is a cursor this service did not make."""
+    created, row_id = decode_cursor(cursor, listing, (str, str))
+    try:
+        created_at = datetime.fromisoformat(created)
+    except ValueError:
+        raise invalid_cursor() from None
+    if created_at.tzinfo is None:
+        raise invalid_cursor()
+    return created_at, row_id
 
 
 def invalid_cursor() -> InvalidInput:

@@ -388,6 +388,23 @@ class JobOut(BaseModel):
     updated_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
+    claimed_by: str | None = Field(
+        None, description="the worker or trainer running it (`host:pid:...`), while it runs"
+    )
+    lease_until: datetime | None = Field(
+        None,
+        description="while it runs: when its claim expires unless renewed (a job still "
+        "'running' past it lost its worker and is claimed again)",
+    )
+
+
+JobKindName = Literal["train", "seed", "fit_evaluator"]
+
+
+class JobList(BaseModel):
+    object_id: str
+    jobs: list[JobOut] = Field(description="newest first")
+    next_cursor: str | None
 
 
 # ------------------------------------------------------------------------------ tokens

@@ -234,3 +234,44 @@ def test_an_empty_json_body_is_a_400_on_every_json_route(
         assert problem["type"].endswith("/malformed-json"), (path, problem)
     assert row_counts(pulley_db) == before
 
+
+
+def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """No route listed jobs: a seeding job, another operator's upload or the evaluator refits
+    the trainer queues could not be found, and a job held by a dead trainer looked like any
+    running one."""
+    items = primitive_items(4)
+    trained = api.post("/objects/pulley/primitives", json={"primitives": items[:2]}).json()
+    with session_factory(pulley_db).begin() as session:
+        (job,) = claim_jobs(session, "trainer-1", kinds=["train"])
+    second = api.post("/objects/pulley/primitives", json={"primitives": items[2:]}).json()
+    seeding = api.post("/objects/pulley/seed", json={"count": 30})
+    assert seeding.status_code == 202, seeding.text
+    seed_id = seeding.json()["seeding_job"]
+
+    listed = api.get("/objects/pulley/jobs").json()
+    ids = [j["id"] for j in listed["jobs"]]
+    assert ids == [seed_id, second["training_job"], trained["training_job"]]
+    running = listed["jobs"][2]
+    assert running["status"] == "running" and running["claimed_by"] == "trainer-1"
+    assert running["lease_until"] is not None and listed["jobs"][0]["claimed_by"] is None
+    pending = api.get("/objects/pulley/jobs", params={"kind": "train", "status": "pending"})
+    assert [j["id"] for j in pending.json()["jobs"]] == [second["training_job"]]
+    seen: list[str] = []
+    params: dict[str, Any] = {"limit": 1}
+    while True:
+        page = api.get("/objects/pulley/jobs", params=params).json()
+        seen += [j["id"] for j in page["jobs"]]
+        if page["next_cursor"] is None:
+            break
+        params["cursor"] = page["next_cursor"]
+    assert seen == ids
+    grasps_cursor = encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", "x")
+    assert_problem(
+        api.get("/objects/pulley/jobs", params={"cursor": grasps_cursor}), 422, "cursor"
+    )
+    assert_problem(api.get("/objects/pulley/jobs", params={"kind": "bake"}), 422, "kind")
+    assert_problem(api.get("/objects/nope/jobs"), 404)
+    assert job.id == trained["training_job"]
