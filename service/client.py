@@ -32,6 +32,7 @@ from pydantic import BaseModel, ValidationError
 from service.schemas import (
     GraspRecord,
     GraspRecordList,
+    JobList,
     JobOut,
     ModelList,
     ModelOut,
@@ -355,6 +356,23 @@ class GraspClient:
 
     def get_job(self, job_id: str) -> JobOut:
         return self._call(JobOut, "GET", f"/jobs/{_segment(job_id)}")
+
+    def jobs(
+        self,
+        object_id: str,
+        kind: str | None = None,
+        status: str | None = None,
+        cursor: str | None = None,
+        limit: int = 100,
+    ) -> JobList:
+        """`GET /objects/{id}/jobs`: one page of the object's jobs, newest first."""
+        params: dict[str, Any] = {"limit": limit, "kind": kind, "status": status, "cursor": cursor}
+        return self._call(
+            JobList,
+            "GET",
+            f"/objects/{_segment(object_id)}/jobs",
+            params={k: v for k, v in params.items() if v is not None},
+        )
 
     def wait_job(self, job_id: str, timeout_s: float = 900.0, poll_s: float = 1.0) -> JobOut:
         """Poll a job until it is `done` or `failed`; `TimeoutError` otherwise."""

@@ -173,6 +173,9 @@ def test_upload_primitives_and_follow_the_training_job(server: Server) -> None:
             engine.dispose()
         finished = client.wait_job(job.id, timeout_s=10, poll_s=0.1)
         assert finished.status == "done" and finished.result == {"model_version": 7}
+        (listed,) = client.jobs("pulley", kind="train").jobs
+        assert listed.id == job.id and listed.status == "done"
+        assert client.jobs("pulley", status="pending").jobs == []
 
 
 def test_requests_during_swaps_over_http_all_succeed(
