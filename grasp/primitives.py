@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import math
 import os
 import tempfile
 from collections import defaultdict
@@ -266,7 +267,12 @@ def primitives_from_arrays(
     theta = arr[:, 7]
     bad_theta = ok & ((theta < low - SPREAD_TOLERANCE_RAD) | (theta > high + SPREAD_TOLERANCE_RAD))
     for i in np.flatnonzero(bad_theta):
-        problems.append((label[i], f"theta {theta[i]:.4f} rad outside [0, pi/2]"))
+        problems.append(
+            (
+                label[i],
+                f"theta {theta[i]:.4f} rad ({math.degrees(theta[i]):.1f} deg) outside [0, 90] deg",
+            )
+        )
 
     # Plane normals off unit by more than the tolerance are rescaled (design.md section 3).
     unit, n_norm = unit_planes(np.where(finite.all(axis=1, keepdims=True), arr[:, 8:12], 0.0))

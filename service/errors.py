@@ -177,7 +177,7 @@ class BadGrasp(InvalidInput):
     slug, title = "bad-grasp", "Bad grasp"
     description = (
         "A grasp is not finite, its quaternion is not unit (within 1e-3) or its spread is "
-        "outside [0, pi/2]."
+        "outside [0, pi/2] rad (0 to 90 deg)."
     )
 
 

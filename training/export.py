@@ -120,7 +120,7 @@ def check_decoder_output(grasps: np.ndarray) -> None:
     if np.any(grasps[:, 6] < 0.0):
         raise ExportError("decoder quaternions are not canonical (qw < 0)")
     if np.any(grasps[:, 7] < 0.0) or np.any(grasps[:, 7] > math.pi / 2 + 1e-6):
-        raise ExportError("decoder spread outside [0, pi/2]")
+        raise ExportError("decoder spread outside [0, pi/2] rad (0 to 90 deg)")
 
 
 def decoder_onnx_bytes(model: HGG, normalizer: Normalizer, metadata: dict[str, str]) -> bytes:

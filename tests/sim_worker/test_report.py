@@ -91,7 +91,7 @@ def test_a_bad_csv_exits_2_naming_the_line(
     code = main(["primitives-report", "--object", "pulley", "--csv", str(bad), "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 2
-    assert "line 4: theta 2.5000 rad outside [0, pi/2]" in err
+    assert "line 4: theta 2.5000 rad (143.2 deg) outside [0, 90] deg" in err
     assert len(err.strip().splitlines()) == 1
     assert not out.exists()
 

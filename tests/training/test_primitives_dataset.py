@@ -86,8 +86,8 @@ def _broken(rows: Rows, line: int, column: int, value: object) -> Rows:
     [
         (1, "nan", "y not finite"),
         (3, 0.9, "quaternion not unit"),
-        (7, 2.0, "theta 2.0000 rad outside [0, pi/2]"),
-        (7, -0.1, "theta -0.1000 rad outside [0, pi/2]"),
+        (7, 2.0, "theta 2.0000 rad (114.6 deg) outside [0, 90] deg"),
+        (7, -0.1, "theta -0.1000 rad (-5.7 deg) outside [0, 90] deg"),
         (0, "abc", "x is not a number"),
         (12, "first", "stable_pose is not an integer"),
     ],
