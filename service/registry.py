@@ -316,6 +316,9 @@ class ModelRegistry:
         self._models: dict[tuple[str, str], LoadedModel] = {}
         self._failed: dict[tuple[str, str], tuple[int, str, str]] = {}
         """(object, kind) -> (version, sha256, error) of a load that failed; not retried."""
+        self._checked: dict[tuple[str, str], LoadedModel] = {}
+        """(object, kind) -> the version `try_load` loaded, for the next refresh to serve if
+        it is the one activated (an activation loaded every model twice, 0.5 s)."""
         self._lock = threading.Lock()  # one refresh at a time (the task, or a direct call)
         self._refreshed_once = False
         self.last_refresh_error: str | None = None
@@ -391,8 +394,15 @@ class ModelRegistry:
             failed = self._failed.get(key)
             if failed is not None and failed[:2] == (row.version, row.sha256):
                 continue
+            checked = self._checked.pop(key, None)
             try:
-                model = self._load(row)
+                if checked is not None and (checked.version, checked.sha256) == (
+                    row.version,
+                    row.sha256,
+                ):
+                    model = checked
+                else:
+                    model = self._load(row)
             except ModelLoadError as exc:
                 self._failed[key] = (row.version, row.sha256, str(exc))
                 report.failed.append((row.object_id, row.kind, row.version, str(exc)))
@@ -437,14 +447,16 @@ class ModelRegistry:
         for key in list(self._failed):
             if key not in active:
                 del self._failed[key]
+        self._checked.clear()  # a version checked and not activated (yet) is loaded again
         if report.loaded or report.dropped:
             self._models = new_models  # one assignment: readers see the old or the new map
         return report
 
     def try_load(self, object_id: str, kind: str, version: int) -> None:
-        """Load a stored version as a refresh would, and throw it away: `ModelLoadError`
-        says why it cannot serve (so that it is never made the active one). A version that
-        does not exist passes: `db.model_versions.activate` names the ones there are."""
+        """Load a stored version as a refresh would, and keep it for the next refresh:
+        `ModelLoadError` says why it cannot serve (so that it is never made the active
+        one). A version that does not exist passes: `db.model_versions.activate` names the
+        ones there are."""
         with self._read() as session:
             sha256 = session.scalar(
                 sa.select(ModelVersion.sha256).where(
@@ -458,7 +470,7 @@ class ModelRegistry:
         loaded = self.get(object_id, kind)
         if loaded is not None and (loaded.version, loaded.sha256) == (version, sha256):
             return  # it serves already
-        self._load(ActiveRow(object_id, kind, version, sha256))
+        self._checked[(object_id, kind)] = self._load(ActiveRow(object_id, kind, version, sha256))
 
     def _load(self, row: ActiveRow) -> LoadedModel:
         with self._read() as session:

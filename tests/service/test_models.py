@@ -6,6 +6,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from fastapi.testclient import TestClient
@@ -40,6 +41,26 @@ def test_list_activate_and_roll_back(api: TestClient) -> None:
     assert api.post("/objects/pulley/models/1/activate").json()["serving"]
     back = api.post(PULLEY, json=REQUEST).json()
     assert back["model_version"] == 1 and back["grasps"] == v1["grasps"]
+
+    # Each activation loads the version once: the load that checks it is the one served
+    # (it was loaded twice, 0.5 s of the request).
+    registry: ModelRegistry = api.app.state.registry  # type: ignore[attr-defined]
+    loads: list[int] = []
+    real_load = registry._load
+
+    def counted(row: Any) -> Any:
+        loads.append(row.version)
+        return real_load(row)
+
+    registry._load = counted  # type: ignore[method-assign]
+    try:
+        assert api.post("/objects/pulley/models/2/activate").json()["serving"]
+        checked = registry.get("pulley")
+        assert api.post("/objects/pulley/models/1/activate").json()["serving"]
+    finally:
+        registry._load = real_load  # type: ignore[method-assign]
+    assert loads == [2, 1] and checked is not None and checked.version == 2
+    assert registry.get("pulley").version == 1  # type: ignore[union-attr]
 
     assert_problem(api.post("/objects/pulley/models/9/activate"), 404, "version")
     assert_problem(api.post("/objects/nothing/models/1/activate"), 404, "object_id")
