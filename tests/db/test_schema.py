@@ -87,15 +87,8 @@ def test_replicas_migrating_one_empty_postgres_database_at_once_all_succeed(
     """Two API replicas starting together on an empty database: one of them failed 3 times in
     4 (`UniqueViolation` on `pg_type`: both created the tables at once). SQLite's
     `BEGIN IMMEDIATE` already made them take turns; Postgres takes an advisory lock."""
-    if not postgres_reachable():
-        pytest.skip("PostgreSQL is not reachable at 127.0.0.1:5432")
-    admin = migrated_templates.admin()
     for round_ in range(3):
-        name = f"{TEST_DB_PREFIX}{os.getpid()}_{uuid.uuid4().hex[:8]}_race"
-        with admin.connect() as conn:
-            conn.exec_driver_sql(f'CREATE DATABASE "{name}"')
-        try:
-            url = migrated_templates.postgres_url(name)
+        with empty_postgres_database(migrated_templates) as url:
             start = threading.Barrier(3)
             errors: list[BaseException] = []
 
@@ -123,8 +116,6 @@ def test_replicas_migrating_one_empty_postgres_database_at_once_all_succeed(
                     assert schema_differences(conn) == []
             finally:
                 engine.dispose()
-        finally:
-            migrated_templates.drop_postgres(name)
 
 
 def test_migrate_cli_bad_arguments_give_one_line_and_exit_2() -> None:
