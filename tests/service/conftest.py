@@ -4,15 +4,18 @@ the pulley and an active decoder, and in-process clients of `create_app`."""
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
-from service.app import create_app
-from service.settings import Settings
-from tests.service.factories import add_decoder, add_object, pulley_planes, tiny_decoder_onnx
+from tests.service.factories import (
+    add_decoder,
+    add_object,
+    pulley_planes,
+    started_clients,
+    tiny_decoder_onnx,
+)
 
 
 @pytest.fixture(scope="session")
@@ -28,18 +31,7 @@ def decoders() -> tuple[bytes, bytes]:
 @pytest.fixture
 def make_client(database_url: str) -> Iterator[Callable[..., TestClient]]:
     """`make_client(**settings)`: a started app on `database_url`, closed at teardown."""
-    opened: list[TestClient] = []
-
-    def make(**overrides: Any) -> TestClient:
-        settings = Settings(database_url=database_url, **overrides)
-        client = TestClient(create_app(settings), raise_server_exceptions=False)
-        client.__enter__()
-        opened.append(client)
-        return client
-
-    yield make
-    for client in opened:
-        client.__exit__(None, None, None)
+    yield from started_clients(database_url)
 
 
 @pytest.fixture

@@ -7,12 +7,14 @@ Only the tests import torch (through `training`); the service under test never d
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 import sqlalchemy as sa
+from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
@@ -21,6 +23,8 @@ from db.models import Base, ObjectRecord, ObjectSource
 from grasp import quaternion as quat
 from grasp.gripper import SPREAD_PRIMITIVE_VALUES_RAD
 from grasp.objects import ObjectModel, load_asset
+from service.app import create_app
+from service.settings import Settings
 
 TOP_GRASP_HEIGHT_M = (0.09, 0.11)
 """Distance of F_grip from the object frame's origin along the table normal, for the
@@ -148,3 +152,20 @@ def assert_problem(response: Any, status: int, field: str | None = None) -> dict
     if field is not None:
         assert body.get("field") == field, body
     return body
+
+
+def started_clients(database_url: str, **defaults: Any) -> Iterator[Callable[..., TestClient]]:
+    """Yields `make(**settings)`: a started app on `database_url` (`defaults`, then
+    `settings`); every one made is closed after. For fixtures to `yield from`."""
+    opened: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        settings = Settings(database_url=database_url, **{**defaults, **overrides})
+        client = TestClient(create_app(settings), raise_server_exceptions=False)
+        client.__enter__()
+        opened.append(client)
+        return client
+
+    yield make
+    for client in opened:
+        client.__exit__(None, None, None)

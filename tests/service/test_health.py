@@ -5,7 +5,6 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -13,10 +12,8 @@ from sqlalchemy.engine import Engine
 
 from db.engine import make_engine, session_factory
 from db.migrate import upgrade
-from service.app import create_app
 from service.deps import Database
-from service.settings import Settings
-from tests.service.factories import assert_problem
+from tests.service.factories import assert_problem, started_clients
 
 
 def metric(text: str, name: str, **labels: str) -> float:
@@ -64,18 +61,7 @@ def sqlite_app(tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
     cases are about SQLite whichever database the rest of the module runs on)."""
     url = f"sqlite:///{tmp_path / 'own.db'}"
     upgrade(url)
-    opened: list[TestClient] = []
-
-    def make(**overrides: Any) -> TestClient:
-        settings = Settings(database_url=url, bootstrap_demo=False, **overrides)
-        client = TestClient(create_app(settings), raise_server_exceptions=False)
-        client.__enter__()
-        opened.append(client)
-        return client
-
-    yield make
-    for client in opened:
-        client.__exit__(None, None, None)
+    yield from started_clients(url, bootstrap_demo=False)
 
 
 def test_readyz_says_when_the_sqlite_file_was_deleted_under_the_service(
