@@ -169,3 +169,14 @@ def started_clients(database_url: str, **defaults: Any) -> Iterator[Callable[...
     yield make
     for client in opened:
         client.__exit__(None, None, None)
+
+
+def tilted_plane(plane: Any, angle: float) -> np.ndarray:
+    """`plane` `[a, b, c, d]` with its normal turned by `angle` (rad) about an axis across
+    it, the offset kept."""
+    p = np.asarray(plane, dtype=np.float64)
+    n = p[:3]
+    axis = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    axis /= np.linalg.norm(axis)
+    turned = n * np.cos(angle) + np.cross(axis, n) * np.sin(angle)
+    return np.array([*turned, p[3]])

@@ -15,7 +15,13 @@ from db.models import Job
 from db.queue import claim_jobs, complete_job
 from service.errors import MAX_LISTED_ERRORS
 from service.pagination import decode_cursor, encode_cursor
-from tests.service.factories import assert_problem, pulley_planes, row_counts, synthetic_primitives
+from tests.service.factories import (
+    assert_problem,
+    pulley_planes,
+    row_counts,
+    synthetic_primitives,
+    tilted_plane,
+)
 
 
 def primitive_items(n: int = 6) -> list[dict[str, Any]]:
@@ -88,9 +94,7 @@ def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
     two planes for one stable pose, and every later training failed ("table plane differs
     from stable pose 0's plane")."""
     pose = pulley_planes()[0]
-    tilt = 0.015  # rad, inside the tolerance (0.02)
-    c, s = math.cos(tilt), math.sin(tilt)
-    near = [pose[0], c * pose[1] - s * pose[2], s * pose[1] + c * pose[2], pose[3]]
+    near = tilted_plane(pose, 0.015).tolist()  # rad, inside the tolerance (0.02)
     item = {**primitive_items(1)[0], "table_plane": near}
     item.pop("stable_pose", None)
     assert api.post("/objects/pulley/primitives", json={"primitives": [item]}).status_code == 202

@@ -43,6 +43,7 @@ from tests.faults.factories import (
     demo_object,
 )
 from tests.faults.processes import Command, wait_until
+from tests.service.factories import tilted_plane
 from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
@@ -695,15 +696,6 @@ def test_training_reports_its_progress_as_it_goes(sqlite_database_url: str) -> N
     db.engine.dispose()
 
 
-def _tilted(plane: np.ndarray, angle: float) -> np.ndarray:
-    """`plane` with its normal turned by `angle` (rad) about an axis across it."""
-    n = plane[:3]
-    axis = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-    axis /= np.linalg.norm(axis)
-    turned = n * np.cos(angle) + np.cross(axis, n) * np.sin(angle)
-    return np.array([*turned, plane[3]])
-
-
 def test_stored_planes_near_their_stable_pose_s_train_on_it_and_a_stray_one_is_named(
     trainer_db: TrainerDatabase,
 ) -> None:
@@ -719,7 +711,7 @@ def test_stored_planes_near_their_stable_pose_s_train_on_it_and_a_stray_one_is_n
         ).first()
         assert first is not None
         own = np.array([first.a, first.b, first.c, first.d])
-        first.a, first.b, first.c = map(float, _tilted(own, 0.015)[:3])  # inside 0.02 rad
+        first.a, first.b, first.c = map(float, tilted_plane(own, 0.015)[:3])  # inside 0.02 rad
         first_id = first.id
     with trainer_db.sessions() as session:
         data = load_training_data(session, OBJECT_ID)
@@ -728,7 +720,7 @@ def test_stored_planes_near_their_stable_pose_s_train_on_it_and_a_stray_one_is_n
     with trainer_db.sessions.begin() as session:
         row = session.get(Primitive, first_id)
         assert row is not None
-        row.a, row.b, row.c = map(float, _tilted(own, 0.5)[:3])
+        row.a, row.b, row.c = map(float, tilted_plane(own, 0.5)[:3])
     with trainer_db.sessions() as session, pytest.raises(JobDataError) as raised:
         load_training_data(session, OBJECT_ID)
     assert f"primitive {first_id} of {OBJECT_ID!r}" in str(raised.value)
