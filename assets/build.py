@@ -62,6 +62,9 @@ class DemoObject:
     friction: float
     material: str
     properties: dict[str, Any] = field(default_factory=dict)
+    keep_poses: tuple[tuple[float, float, float], ...] = ()
+    """Table normals of stable poses kept however improbable (design.md section 3, "those
+    named in the asset"); none of the three demo objects needs one."""
 
 
 def _manifold_to_trimesh(solid: Any) -> Any:
@@ -448,6 +451,7 @@ def build(name: str) -> ObjectModel:
         material=demo.material,
         hulls=demo.hulls,
         properties=demo.properties,
+        keep_poses=demo.keep_poses,
     )
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import logging
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -91,6 +92,10 @@ class MeshError(ValueError):
     """A mesh that cannot become an object; the message says why, in words a user acts on."""
 
 
+class KeptPoseError(MeshError):
+    """A pose named in `keep_poses` is not one the part can rest in."""
+
+
 def load_mesh_bytes(data: bytes, file_type: str) -> Any:
     """Read an STL, OBJ or PLY file's bytes into a `trimesh.Trimesh` (vertices not merged).
 
@@ -130,6 +135,7 @@ def prepare_object(
     max_hulls: int = 16,
     units_hint: str | None = None,
     max_faces: int = MAX_MESH_FACES,
+    keep_poses: Sequence[ArrayLike] = (),
 ) -> ObjectModel:
     """Check, repair and measure `mesh` (a `trimesh.Trimesh` in `F_obj`) into an `ObjectModel`.
 
@@ -139,6 +145,11 @@ def prepare_object(
       simple shapes; without them CoACD decomposes the mesh into at most `max_hulls` pieces.
     - `max_faces`: a mesh with more triangles is a `MeshError` before any work
       (`MAX_MESH_FACES`).
+    - `keep_poses`: table normals `(a, b, c)` in `F_obj` (design.md section 3's convention,
+      normalised here) of stable poses to keep whatever their probability (design.md
+      section 3: "or those named in the asset"), such as the side a feeder presents a part
+      on. Each must be a pose the part rests in, with the same margin before toppling as
+      any other; one that is not is a `MeshError`.
 
     The vertices are rounded to float32 first (what STL stores), so the object that comes
     back and the one `grasp.objects.load_asset` reads from the written files are identical.
@@ -207,7 +218,7 @@ def prepare_object(
     inertia = np.asarray(work.moment_inertia, dtype=np.float64)
     inertia = _snap(inertia, float(np.abs(inertia).max()))
     mass = float(work.mass)
-    poses, tipping_deg = _stable_poses(work, com)
+    poses, tipping_deg = _stable_poses(work, com, _unit_normals(keep_poses))
 
     if hulls is not None:
         hull_arrays = _check_hulls(hulls)
@@ -228,6 +239,8 @@ def prepare_object(
             "units": units_hint or "m",
         }
     )
+    if len(keep_poses):
+        props["kept_stable_poses"] = [list(map(float, n)) for n in _unit_normals(keep_poses)]
     log.info(
         "prepared object",
         extra={
@@ -362,9 +375,12 @@ def _unique_face_mask(mesh: Any) -> NDArray[np.bool_]:
     return mask
 
 
-def _stable_poses(mesh: Any, com: FloatArray) -> tuple[tuple[StablePose, ...], list[float]]:
+def _stable_poses(
+    mesh: Any, com: FloatArray, keep_normals: Sequence[FloatArray] = ()
+) -> tuple[tuple[StablePose, ...], list[float]]:
     """Kept stable poses, most probable first, and the tilt to each one's nearest support
-    edge in degrees."""
+    edge in degrees. `keep_normals`: table normals (unit, in `F_obj`) of poses kept whatever
+    their probability."""
     import trimesh
 
     # `threshold`: trimesh places (copies and transforms the hull for) only the poses above
@@ -377,33 +393,62 @@ def _stable_poses(mesh: Any, com: FloatArray) -> tuple[tuple[StablePose, ...], l
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     toppling = _Toppling(mesh, com)
     groups: list[list[Any]] = []  # [probability, world_from_obj, tipping, down, COM height]
-    for transform, probability in zip(transforms, probabilities, strict=True):
-        if probability < STABLE_POSE_MIN_PROBABILITY:
-            continue
-        rotation = np.asarray(transform[:3, :3], dtype=np.float64)
+
+    def rest(rotation: FloatArray) -> tuple[FloatArray, float]:
+        """The pose of this rotation (lowest vertex on z = 0, the centre of mass above the
+        origin) and its tilt margin before it topples out of the pose."""
         world_from_obj = np.eye(4)
         world_from_obj[:3, :3] = rotation
         world_from_obj[:2, 3] = -(rotation @ com)[:2]
         world_from_obj[2, 3] = -float((vertices @ rotation.T)[:, 2].min())
         world_from_obj = _snap(world_from_obj, 1.0)
-        escape = toppling.escape_angle_rad(world_from_obj)
+        return world_from_obj, toppling.escape_angle_rad(world_from_obj)
+
+    def add(probability: float, world_from_obj: FloatArray) -> None:
+        rotation = world_from_obj[:3, :3]
+        tipping = toppling.support_angle_rad(world_from_obj)
+        down = rotation.T @ np.array([0.0, 0.0, -1.0])
+        height = float(world_from_obj[2, 3] + (rotation @ com)[2])
+        for group in groups:  # facets of one curved bottom are one pose: sum them, and rest
+            if _angle_rad(group[3], down) <= SAME_POSE_ANGLE_RAD:  # it on the lowest one
+                group[0] += probability
+                if height < group[4] - 1e-9:
+                    group[1], group[2], group[4] = world_from_obj, tipping, height
+                return
+        groups.append([probability, world_from_obj, tipping, down, height])
+
+    for transform, probability in zip(transforms, probabilities, strict=True):
+        if probability < STABLE_POSE_MIN_PROBABILITY:
+            continue
+        world_from_obj, escape = rest(np.asarray(transform[:3, :3], dtype=np.float64))
         if escape < MIN_TIPPING_ANGLE_RAD:
             log.info(
                 "dropped a marginal stable pose",
                 extra={"probability": float(probability), "escape_deg": np.degrees(escape)},
             )
             continue
-        tipping = toppling.support_angle_rad(world_from_obj)
-        down = rotation.T @ np.array([0.0, 0.0, -1.0])
-        height = float(world_from_obj[2, 3] + (rotation @ com)[2])
-        for group in groups:  # facets of one curved bottom are one pose: sum them, and rest
-            if _angle_rad(group[3], down) <= SAME_POSE_ANGLE_RAD:  # it on the lowest one
-                group[0] += float(probability)
-                if height < group[4] - 1e-9:
-                    group[1], group[2], group[4] = world_from_obj, tipping, height
-                break
-        else:
-            groups.append([float(probability), world_from_obj, tipping, down, height])
+        add(float(probability), world_from_obj)
+    for k, normal in enumerate(keep_normals):
+        down = -np.asarray(normal, dtype=np.float64)
+        if any(_angle_rad(g[3], down) <= SAME_POSE_ANGLE_RAD for g in groups):
+            continue  # probable enough to be kept anyway
+        region = toppling.resting_faces(down)
+        if not region:
+            nearest = min(_angle_rad(toppling.normals[f], down) for f in toppling.sinks)
+            raise KeptPoseError(
+                f"keep_poses[{k}]: the part does not rest with table normal "
+                f"{_fmt_vector(normal)} (the nearest resting pose is "
+                f"{np.degrees(nearest):.1f} deg away)"
+            )
+        for face in region:  # each facet of the region at trimesh's probability for it
+            world_from_obj, escape = rest(_rotation_onto_table(toppling.normals[face]))
+            if escape < MIN_TIPPING_ANGLE_RAD:
+                raise KeptPoseError(
+                    f"keep_poses[{k}]: the pose with table normal {_fmt_vector(normal)} "
+                    f"topples with {np.degrees(escape):.1f} deg of tilt (at least "
+                    f"{np.degrees(MIN_TIPPING_ANGLE_RAD):.0f} deg is needed to stay put)"
+                )
+            add(toppling.probability(face), world_from_obj)
     if not groups:
         raise MeshError(
             "mesh has no stable resting pose with a probability of at least "
@@ -433,6 +478,47 @@ def _stable_poses(mesh: Any, com: FloatArray) -> tuple[tuple[StablePose, ...], l
     return tuple(poses), tipping_deg
 
 
+def parse_table_normal(text: str) -> tuple[float, float, float]:
+    """A `keep_poses` entry from the command line: `"a,b,c"`, a table normal in `F_obj`
+    (normalised later); `KeptPoseError` when it is not three finite numbers, not all 0."""
+    try:
+        a, b, c = (float(p) for p in text.split(","))
+    except ValueError:
+        a = b = c = math.nan
+    if not (all(math.isfinite(v) for v in (a, b, c)) and (a, b, c) != (0.0, 0.0, 0.0)):
+        raise KeptPoseError(
+            f"a table normal is three comma-separated finite numbers a,b,c, not all 0: {text!r}"
+        )
+    return a, b, c
+
+
+def _unit_normals(normals: Sequence[ArrayLike]) -> list[FloatArray]:
+    out = []
+    for k, normal in enumerate(normals):
+        n = np.asarray(normal, dtype=np.float64)
+        length = float(np.linalg.norm(n)) if n.shape == (3,) else 0.0
+        if not (np.all(np.isfinite(n)) and length > 1e-9):
+            raise KeptPoseError(
+                f"keep_poses[{k}]: a table normal is three finite numbers, not all 0"
+            )
+        out.append(n / length)
+    return out
+
+
+def _rotation_onto_table(outward_normal: FloatArray) -> FloatArray:
+    """The rotation trimesh gives a stable pose resting on a face with this outward normal
+    (its rows x, y, z with z = -normal), so a kept pose is placed as a probable one is."""
+    z = -np.asarray(outward_normal, dtype=np.float64)
+    x = np.array([-z[1], z[0], 0.0])
+    x = np.array([1.0, 0.0, 0.0]) if np.linalg.norm(x) == 0.0 else x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.array([x, y / np.linalg.norm(y), z])
+
+
+def _fmt_vector(v: ArrayLike) -> str:
+    return "[" + ", ".join(f"{float(c):.3g}" for c in np.asarray(v, dtype=np.float64)) + "]"
+
+
 def _angle_rad(a: FloatArray, b: FloatArray) -> float:
     return float(np.arccos(np.clip(np.dot(a, b), -1.0, 1.0)))
 
@@ -459,6 +545,9 @@ class _Toppling:
             shape=(len(self.hull.vertices), n),
         )
         graph = _create_topple_graph(self.hull, com)
+        # Each face's share of the orientations that land on it first (its solid angle
+        # seen from the centre of mass), before any toppling: trimesh's own weights.
+        self._landing = np.array([graph.nodes[f]["prob"] for f in range(n)], dtype=np.float64)
         sink = np.full(n, -1, dtype=np.int64)
         for face in range(n):
             path: list[int] = []
@@ -470,6 +559,19 @@ class _Toppling:
             sink[[*path, node]] = end
         self.sink_normals = self.normals[sink]
         self.sinks = np.unique(sink)
+        self._sink = sink
+
+    def resting_faces(self, down: FloatArray) -> list[int]:
+        """The hull faces the part rests on with its outward normal within
+        `SAME_POSE_ANGLE_RAD` of `down` (in `F_obj`)."""
+        return [
+            int(f) for f in self.sinks if _angle_rad(self.normals[f], down) <= SAME_POSE_ANGLE_RAD
+        ]
+
+    def probability(self, face: int) -> float:
+        """The probability trimesh's quasi-static model gives resting on this face: the
+        landing shares of every face that topples onto it."""
+        return float(self._landing[self._sink == face].sum())
 
     def support_angle_rad(self, world_from_obj: FloatArray) -> float:
         """Tilt to the nearest edge of the support polygon: atan(margin / height) of the
@@ -487,7 +589,7 @@ class _Toppling:
         rolls on out of the region. pi/2 when no edge leads out, 0 for a point or line support.
         """
         down = world_from_obj[:3, :3].T @ np.array([0.0, 0.0, -1.0])
-        region = [f for f in self.sinks if _angle_rad(self.normals[f], down) <= SAME_POSE_ANGLE_RAD]
+        region = self.resting_faces(down)
         escape = np.pi / 2
         for face in region:
             resting = _resting_transform(self.normals[face], np.asarray(self.hull.vertices))

@@ -41,6 +41,7 @@ from grasp.gripper import HAND_BOUNDING_RADIUS_M
 from grasp.meshes import (
     MAX_MESH_FACES,
     MESH_FILE_TYPES,
+    KeptPoseError,
     MeshError,
     load_mesh_bytes,
     prepare_object,
@@ -186,9 +187,11 @@ def prepare_upload(
     material: str | None,
     units: str | None,
     max_faces: int = MAX_MESH_FACES,
+    keep_poses: Sequence[Sequence[float]] = (),
 ) -> tuple[ObjectModel, str]:
     """Read and prepare an uploaded mesh (slow: repair, stable poses, decomposition) into an
-    `ObjectModel` and its file type; `BadMesh` says what is wrong with it."""
+    `ObjectModel` and its file type; `BadMesh` says what is wrong with it (`keep_poses`: table
+    normals of stable poses to keep whatever their probability)."""
     kind = (file_type or Path(filename or "").suffix.lstrip(".")).lower()
     if kind not in MESH_FILE_TYPES:
         raise BadMesh(
@@ -207,7 +210,10 @@ def prepare_upload(
             units_hint=units,
             properties={"uploaded_as": filename or f"mesh.{kind}"},
             max_faces=max_faces,
+            keep_poses=keep_poses,
         )
+    except KeptPoseError as exc:
+        raise BadMesh(str(exc), field="keep_poses") from None
     except MeshError as exc:
         raise BadMesh(str(exc), field="mesh") from None
     except Exception as exc:  # a file that parses but breaks a geometry routine

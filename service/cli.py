@@ -27,6 +27,7 @@ from typing import Any, NoReturn
 import sqlalchemy as sa
 from pydantic import ValidationError
 
+from grasp.meshes import parse_table_normal
 from service.client import DEFAULT_URL
 from service.onboard import default_onboard_config
 from service.settings import Settings
@@ -234,6 +235,11 @@ def add_onboard_parser(commands: Any) -> None:
     onboard.add_argument("--friction", type=_positive_float, metavar="MU",
                          help="friction coefficient against the finger pads")
     onboard.add_argument("--units", choices=("m", "cm", "mm"), help="the mesh's length unit")
+    onboard.add_argument("--keep-pose", dest="keep_poses", action="append", default=[],
+                         type=_table_normal, metavar="A,B,C",
+                         help="keep the stable pose on this table normal (F_obj, from the "
+                         "table into the part) however improbable, e.g. 1,0,0 for the side a "
+                         "feeder presents it on (repeatable)")
     defaults = default_onboard_config()
     onboard.add_argument("--count", type=_positive_int, default=defaults.count, metavar="N",
                          help=f"primitives to seed (default {defaults.count})")
@@ -279,6 +285,13 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
+
+
+def _table_normal(text: str) -> tuple[float, float, float]:
+    try:
+        return parse_table_normal(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _positive_float(text: str) -> float:
@@ -331,6 +344,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         density_kg_m3=args.density_kg_m3,
         friction=args.friction,
         units=args.units,
+        keep_poses=tuple(args.keep_poses),
     )
     try:
         client = GraspClient(args.url, token=args.token)

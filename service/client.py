@@ -18,6 +18,7 @@ is an unknown object, not another route).
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
@@ -283,7 +284,10 @@ class GraspClient:
         density_kg_m3: float | None = None,
         friction: float | None = None,
         units: str | None = None,
+        keep_poses: Sequence[Sequence[float]] = (),
     ) -> ObjectOut:
+        """`POST /objects` with a mesh file; `keep_poses`: table normals `[a, b, c]` of
+        stable poses to keep however improbable."""
         path = Path(path)
         fields = {
             "name": name,
@@ -291,6 +295,9 @@ class GraspClient:
             "density_kg_m3": density_kg_m3,
             "friction": friction,
             "units": units,
+            "keep_poses": json.dumps([list(map(float, n)) for n in keep_poses])
+            if keep_poses
+            else None,
         }
         data = {k: str(v) for k, v in fields.items() if v is not None}
         with path.open("rb") as handle:

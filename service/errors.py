@@ -225,7 +225,10 @@ def _field_path(loc: tuple[Any, ...] | list[Any]) -> str:
 def _validation_problem(exc: RequestValidationError) -> ServiceError:
     errors = list(exc.errors())
     for err in errors:
-        if err.get("type") == "json_invalid":
+        # The body itself (its location "body" or "body", offset); a JSON-valued form field
+        # (an upload's `keep_poses`) that does not parse is a field's 422 like any other.
+        named = any(isinstance(part, str) for part in tuple(err.get("loc", ()))[1:])
+        if err.get("type") == "json_invalid" and not named:
             reason = err.get("ctx", {}).get("error", "")
             return MalformedJSON(f"request body is not valid JSON: {reason}".rstrip(": "))
     listed = []

@@ -153,6 +153,8 @@ class MeshUpload:
     density_kg_m3: float | None = None
     friction: float | None = None
     units: str | None = None
+    keep_poses: tuple[tuple[float, float, float], ...] = ()
+    """Table normals of stable poses to keep however improbable."""
 
 
 @dataclass
@@ -277,6 +279,7 @@ class Onboarding:
                 density_kg_m3=u.density_kg_m3,
                 friction=u.friction,
                 units=u.units,
+                keep_poses=u.keep_poses,
             )
         except ProblemError as exc:
             if exc.status in (400, 404, 409, 413, 415, 422):

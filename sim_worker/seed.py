@@ -39,7 +39,7 @@ import re
 import sys
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TypeVar
@@ -634,6 +634,21 @@ def add_seed_arguments(parser: argparse.ArgumentParser, *, object_help: str) -> 
     parser.add_argument(
         "--units", choices=("m", "cm", "mm"), help="--mesh only: its length unit (default m)"
     )
+    parser.add_argument(
+        "--keep-pose", dest="keep_poses", action="append", default=[], type=_table_normal,
+        metavar="A,B,C",
+        help="--mesh only: keep the stable pose on this table normal (F_obj) however "
+        "improbable (repeatable)",
+    )
+
+
+def _table_normal(text: str) -> tuple[float, float, float]:
+    from grasp.meshes import parse_table_normal
+
+    try:
+        return parse_table_normal(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _csv_out(path: Path) -> Path:
@@ -652,7 +667,11 @@ def _csv_out(path: Path) -> Path:
 
 
 def mesh_object(
-    path: Path, density_kg_m3: float, friction: float, units: str | None
+    path: Path,
+    density_kg_m3: float,
+    friction: float,
+    units: str | None,
+    keep_poses: Sequence[tuple[float, float, float]] = (),
 ) -> ObjectModel:
     """A mesh file through the upload path (`grasp.meshes.prepare_object`); `MeshError`."""
     from grasp.meshes import MeshError, load_mesh_bytes, prepare_object
@@ -664,7 +683,12 @@ def mesh_object(
     name = _NAME_CHARACTERS.sub("_", path.stem.lower()).strip("_-") or "mesh"
     mesh = load_mesh_bytes(data, path.suffix)
     return prepare_object(
-        name, mesh, density_kg_m3=density_kg_m3, friction=friction, units_hint=units
+        name,
+        mesh,
+        density_kg_m3=density_kg_m3,
+        friction=friction,
+        units_hint=units,
+        keep_poses=keep_poses,
     )
 
 
@@ -692,7 +716,9 @@ def run_seed_command(args: argparse.Namespace) -> int:
     out = _csv_out(args.out)
     if args.mesh is not None:
         try:
-            obj = mesh_object(args.mesh, args.density, args.friction, args.units)
+            obj = mesh_object(
+                args.mesh, args.density, args.friction, args.units, args.keep_poses
+            )
         except MeshError as exc:
             raise CliError(f"{args.mesh}: {exc}") from None
     else:

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, Json, ValidationError
 from starlette.datastructures import UploadFile
 
 from db.models import ObjectSource
@@ -59,6 +59,16 @@ class UploadForm(BaseModel):
     """`grasp.meshes.UNIT_SCALES_M`; metres when absent."""
     format: Literal["stl", "obj", "ply"] | None = None
     """`grasp.meshes.MESH_FILE_TYPES`; from the file name when absent."""
+    keep_poses: Json[list[list[float]]] | None = Field(
+        None,
+        description=(
+            "JSON list of table normals [a, b, c] (F_obj, pointing from the table into the "
+            "part) of stable poses to keep however improbable, e.g. [[1, 0, 0]] for the side "
+            "a feeder presents the part on; each must be a pose the part rests in"
+        ),
+        examples=["[[1, 0, 0]]"],
+        max_length=16,
+    )
 
 
 def _upload_schema() -> dict[str, Any]:
@@ -142,6 +152,7 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
         material=upload.material,
         units=upload.units,
         max_faces=service_of(request).settings.max_mesh_faces,
+        keep_poses=upload.keep_poses or (),
     )
 
     def store() -> ObjectOut:

@@ -11,7 +11,13 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
-from grasp.meshes import MeshError, load_mesh_bytes, prepare_object
+from grasp.meshes import (
+    KeptPoseError,
+    MeshError,
+    load_mesh_bytes,
+    parse_table_normal,
+    prepare_object,
+)
 from grasp.objects import ObjectModel, load_asset, write_asset
 from grasp.plane import plane_from_pose, signed_distance
 
@@ -312,3 +318,62 @@ def test_a_mesh_with_more_triangles_than_the_cap_is_refused_before_any_work() ->
     with pytest.raises(MeshError, match=r"320 triangles, more than the 319.*decimate"):
         prepare(trimesh.creation.icosphere(subdivisions=2, radius=0.05), max_faces=319)
     assert len(prepare(box(), max_faces=12).stable_poses) == 6
+
+
+BAR_M = (0.12, 0.04, 0.02)
+"""A bar whose ends (0.04 x 0.02) are stable (9.5 deg to topple) but each below the 0.05
+floor: standing on end is a pose only when named."""
+
+
+def test_a_named_improbable_pose_is_kept_at_its_quasi_static_probability() -> None:
+    plain = prepare(box(BAR_M))
+    assert len(plain.stable_poses) == 4
+    assert all(abs(p.plane[0]) < 1e-9 for p in plain.stable_poses)
+
+    obj = prepare(box(BAR_M), keep_poses=[(2.0, 0.0, 0.0)])  # normalised like a table plane
+    assert len(obj.stable_poses) == 5
+    end = obj.stable_poses[-1]  # the least probable comes last
+    assert end.index == 4
+    assert end.plane == pytest.approx((1.0, 0.0, 0.0, BAR_M[0] / 2), abs=1e-6)
+    heights = signed_distance(end.plane, obj.vertices)
+    assert heights.min() == pytest.approx(0.0, abs=1e-6)
+    # The same share trimesh gives that face with no floor, renormalised over the kept poses.
+    transforms, raw = trimesh.poses.compute_stable_poses(box(BAR_M), threshold=0.0)
+    down = [t[:3, :3].T @ [0.0, 0.0, -1.0] for t in transforms]
+    kept = [p for p, d in zip(raw, down, strict=True) if d[0] > -0.99]  # not the other end
+    on_end = [p for p, d in zip(raw, down, strict=True) if d[0] < -0.99]
+    assert end.probability == pytest.approx(on_end[0] / sum(kept), rel=1e-6)
+    assert sum(p.probability for p in obj.stable_poses) == pytest.approx(1.0)
+    assert obj.properties["kept_stable_poses"] == [[1.0, 0.0, 0.0]]
+    assert obj.properties["stable_pose_support_tipping_deg"][-1] == pytest.approx(
+        np.degrees(np.arctan2(BAR_M[2] / 2, BAR_M[0] / 2)), abs=0.01
+    )
+
+
+def test_naming_a_pose_that_is_kept_anyway_changes_nothing() -> None:
+    plain = prepare(box(BAR_M))
+    named = prepare(box(BAR_M), keep_poses=[(0.0, 0.0, 1.0), (0.0, 0.05, 1.0)])
+    assert named.stable_poses == plain.stable_poses
+
+
+@pytest.mark.parametrize(
+    ("extents", "normal", "message"),
+    [
+        (BAR_M, (1.0, 1.0, 0.0), r"not rest with table normal \[0.707, 0.707, 0\].*45.0 deg"),
+        ((0.3, 0.02, 0.02), (1.0, 0.0, 0.0), r"topples with 3.8 deg of tilt"),
+        (BAR_M, (0.0, 0.0, 0.0), r"three finite numbers"),
+        (BAR_M, (float("nan"), 0.0, 1.0), r"three finite numbers"),
+    ],
+)
+def test_a_named_pose_the_part_cannot_rest_in_is_refused(
+    extents: tuple[float, float, float], normal: tuple[float, float, float], message: str
+) -> None:
+    with pytest.raises(KeptPoseError, match=r"keep_poses\[1\]: .*" + message):
+        prepare(box(extents), keep_poses=[(0.0, 0.0, 1.0), normal])
+
+
+@pytest.mark.parametrize("text", ["1,0", "1,0,0,0", "a,b,c", "0,0,0", "nan,0,1", ""])
+def test_a_command_line_table_normal_is_three_finite_numbers(text: str) -> None:
+    with pytest.raises(KeptPoseError, match="three comma-separated finite numbers"):
+        parse_table_normal(text)
+    assert parse_table_normal(" 1, 0 ,0") == (1.0, 0.0, 0.0)

@@ -142,6 +142,41 @@ def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
     assert named.json()["id"] == "cube-1" and named.json()["mesh_format"] == "obj"
 
 
+def test_an_upload_may_name_an_improbable_stable_pose_to_keep(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    # A 12 x 4 x 2 cm bar stands on end with 9.5 deg to topple but below the 0.05 floor.
+    api = make_client()
+    bar = box_stl((0.12, 0.04, 0.02))
+    plain = api.post("/objects", files={"mesh": ("bar.stl", bar)}, data={"name": "bar"})
+    assert plain.status_code == 201, plain.text
+    assert len(plain.json()["stable_poses"]) == 4
+    named = api.post(
+        "/objects",
+        files={"mesh": ("bar.stl", bar)},
+        data={"name": "bar on end", "keep_poses": "[[1, 0, 0]]"},
+    )
+    assert named.status_code == 201, named.text
+    poses = named.json()["stable_poses"]
+    assert len(poses) == 5
+    assert poses[4]["index"] == 4 and poses[4]["plane"] == pytest.approx([1, 0, 0, 0.06])
+    assert 0.0 < poses[4]["probability"] < 0.05
+
+    before = row_counts(engine)
+    for value, words in [
+        ("[[1, 1, 0]]", "does not rest with table normal [0.707, 0.707, 0]"),
+        ("[[0, 0, 0]]", "three finite numbers"),
+        ("[[1, 0]]", "three finite numbers"),
+        ("[[1, 0, 0]", ""),
+        ("1,0,0", ""),
+    ]:
+        response = api.post(
+            "/objects", files={"mesh": ("bar.stl", bar)}, data={"name": "x", "keep_poses": value}
+        )
+        assert words in assert_problem(response, 422, "keep_poses")["detail"], value
+    assert row_counts(engine) == before
+
+
 def test_bad_uploads_are_problems_and_store_nothing(
     make_client: Callable[..., TestClient], engine: Engine
 ) -> None:

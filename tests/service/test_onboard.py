@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from service.client import GraspClient
+from service.client import GraspClient, ProblemError
 from service.onboard import REPORT_KEYS, STAGES, MeshUpload, OnboardInputError, onboard
 from tests.faults.processes import ROOT, Command, wait_until
 
@@ -112,6 +112,28 @@ def test_a_mesh_without_stable_pose_is_refused_at_upload(
     done = _onboard_cli("--mesh", str(mesh), "--url", service_url, "--quiet")
     assert done.returncode == 2, done.stderr
     assert "upload of bottle.stl refused" in done.stderr
+    assert done.stderr.strip().count("\n") == 0
+
+
+def test_an_upload_keeps_the_poses_it_names(service_url: str, tmp_path: Path) -> None:
+    """A bar standing on end (below the 0.05 floor) is a pose when the client names it; a
+    pose the part cannot rest in is the service's 422 on the field, and a malformed
+    `--keep-pose` is the command's one-line usage error before any upload."""
+    import trimesh
+
+    bar = tmp_path / "bar.stl"
+    trimesh.creation.box(extents=(0.12, 0.04, 0.02)).export(bar)
+    with GraspClient(service_url) as client:
+        obj = client.upload_mesh(bar, "bar", keep_poses=[(-1, 0, 0)])
+        assert len(obj.stable_poses) == 5
+        assert obj.stable_poses[4].plane == pytest.approx([-1, 0, 0, 0.06])
+        with pytest.raises(ProblemError) as refused:
+            client.upload_mesh(bar, "tilted bar", keep_poses=[(1, 0, 1)])
+        assert refused.value.status == 422 and refused.value.field == "keep_poses"
+        assert "does not rest with table normal" in refused.value.detail
+        assert [o.id for o in client.objects().objects] == [obj.id]
+    done = _onboard_cli("--mesh", str(bar), "--url", service_url, "--keep-pose", "1,0", "--quiet")
+    assert done.returncode == 2 and "--keep-pose" in done.stderr, done.stderr
     assert done.stderr.strip().count("\n") == 0
 
 

@@ -153,6 +153,22 @@ def test_bad_arguments_exit_2_in_one_line(
     assert words in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_named_pose_the_mesh_cannot_rest_in_exits_2_before_seeding(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    stl = tmp_path / "bar.stl"
+    trimesh.creation.box(extents=(0.12, 0.04, 0.02)).export(stl)
+    out = tmp_path / "never.csv"
+    argv = ["seed", "--mesh", str(stl), "--count", "3", "--out", str(out)]
+    assert main([*argv, "--keep-pose", "1,1,0"]) == 2
+    err = capsys.readouterr().err
+    assert "keep_poses[0]: the part does not rest with table normal" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    with pytest.raises(SystemExit) as usage:
+        main([*argv, "--keep-pose", "up"])
+    assert usage.value.code == 2 and "--keep-pose" in capsys.readouterr().err
+
+
 def test_selection_balances_poses_and_clusters() -> None:
     """One kind of grasp (200 near-copies) and two rare kinds (10 each) in pose 0, a few in
     pose 1: the pick is split over both poses and the rare kinds are not crowded out."""
