@@ -463,8 +463,9 @@ class Outcome(Base):
 
 
 class Job(QueueColumns, Base):
-    """Training, seeding and evaluator-fitting work. At most one PENDING `train` job per
-    object: `db.queue.enqueue_job` hands back the waiting one instead of adding a second."""
+    """Training, seeding and evaluator-fitting work. At most one PENDING `train` job and
+    one PENDING or RUNNING `seed` job per object: `db.queue.enqueue_job` hands back that one
+    instead of adding a second."""
 
     __tablename__ = "jobs"
 
@@ -477,6 +478,13 @@ class Job(QueueColumns, Base):
             unique=True,
             sqlite_where=sa.text("kind = 'train' AND status = 'pending'"),
             postgresql_where=sa.text("kind = 'train' AND status = 'pending'"),
+        ),
+        sa.Index(  # two at once drew the same proposals and stored them twice
+            "uq_jobs_one_active_seed",
+            "object_id",
+            unique=True,
+            sqlite_where=sa.text("kind = 'seed' AND status IN ('pending', 'running')"),
+            postgresql_where=sa.text("kind = 'seed' AND status IN ('pending', 'running')"),
         ),
     )
 

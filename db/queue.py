@@ -206,7 +206,9 @@ def enqueue_job(
     now: datetime | None = None,
 ) -> Job:
     """Queue a job and return it; for `train`, return the object's pending train job when
-    there is one (at most one waits per object, so new primitives never pile up retrains).
+    there is one (at most one waits per object, so new primitives never pile up retrains);
+    for `seed`, the object's pending or running seeding job (two at once would seed the same
+    primitives).
 
     Raises `UnknownObjectError` for an unknown object.
     """
@@ -226,9 +228,10 @@ def enqueue_job(
         created_at=now,
         updated_at=now,
     )
-    # The partial unique index decides, not a read-then-insert (which two API replicas could
-    # both pass). A conflict-free INSERT that inserts nothing means a train job is pending;
-    # if that one is claimed before we read it, the loop inserts again.
+    # The partial unique indexes decide, not a read-then-insert (which two API replicas could
+    # both pass). A conflict-free INSERT that inserts nothing means such a job is waiting;
+    # if that one is claimed (a train job) or ends (a seed job) before we read it, the loop
+    # inserts again.
     for _ in range(5):
         job_id = new_uuid()
         stmt = (
@@ -240,7 +243,11 @@ def enqueue_job(
         inserted = session.execute(stmt).scalar_one_or_none()
         if inserted is not None:
             return _get(session, Job, inserted)
-        existing = pending_train_job(session, object_id)
+        existing = (
+            pending_train_job(session, object_id)
+            if kind == JobKind.TRAIN
+            else active_seed_job(session, object_id)
+        )
         if existing is not None:
             return existing
     raise RuntimeError(f"could not enqueue a {kind} job for {object_id!r}: conflicts persist")
@@ -250,6 +257,18 @@ def pending_train_job(session: Session, object_id: str) -> Job | None:
     return session.scalars(
         sa.select(Job)
         .where(Job.object_id == object_id, Job.kind == JobKind.TRAIN, Job.status == PENDING)
+        .execution_options(populate_existing=True)
+    ).one_or_none()
+
+
+def active_seed_job(session: Session, object_id: str) -> Job | None:
+    return session.scalars(
+        sa.select(Job)
+        .where(
+            Job.object_id == object_id,
+            Job.kind == JobKind.SEED,
+            Job.status.in_((PENDING, RUNNING)),
+        )
         .execution_options(populate_existing=True)
     ).one_or_none()
 

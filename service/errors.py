@@ -128,6 +128,14 @@ class ObjectExists(ServiceError):
     description = "An object with that id is already registered; pick another id."
 
 
+class SeedingInProgress(ServiceError):
+    status, slug, title = 409, "seeding-in-progress", "Seeding in progress"
+    description = (
+        "The object has a seeding job waiting or running (its `seeding_job`): follow it with "
+        "GET /jobs/{id} and ask again once it is done."
+    )
+
+
 class NoActiveModel(ServiceError):
     status, slug, title = 409, "no-active-model", "No active model"
     description = (

@@ -8,7 +8,12 @@ from db.models import JobKind
 from db.queue import enqueue_job
 from service import catalog
 from service.deps import DatabaseDep, JsonBody, ObjectIdPath, OperatorRole
-from service.errors import AUTH_PROBLEMS, JSON_BODY_PROBLEMS, problem_responses
+from service.errors import (
+    AUTH_PROBLEMS,
+    JSON_BODY_PROBLEMS,
+    SeedingInProgress,
+    problem_responses,
+)
 from service.schemas import SeedAccepted, SeedRequest
 
 router = APIRouter(tags=["primitives"])
@@ -19,7 +24,7 @@ router = APIRouter(tags=["primitives"])
     status_code=202,
     response_model=SeedAccepted,
     dependencies=[JsonBody],
-    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404),
+    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404, 409),
 )
 def seed_primitives(
     object_id: ObjectIdPath, body: SeedRequest, _: OperatorRole, db: DatabaseDep
@@ -28,4 +33,14 @@ def seed_primitives(
     with db.write() as session:
         catalog.get_object(session, object_id)
         job = enqueue_job(session, JobKind.SEED, object_id, {"count": body.count})
+        # One seeding job at a time per object (`enqueue_job` hands back the one waiting or
+        # running): the same request again is that job; another count must wait for it.
+        queued = (job.payload or {}).get("count")
+        if queued != body.count:
+            raise SeedingInProgress(
+                f"seeding job {job.id} of {object_id!r} is {job.status} (count {queued}); "
+                f"follow GET /jobs/{job.id} and ask for {body.count} once it is done",
+                field="count",
+                seeding_job=job.id,
+            )
         return SeedAccepted(seeding_job=job.id)

@@ -9,7 +9,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
 from typing import Any
@@ -459,3 +459,56 @@ def test_tokens_are_stored_hashed(session: Session) -> None:
     assert lookup_token(session, raw) is None
     assert not has_tokens(session)
     assert not revoke_token(session, token.id)
+
+
+@pytest.mark.parametrize(
+    "dialect", ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+)
+def test_the_seed_job_migration_keeps_each_objects_oldest_active_seeding_job(
+    dialect: str, migrated_templates: Any, tmp_path: Path
+) -> None:
+    """Before 0002 two seeding jobs of one object could wait or run at once (and seed the
+    same primitives); the migration keeps the oldest active one of each object, fails the
+    rest saying why, and leaves finished jobs and other kinds alone."""
+    with (
+        empty_postgres_database(migrated_templates)
+        if dialect == "postgres"
+        else nullcontext(f"sqlite:///{tmp_path / 'old.db'}")
+    ) as url:
+        upgrade(url, "0001_initial")
+        engine = make_engine(url)
+        try:
+            start = datetime(2026, 12, 1, tzinfo=UTC)
+            jobs = [  # (object, kind, status, minutes after start)
+                ("a", "seed", "running", 5), ("a", "seed", "pending", 1),
+                ("a", "seed", "pending", 9), ("a", "seed", "done", 0),
+                ("a", "train", "pending", 2), ("b", "seed", "pending", 3),
+            ]
+            ids = []
+            with Session(engine) as session, session.begin():
+                for object_id in ("a", "b"):
+                    add_box(session, object_id)
+                for object_id, kind, status, minutes in jobs:
+                    job = Job(kind=kind, object_id=object_id, status=status,
+                              created_at=start + timedelta(minutes=minutes),
+                              updated_at=start, run_after=start)
+                    session.add(job)
+                    session.flush()
+                    ids.append(job.id)
+            upgrade(url)
+            with Session(engine) as session, session.begin():
+                after = {j.id: (j.status, j.error) for j in session.scalars(sa.select(Job))}
+                kept = enqueue_job(session, "seed", "a", {"count": 10}).id
+            assert [after[i][0] for i in ids] == [
+                "failed", "pending", "failed", "done", "pending", "pending"
+            ]
+            assert "superseded: one seeding job at a time" in (after[ids[0]][1] or "")
+            assert after[ids[2]][1] == after[ids[0]][1] and after[ids[1]][1] is None
+            assert kept == ids[1]
+            with pytest.raises(IntegrityError), Session(engine) as session, session.begin():
+                session.add(Job(kind="seed", object_id="b", status="running",
+                                created_at=start, updated_at=start, run_after=start))
+            with engine.connect() as conn:
+                assert schema_differences(conn) == []
+        finally:
+            engine.dispose()

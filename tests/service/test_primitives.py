@@ -227,6 +227,31 @@ def test_seeding_queues_a_seed_job(api: TestClient, pulley_db: Engine) -> None:
     assert_problem(api.get("/jobs/not-a-job"), 404, "job_id")
 
 
+def test_one_seeding_job_at_a_time_per_object(api: TestClient, pulley_db: Engine) -> None:
+    """Sent three times, `seed` queued three jobs, and two pool workers claiming two of a new
+    object drew the same proposal seed and stored the same primitives twice. Now the same
+    request again is the same job, another count a 409 naming it, while it waits or runs."""
+    first = api.post("/objects/pulley/seed", json={"count": 40})
+    assert first.status_code == 202, first.text
+    job_id = first.json()["seeding_job"]
+    before = row_counts(pulley_db)
+    again = api.post("/objects/pulley/seed", json={"count": 40})
+    assert again.status_code == 202 and again.json()["seeding_job"] == job_id
+    other = assert_problem(api.post("/objects/pulley/seed", json={}), 409, "count")
+    assert other["type"].endswith("/seeding-in-progress") and other["seeding_job"] == job_id
+    assert f"seeding job {job_id} of 'pulley' is pending (count 40)" in other["detail"]
+    assert row_counts(pulley_db) == before
+    with session_factory(pulley_db).begin() as session:
+        (claimed,) = claim_jobs(session, "pool-1", kinds=["seed"])
+    assert claimed.id == job_id
+    running = assert_problem(api.post("/objects/pulley/seed", json={"count": 60}), 409)
+    assert "is running" in running["detail"]
+    with session_factory(pulley_db).begin() as session:
+        complete_job(session, job_id, "pool-1", {"primitives": 0})
+    after = api.post("/objects/pulley/seed", json={"count": 60})
+    assert after.status_code == 202 and after.json()["seeding_job"] != job_id
+
+
 def test_an_empty_json_body_is_a_400_on_every_json_route(
     api: TestClient, pulley_db: Engine
 ) -> None:
