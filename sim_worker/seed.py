@@ -546,6 +546,19 @@ def seed_primitives(
                 progress(sum(ran.values()), cfg.max_trials, sum(won.values()))
     finally:
         bar.close()
+    if not grasps and not sum(proposed.values()):
+        tallest = max(
+            float((obj.vertices @ p.plane_array()[:3] + p.plane_array()[3]).max())
+            for p in obj.stable_poses
+        )
+        why = (
+            f"it stands at most {1000 * tallest:.1f} mm above the table in its stable poses, "
+            f"and the fingers close on nothing lower than {1000 * cfg.min_height_m:g} mm "
+            "(too flat to pick from a table)"
+            if tallest <= cfg.min_height_m
+            else "no point of its surface can be approached from above the table"
+        )
+        raise SeedError(f"no candidate grasp for {obj.name}: {why}")
     if not grasps:
         raise SeedError(
             f"no successful grasp for {obj.name} in {sum(ran.values())} trials "

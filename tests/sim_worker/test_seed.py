@@ -169,6 +169,20 @@ def test_a_named_pose_the_mesh_cannot_rest_in_exits_2_before_seeding(
     assert usage.value.code == 2 and "--keep-pose" in capsys.readouterr().err
 
 
+def test_a_part_too_flat_to_pick_fails_saying_so_without_trials(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A 1 mm plate prepares (two poses), but no surface point is high enough to aim at: it
+    said 'no successful grasp in 0 trials (0 ... through the table, 0 ... inside)'."""
+    stl = tmp_path / "plate.stl"
+    trimesh.creation.box(extents=(0.1, 0.08, 0.001)).export(stl)
+    code = main(["seed", "--mesh", str(stl), "--count", "3", "--out", str(tmp_path / "p.csv")])
+    err = capsys.readouterr().err
+    assert code == 1, err
+    assert "no candidate grasp for plate: it stands at most 1.0 mm above the table" in err
+    assert "too flat to pick from a table" in err
+
+
 def test_selection_balances_poses_and_clusters() -> None:
     """One kind of grasp (200 near-copies) and two rare kinds (10 each) in pose 0, a few in
     pose 1: the pick is split over both poses and the rare kinds are not crowded out."""
