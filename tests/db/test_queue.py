@@ -270,11 +270,11 @@ def test_one_pending_train_job_per_object(session: Session) -> None:
     first = enqueue_job(session, "train", "test-box", {"reason": "primitives"})
     again = enqueue_job(session, "train", "test-box", {"reason": "more primitives"})
     elsewhere = enqueue_job(session, "train", "other-box")
-    seeding = [enqueue_job(session, "seed", "test-box") for _ in range(2)]
+    seeding = [enqueue_job(session, "seed", "test-box", {"count": n}) for n in (40, 50)]
     session.commit()
     assert again.id == first.id and again.payload == {"reason": "primitives"}
     assert elsewhere.id != first.id
-    assert seeding[0].id != seeding[1].id  # only train jobs coalesce
+    assert seeding[0].id == seeding[1].id and seeding[1].payload == {"count": 40}
 
     # The database enforces it even for code that bypasses enqueue_job.
     session.add(Job(kind="train", object_id="test-box", payload={}))
@@ -288,6 +288,18 @@ def test_one_pending_train_job_per_object(session: Session) -> None:
     assert running.id in (first.id, elsewhere.id)
     follow_up = enqueue_job(session, "train", running.object_id)
     assert follow_up.id != running.id
+
+    # A seed job coalesces while it waits AND while it runs (two running at once would
+    # seed the same primitives); finished, the next request queues another.
+    (seed,) = claim_jobs(session, "pool", kinds=["seed"], now=at(0))
+    session.commit()
+    assert enqueue_job(session, "seed", "test-box").id == seed.id
+    session.add(Job(kind="seed", object_id="test-box", payload={}))
+    with pytest.raises(IntegrityError):
+        session.flush()
+    session.rollback()
+    assert complete_job(session, seed.id, "pool", {}, now=at(1))
+    assert enqueue_job(session, "seed", "test-box").id != seed.id
     assert enqueue_job(session, "train", running.object_id).id == follow_up.id
 
 
