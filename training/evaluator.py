@@ -1197,6 +1197,18 @@ class DatabaseFit:
     result: EvaluatorResult
     bundled_trials: int = 0
     """Trials of the object's bundled files the fit learned from besides its outcomes."""
+    version: str = ""
+    """The evaluator version number its ONNX metadata names."""
+    object_name: str = ""
+    created_at: datetime | None = None
+
+    def as_version(self, version: int) -> DatabaseFit:
+        """The same fit exported again naming `version` (another evaluator version took the
+        number this one's metadata named while it was fitted)."""
+        created_at = self.created_at or datetime.now(UTC).replace(microsecond=0)
+        metadata = evaluator_metadata(self.result, self.object_name, str(version), created_at)
+        onnx = evaluator_onnx_bytes(self.result, metadata)
+        return replace(self, onnx=onnx, version=str(version))
 
 
 def active_uses_finger_clearance(onnx: bytes | str | Path) -> bool:
@@ -1283,6 +1295,9 @@ def fit_stored_outcomes(stored: StoredOutcomes, trials_dir: Path = TRIALS_DIR) -
         outcome_count=stored.outcome_count,
         result=result,
         bundled_trials=bundled,
+        version=stored.model_version,
+        object_name=obj.name,
+        created_at=created_at,
     )
 
 

@@ -1269,6 +1269,8 @@ class Trainer:
                 outcome_count=fitted.outcome_count,
                 training_job_id=job.id,
             )
+            if fitted.version and row.version != int(fitted.version):
+                raise _VersionTaken(row.version)  # rolls the transaction back
             queue.complete_job(
                 session,
                 job.id,
@@ -1290,7 +1292,14 @@ class Trainer:
             )
             return row.version
 
-        report.version = self._with_database("store evaluator version", store)
+        for _ in range(5):
+            try:
+                report.version = self._with_database("store evaluator version", store)
+                break
+            except _VersionTaken as taken:  # its metadata must name the version it is
+                fitted = fitted.as_version(taken.version)
+        else:
+            raise RuntimeError("evaluator version numbers kept being taken; stored none")
         report.activated, report.reasons = passed, reasons
 
     def _store(

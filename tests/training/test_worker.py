@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -498,6 +499,47 @@ def test_an_evaluator_refit_holds_no_transaction_open_while_it_fits(
     with db.sessions() as session:
         row = active_version(session, OBJECT_ID, ModelKind.EVALUATOR)
         assert row is not None and row.version == 1 and row.training_job_id == job_id
+    db.engine.dispose()
+
+
+def test_an_evaluator_refit_names_the_version_it_is_stored_as(
+    sqlite_database_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Another evaluator version stored while a refit fits takes the number the refit's ONNX
+    metadata named (read before the fit): the refit is stored as the next one and its
+    metadata says so, as the decoder's does."""
+    import training.worker as worker_module
+    from training.evaluator import register_evaluator
+
+    db = make_db(sqlite_database_url, primitives=0)
+    add_labelled_outcomes(db, 400)
+    with db.sessions.begin() as session:
+        job_id = enqueue_job(session, "fit_evaluator", OBJECT_ID).id
+    real_fit = worker_module.fit_stored_outcomes
+
+    def fit_while_another_is_stored(stored: Any) -> Any:
+        fitted = real_fit(stored)
+        with db.sessions.begin() as session:  # another trainer, meanwhile
+            register_evaluator(
+                session, OBJECT_ID, fitted.onnx, fitted.metrics, outcome_count=1
+            )
+        return fitted
+
+    monkeypatch.setattr(worker_module, "fit_stored_outcomes", fit_while_another_is_stored)
+    trainer = Trainer(TrainerSettings(database_url=sqlite_database_url))
+    try:
+        report = trainer.step()
+    finally:
+        trainer.engine.dispose()
+    assert report is not None and report.status == "done", report
+    job = db.job(job_id)
+    assert job.result is not None and job.result["evaluator_version"] == 2
+    with db.sessions() as session:
+        rows = {v.version: v for v in list_versions(session, OBJECT_ID, ModelKind.EVALUATOR)}
+        assert sorted(rows) == [1, 2] and rows[2].training_job_id == job_id
+        assert read_metadata(rows[1].onnx)["model_version"] == "1"  # the other one
+        assert read_metadata(rows[2].onnx)["model_version"] == "2"  # named "1" before
+        assert rows[2].sha256 == job.result["onnx_sha256"]
     db.engine.dispose()
 
 
