@@ -15,6 +15,8 @@ from __future__ import annotations
 import io
 import logging
 import math
+import re
+import struct
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -39,6 +41,32 @@ BarrettHand-sized gripper cannot hold anything smaller or larger."""
 
 UNIT_SCALES_M = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 """`units_hint` values and the factor that turns them into metres."""
+
+MIN_DENSITY_KG_M3 = 10.0
+"""Densities below this are refused as a slip (g/cm^3 or a missing factor, not kg/m^3): it is
+below any solid part a hand picks up. The lightest common rigid foam, expanded polystyrene,
+is at least 12 kg/m^3 in its lightest grade (ASTM C578 Type XI; Type I 15 kg/m^3, Owens
+Corning technical bulletin 'ASTM C578 Types and Physical Properties', 2011)."""
+
+MIN_FRICTION = 0.05
+"""Friction coefficients below this are refused as a slip. The coefficient is the part's
+against rubber-like finger pads (the demo objects': rubber on concrete, aluminium, PVC,
+0.5-0.7); even the slipperiest dry pair engineers quote, PTFE on steel, is about 0.04-0.1
+static (manufacturers' PTFE tables; Engineering ToolBox, 'Friction and Friction
+Coefficients'), and rubber on any part is well above that."""
+
+BINARY_STL_HEADER_BYTES = 84
+BINARY_STL_TRIANGLE_BYTES = 50
+"""A binary STL is an 80-byte header, a little-endian uint32 triangle count, then 50 bytes a
+triangle (normal, three corners, attribute word)."""
+
+HOLE_FILL_MAX_BEND_RAD = np.radians(5.0)
+HOLE_FILL_MAX_VOLUME_FRACTION = 1e-3
+"""A hole is filled only when it is flat: the triangles that close it may bend by at most
+this much from their mean normal, and the volume between them and a flat cap (what depends
+on how the hole is closed) may be at most this fraction of the part's. A missing triangle or
+the missing side of a box is flat; a hole round a corner is not, and trimesh's fan would cut
+the corner off (an 8 x 6 x 4 cm box: 160 cm^3 instead of 192, a wrong centre of mass)."""
 
 MAX_MESH_FACES = 20_000
 """Meshes with more triangles are refused before any work: preparing one grows faster than
@@ -100,7 +128,9 @@ def load_mesh_bytes(data: bytes, file_type: str) -> Any:
     """Read an STL, OBJ or PLY file's bytes into a `trimesh.Trimesh` (vertices not merged).
 
     Raises `MeshError` for an unknown type, an empty file, unreadable bytes or a file that
-    holds no triangles.
+    holds no triangles; where the bytes say why (a binary STL cut short of what its header
+    declares, an ASCII STL with no `endsolid`, a file of another supported format under this
+    type's name), the message says so.
     """
     import trimesh  # local: trimesh is a heavy import
 
@@ -114,13 +144,116 @@ def load_mesh_bytes(data: bytes, file_type: str) -> Any:
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type=kind, process=False, force="mesh")
     except Exception as exc:  # trimesh raises many types on bad bytes
-        raise MeshError(f"could not read the {kind.upper()} file: {exc}") from None
+        raise MeshError(
+            _unreadable_reason(data, kind) or f"could not read the {kind.upper()} file: {exc}"
+        ) from None
     if isinstance(loaded, trimesh.Scene):
         meshes = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
         loaded = trimesh.util.concatenate(meshes) if meshes else trimesh.Trimesh()
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise MeshError(f"the {kind.upper()} file holds no triangles")
+        raise MeshError(
+            _unreadable_reason(data, kind) or f"the {kind.upper()} file holds no triangles"
+        )
     return loaded
+
+
+def _unreadable_reason(data: bytes, kind: str) -> str | None:
+    """Why bytes trimesh could not read as `kind` fail, when the bytes tell; else `None`.
+    Asked only after a failed read, so a file that reads is never second-guessed."""
+    looks = _sniff_mesh_type(data)
+    if looks is not None and looks != kind:
+        article = "an" if looks in ("stl", "obj") else "a"  # "an S-T-L", "an O-B-J"
+        return (
+            f"this looks like {article} {looks.upper()} file, not {kind.upper()}; name it "
+            f"*.{looks} or send format={looks}"
+        )
+    if kind == "stl":
+        return _stl_problem(data)
+    return None
+
+
+def _text_head(data: bytes) -> str | None:
+    """The file's first 4 KiB as text, or `None` when they are binary (NUL or control
+    bytes, or not UTF-8; a character cut at the 4 KiB boundary is allowed)."""
+    head = data[:4096]
+    if re.search(rb"[\x00-\x08\x0e-\x1f\x7f]", head):
+        return None
+    try:
+        return head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if len(data) > len(head) and exc.start >= len(head) - 3:
+            return head[: exc.start].decode("utf-8")
+        return None
+
+
+def _binary_stl_count(data: bytes) -> int | None:
+    """The triangle count a binary STL's header declares, `None` if shorter than a header."""
+    if len(data) < BINARY_STL_HEADER_BYTES:
+        return None
+    return int(struct.unpack_from("<I", data, BINARY_STL_HEADER_BYTES - 4)[0])
+
+
+def _sniff_mesh_type(data: bytes) -> str | None:
+    """The supported format these bytes are plainly in, `None` when they do not say.
+
+    A binary STL by its size (84 + 50 n bytes for the n its header declares: it wins over
+    the header's text, which may well start with "solid"), PLY by its magic line, an ASCII
+    STL by `solid ... facet`, an OBJ by `v` and `f` lines."""
+    count = _binary_stl_count(data)
+    if count and len(data) == BINARY_STL_HEADER_BYTES + BINARY_STL_TRIANGLE_BYTES * count:
+        return "stl"
+    if re.match(rb"ply\r?\n", data):
+        return "ply"
+    text = _text_head(data)
+    if text is None:
+        return None
+    if re.match(r"\s*solid\b", text, re.IGNORECASE) and re.search(
+        r"\bfacet\b", text, re.IGNORECASE
+    ):
+        return "stl"
+    if re.search(r"^\s*v\s", text, re.MULTILINE) and re.search(rb"^\s*f\s", data, re.MULTILINE):
+        return "obj"
+    return None
+
+
+def _stl_problem(data: bytes) -> str | None:
+    """What is wrong with an STL trimesh read no triangles from, when the bytes say."""
+    text = _text_head(data)
+    if text is not None and re.match(r"\s*solid\b", text, re.IGNORECASE):
+        if re.search(rb"\bfacet\b", data, re.IGNORECASE) and not re.search(
+            rb"\bendsolid\b", data, re.IGNORECASE
+        ):
+            complete = len(re.findall(rb"\bendfacet\b", data, re.IGNORECASE))
+            return (
+                f"the ASCII STL file is truncated: it stops after {complete:,} complete "
+                "facets, with no closing 'endsolid' line; export or send it again"
+            )
+        return None
+    count = _binary_stl_count(data)
+    if count is None:
+        return (
+            f"the binary STL file is truncated: {len(data)} bytes, shorter than its "
+            f"{BINARY_STL_HEADER_BYTES}-byte header; export or send it again"
+        )
+    expected = BINARY_STL_HEADER_BYTES + BINARY_STL_TRIANGLE_BYTES * count
+    held = (len(data) - BINARY_STL_HEADER_BYTES) // BINARY_STL_TRIANGLE_BYTES
+    if count == 0 and len(data) == expected:
+        return (
+            "the binary STL file's header declares 0 triangles and it holds none: the export "
+            "is empty (was the part selected when it was exported?)"
+        )
+    if len(data) < expected:
+        return (
+            f"the binary STL file is truncated: the header declares {count:,} triangles, the "
+            f"file holds {held:,} ({len(data):,} of {expected:,} bytes); export or send it again"
+        )
+    if len(data) > expected:
+        return (
+            f"the binary STL file's size disagrees with its header: the header declares "
+            f"{count:,} triangles ({expected:,} bytes), the file holds {held:,} "
+            f"({len(data):,} bytes); export it again"
+        )
+    return None
 
 
 def prepare_object(
@@ -139,8 +272,11 @@ def prepare_object(
 ) -> ObjectModel:
     """Check, repair and measure `mesh` (a `trimesh.Trimesh` in `F_obj`) into an `ObjectModel`.
 
-    - `units_hint`: the mesh's length unit (`"m"`, `"cm"`, `"mm"`); `None` means metres, and a
-      mesh that is only plausible in millimetres is then rejected with that hint.
+    - `density_kg_m3` (at least `MIN_DENSITY_KG_M3`), `friction` (the part's coefficient
+      against the finger pads, at least `MIN_FRICTION`): smaller values are a `MeshError`.
+    - `units_hint`: the mesh's length unit (`"m"`, `"cm"`, `"mm"`); `None` means metres. A
+      mesh that does not fit the gripper is rejected naming the units in which it would
+      (millimetres or centimetres without a hint; with one, the hint dropped or changed).
     - `hulls`: exact convex collision pieces (vertex arrays in `F_obj`) for objects built from
       simple shapes; without them CoACD decomposes the mesh into at most `max_hulls` pieces.
     - `max_faces`: a mesh with more triangles is a `MeshError` before any work
@@ -173,8 +309,20 @@ def prepare_object(
         raise MeshError("object name is empty")
     if not (np.isfinite(density_kg_m3) and density_kg_m3 > 0.0):
         raise MeshError(f"density must be a positive number of kg/m^3, got {density_kg_m3}")
+    if density_kg_m3 < MIN_DENSITY_KG_M3:
+        raise MeshError(
+            f"density {density_kg_m3:g} kg/m^3 is below {MIN_DENSITY_KG_M3:g} kg/m^3, lighter "
+            "than any solid part (expanded polystyrene is 12-30); give it in kg/m^3 "
+            "(water is 1000)"
+        )
     if not (np.isfinite(friction) and friction > 0.0):
         raise MeshError(f"friction must be a positive coefficient, got {friction}")
+    if friction < MIN_FRICTION:
+        raise MeshError(
+            f"friction {friction:g} is below {MIN_FRICTION:g}, slipperier than PTFE on steel "
+            "(0.04-0.1); give the dry friction coefficient of rubber finger pads on the part's "
+            "surface (0.5 for most plastics and metals)"
+        )
     if max_hulls < 1:
         raise MeshError(f"max_hulls must be at least 1, got {max_hulls}")
 
@@ -312,20 +460,46 @@ def _unit_scale(units_hint: str | None) -> float:
 
 
 def _check_size(vertices: FloatArray, units_hint: str | None) -> None:
+    """`MeshError` unless the largest side of `vertices` (metres, `units_hint` applied) lies
+    in [`MIN_EXTENT_M`, `MAX_EXTENT_M`]; the message names the units that would fit."""
     largest = float(np.ptp(vertices, axis=0).max())
+    if MIN_EXTENT_M <= largest <= MAX_EXTENT_M:
+        return
     if largest > MAX_EXTENT_M:
-        hint = ""
-        if units_hint is None and MIN_EXTENT_M <= largest * 0.001 <= MAX_EXTENT_M:
-            hint = "; it looks like millimetres: scale it by 0.001 or give the units as mm"
-        raise MeshError(
-            f"mesh is {largest:.3g} m across, larger than the {MAX_EXTENT_M} m the gripper "
-            f"can hold{hint}"
-        )
-    if largest < MIN_EXTENT_M:
-        raise MeshError(
-            f"mesh is {largest:.3g} m across, smaller than the {MIN_EXTENT_M} m the gripper "
-            "can hold (is it in metres?)"
-        )
+        limit = f"larger than the {MAX_EXTENT_M} m the gripper can hold"
+    else:
+        limit = f"smaller than the {MIN_EXTENT_M} m the gripper can hold"
+    raw = largest / _unit_scale(units_hint)  # in the file's own numbers
+
+    def fits(unit: str) -> bool:
+        return MIN_EXTENT_M <= raw * UNIT_SCALES_M[unit] <= MAX_EXTENT_M
+
+    if units_hint is None:
+        guesses = [u for u in ("mm", "cm") if fits(u)]
+        hint = " (is it in metres?)" if largest < MIN_EXTENT_M else ""
+        if guesses:
+            names = {"mm": "millimetres", "cm": "centimetres"}
+            hint = (
+                f"; it looks like {' or '.join(names[u] for u in guesses)} "
+                f"({' or '.join(f'{raw * UNIT_SCALES_M[u]:.3g} m' for u in guesses)}): "
+                f"scale it by {' or '.join(f'{UNIT_SCALES_M[u]:g}' for u in guesses)} or give "
+                f"the units as {' or '.join(guesses)}"
+            )
+        raise MeshError(f"mesh is {largest:.3g} m across, {limit}{hint}")
+    given = units_hint.lower()
+    scaled = f"after scaling by units={given}" if given != "m" else "with units=m"
+    hints = []
+    for unit in UNIT_SCALES_M:
+        if unit == given or not fits(unit):
+            continue
+        across = raw * UNIT_SCALES_M[unit]
+        if unit == "m":
+            hints.append(f"without it {across:.3g} m, which fits: drop units={given}")
+        else:
+            hints.append(f"as {unit} it is {across:.3g} m, which fits: send units={unit}")
+    raise MeshError(
+        f"mesh is {largest:.3g} m across {scaled}, {limit}" + "".join(f"; {h}" for h in hints)
+    )
 
 
 def _open_edge_count(mesh: Any) -> int:
@@ -336,7 +510,8 @@ def _open_edge_count(mesh: Any) -> int:
 
 def _make_watertight(mesh: Any) -> list[str]:
     """Repair in place (merge vertices, drop degenerate and duplicate faces, fill holes, fix
-    winding and normals); return what was done. `MeshError` if still not watertight."""
+    winding and normals); return what was done. `MeshError` if still not watertight, or if
+    a filled hole was not flat (its fill would be a guess at the shape)."""
     import trimesh
 
     repairs: list[str] = []
@@ -351,9 +526,12 @@ def _make_watertight(mesh: Any) -> list[str]:
         repairs.append(f"removed {int((~keep).sum())} degenerate or duplicate faces")
         mesh.update_faces(keep)
         mesh.remove_unreferenced_vertices()
+    filled = np.empty((0, 3), dtype=np.int64)
     if not mesh.is_watertight:
         open_before = _open_edge_count(mesh)
+        faces_before = len(mesh.faces)
         trimesh.repair.fill_holes(mesh)
+        filled = np.sort(np.asarray(mesh.faces[faces_before:], dtype=np.int64), axis=1)
         if mesh.is_watertight:
             repairs.append(f"filled holes ({open_before} open edges)")
     if not mesh.is_watertight:
@@ -364,7 +542,65 @@ def _make_watertight(mesh: Any) -> list[str]:
     if not mesh.is_winding_consistent or mesh.volume <= 0.0:
         trimesh.repair.fix_normals(mesh)
         repairs.append("fixed face winding and normals")
+    if len(filled):  # measured once the winding is right: the patches' normals mean something
+        _check_fills_are_flat(mesh, filled)
     return repairs
+
+
+def _check_fills_are_flat(mesh: Any, filled: NDArray[np.int64]) -> None:
+    """`MeshError` naming the worst hole whose fill is not flat (`HOLE_FILL_MAX_BEND_RAD`,
+    `HOLE_FILL_MAX_VOLUME_FRACTION`): the patch's triangles are a guess at the shape there.
+    `filled`: the new triangles' vertex indices, each row sorted."""
+    from trimesh.graph import connected_components
+
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    is_new = np.zeros(len(faces), dtype=bool)
+    new_keys = {tuple(row) for row in filled.tolist()}
+    for i, row in enumerate(np.sort(faces, axis=1).tolist()):
+        is_new[i] = tuple(row) in new_keys
+    adjacency = np.asarray(mesh.face_adjacency, dtype=np.int64)
+    patches = connected_components(
+        adjacency[is_new[adjacency].all(axis=1)], nodes=np.flatnonzero(is_new), min_len=1
+    )
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)
+    areas = np.asarray(mesh.area_faces, dtype=np.float64)
+    volume = abs(float(mesh.volume))
+    bad: list[tuple[float, float, float, NDArray[np.int64]]] = []
+    for patch in patches:
+        patch = np.asarray(patch, dtype=np.int64)
+        mean = (normals[patch] * areas[patch, None]).sum(axis=0)
+        length = float(np.linalg.norm(mean))
+        if length == 0.0:  # a patch folded onto itself
+            bend, off_flat = np.pi, float("inf")
+        else:
+            mean /= length
+            bend = float(np.arccos(np.clip(normals[patch] @ mean, -1.0, 1.0)).max())
+            # Each triangle's prism down to the plane through the patch's corners, normal
+            # to its mean normal: base area times the mean height of its three corners.
+            corners = vertices[np.unique(faces[patch])]
+            heights = (vertices[faces[patch]] - corners.mean(axis=0)) @ mean
+            projected = areas[patch] * (normals[patch] @ mean)
+            off_flat = float(np.abs(projected * heights.mean(axis=1)).sum())
+        fraction = off_flat / volume if volume > 0.0 else float("inf")
+        if bend > HOLE_FILL_MAX_BEND_RAD or fraction > HOLE_FILL_MAX_VOLUME_FRACTION:
+            bad.append((fraction, bend, off_flat, patch))
+    if not bad:
+        return
+    bad.sort(key=lambda b: (-b[0], -b[1]))
+    fraction, bend, off_flat, patch = bad[0]
+    corners = vertices[np.unique(faces[patch])]
+    _, uses = np.unique(mesh.faces_unique_edges[patch], return_counts=True)
+    rim = int((uses == 1).sum())  # the hole's edges: those of one patch triangle only
+    more = f" (and {len(bad) - 1} more such holes)" if len(bad) > 1 else ""
+    raise MeshError(
+        f"mesh has a hole that is not flat{more}: {rim} open edges, "
+        f"{float(np.ptp(corners, axis=0).max()):.3g} m across, around "
+        f"{_fmt_vector(corners.mean(axis=0))} m; closing it with flat triangles would "
+        f"guess the shape there (they bend by {np.degrees(bend):.0f} deg, and the volume "
+        f"between them and a flat cap is {off_flat:.3g} m^3, {100 * fraction:.2g} % of the "
+        "part's); close it in a CAD tool"
+    )
 
 
 def _unique_face_mask(mesh: Any) -> NDArray[np.bool_]:

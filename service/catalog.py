@@ -226,6 +226,12 @@ def prepare_upload(
     return model, kind
 
 
+def require_free_id(session: Session, object_id: str) -> None:
+    """`ObjectExists` when `object_id` is taken."""
+    if session.get(ObjectRecord, object_id) is not None:
+        raise ObjectExists(f"object {object_id!r} exists already", field="id")
+
+
 def insert_object(
     session: Session,
     model: ObjectModel,
@@ -241,8 +247,7 @@ def insert_object(
         validate_object_id(object_id)
     except ValueError as exc:
         raise InvalidInput(str(exc), field="id") from None
-    if session.get(ObjectRecord, object_id) is not None:
-        raise ObjectExists(f"object {object_id!r} exists already", field="id")
+    require_free_id(session, object_id)
     row = ObjectRecord.from_model(
         model,
         object_id=object_id,

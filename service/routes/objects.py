@@ -12,6 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field, Json, ValidationError
 from starlette.datastructures import UploadFile
 
 from db.models import ObjectSource
+from grasp.meshes import MIN_DENSITY_KG_M3, MIN_FRICTION
 from service import catalog
 from service.deps import (
     DEFAULT_LIMIT,
@@ -52,8 +53,10 @@ class UploadForm(BaseModel):
     name: str = Field(min_length=1, max_length=200, pattern=r"\S")
     """Not blank: it is what operators and the viewer list the object by."""
     id: str | None = Field(None, pattern=OBJECT_ID_REGEX)
-    density_kg_m3: float | None = Field(None, gt=0.0, le=25_000.0)
-    friction: float | None = Field(None, gt=0.0, le=5.0)
+    density_kg_m3: float | None = Field(None, ge=MIN_DENSITY_KG_M3, le=25_000.0)
+    """`grasp.meshes.MIN_DENSITY_KG_M3` and up: below it a value is in the wrong units."""
+    friction: float | None = Field(None, ge=MIN_FRICTION, le=5.0)
+    """`grasp.meshes.MIN_FRICTION` and up: below it nothing is that slippery."""
     material: str | None = Field(None, max_length=200)
     units: Literal["m", "cm", "mm"] | None = None
     """`grasp.meshes.UNIT_SCALES_M`; metres when absent."""
@@ -141,6 +144,14 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
             raise invalid_body(exc) from None
         data = await mesh.read()
     object_id = catalog.new_object_id(upload.name, upload.id)
+
+    def check_id() -> None:
+        with db.read() as session:
+            catalog.require_free_id(session, object_id)
+
+    # Before the preparation, which can take half a minute; `insert_object` checks again for
+    # a request that takes the id meanwhile.
+    await run_in_threadpool(check_id)
     model, kind = await run_in_threadpool(
         catalog.prepare_upload,
         data,

@@ -3,6 +3,7 @@ mass properties and hulls."""
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -12,13 +13,15 @@ import trimesh
 from scipy.spatial import ConvexHull
 
 from grasp.meshes import (
+    MIN_DENSITY_KG_M3,
+    MIN_FRICTION,
     KeptPoseError,
     MeshError,
     load_mesh_bytes,
     parse_table_normal,
     prepare_object,
 )
-from grasp.objects import ObjectModel, load_asset, write_asset
+from grasp.objects import OBJECTS_DIR, ObjectModel, load_asset, write_asset
 from grasp.plane import plane_from_pose, signed_distance
 
 PLASTIC_KG_M3 = 1200.0
@@ -92,8 +95,69 @@ def test_corrupt_bytes_are_a_mesh_error(kind: str) -> None:
 
 def test_truncated_stl_is_a_mesh_error() -> None:
     data = file_bytes(box(), "stl")
-    with pytest.raises(MeshError):
+    with pytest.raises(MeshError, match="truncated: the header declares 12 triangles"):
         load_mesh_bytes(data[:150], "stl")
+    with pytest.raises(MeshError, match="truncated: 50 bytes, shorter than its 84-byte header"):
+        load_mesh_bytes(data[:50], "stl")
+
+
+def puck() -> trimesh.Trimesh:
+    """128 triangles: a binary STL of 84 + 50 x 128 = 6,484 bytes."""
+    return trimesh.creation.cylinder(radius=0.03, height=0.04, sections=32)
+
+
+def test_a_binary_stl_cut_short_says_how_much_of_it_came() -> None:
+    data = file_bytes(puck(), "stl")
+    assert len(data) == 6484
+    with pytest.raises(
+        MeshError,
+        match=r"truncated: the header declares 128 triangles, the file holds 120 "
+        r"\(6,084 of 6,484 bytes\)",
+    ):
+        load_mesh_bytes(data[:6084], "stl")
+    with pytest.raises(MeshError, match=r"disagrees with its header: .* 0 triangles"):
+        load_mesh_bytes(data[:80] + struct.pack("<I", 0) + data[84:], "stl")
+
+
+def test_a_binary_stl_whose_header_counts_no_triangles_is_an_empty_export() -> None:
+    with pytest.raises(MeshError, match="header declares 0 triangles .* the export is empty"):
+        load_mesh_bytes(b"binary STL".ljust(80, b"\0") + struct.pack("<I", 0), "stl")
+
+
+def test_an_ascii_stl_cut_short_is_truncated() -> None:
+    text = file_bytes(puck(), "stl_ascii")
+    with pytest.raises(
+        MeshError,
+        match=r"ASCII STL file is truncated: it stops after 8\d "
+        r"complete facets, with no closing 'endsolid'",
+    ):
+        load_mesh_bytes(text[: 2 * len(text) // 3], "stl")
+
+
+@pytest.mark.parametrize(
+    ("written", "named", "looks"),
+    [
+        ("ply", "stl", "a PLY file, not STL; name it \\*.ply or send format=ply"),
+        ("stl", "obj", "an STL file, not OBJ; name it \\*.stl or send format=stl"),
+        ("stl_ascii", "obj", "an STL file, not OBJ"),
+        ("obj", "stl", "an OBJ file, not STL; name it \\*.obj or send format=obj"),
+        ("stl", "ply", "an STL file, not PLY"),
+        ("obj", "ply", "an OBJ file, not PLY"),
+    ],
+)
+def test_a_file_of_another_format_is_named_for_what_it_looks_like(
+    written: str, named: str, looks: str
+) -> None:
+    with pytest.raises(MeshError, match="this looks like " + looks):
+        load_mesh_bytes(file_bytes(puck(), written), named)
+
+
+def test_a_binary_stl_whose_header_starts_with_solid_reads_as_binary() -> None:
+    data = file_bytes(puck(), "stl")
+    solid = b"solid part, exported as binary".ljust(80) + data[80:]
+    assert len(load_mesh_bytes(solid, "stl").faces) == 128
+    with pytest.raises(MeshError, match="binary STL file is truncated: the header declares 128"):
+        load_mesh_bytes(solid[:6084], "stl")
 
 
 # --------------------------------------------------------------------------- a good part
@@ -196,6 +260,43 @@ def test_a_missing_face_is_filled() -> None:
     assert obj.properties["volume_m3"] == pytest.approx(np.prod(BOX_M), rel=1e-6)
 
 
+def test_a_missing_side_of_a_box_is_filled_exactly() -> None:
+    mesh = box()
+    mesh.update_faces(mesh.face_normals[:, 0] < 0.5)  # both triangles of the +x side
+    obj = prepare(mesh)
+    assert "filled holes (4 open edges)" in obj.properties["repairs"]
+    assert obj.properties["volume_m3"] == pytest.approx(np.prod(BOX_M), rel=1e-6)
+
+
+def box_with_a_hole_round_a_corner_edge(extents: tuple[float, float, float]) -> trimesh.Trimesh:
+    """A box missing the triangle of its +x side and the one of its +y side that share the
+    vertical edge at +x, +y: a hole of 4 edges bent 90 degrees over that edge."""
+    mesh = box(extents)
+    corner = np.isclose(mesh.vertices[:, 0], extents[0] / 2) & np.isclose(
+        mesh.vertices[:, 1], extents[1] / 2
+    )
+    on_edge = corner[mesh.faces].sum(axis=1) == 2
+    drop = [
+        int(np.flatnonzero(on_edge & np.isclose(mesh.face_normals[:, axis], 1.0))[0])
+        for axis in (0, 1)
+    ]
+    mesh.update_faces(~np.isin(np.arange(len(mesh.faces)), drop))
+    return mesh
+
+
+def test_a_hole_that_is_not_flat_is_refused_not_filled_with_a_corner_cut_off() -> None:
+    # trimesh's fill closes it across the other diagonal: 160 cm^3 instead of 192, the
+    # centre of mass 4 mm off, 16 CoACD pieces for a box.
+    mesh = box_with_a_hole_round_a_corner_edge((0.08, 0.06, 0.04))
+    assert trimesh.Trimesh(mesh.vertices, mesh.faces).is_watertight is False
+    with pytest.raises(
+        MeshError,
+        match=r"hole that is not flat: 4 open edges, 0.08 m across, around \[0.02, 0.015, 0\] m"
+        r".* bend by \d+ deg.*close it in a CAD tool",
+    ):
+        prepare(mesh)
+
+
 def test_inside_out_winding_is_fixed() -> None:
     mesh = box()
     mesh.faces = np.fliplr(mesh.faces)
@@ -247,6 +348,47 @@ def test_a_millimetre_mesh_gets_a_hint_and_prepares_with_the_units_given() -> No
     assert np.allclose(obj.extents_m, BOX_M)
 
 
+def test_a_centimetre_mesh_gets_a_hint_and_prepares_with_the_units_given() -> None:
+    in_cm = box((8.0, 6.0, 4.0))
+    with pytest.raises(
+        MeshError, match=r"8 m across, .*; it looks like centimetres \(0.08 m\): .* units as cm"
+    ):
+        prepare(in_cm)
+    assert np.allclose(prepare(in_cm, units_hint="cm").extents_m, (0.08, 0.06, 0.04))
+
+
+def test_a_mesh_that_fits_as_millimetres_or_centimetres_names_both() -> None:
+    with pytest.raises(
+        MeshError, match=r"looks like millimetres or centimetres \(0.02 m or 0.2 m\)"
+    ):
+        prepare(box((20.0, 15.0, 10.0)))
+
+
+@pytest.mark.parametrize(
+    ("extents", "units", "message"),
+    [
+        (
+            BOX_M,
+            "mm",
+            r"0.0001 m across after scaling by units=mm, smaller than the 0.01 m .*; "
+            r"without it 0.1 m, which fits: drop units=mm",
+        ),
+        (
+            (8.0, 6.0, 4.0),
+            "mm",
+            r"0.008 m across after scaling by units=mm.*; as cm it is "
+            r"0.08 m, which fits: send units=cm",
+        ),
+        ((100.0, 60.0, 40.0), "m", r"100 m across with units=m, larger .*send units=mm"),
+    ],
+)
+def test_a_wrong_unit_hint_is_named_with_the_one_that_fits(
+    extents: tuple[float, float, float], units: str, message: str
+) -> None:
+    with pytest.raises(MeshError, match=message):
+        prepare(box(extents), units_hint=units)
+
+
 def test_a_flat_mesh_is_refused_as_degenerate() -> None:
     with pytest.raises(MeshError, match="no volume"):
         prepare(box((0.1, 0.1, 1e-7)))
@@ -270,11 +412,26 @@ def test_separate_shells_are_refused() -> None:
         ({"density_kg_m3": float("nan")}, "density"),
         ({"friction": -0.1}, "friction"),
         ({"units_hint": "inch"}, "unknown units"),
+        ({"density_kg_m3": 0.001}, "density 0.001 kg/m\\^3 is below 10 kg/m\\^3"),
+        ({"density_kg_m3": 9.9}, "density 9.9 kg/m\\^3 is below 10"),
+        ({"friction": 1e-9}, "friction 1e-09 is below 0.05"),
+        ({"friction": 0.049}, "friction 0.049 is below 0.05"),
     ],
 )
 def test_bad_physical_arguments_are_refused(kwargs: dict[str, Any], message: str) -> None:
     with pytest.raises(MeshError, match=message):
         prepare(box(), **kwargs)
+
+
+def test_density_and_friction_at_their_floors_are_accepted() -> None:
+    obj = prepare(box(), density_kg_m3=MIN_DENSITY_KG_M3, friction=MIN_FRICTION)
+    assert obj.mass_kg == pytest.approx(MIN_DENSITY_KG_M3 * np.prod(BOX_M), rel=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(p.parent.name for p in OBJECTS_DIR.glob("*/object.json")))
+def test_the_bundled_objects_are_above_the_floors(name: str) -> None:
+    obj = load_asset(name)
+    assert obj.density_kg_m3 >= MIN_DENSITY_KG_M3 and obj.friction >= MIN_FRICTION
 
 
 def hemisphere() -> trimesh.Trimesh:

@@ -9,6 +9,7 @@ import struct
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -225,6 +226,77 @@ def test_bad_uploads_are_problems_and_store_nothing(
     body = assert_problem(oversized, 413)
     assert body["max_bytes"] == 64 * 1024
     assert row_counts(engine) == before
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "words"),
+    [
+        ("density_kg_m3", "0.001", "greater than or equal to 10"),
+        ("density_kg_m3", "9.99", "greater than or equal to 10"),
+        ("friction", "1e-9", "greater than or equal to 0.05"),
+        ("friction", "0.04", "greater than or equal to 0.05"),
+    ],
+)
+def test_density_and_friction_below_the_physical_floors_are_refused_by_name(
+    make_client: Callable[..., TestClient], engine: Engine, field: str, value: str, words: str
+) -> None:
+    api = make_client()
+    before = row_counts(engine)
+    response = api.post(
+        "/objects", files={"mesh": ("a.stl", box_stl())}, data={"name": "light", field: value}
+    )
+    assert words in assert_problem(response, 422, field)["detail"]
+    assert row_counts(engine) == before
+
+
+def test_an_upload_says_why_its_bytes_could_not_be_read(
+    make_client: Callable[..., TestClient],
+) -> None:
+    api = make_client()
+    ply = trimesh.creation.box(extents=(0.05,) * 3).export(file_type="ply")
+    misnamed = api.post("/objects", files={"mesh": ("part.stl", ply)}, data={"name": "x"})
+    assert "looks like a PLY file, not STL; name it *.ply or send format=ply" in (
+        assert_problem(misnamed, 422, "mesh")["detail"]
+    )
+    cut = api.post("/objects", files={"mesh": ("part.stl", box_stl()[:584])}, data={"name": "x"})
+    assert "truncated: the header declares 12 triangles, the file holds 10" in (
+        assert_problem(cut, 422, "mesh")["detail"]
+    )
+
+
+def test_a_taken_id_is_a_409_before_the_mesh_is_prepared(
+    make_client: Callable[..., TestClient], engine: Engine, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service import catalog
+
+    api = make_client()
+    assert api.post("/objects", json={"asset": "pulley"}).status_code == 201
+    prepared: list[str] = []
+    real = catalog.prepare_upload
+
+    def counting(*args: Any, **kwargs: Any) -> Any:
+        prepared.append(str(kwargs.get("name")))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(catalog, "prepare_upload", counting)
+    before = row_counts(engine)
+    # A mesh too broken to prepare (it would be a 422 on `mesh`) still gets the 409 on `id`.
+    broken = api.post(
+        "/objects",
+        files={"mesh": ("part.stl", b"solid x\n not really facets\n")},
+        data={"name": "Pulley again", "id": "pulley"},
+    )
+    assert "'pulley' exists already" in assert_problem(broken, 409, "id")["detail"]
+    fine = api.post(
+        "/objects", files={"mesh": ("a.stl", box_stl())}, data={"name": "x", "id": "pulley"}
+    )
+    assert_problem(fine, 409, "id")
+    assert prepared == [] and row_counts(engine) == before
+    free = api.post(
+        "/objects", files={"mesh": ("a.stl", box_stl())}, data={"name": "x", "id": "pulley-2"}
+    )
+    assert free.status_code == 201, free.text
+    assert prepared == ["pulley-2"]
 
 
 def test_an_oversized_body_without_content_length_is_cut_off(
