@@ -15,6 +15,13 @@ class UnknownModelVersionError(LookupError):
     """No model version of that object, kind and number."""
 
 
+PRIMITIVES_UP_TO_METRIC = "primitives_up_to_id"
+"""Metric of a decoder version: the id of the newest of its object's primitives it was
+trained on (ids only grow). The trainer never lets a version trained on older primitives
+replace it, and the service anchors its draws on exactly those primitives, so that a seed
+gives the same grasps from a version whatever was posted since."""
+
+
 def add_model_version(
     session: Session,
     object_id: str,

@@ -29,8 +29,8 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
-from db.model_versions import add_model_version
-from db.models import JobKind, ModelKind, ObjectRecord, PrimitiveSource
+from db.model_versions import PRIMITIVES_UP_TO_METRIC, add_model_version
+from db.models import JobKind, ModelKind, ObjectRecord, Primitive, PrimitiveSource
 from db.queue import enqueue_job
 from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from service import catalog
@@ -180,18 +180,24 @@ def bootstrap_demo(
         for name, demo in demos.items():
             catalog.register_asset(session, demo.model, object_id=name)
             report.objects.append(name)
+            trained_on: dict[str, int] = {}
             if demo.primitives is not None:
                 added = catalog.add_primitives(
                     session, name, demo.primitives, source=PrimitiveSource.EXPERT,
                     queue_training=False,
                 )
                 report.primitives[name] = added.stored
+                newest = session.scalar(
+                    sa.select(sa.func.max(Primitive.id)).where(Primitive.object_id == name)
+                )
+                if newest is not None:  # the bundled decoder learned from these
+                    trained_on[PRIMITIVES_UP_TO_METRIC] = int(newest)
             if demo.onnx is not None:
                 row = add_model_version(
                     session,
                     name,
                     demo.onnx,
-                    metrics=_metrics(demo.onnx_metadata),
+                    metrics={**_metrics(demo.onnx_metadata), **trained_on},
                     notes=f"bundled models_onnx/{name}.onnx (training version "
                     f"{demo.onnx_metadata.get('model_version', 'unknown')})",
                     primitives_sha256=demo.onnx_metadata.get("primitives_sha256"),

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
+from db.model_versions import PRIMITIVES_UP_TO_METRIC
 from db.models import ModelKind, ModelVersion, ObjectRecord, Primitive, utcnow
 from service import pipeline
 from service.anchors import latent_anchors
@@ -474,20 +475,30 @@ class ModelRegistry:
 
     def _load(self, row: ActiveRow) -> LoadedModel:
         with self._read() as session:
-            onnx = session.scalar(
-                sa.select(ModelVersion.onnx).where(
+            stored = session.execute(
+                sa.select(ModelVersion.onnx, ModelVersion.metrics).where(
                     ModelVersion.object_id == row.object_id,
                     ModelVersion.kind == row.kind,
                     ModelVersion.version == row.version,
                 )
-            )
+            ).one_or_none()
+            onnx, metrics = (None, None) if stored is None else stored
             metadata = session.scalar(
                 sa.select(ObjectRecord.metadata_json).where(ObjectRecord.id == row.object_id)
+            )
+            # The primitives the version trained on, when it says (a seed then gives the
+            # same grasps from it whatever was posted since, on every replica and restart);
+            # all of them for a version that does not.
+            up_to = (metrics or {}).get(PRIMITIVES_UP_TO_METRIC)
+            trained_on = (
+                [Primitive.id <= up_to]
+                if isinstance(up_to, int) and not isinstance(up_to, bool)
+                else []
             )
             primitives = (
                 session.scalars(
                     sa.select(Primitive)
-                    .where(Primitive.object_id == row.object_id)
+                    .where(Primitive.object_id == row.object_id, *trained_on)
                     .order_by(Primitive.id)
                 ).all()
                 if row.kind == ModelKind.DECODER.value
@@ -499,7 +510,7 @@ class ModelRegistry:
             poses = [p.stable_pose for p in primitives]
         if onnx is None or metadata is None:
             raise ModelLoadError("the version or its object vanished while loading")
-        # A decoder's anchors are the object's primitives (`service.anchors`).
+        # A decoder's anchors are the primitives it trained on (`service.anchors`).
         extra = {"primitives": (rows, poses)} if row.kind == ModelKind.DECODER.value else {}
         return LOADERS[row.kind](
             onnx,

@@ -81,7 +81,12 @@ from db.engine import (
     redact,
     session_factory,
 )
-from db.model_versions import activate, active_version, add_model_version
+from db.model_versions import (
+    PRIMITIVES_UP_TO_METRIC,
+    activate,
+    active_version,
+    add_model_version,
+)
 from db.models import Job, JobKind, ModelKind, ModelVersion, ObjectRecord, Primitive
 from grasp.objects import ObjectModel
 from grasp.plane import closest_plane, planes_close
@@ -363,7 +368,7 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
     )
 
 
-PRIMITIVES_UP_TO = "primitives_up_to_id"
+PRIMITIVES_UP_TO = PRIMITIVES_UP_TO_METRIC
 """Metric of a decoder version: the id of the newest primitive it was trained on."""
 
 

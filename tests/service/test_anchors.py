@@ -151,6 +151,46 @@ def test_the_registry_anchors_a_served_decoder_on_the_objects_stored_primitives(
     engine.dispose()
 
 
+def test_a_seed_gives_the_same_grasps_from_a_version_whatever_was_posted_since(
+    sqlite_database_url: str, tmp_path: Path
+) -> None:
+    """The anchors were the object's primitives at load time: after new primitives (their
+    training not yet run) a restarted service, or a replica started later, served other
+    grasps for the same seed, model version and evaluator version. They are the primitives
+    the version trained on (`primitives_up_to_id`, recorded for the bundled decoder too)."""
+    from db.engine import make_engine
+    from service.bootstrap import bootstrap_demo
+    from tests.service.factories import started_clients
+
+    engine = make_engine(sqlite_database_url)
+    primitives_dir, models_dir = tmp_path / "primitives", tmp_path / "models"
+    primitives_dir.mkdir()
+    models_dir.mkdir()
+    shutil.copy(MODELS_DIR.parent / PRIMITIVES, primitives_dir / "pulley.csv")
+    for name in ("pulley.onnx", "pulley.evaluator.onnx"):  # ranked: drawn around anchors
+        shutil.copy(MODELS_DIR / name, models_dir / name)
+    bootstrap_demo(engine, primitives_dir=primitives_dir, models_dir=models_dir)
+    request = {"stable_pose": 0, "n": 16, "seed": 7}
+    clients = started_clients(sqlite_database_url)
+    make = next(clients)
+    before = make().post("/objects/pulley/grasps", json=request).json()
+    # New primitives the decoder reproduces (its own grasps of another seed), so each is
+    # an anchor of the next load.
+    other = make().post("/objects/pulley/grasps", json={**request, "seed": 8}).json()
+    new = [
+        {k: g[k] for k in ("position", "quaternion", "spread")} | {"stable_pose": 0}
+        for g in other["grasps"][:8]
+    ]
+    posted = make().post("/objects/pulley/primitives", json={"primitives": new})
+    assert posted.status_code == 202 and posted.json()["stored"] == len(new), posted.text
+    restarted = make().post("/objects/pulley/grasps", json=request).json()  # a new process
+    assert restarted["model_version"] == before["model_version"] == 1
+    assert restarted["evaluator_version"] == before["evaluator_version"] == 1
+    assert restarted["grasps"] == before["grasps"]
+    next(clients, None)
+    engine.dispose()
+
+
 def test_the_settings_reach_the_sampler(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     from service.app import create_app
     from service.settings import Settings

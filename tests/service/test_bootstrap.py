@@ -67,7 +67,13 @@ def test_bootstrap_registers_objects_primitives_and_decoders(
     with session_factory(engine, read_only=True)() as session:
         model = active_version(session, "pulley")
         assert model is not None and model.version == 1
-        assert model.metrics == json.loads(onnx_metadata(decoders[0])["metrics"])
+        newest = session.scalar(
+            sa.select(sa.func.max(Primitive.id)).where(Primitive.object_id == "pulley")
+        )
+        assert model.metrics == {
+            **json.loads(onnx_metadata(decoders[0])["metrics"]),
+            "primitives_up_to_id": newest,  # what it trained on: its anchors' primitives
+        }
         assert "bundled models_onnx/pulley.onnx" in model.notes
         sources = set(session.scalars(sa.select(Primitive.source).distinct()))
         assert sources == {"expert"}
