@@ -14,12 +14,19 @@ token closes it within `HGG_MODEL_REFRESH_S` without a restart.
 from __future__ import annotations
 
 import logging
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
 
-from sqlalchemy.engine import Engine
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session
 
-from db.engine import session_factory
+from db.engine import SQLITE_BUSY_TIMEOUT_S, is_sqlite, session_factory
 from db.models import Role, utcnow
 from db.tokens import LAST_USED_RESOLUTION_S, has_tokens, lookup_token
 from service.errors import Forbidden, NotAuthenticated
@@ -27,6 +34,12 @@ from service.errors import Forbidden, NotAuthenticated
 log = logging.getLogger(__name__)
 
 ROLE_RANK = {Role.CELL.value: 0, Role.OPERATOR.value: 1, Role.ADMIN.value: 2}
+
+TOUCH_LOCK_WAIT_S = 0.25
+"""How long the `last_used_at` bookkeeping write waits for the write lock (SQLite's database
+lock, a Postgres row lock) before it is given up. It rides on a request that may write nothing
+(sampling): with the engine's busy timeout (30 s) a writer holding the lock held that request
+30 s and then failed it with a 503."""
 
 
 class StartupRefused(RuntimeError):
@@ -76,10 +89,15 @@ class AuthState:
     """Whether the service is open, kept current by `refresh` (called periodically)."""
 
     def __init__(self, engine: Engine, *, loopback: bool, open_mode: bool) -> None:
+        self._engine = engine
         self._read = session_factory(engine, read_only=True)
-        self._write = session_factory(engine)
         self.loopback = loopback
         self.open_mode = open_mode and loopback
+        # Monotonic time of each token's last `last_used_at` write attempt in this process:
+        # one attempt per token per `LAST_USED_RESOLUTION_S`, so concurrent requests do not
+        # all queue for the lock, and a failed attempt is not repeated on every request.
+        self._touched: dict[int, float] = {}
+        self._touched_lock = threading.Lock()
 
     def refresh(self) -> None:
         with self._read() as session:
@@ -93,7 +111,9 @@ class AuthState:
         self.open_mode = now_open
 
     def authenticate(self, authorization: str | None) -> Principal:
-        """The caller of a request with this `Authorization` header (blocking: one query)."""
+        """The caller of a request with this `Authorization` header (blocking: one query, and
+        at most once a minute per token a bookkeeping write that waits `TOUCH_LOCK_WAIT_S`
+        at most)."""
         if authorization is None or not authorization.strip():
             if self.open_mode:
                 return OPEN_PRINCIPAL
@@ -116,10 +136,8 @@ class AuthState:
                 or utcnow() - token.last_used_at > timedelta(seconds=LAST_USED_RESOLUTION_S)
             )
             principal = None if token is None else Principal(token.name, token.role, token.id)
-        if stale:
-            # A write at most once a minute per token: on SQLite every write takes the lock.
-            with self._write.begin() as session:
-                lookup_token(session, raw.strip(), touch=True)
+        if stale and principal is not None and self._touch_due(principal.token_id):
+            self._touch(raw.strip(), principal)
         if principal is None:
             raise NotAuthenticated(
                 "unknown or revoked token",
@@ -127,6 +145,65 @@ class AuthState:
                 headers={"WWW-Authenticate": 'Bearer error="invalid_token"'},
             )
         return principal
+
+
+    def _touch_due(self, token_id: int | None) -> bool:
+        if token_id is None:
+            return False
+        now = time.monotonic()
+        with self._touched_lock:
+            last = self._touched.get(token_id)
+            if last is not None and now - last < LAST_USED_RESOLUTION_S:
+                return False
+            self._touched[token_id] = now
+            return True
+
+    def _touch(self, raw: str, principal: Principal) -> None:
+        """Record the token's use (`last_used_at`), best effort: a write that cannot take the
+        lock within `TOUCH_LOCK_WAIT_S` is logged and skipped, never the request's failure."""
+        try:
+            with self._engine.connect() as conn, _lock_wait(conn, TOUCH_LOCK_WAIT_S):
+                with Session(bind=conn) as session, session.begin():
+                    if not is_sqlite(conn):
+                        wait_ms = int(TOUCH_LOCK_WAIT_S * 1000)
+                        session.execute(sa.text(f"SET LOCAL lock_timeout = '{wait_ms}ms'"))
+                    lookup_token(session, raw, touch=True)
+        except SQLAlchemyError as exc:
+            reason = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
+            log.warning(
+                "token %r: last_used_at not recorded (the database did not take the write "
+                "within %.2f s): %s",
+                principal.name,
+                TOUCH_LOCK_WAIT_S,
+                reason,
+                extra={"token_id": principal.token_id},
+            )
+
+
+@contextmanager
+def _lock_wait(conn: Connection, wait_s: float) -> Iterator[None]:
+    """On SQLite, this connection's busy timeout is `wait_s` inside the block (and the pool's
+    again after it). Elsewhere nothing: Postgres takes `SET LOCAL lock_timeout`."""
+    if not is_sqlite(conn):
+        yield
+        return
+    dbapi = conn.connection.dbapi_connection
+    assert dbapi is not None
+    cursor = dbapi.cursor()
+    try:
+        cursor.execute("PRAGMA busy_timeout")
+        (previous_ms,) = cursor.fetchone() or (int(SQLITE_BUSY_TIMEOUT_S * 1000),)
+        cursor.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
+        try:
+            yield
+        finally:
+            try:
+                cursor.execute(f"PRAGMA busy_timeout = {int(previous_ms)}")
+            except Exception:
+                conn.invalidate()  # never hand the short timeout back to the pool
+                raise
+    finally:
+        cursor.close()
 
 
 def require(principal: Principal, role: str, action: str) -> Principal:

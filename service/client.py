@@ -6,14 +6,17 @@
         queued = client.validate("pulley", stable_pose=0, n=4)
         records = client.wait([g.id for g in queued.grasps if g.id], timeout_s=120)
 
-Every call has a timeout. Connection failures (refused, reset before the request was sent,
-connect timeouts) are retried with exponential backoff; requests that change nothing are
-also retried on read timeouts, dropped connections and 503. An error response raises
-`ProblemError` carrying the problem+json document; giving up on the connection, or losing
-it during a request that changes something (which is then not retried: it may or may not
-have been applied), raises `ServiceUnreachable`; a success whose body is not the API's
-document raises `BadResponse`. Ids are escaped into the paths (an object id `../healthz`
-is an unknown object, not another route).
+Every call has a timeout, by default longer than the service may take before it answers a
+clean 503 itself (`DEFAULT_TIMEOUT_S`). Connection failures (refused, reset before the
+request was sent, connect timeouts) are retried with exponential backoff; requests that change
+nothing are also retried on read timeouts, dropped connections and 502, 503 and 504 (after
+the answer's `Retry-After`, capped at `MAX_RETRY_AFTER_S`). `wait` and `wait_job` ride out a
+restart or an outage (those failures, however long) until their own deadline, keeping what
+they collected. An error response raises `ProblemError` carrying the problem+json document;
+giving up on the connection, or losing it during a request that changes something (which is
+then not retried: it may or may not have been applied), raises `ServiceUnreachable`; a
+success whose body is not the API's document raises `BadResponse`. Ids are escaped into the
+paths (an object id `../healthz` is an unknown object, not another route).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import json
 import math
 import time
 from collections.abc import Iterable, Mapping, Sequence
+from email.utils import parsedate_to_datetime
 from pathlib import Path
 from types import TracebackType
 from typing import Any, TypeVar
@@ -30,6 +34,8 @@ from urllib.parse import quote, urlsplit
 import httpx
 from pydantic import BaseModel, ValidationError
 
+# Only the constant: `db.engine` imports SQLAlchemy, nothing of torch, mujoco or trimesh.
+from db.engine import SQLITE_BUSY_TIMEOUT_S
 from service.schemas import (
     GraspRecord,
     GraspRecordList,
@@ -50,18 +56,36 @@ from service.schemas import (
 T = TypeVar("T", bound=BaseModel)
 
 DEFAULT_URL = "http://127.0.0.1:8000"
-DEFAULT_TIMEOUT_S = 10.0
+DEFAULT_TIMEOUT_S = SQLITE_BUSY_TIMEOUT_S + 15.0
+"""Longer than the service may hold a request before its own 503: a write waits up to the
+SQLite busy timeout for the lock (30 s; the service's `HGG_SQLITE_BUSY_TIMEOUT_S`, raise this
+with it), then rolls back and answers 503, safe to retry. A client that gave up sooner would
+see an ambiguous timeout ("may or may not have applied") on a validation the service then
+writes; 15 s more covers the rest of the request (authentication's bookkeeping write waits
+0.25 s at most, sampling takes milliseconds to a second)."""
 UPLOAD_TIMEOUT_S = 120.0
 """Uploads run the mesh preparation (repair, stable poses, convex decomposition) in-line."""
 
 TERMINAL_STATES = ("done", "failed")
 
+RETRY_STATUSES = frozenset({502, 503, 504})
+"""Answers of a proxy or a service that is restarting or cannot reach its database: a request
+that changes nothing is sent again."""
+MAX_RETRY_AFTER_S = 10.0
+"""A `Retry-After` longer than this is waited this long (then asked again)."""
+MIN_ATTEMPT_TIMEOUT_S = 0.1
+"""The shortest timeout of a request made close to a deadline (`wait`)."""
+
 
 class ProblemError(Exception):
     """The service answered with an error; `problem` is its RFC 9457 document."""
 
-    def __init__(self, status: int, problem: Mapping[str, Any]) -> None:
+    def __init__(
+        self, status: int, problem: Mapping[str, Any], retry_after_s: float | None = None
+    ) -> None:
         self.status = status
+        self.retry_after_s = retry_after_s
+        """The answer's `Retry-After` in seconds (None without one)."""
         self.problem = dict(problem)
         self.type = str(self.problem.get("type", "about:blank"))
         self.title = str(self.problem.get("title", ""))
@@ -72,6 +96,23 @@ class ProblemError(Exception):
 
 class ServiceUnreachable(ConnectionError):
     """No answer from the service after the retries, or the connection lost mid-request."""
+
+
+class WaitTimeout(TimeoutError):
+    """`wait` ran out of time; `records` holds the grasps that did finish, `pending` the
+    others' ids, `last_error` the failure of the last poll (None when the service answered)."""
+
+    def __init__(
+        self,
+        message: str,
+        records: dict[str, GraspRecord],
+        pending: list[str],
+        last_error: Exception | None,
+    ) -> None:
+        super().__init__(message)
+        self.records = records
+        self.pending = pending
+        self.last_error = last_error
 
 
 class BadResponse(Exception):
@@ -112,6 +153,7 @@ class GraspClient:
         self._http = httpx.Client(
             base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s, transport=transport
         )
+        self.timeout_s = timeout_s
         self.retries = retries
         self.backoff_s = backoff_s
 
@@ -132,36 +174,65 @@ class GraspClient:
     # ----------------------------------------------------------------------- transport
 
     def _request(
-        self, method: str, path: str, *, idempotent: bool, **kwargs: Any
+        self,
+        method: str,
+        path: str,
+        *,
+        idempotent: bool,
+        deadline: float | None = None,
+        **kwargs: Any,
     ) -> httpx.Response:
+        """Send, retrying what is safe to retry; with `deadline` (`time.monotonic()`), no
+        attempt waits past it (each one's timeout is cut to the time left) and no retry
+        starts after it. An answer of `RETRY_STATUSES` left after the retries is returned."""
         retryable: tuple[type[Exception], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
         if idempotent:
             retryable += (httpx.ReadTimeout, httpx.RemoteProtocolError, httpx.ReadError)
-        for attempt in range(self.retries + 1):
-            last = attempt == self.retries
+        timeout = kwargs.pop("timeout", self.timeout_s)
+        attempt = 0
+        while True:
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                timeout = max(MIN_ATTEMPT_TIMEOUT_S, min(timeout, left))
+            response: httpx.Response | None = None
             try:
-                response = self._http.request(method, path, **kwargs)
+                response = self._http.request(method, path, timeout=timeout, **kwargs)
             except retryable as exc:
-                if last:
-                    raise ServiceUnreachable(
-                        f"{method} {self._http.base_url}{path}: {type(exc).__name__}: {exc} "
-                        f"(after {self.retries + 1} attempts)"
-                    ) from exc
+                failure: Exception = exc
             except httpx.TransportError as exc:  # not retried: it may have been applied
                 raise ServiceUnreachable(
                     f"{method} {self._http.base_url}{path}: {type(exc).__name__}: {exc} "
                     "(not retried: the service may or may not have applied it)"
                 ) from exc
             else:
-                if not (idempotent and response.status_code == 503 and not last):
+                if not (idempotent and response.status_code in RETRY_STATUSES):
                     return response
-            time.sleep(self.backoff_s * 2**attempt)
-        raise AssertionError("unreachable: the loop returns or raises")
+            pause = self.backoff_s * 2**attempt
+            if response is not None:
+                pause = max(pause, retry_after_s(response) or 0.0)
+            pause = min(pause, MAX_RETRY_AFTER_S)
+            out_of_time = deadline is not None and time.monotonic() + pause >= deadline
+            if attempt == self.retries or out_of_time:
+                if response is not None:
+                    return response  # the caller raises its ProblemError
+                raise ServiceUnreachable(
+                    f"{method} {self._http.base_url}{path}: {type(failure).__name__}: "
+                    f"{failure} (after {attempt + 1} attempts)"
+                ) from failure
+            time.sleep(pause)
+            attempt += 1
 
     def _call(
-        self, model: type[T], method: str, path: str, *, idempotent: bool = True, **kwargs: Any
+        self,
+        model: type[T],
+        method: str,
+        path: str,
+        *,
+        idempotent: bool = True,
+        deadline: float | None = None,
+        **kwargs: Any,
     ) -> T:
-        response = self._request(method, path, idempotent=idempotent, **kwargs)
+        response = self._request(method, path, idempotent=idempotent, deadline=deadline, **kwargs)
         _raise_for_problem(response)
         try:
             return model.model_validate_json(response.content)
@@ -216,30 +287,54 @@ class GraspClient:
             object_id, stable_pose, table_plane, n, validate=True, seed=seed, min_score=min_score
         )
 
-    def grasp(self, grasp_id: str) -> GraspRecord:
-        return self._call(GraspRecord, "GET", f"/grasps/{_segment(grasp_id)}")
+    def grasp(self, grasp_id: str, *, deadline: float | None = None) -> GraspRecord:
+        return self._call(GraspRecord, "GET", f"/grasps/{_segment(grasp_id)}", deadline=deadline)
 
     def wait(
         self, ids: Iterable[str], timeout_s: float = 120.0, poll_s: float = 0.25
     ) -> dict[str, GraspRecord]:
-        """Poll until every grasp is `done` or `failed`; `TimeoutError` names what is not."""
+        """Poll until every grasp is `done` or `failed`. A service that is away (restarting,
+        behind a proxy's 502/503/504) is asked again until `timeout_s` is up; then
+        `WaitTimeout` names what did not finish and holds the records that did."""
         pending = list(dict.fromkeys(ids))
         out: dict[str, GraspRecord] = {}
         deadline = time.monotonic() + timeout_s
+        polled = False
         while True:
+            pause, last_error = poll_s, None
             for grasp_id in list(pending):
-                record = self.grasp(grasp_id)
+                if polled and time.monotonic() >= deadline:
+                    break  # a long list polled past the deadline would overrun it
+                polled = True
+                try:
+                    record = self.grasp(grasp_id, deadline=deadline)
+                except (ServiceUnreachable, ProblemError) as exc:
+                    if not _transient(exc):
+                        raise
+                    pause, last_error = self._outage_pause(exc, poll_s), exc
+                    break
                 if record.status in TERMINAL_STATES:
                     out[grasp_id] = record
                     pending.remove(grasp_id)
             if not pending:
                 return out
-            if time.monotonic() >= deadline:
-                raise TimeoutError(
+            left = deadline - time.monotonic()
+            if left <= 0:
+                cause = f"; last poll: {last_error}" if last_error is not None else ""
+                raise WaitTimeout(
                     f"{len(pending)} of {len(pending) + len(out)} grasps not finished after "
                     f"{timeout_s} s: {', '.join(pending[:5])}{' ...' if len(pending) > 5 else ''}"
+                    f"{cause}",
+                    out,
+                    pending,
+                    last_error,
                 )
-            time.sleep(poll_s)
+            time.sleep(min(pause, left))
+
+    def _outage_pause(self, exc: Exception, poll_s: float) -> float:
+        """How long a poll that found the service away waits before asking again."""
+        after = exc.retry_after_s if isinstance(exc, ProblemError) else None
+        return min(max(poll_s, self.backoff_s, after or 0.0), MAX_RETRY_AFTER_S)
 
     def grasps(
         self,
@@ -382,18 +477,25 @@ class GraspClient:
         )
 
     def wait_job(self, job_id: str, timeout_s: float = 900.0, poll_s: float = 1.0) -> JobOut:
-        """Poll a job until it is `done` or `failed`; `TimeoutError` otherwise."""
+        """Poll a job until it is `done` or `failed`, riding out a service that is away as
+        `wait` does; `TimeoutError` otherwise."""
         deadline = time.monotonic() + timeout_s
         while True:
-            job = self.get_job(job_id)
-            if job.status in TERMINAL_STATES:
-                return job
-            if time.monotonic() >= deadline:
-                raise TimeoutError(
-                    f"job {job_id} is still {job.status} after {timeout_s} s "
-                    f"(progress {job.progress:.0%})"
-                )
-            time.sleep(poll_s)
+            pause, state = poll_s, "unknown (the service did not answer)"
+            try:
+                job = self._call(JobOut, "GET", f"/jobs/{_segment(job_id)}", deadline=deadline)
+            except (ServiceUnreachable, ProblemError) as exc:
+                if not _transient(exc):
+                    raise
+                pause, state = self._outage_pause(exc, poll_s), f"unknown ({exc})"
+            else:
+                if job.status in TERMINAL_STATES:
+                    return job
+                state = f"{job.status} (progress {job.progress:.0%})"
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"job {job_id} is still {state} after {timeout_s} s")
+            time.sleep(min(pause, left))
 
     # ------------------------------------------------------------------------- health
 
@@ -406,6 +508,29 @@ class GraspClient:
         except ServiceUnreachable:
             return False
         return response.status_code == 200
+
+
+def _transient(exc: Exception) -> bool:
+    """A failure that a later poll may not meet: no answer, or a 502, 503 or 504."""
+    return isinstance(exc, ServiceUnreachable) or (
+        isinstance(exc, ProblemError) and exc.status in RETRY_STATUSES
+    )
+
+
+def retry_after_s(response: httpx.Response) -> float | None:
+    """The answer's `Retry-After` (delay-seconds or an HTTP date) in seconds, or None."""
+    value = response.headers.get("retry-after", "").strip()
+    if not value:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        try:
+            when = parsedate_to_datetime(value)
+        except (TypeError, ValueError):
+            return None
+        seconds = when.timestamp() - time.time()
+    return max(0.0, seconds) if math.isfinite(seconds) else None
 
 
 def _raise_for_problem(response: httpx.Response) -> None:
@@ -422,4 +547,4 @@ def _raise_for_problem(response: httpx.Response) -> None:
             "status": response.status_code,
             "detail": response.text[:500],
         }
-    raise ProblemError(response.status_code, problem)
+    raise ProblemError(response.status_code, problem, retry_after_s(response))

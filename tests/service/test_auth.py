@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import sqlite3
+import time
 from collections.abc import Callable
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Engine, make_url
 
-from db.engine import session_factory
-from db.tokens import create_token
+from db.engine import make_engine, session_factory
+from db.tokens import create_token, list_tokens, revoke_token
+from service.app import create_app
 from service.auth import StartupRefused
-from tests.service.factories import assert_problem, row_counts
+from service.settings import Settings
+from tests.service.factories import add_decoder, add_object, assert_problem, row_counts
 
 
 def tokens(engine: Engine) -> dict[str, str]:
@@ -97,3 +101,56 @@ def test_a_public_interface_without_tokens_refuses_to_start(
     tokens(pulley_db)
     api = make_client(host="0.0.0.0")
     assert_problem(api.get("/objects"), 401)
+
+
+def test_a_write_locked_database_does_not_hold_up_sampling(
+    sqlite_database_url: str, decoders: tuple[bytes, bytes], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Recording a token's use (`last_used_at`, due for a token never used) is bookkeeping:
+    while another writer holds the SQLite lock (longer than anything here takes), sampling
+    with that token answers at once and the skipped write is logged; a revoked token is
+    still refused at once. (The write waited the busy timeout, 30 s, then failed the
+    request with a 503.)"""
+    engine = make_engine(sqlite_database_url)
+    add_object(engine)
+    add_decoder(engine, decoders[0], activate=True)
+    with session_factory(engine).begin() as session:
+        fresh = create_token(session, "cell", "cell-fresh")
+        gone = create_token(session, "cell", "cell-gone")
+    with session_factory(engine).begin() as session:
+        (gone_id,) = [t.id for t in list_tokens(session) if t.name == "cell-gone"]
+        assert revoke_token(session, gone_id)
+    path = make_url(sqlite_database_url).database
+    assert path
+    sample = {"stable_pose": 0, "n": 4, "seed": 1}
+    settings = Settings(database_url=sqlite_database_url)
+    try:
+        with TestClient(create_app(settings), raise_server_exceptions=False) as api:
+            holder = sqlite3.connect(path, timeout=30, isolation_level=None)
+            try:
+                holder.execute("BEGIN EXCLUSIVE")
+                with caplog.at_level("WARNING", logger="service.auth"):
+                    started = time.monotonic()
+                    answer = api.post("/objects/pulley/grasps", json=sample,
+                                      headers=bearer(fresh))
+                    sampled_s = time.monotonic() - started
+                    started = time.monotonic()
+                    refused = api.post("/objects/pulley/grasps", json=sample,
+                                       headers=bearer(gone))
+                    refused_s = time.monotonic() - started
+                    again = api.post("/objects/pulley/grasps", json=sample,
+                                     headers=bearer(fresh))
+            finally:
+                holder.execute("ROLLBACK")
+                holder.close()
+    finally:
+        engine.dispose()
+    assert answer.status_code == 200, answer.text
+    assert len(answer.json()["grasps"]) == 4
+    assert sampled_s < 10.0, sampled_s  # 30.4 s (and a 503) when the write waited
+    assert_problem(refused, 401, "Authorization")
+    assert refused_s < 10.0, refused_s
+    assert again.status_code == 200
+    skipped = [r for r in caplog.records if "last_used_at not recorded" in r.getMessage()]
+    assert len(skipped) == 1, [r.getMessage() for r in caplog.records]  # not once a request
+    assert "cell-fresh" in skipped[0].getMessage()

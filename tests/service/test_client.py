@@ -1,0 +1,339 @@
+"""`service.client.GraspClient` against the real service (`python -m service` on a free port,
+its own SQLite file) when things go wrong: a restart under `wait`, a proxy's 502s and 503s
+while it is down, a database write-locked longer than the old client timeout, a service that
+accepts connections and never answers.
+
+The proxy is a real HTTP reverse proxy on loopback in front of the real service, answering
+what nginx and HAProxy answer while their upstream is down (502, or 503 with `Retry-After`).
+"""
+
+from __future__ import annotations
+
+import socket
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import httpx
+import pytest
+import sqlalchemy as sa
+from sqlalchemy.engine import make_url
+
+from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
+from db.models import Candidate
+from db.queue import claim_candidates, complete_candidate
+from service.client import (
+    DEFAULT_TIMEOUT_S,
+    GraspClient,
+    ProblemError,
+    ServiceUnreachable,
+    WaitTimeout,
+)
+from service.settings import Settings
+from tests.faults.factories import OBJECT_ID, add_candidate_rows, add_demo_object, demo_object
+from tests.faults.processes import Command, wait_until
+from tests.service.factories import add_decoder, add_object
+
+OUTCOME = {
+    "success": True, "reason": "success", "lift_height_m": 0.15, "slip_m": 0.001,
+    "slip_deg": 0.5, "contacts": 3, "sim_seconds": 3.0, "wall_seconds": 0.5,
+    "sim_version": "mujoco-test",
+}
+OUTAGE_S = 4.4
+"""The audit's restart: the service away this long (plus its own start-up)."""
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def healthy(url: str) -> bool:
+    try:
+        return httpx.get(f"{url}/healthz", timeout=2.0).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+@contextmanager
+def running_service(database_url: str, port: int, log: Path) -> Iterator[Command]:
+    """`python -m service serve --port PORT` on `database_url` until the block ends."""
+    env = {
+        "HGG_DATABASE_URL": database_url,
+        "HGG_BOOTSTRAP_DEMO": "false",
+        "HGG_MODEL_REFRESH_S": "0.2",
+        "HGG_LOG_LEVEL": "warning",
+    }
+    url = f"http://127.0.0.1:{port}"
+    with Command("service", ["serve", "--port", str(port)], log, env) as api:
+        wait_until(
+            lambda: api.alive() and healthy(url), 90.0, 0.2,
+            f"the service to answer (log: {api.log()[-500:]})",
+        )
+        yield api
+
+
+class Outage:
+    """The service on `port` stopped by its pid (SIGTERM) and started again."""
+
+    def __init__(self, database_url: str, port: int, log: Path) -> None:
+        self.database_url, self.port, self.log = database_url, port, log
+        self.url = f"http://127.0.0.1:{port}"
+        self._blocks: list[AbstractContextManager[Command]] = []
+
+    def start(self) -> None:
+        block = running_service(self.database_url, self.port, self.log)
+        block.__enter__()
+        self._blocks.append(block)
+
+    def stop(self) -> None:
+        self._blocks.pop().__exit__(None, None, None)
+        assert not healthy(self.url)
+
+    def close(self) -> None:
+        while self._blocks:
+            self.stop()
+
+
+@pytest.fixture
+def queued(sqlite_database_url: str) -> Iterator[tuple[str, list[str]]]:
+    """A database with the demo object and three queued candidates; the URL and their ids."""
+    engine = make_engine(sqlite_database_url)
+    with session_factory(engine).begin() as session:
+        obj = demo_object()
+        add_demo_object(session, obj)
+        ids = add_candidate_rows(session, obj, 3, seed=1)
+    engine.dispose()
+    yield sqlite_database_url, ids
+
+
+def finish(database_url: str, n: int) -> list[str]:
+    """What a sim worker does, minus the simulator: claim `n` candidates, write outcomes."""
+    engine = make_engine(database_url)
+    try:
+        with session_factory(engine).begin() as session:
+            claimed = claim_candidates(session, "worker-t", limit=n)
+            for candidate in claimed:
+                complete_candidate(session, candidate.id, "worker-t", OUTCOME)
+            return [c.id for c in claimed]
+    finally:
+        engine.dispose()
+
+
+class Proxy:
+    """A reverse proxy on loopback in front of `upstream`: requests are forwarded; while the
+    upstream does not answer, the proxy answers `down_status` (502 as nginx does, or 503
+    with `Retry-After` as HAProxy does with no server up). `requests` counts by method."""
+
+    def __init__(self, upstream: str, down_status: int = 502, retry_after: str | None = None):
+        self.upstream, self.down_status, self.retry_after = upstream, down_status, retry_after
+        self.requests: dict[str, int] = {}
+        proxy = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def _forward(self) -> None:
+                proxy.requests[self.command] = proxy.requests.get(self.command, 0) + 1
+                length = int(self.headers.get("content-length") or 0)
+                body = self.rfile.read(length) if length else b""
+                headers = {
+                    k: v for k, v in self.headers.items()
+                    if k.lower() in ("content-type", "authorization", "accept")
+                }
+                try:
+                    answer = httpx.request(
+                        self.command, proxy.upstream + self.path, content=body, headers=headers,
+                        timeout=60.0,
+                    )
+                    status, content = answer.status_code, answer.content
+                    kind = answer.headers.get("content-type", "application/json")
+                    extra: dict[str, str] = {}
+                except httpx.TransportError:
+                    status, kind = proxy.down_status, "text/html"
+                    content = b"<html><body>upstream unavailable</body></html>"
+                    extra = {"Retry-After": proxy.retry_after} if proxy.retry_after else {}
+                self.send_response(status)
+                self.send_header("Content-Type", kind)
+                self.send_header("Content-Length", str(len(content)))
+                for key, value in extra.items():
+                    self.send_header(key, value)
+                self.end_headers()
+                self.wfile.write(content)
+
+            do_GET = do_POST = _forward
+
+            def log_message(self, format: str, *args: object) -> None:
+                pass
+
+        self._server = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self._server.server_address[1]}"
+        threading.Thread(target=self._server.serve_forever, daemon=True).start()
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()
+
+
+def test_wait_rides_out_a_restart_and_keeps_what_it_collected(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    database_url, ids = queued
+    (first,) = finish(database_url, 1)
+    service = Outage(database_url, free_port(), tmp_path / "service.log")
+    service.start()
+    finished_in_outage: list[str] = []
+
+    def restart() -> None:
+        time.sleep(1.0)  # `wait` has polled (and collected `first`) by now, or polls later
+        service.stop()
+        time.sleep(OUTAGE_S)
+        finished_in_outage.extend(finish(database_url, 2))
+        service.start()
+
+    restarter = threading.Thread(target=restart)
+    try:
+        with GraspClient(service.url) as client:  # the default retries and backoff
+            restarter.start()
+            started = time.monotonic()
+            records = client.wait(ids, timeout_s=120, poll_s=0.1)
+            elapsed = time.monotonic() - started
+    finally:
+        restarter.join()
+        service.close()
+    assert set(records) == set(ids) and first in records
+    assert sorted(finished_in_outage) == sorted(set(ids) - {first})
+    assert all(r.status == "done" for r in records.values())
+    assert elapsed > OUTAGE_S  # it did wait through the outage
+
+
+def test_a_proxy_answering_502_while_the_service_is_away(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    """GETs retry a 502 like a refused connection; a validation is never sent twice; `wait`
+    rides out 502s however long until the service is back."""
+    database_url, ids = queued
+    service = Outage(database_url, free_port(), tmp_path / "service.log")
+    service.start()
+    proxy = Proxy(service.url, down_status=502)
+    try:
+        with GraspClient(proxy.url, retries=2, backoff_s=0.05) as client:
+            assert client.grasp(ids[0]).status == "pending"
+            service.stop()
+            proxy.requests.clear()
+            with pytest.raises(ProblemError) as away:
+                client.grasp(ids[0])
+            assert away.value.status == 502 and proxy.requests == {"GET": 3}
+            proxy.requests.clear()
+            with pytest.raises(ProblemError) as not_sent_twice:
+                client.validate(OBJECT_ID, stable_pose=0, n=2)
+            assert not_sent_twice.value.status == 502 and proxy.requests == {"POST": 1}
+
+            def back_with_outcomes() -> None:
+                finish(database_url, 3)
+                service.start()
+
+            back = threading.Timer(1.0, back_with_outcomes)
+            back.start()
+            try:
+                records = client.wait(ids, timeout_s=120, poll_s=0.1)
+            finally:
+                back.join()
+            assert set(records) == set(ids)
+            assert all(r.status == "done" for r in records.values())
+    finally:
+        proxy.close()
+        service.close()
+
+
+def test_a_503_is_retried_after_its_retry_after(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    database_url, ids = queued
+    proxy = Proxy(f"http://127.0.0.1:{free_port()}", down_status=503, retry_after="1")
+    try:
+        with GraspClient(proxy.url, retries=2, backoff_s=0.01) as client:
+            started = time.monotonic()
+            with pytest.raises(ProblemError) as away:
+                client.grasp(ids[0])
+            elapsed = time.monotonic() - started
+        assert proxy.requests == {"GET": 3}
+        assert elapsed >= 1.9  # two pauses of Retry-After: 1 s, not of the 0.01 s backoff
+        assert away.value.status == 503 and away.value.retry_after_s == 1.0
+    finally:
+        proxy.close()
+
+
+def test_wait_keeps_its_deadline_when_the_service_never_answers() -> None:
+    """A service that accepts connections and answers nothing (hung): each poll's timeout
+    is cut to the time left, so `wait(timeout_s=2)` ends near 2 s, not after 4 x 10 s."""
+    with socket.socket() as hung:
+        hung.bind(("127.0.0.1", 0))
+        hung.listen(64)  # the kernel accepts; nobody reads or answers
+        url = f"http://127.0.0.1:{hung.getsockname()[1]}"
+        with GraspClient(url, timeout_s=10.0, retries=3) as client:
+            started = time.monotonic()
+            with pytest.raises(WaitTimeout) as timed_out:
+                client.wait(["g-1", "g-2"], timeout_s=2.0, poll_s=0.1)
+            elapsed = time.monotonic() - started
+    assert elapsed < 6.0, elapsed  # 2 s and a generous margin; it took 40 s and more
+    assert timed_out.value.pending == ["g-1", "g-2"] and timed_out.value.records == {}
+    assert isinstance(timed_out.value.last_error, ServiceUnreachable)
+    assert "2 of 2 grasps not finished" in str(timed_out.value)
+
+
+def test_the_default_timeout_outlasts_the_services_lock_wait() -> None:
+    """The service answers a 503 of its own once a write has waited the busy timeout; the
+    client must still be listening then, or it reports an ambiguous timeout instead."""
+    assert DEFAULT_TIMEOUT_S > SQLITE_BUSY_TIMEOUT_S
+    assert DEFAULT_TIMEOUT_S > Settings().sqlite_busy_timeout_s
+
+
+def test_a_validation_waiting_for_a_locked_database_is_answered(
+    sqlite_database_url: str, decoders: tuple[bytes, bytes], tmp_path: Path
+) -> None:
+    """Another writer holds the SQLite lock 12 s (longer than the client's old 10 s
+    timeout, shorter than the service's 30 s busy timeout): `validate` gets its answer, and
+    the batch is written once."""
+    engine = make_engine(sqlite_database_url)
+    add_object(engine)
+    add_decoder(engine, decoders[0], activate=True)
+    path = make_url(sqlite_database_url).database
+    assert path
+    hold_s = 12.0
+    locked = threading.Event()
+
+    def hold_the_lock() -> None:
+        holder = sqlite3.connect(path, timeout=30, isolation_level=None)
+        try:
+            holder.execute("BEGIN EXCLUSIVE")
+            locked.set()
+            time.sleep(hold_s)
+            holder.execute("ROLLBACK")
+        finally:
+            holder.close()
+
+    port = free_port()
+    try:
+        with running_service(sqlite_database_url, port, tmp_path / "service.log"):
+            with GraspClient(f"http://127.0.0.1:{port}") as client:  # the default timeout
+                holder = threading.Thread(target=hold_the_lock)
+                holder.start()
+                try:
+                    assert locked.wait(30)
+                    started = time.monotonic()
+                    queued = client.validate("pulley", stable_pose=0, n=4, seed=3)
+                    elapsed = time.monotonic() - started
+                finally:
+                    holder.join()
+        ids = [g.id for g in queued.grasps]
+        assert len(ids) == 4 and all(ids)
+        assert elapsed > hold_s - 2.0  # the write did wait for the lock
+        with engine.connect() as conn:
+            stored = conn.execute(sa.select(sa.func.count()).select_from(Candidate)).scalar()
+        assert stored == 4
+    finally:
+        engine.dispose()
