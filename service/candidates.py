@@ -9,18 +9,50 @@ from sqlalchemy.orm import Session
 from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
 from db.queue import add_candidates
 from grasp.vector import approach_vectors, pre_grasp_positions
-from service.errors import InvalidInput, UnknownGrasp
+from service.errors import InvalidInput, UnknownGrasp, ValidationQueueFull
 from service.pagination import decode_time_cursor, encode_cursor
 from service.sampler import SampleResult
 from service.schemas import GraspRecord, OutcomeOut
 
+VALIDATION_RETRY_AFTER_S = 30
+"""What a request refused for a full validation queue is told to wait."""
+
 
 def queue_sampled(
-    session: Session, object_id: str, model_version: int, result: SampleResult
+    session: Session,
+    object_id: str,
+    model_version: int,
+    result: SampleResult,
+    *,
+    max_pending: int | None = None,
 ) -> tuple[list[str], str]:
-    """Store `result`'s grasps as pending candidates of one batch; their ids and the batch."""
+    """Store `result`'s grasps as pending candidates of one batch; their ids and the batch.
+    `ValidationQueueFull` when the object would have more than `max_pending` waiting or
+    running (in the same transaction as the insert)."""
     batch_id = new_uuid()
     k = result.grasps.shape[0]
+    if max_pending is not None:
+        waiting = int(
+            session.scalar(
+                sa.select(sa.func.count())
+                .select_from(Candidate)
+                .where(
+                    Candidate.status.in_((QueueStatus.PENDING, QueueStatus.RUNNING)),
+                    Candidate.object_id == object_id,
+                )
+            )
+            or 0
+        )
+        if waiting + k > max_pending:
+            raise ValidationQueueFull(
+                f"object {object_id!r} has {waiting:,} grasps waiting for the sim workers; "
+                f"{k:,} more would pass the {max_pending:,} this service queues "
+                "(HGG_MAX_PENDING_VALIDATIONS): ask again later, or without validate",
+                field="validate",
+                headers={"Retry-After": str(VALIDATION_RETRY_AFTER_S)},
+                pending=waiting,
+                max_pending=max_pending,
+            )
     rows = np.column_stack([result.grasps, np.broadcast_to(result.table.plane, (k, 4))])
     ids = add_candidates(
         session,

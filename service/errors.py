@@ -136,6 +136,14 @@ class SeedingInProgress(ServiceError):
     )
 
 
+class ValidationQueueFull(ServiceError):
+    status, slug, title = 429, "validation-queue-full", "Validation queue full"
+    description = (
+        "The object has as many grasps waiting for the sim workers as this service queues "
+        "(HGG_MAX_PENDING_VALIDATIONS): ask again after Retry-After, or without validate."
+    )
+
+
 class NoActiveModel(ServiceError):
     status, slug, title = 409, "no-active-model", "No active model"
     description = (
@@ -178,7 +186,10 @@ class UnknownStablePose(InvalidInput):
 
 class BadPlane(InvalidInput):
     slug, title = "bad-table-plane", "Bad table plane"
-    description = "The table plane is not 4 finite numbers with a non-zero normal."
+    description = (
+        "The table plane is not 4 finite numbers with a non-zero normal, or not a surface "
+        "the part can rest on (through it, or away from it)."
+    )
 
 
 class BadGrasp(InvalidInput):

@@ -38,6 +38,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.model_versions import PRIMITIVES_UP_TO_METRIC
 from db.models import ModelKind, ModelVersion, ObjectRecord, Primitive, utcnow
+from grasp.objects import hulls_from_bytes
 from service import pipeline
 from service.anchors import latent_anchors
 from service.ranking import check_evaluator, serving_scorer
@@ -96,6 +97,9 @@ class LoadedModel:
     which the sampler draws; empty without primitives."""
     anchor_sigma: float = 0.0
     """Decoders with anchors: the standard deviation of the draws around them."""
+    support: FloatArray | None = field(default=None, repr=False)
+    """Decoders: the vertices of the object's collision hulls (`F_obj`), which a table plane
+    the part rests on touches (`service.sampler.resolve_table`)."""
 
     def decode(self, z: NDArray[np.float32], planes: NDArray[np.float32]) -> FloatArray:
         """`(N, n)` latents and `(N, 4)` planes -> `(N, 8)` grasps (float64)."""
@@ -159,6 +163,7 @@ def load_decoder(
     sha256: str,
     planes: Mapping[int, FloatArray],
     primitives: tuple[FloatArray, list[int | None]] | None = None,
+    support: FloatArray | None = None,
 ) -> LoadedModel:
     """Build and warm a decoder session, and find the latent anchors of `primitives`
     (`(m, 12)` rows `x .. theta a b c d` and their stable poses) when given;
@@ -201,6 +206,7 @@ def load_decoder(
         planes=planes,
         loaded_at=utcnow(),
         load_seconds=0.0,
+        support=support,
     )
     _warm(model)
     if primitives is not None and primitives[0].shape[0]:
@@ -483,9 +489,12 @@ class ModelRegistry:
                 )
             ).one_or_none()
             onnx, metrics = (None, None) if stored is None else stored
-            metadata = session.scalar(
-                sa.select(ObjectRecord.metadata_json).where(ObjectRecord.id == row.object_id)
-            )
+            described = session.execute(
+                sa.select(ObjectRecord.metadata_json, ObjectRecord.hulls).where(
+                    ObjectRecord.id == row.object_id
+                )
+            ).one_or_none()
+            metadata, hulls = (None, None) if described is None else described
             # The primitives the version trained on, when it says (a seed then gives the
             # same grasps from it whatever was posted since, on every replica and restart);
             # all of them for a version that does not.
@@ -511,7 +520,11 @@ class ModelRegistry:
         if onnx is None or metadata is None:
             raise ModelLoadError("the version or its object vanished while loading")
         # A decoder's anchors are the primitives it trained on (`service.anchors`).
-        extra = {"primitives": (rows, poses)} if row.kind == ModelKind.DECODER.value else {}
+        extra: dict[str, Any] = (
+            {"primitives": (rows, poses), "support": np.vstack(hulls_from_bytes(hulls))}
+            if row.kind == ModelKind.DECODER.value and hulls is not None
+            else {}
+        )
         return LOADERS[row.kind](
             onnx,
             object_id=row.object_id,

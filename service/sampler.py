@@ -164,10 +164,14 @@ def resolve_table(
     table_plane: list[float] | None,
     *,
     field_prefix: str = "",
+    support: FloatArray | None = None,
 ) -> TablePlane:
     """The table of a request: `stable_pose`, `table_plane`, or both when they agree.
 
-    Errors name the field, after `field_prefix` (`"primitives[3]."`).
+    A plane of no stable pose must be one the part can stand on: with `support` (points of
+    the part, `F_obj`), its lowest point within `SUPPORT_TOLERANCE_M` of the plane, neither
+    through the part nor under it. Errors name the field, after `field_prefix`
+    (`"primitives[3]."`).
     """
     pose_field, plane_field = f"{field_prefix}stable_pose", f"{field_prefix}table_plane"
     if stable_pose is None and table_plane is None:
@@ -185,6 +189,8 @@ def resolve_table(
     if stable_pose is None:
         assert given is not None
         match = next((k for k, p in sorted(planes.items()) if planes_close(p, given)), None)
+        if match is None and support is not None:
+            _check_support(given, support, plane_field)
         return TablePlane(plane=given, stable_pose=match)
     stored = planes.get(stable_pose)
     if stored is None:
@@ -200,6 +206,35 @@ def resolve_table(
             field=plane_field,
         )
     return TablePlane(plane=np.asarray(stored, dtype=np.float64), stable_pose=stable_pose)
+
+
+SUPPORT_TOLERANCE_M = 0.005
+"""How far the part's lowest point may lie from a requested table plane of no stable pose
+(a plane a cell measured, with its error): farther below it, the plane cuts through the
+part; farther above, the part floats over it (a plane in another frame, or of another
+surface)."""
+
+
+def _check_support(plane: FloatArray, support: FloatArray, field: str) -> None:
+    heights = support @ plane[:3] + plane[3]
+    lowest, highest = float(heights.min()), float(heights.max())
+    if abs(lowest) <= SUPPORT_TOLERANCE_M:
+        return
+    if highest < 0:
+        where = (
+            f"has the part on the wrong side: it lies wholly on its far side "
+            f"({-1000 * highest:.1f} to {-1000 * lowest:.1f} mm below it; is the normal "
+            "pointing from the table into the part?)"
+        )
+    elif lowest < 0:
+        where = f"cuts through the part (its lowest point is {-1000 * lowest:.1f} mm below it)"
+    else:
+        where = f"is {1000 * lowest:.1f} mm under the part, which does not touch it"
+    raise BadPlane(
+        f"{field} {np.round(plane, 4).tolist()} {where}: a table plane is the surface the "
+        f"part rests on, in F_obj (within {1000 * SUPPORT_TOLERANCE_M:g} mm)",
+        field=field,
+    )
 
 
 class _LatentPool:

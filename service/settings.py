@@ -58,6 +58,13 @@ class Settings(BaseSettings):
     max_grasps: int = Field(
         default=1024, ge=1, le=1024, description="largest n of one sample request (1..1024)"
     )
+    max_pending_validations: int = Field(
+        default=5000,
+        ge=1,
+        description="grasps of one object waiting or running for the sim pool; a validating "
+        "request that would queue more is a 429 (about 2-3 minutes of a 2-process pool's "
+        "trials at 26-52 a second: one cell cannot bury every other's validations)",
+    )
     oversample: float = Field(
         default=1.5,
         ge=1.0,

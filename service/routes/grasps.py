@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
+import numpy as np
 import orjson
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -27,12 +28,13 @@ from service.deps import (
 from service.errors import (
     AUTH_PROBLEMS,
     JSON_BODY_PROBLEMS,
+    BadPlane,
     InvalidInput,
     NoActiveModel,
     problem_responses,
 )
 from service.registry import LoadedModel, ModelRegistry
-from service.sampler import SampleResult, resolve_table, sample
+from service.sampler import SampleResult, TablePlane, resolve_table, sample
 from service.schemas import (
     MAX_SAMPLE_REQUEST_BYTES,
     GraspRecord,
@@ -44,6 +46,10 @@ from service.schemas import (
 
 router = APIRouter(tags=["grasps"])
 EVALUATOR = ModelKind.EVALUATOR.value
+
+EVENT_LOOP_MAX_N = 64
+"""Sample requests of at most this many grasps run on the event loop (n = 32: about 0.7 ms
+of work against some 0.1 ms to hand it to a thread and back); larger ones in a thread."""
 
 
 def _missing_model(db: Database, registry: ModelRegistry, object_id: str) -> NoActiveModel:
@@ -65,6 +71,26 @@ def _missing_model(db: Database, registry: ModelRegistry, object_id: str) -> NoA
         f"(POST /objects/{object_id}/primitives) or seed them, wait for the training job, "
         f"or activate a version (GET /objects/{object_id}/models)",
         field="object_id",
+    )
+
+
+def _unsimulated_plane(model: LoadedModel, table: TablePlane) -> BadPlane:
+    """The error for `validate` on a plane of no stable pose: the sim workers rest the part
+    in its stable poses, so its outcome would be of another table (the nearest pose's)."""
+    nearest, angle_deg, offset_mm = min(
+        (
+            (k, float(np.degrees(np.arccos(np.clip(p[:3] @ table.plane[:3], -1.0, 1.0)))),
+             1000 * abs(float(p[3] - table.plane[3])))
+            for k, p in model.planes.items()
+        ),
+        key=lambda t: (t[1], t[2]),
+    )
+    return BadPlane(
+        f"table_plane {np.round(table.plane, 4).tolist()} is none of the object's stable poses "
+        f"(nearest: pose {nearest}, {angle_deg:.1f} deg and {offset_mm:.1f} mm off), and the sim "
+        "workers validate grasps of the part resting in one of them: sample it without "
+        "validate, or ask with stable_pose",
+        field="table_plane",
     )
 
 
@@ -112,7 +138,7 @@ def _body(
 @router.post(
     "/objects/{object_id}/grasps",
     response_model=SampleResponse,
-    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404, 409),
+    responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404, 409, 429),
     openapi_extra=json_request_body(SampleRequest),
 )
 async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
@@ -135,26 +161,41 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
             "grasps a request (HGG_MAX_GRASPS)",
             field="n",
         )
-    table = resolve_table(object_id, model.planes, body.stable_pose, body.table_plane)
-    evaluator = service.registry.get(object_id, EVALUATOR)
-    result = sample(
-        model,
-        table,
-        body.n,
-        seed=body.seed,
-        config=config,
-        scorer=evaluator.scorer if evaluator is not None else None,
-        min_score=body.min_score,
+    table = resolve_table(
+        object_id, model.planes, body.stable_pose, body.table_plane, support=model.support
     )
+    if body.validate_ and table.stable_pose is None:
+        raise _unsimulated_plane(model, table)
+    evaluator = service.registry.get(object_id, EVALUATOR)
+
+    def draw() -> SampleResult:
+        return sample(
+            model,
+            table,
+            body.n,
+            seed=body.seed,
+            config=config,
+            scorer=evaluator.scorer if evaluator is not None else None,
+            min_score=body.min_score,
+        )
+
+    # A large request decodes and ranks thousands of candidates (n = 1024: about 0.35 s),
+    # which on the event loop would hold up every other request; a small one costs less
+    # than the hand-off to a thread.
+    result = await run_in_threadpool(draw) if body.n > EVENT_LOOP_MAX_N else draw()
     ids: list[str] | None = None
     batch_id: str | None = None
     if body.validate_ and result.grasps.shape[0] == 0:
         ids = []  # nothing to validate: no batch either (an id no grasp belongs to)
     elif body.validate_:
 
+        cap = service.settings.max_pending_validations
+
         def queue() -> tuple[list[str], str]:
             with db.write() as session:
-                return candidates.queue_sampled(session, object_id, model.version, result)
+                return candidates.queue_sampled(
+                    session, object_id, model.version, result, max_pending=cap
+                )
 
         ids, batch_id = await run_in_threadpool(queue)
     metrics.observe_sample(

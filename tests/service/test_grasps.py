@@ -82,13 +82,17 @@ def test_a_table_plane_is_normalised_and_matched_to_its_stable_pose(api: TestCli
 def test_a_table_plane_at_the_float_limit_is_normalised_not_a_500(api: TestClient) -> None:
     # Schemathesis: the norm of (1.7e308, 1.7e308, 0) overflowed, the plane became zeros and
     # matching it against the stable poses raised outside the request's checks.
-    response = api.post(PULLEY, json={"table_plane": [1.7e308, 1.7e308, 0.0, 0.0], "n": 2})
+    # (A plane under the pulley's rim: its normal at 45 deg in the wheel's plane.)
+    big = 1.7e308
+    plane = [big, big, 0.0, big * (2**0.5 * 0.05)]
+    response = api.post(PULLEY, json={"table_plane": plane, "n": 2})
     assert response.status_code == 200, response.text
-    np.testing.assert_allclose(response.json()["table_plane"], [2**-0.5, 2**-0.5, 0.0, 0.0])
+    np.testing.assert_allclose(response.json()["table_plane"], [2**-0.5, 2**-0.5, 0.0, 0.05])
 
 
 def test_a_tilted_table_is_not_a_stable_pose_but_is_served(api: TestClient) -> None:
-    tilted = [0.0, math.sin(0.3), math.cos(0.3), 0.02]
+    # Tilted by 0.3 rad about x, touching the rim: (radius sin 0.3 + half-width cos 0.3).
+    tilted = [0.0, math.sin(0.3), math.cos(0.3), 0.05 * math.sin(0.3) + 0.015 * math.cos(0.3)]
     body = api.post(PULLEY, json={"table_plane": tilted, "n": 8, "seed": 2}).json()
     assert body["stable_pose"] is None
     grasps, _, _ = grasp_arrays(body)
@@ -96,18 +100,42 @@ def test_a_tilted_table_is_not_a_stable_pose_but_is_served(api: TestClient) -> N
     assert clears_table(grasps, np.asarray(tilted)).all()
 
 
-def test_a_table_no_grasp_can_clear_returns_none_and_says_why(api: TestClient) -> None:
-    # A table half a metre above the object's centre, normal up: every decoded grasp is
-    # near the object, so through that table. The loop gives up after its rounds.
-    response = api.post(PULLEY, json={"table_plane": [0.0, 0.0, 1.0, -0.5], "n": 64, "seed": 0})
-    assert response.status_code == 200
-    body = response.json()
-    assert body["grasps"] == [] and body["complete"] is False and body["requested"] == 64
-    assert "only 0 of 64 grasps cleared the table after 4 rounds" in body["detail"]
-    validating = api.post(
-        PULLEY, json={"table_plane": [0.0, 0.0, 1.0, -0.5], "n": 8, "seed": 0, "validate": True}
-    ).json()
-    assert validating["grasps"] == [] and validating["batch_id"] is None  # no empty batch
+@pytest.mark.parametrize(
+    ("plane", "words"),
+    [
+        ([0.0, 0.0, 1.0, -0.5], "wholly on its far side (485.0 to 515.0 mm below it; is the"),
+        ([0.0, 0.0, -1.0, 0.05], "is 35.0 mm under the part, which does not touch it"),
+        ([0.0, 0.0, -1.0, 0.0], "cuts through the part (its lowest point is 15.0 mm below it)"),
+        ([0.0, 0.0, -1.0, 1e300], "under the part"),
+    ],
+)
+def test_a_table_plane_the_part_cannot_rest_on_is_refused(
+    api: TestClient, pulley_db: Engine, plane: list[float], words: str
+) -> None:
+    """Planes through the pulley's middle, or far from it (another frame, another surface)
+    were served (200, grasps 'complete'), or answered with no grasp and 'only 0 of 64
+    cleared the table'. They are a 422 saying where the part is."""
+    before = row_counts(pulley_db)
+    for validate in (False, True):
+        response = api.post(PULLEY, json={"table_plane": plane, "n": 8, "validate": validate})
+        assert words in assert_problem(response, 422, "table_plane")["detail"]
+    assert row_counts(pulley_db) == before
+
+
+def test_validation_on_a_plane_of_no_stable_pose_is_refused(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """The sim workers rest the part in a stable pose: a tilted table's grasps were tried on
+    the nearest pose's table (a side plane's 16 of 16 'collision_pregrasp'). Sampled, it is
+    served; validated, it is a 422 naming the nearest pose."""
+    tilted = [0.0, math.sin(0.3), math.cos(0.3), 0.05 * math.sin(0.3) + 0.015 * math.cos(0.3)]
+    before = row_counts(pulley_db)
+    refused = api.post(PULLEY, json={"table_plane": tilted, "n": 4, "validate": True})
+    detail = assert_problem(refused, 422, "table_plane")["detail"]
+    assert "is none of the object's stable poses (nearest: pose 1, 17.2 deg" in detail
+    assert "sample it without validate, or ask with stable_pose" in detail
+    assert row_counts(pulley_db) == before
+    assert api.post(PULLEY, json={"table_plane": tilted, "n": 4}).status_code == 200
 
 
 BAD_SAMPLE_REQUESTS = [
@@ -287,3 +315,37 @@ def test_grasp_lookups_that_fail(api: TestClient) -> None:
         )
         assert "next_cursor" in problem["detail"]
     assert_problem(api.get("/objects/nothing/grasps"), 404, "object_id")
+
+
+def test_the_validation_queue_of_an_object_is_capped(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """A cell token could queue n = 1024 for validation again and again (20 requests: 20,480
+    pending, minutes of the pool's time ahead of every other cell's): past
+    HGG_MAX_PENDING_VALIDATIONS waiting or running, a validating request is a 429."""
+    api = make_client(max_pending_validations=20)
+    first = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "validate": True, "seed": 1})
+    assert first.status_code == 200, first.text
+    with session_factory(pulley_db).begin() as session:  # running ones count too
+        assert len(claim_candidates(session, "test-worker", limit=6)) == 6
+    before = row_counts(pulley_db)
+    full = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "validate": True, "seed": 2})
+    problem = assert_problem(full, 429, "validate")
+    assert problem["type"].endswith("/validation-queue-full")
+    assert problem["pending"] == 16 and problem["max_pending"] == 20
+    assert full.headers["retry-after"] == "30"
+    assert row_counts(pulley_db) == before
+    unvalidated = api.post(PULLEY, json={"stable_pose": 0, "n": 16, "seed": 2})
+    assert unvalidated.status_code == 200  # sampling alone is not held back
+    fits = api.post(PULLEY, json={"stable_pose": 0, "n": 4, "validate": True, "seed": 3})
+    assert fits.status_code == 200 and len(fits.json()["grasps"]) == 4
+
+
+def test_a_large_request_gives_the_same_grasps_off_the_event_loop(api: TestClient) -> None:
+    """n above `EVENT_LOOP_MAX_N` is sampled in a worker thread: the same seed still gives
+    the same grasps."""
+    from service.routes.grasps import EVENT_LOOP_MAX_N
+
+    n = EVENT_LOOP_MAX_N + 36
+    big = [api.post(PULLEY, json={"stable_pose": 1, "n": n, "seed": 5}).json() for _ in "ab"]
+    assert len(big[0]["grasps"]) == n and big[0]["grasps"] == big[1]["grasps"]
