@@ -28,6 +28,7 @@ from service import errors
 from service.auth import AuthState, check_startup
 from service.deps import Database, Service
 from service.head import HeadAsGetMiddleware
+from service.headers import DefaultHeadersMiddleware
 from service.limits import BodyLimitMiddleware
 from service.metrics import Metrics, MetricsMiddleware
 from service.query import EmptyQueryValuesMiddleware
@@ -138,6 +139,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(EmptyQueryValuesMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
+    app.add_middleware(DefaultHeadersMiddleware)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

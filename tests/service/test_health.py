@@ -149,3 +149,26 @@ def test_openapi_documents_errors_as_problem_json(api: TestClient) -> None:
     upload = schema["paths"]["/objects"]["post"]["requestBody"]["content"]
     assert {"multipart/form-data", "application/json"} <= set(upload)
     assert sample["requestBody"]["content"]["application/json"]["schema"]
+
+
+def test_every_answer_is_unsniffed_uncached_and_unframed(api: TestClient) -> None:
+    """`POST /tokens` carried its raw token with no `Cache-Control`, and mesh downloads and
+    JSON had no `nosniff`. Every answer gets them unless its route set its own (the viewer's
+    files are `no-cache` with their own policy)."""
+    answers = [
+        api.get("/healthz"),
+        api.post("/tokens", json={"role": "cell", "name": "headers"}),
+        api.get("/objects/pulley/mesh", params={"format": "stl"}),
+        api.post("/objects/pulley/grasps", json={"stable_pose": 0, "n": 2}),
+        api.get("/objects/nothing"),
+        api.get("/docs"),
+    ]
+    for response in answers:
+        where = f"{response.request.method} {response.request.url.path}"
+        assert response.headers["x-content-type-options"] == "nosniff", where
+        assert response.headers["cache-control"] == "no-store", where
+        assert "frame-ancestors 'none'" in response.headers["content-security-policy"], where
+    assert answers[1].status_code == 201 and answers[4].status_code == 404
+    viewer = api.get("/")  # built by `make install`
+    assert viewer.status_code == 200 and viewer.headers["cache-control"] == "no-cache"
+    assert "default-src 'self'" in viewer.headers["content-security-policy"]
