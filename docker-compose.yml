@@ -3,13 +3,13 @@
 # trainer. Every process needs only HGG_DATABASE_URL; to spread them over machines, run the
 # same images elsewhere with the URL of this Postgres (README, "Scaling across machines").
 #
-#   HGG_DB_PASSWORD=... docker compose up -d --build
+#   HGG_DB_PASSWORD=... docker compose up -d --build   (required: no default password)
 #   docker compose run --rm api python -m service token create --role admin
 #   docker compose up -d --scale sim-worker=4 --scale api=2
 name: hgg
 
 x-database: &database
-  HGG_DATABASE_URL: postgresql+psycopg://hgg:${HGG_DB_PASSWORD:-hgg}@postgres:5432/hgg
+  HGG_DATABASE_URL: postgresql+psycopg://hgg:${HGG_DB_PASSWORD:?set HGG_DB_PASSWORD, the database password}@postgres:5432/hgg
   HGG_LOG_LEVEL: ${HGG_LOG_LEVEL:-info}
 
 x-after-migration: &after-migration
@@ -21,7 +21,7 @@ services:
     image: postgres:15
     environment:
       POSTGRES_USER: hgg
-      POSTGRES_PASSWORD: ${HGG_DB_PASSWORD:-hgg}
+      POSTGRES_PASSWORD: ${HGG_DB_PASSWORD:?set HGG_DB_PASSWORD, the database password}
       POSTGRES_DB: hgg
     volumes:
       - pgdata:/var/lib/postgresql/data

@@ -13,7 +13,9 @@ PostgreSQL URLs are normalised to the psycopg 3 driver and pooled with pre-ping.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 from pathlib import Path
 from typing import Any
 
@@ -112,6 +114,10 @@ def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any
     in_memory = file is None
     if file is not None:
         file.resolve().parent.mkdir(parents=True, exist_ok=True)
+    # A file this engine creates (at its first connection) is made owner-only, as a Postgres
+    # data directory is: it holds the parts, the models and the tokens' hashes. SQLite gives
+    # its -wal and -shm files the database file's mode. An existing file keeps its mode.
+    new_file = [file is not None and not file.exists()]
     connect_args = dict(kwargs.pop("connect_args", {}))
     connect_args["timeout"] = busy_timeout_s
     # Connections may be handed between threads by the pool (FastAPI runs sync routes in a
@@ -124,6 +130,10 @@ def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any
         # Take transaction control away from the sqlite3 module: it would otherwise emit a
         # deferred BEGIN only before DML, and none before SELECT or DDL.
         dbapi_connection.isolation_level = None
+        if new_file[0] and file is not None:
+            new_file[0] = False
+            with contextlib.suppress(OSError):  # not ours to change (another owner)
+                os.chmod(file, 0o600)
         cursor = dbapi_connection.cursor()
         try:
             cursor.execute(f"PRAGMA busy_timeout = {int(busy_timeout_s * 1000)}")

@@ -21,13 +21,16 @@ COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 PROCESS_SERVICES = ("migrate", "api", "sim-worker", "trainer")
 
-_VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*))?\}")
+_VARIABLE = re.compile(r"\$\{(\w+)(?::-([^}]*)|:\?([^}]*))?\}")
 
 
 def interpolate(value: Any) -> Any:
-    """Compose's `${VAR:-default}` with an empty environment: the defaults."""
+    """Compose's `${VAR:-default}` with an empty environment: the defaults; a required
+    `${VAR:?message}` as `<VAR>`."""
     if isinstance(value, str):
-        return _VARIABLE.sub(lambda m: m.group(2) or "", value)
+        return _VARIABLE.sub(
+            lambda m: f"<{m.group(1)}>" if m.group(3) is not None else m.group(2) or "", value
+        )
     if isinstance(value, list):
         return [interpolate(v) for v in value]
     if isinstance(value, dict):
@@ -200,3 +203,10 @@ def test_every_install_takes_the_pinned_versions_and_they_pin_every_dependency()
     names = {re.sub(r"[-_.]+", "-", name).lower() for name in bare}
     assert names - set(pinned) == set()
     assert pinned["torch"] == "2.13.0"
+
+
+def test_the_database_password_has_no_default() -> None:
+    """It fell back to `hgg`, which a Postgres published for other machines then took."""
+    text = COMPOSE.read_text()
+    uses = re.findall(r"\$\{HGG_DB_PASSWORD(:[-?][^}]*)?\}", text)
+    assert len(uses) == 2 and all(u.startswith(":?") for u in uses), uses

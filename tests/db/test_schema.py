@@ -512,3 +512,23 @@ def test_the_seed_job_migration_keeps_each_objects_oldest_active_seeding_job(
                 assert schema_differences(conn) == []
         finally:
             engine.dispose()
+
+
+def test_a_new_sqlite_database_is_readable_by_its_owner_only(tmp_path: Path) -> None:
+    """It was created 0644 (any local user could copy the parts, models and token hashes);
+    its -wal and -shm files take its mode. A file that exists keeps its own."""
+    target = tmp_path / "new.db"
+    upgrade(f"sqlite:///{target}")
+    engine = make_engine(f"sqlite:///{target}")
+    try:
+        with engine.begin() as conn:
+            conn.exec_driver_sql("CREATE TABLE t (x)")
+            modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir()}
+    finally:
+        engine.dispose()
+    assert modes == {"new.db": 0o600, "new.db-wal": 0o600, "new.db-shm": 0o600}, modes
+    shared = tmp_path / "shared.db"
+    shared.touch(mode=0o640)
+    shared.chmod(0o640)
+    upgrade(f"sqlite:///{shared}")
+    assert shared.stat().st_mode & 0o777 == 0o640
