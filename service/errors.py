@@ -29,6 +29,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import OperationalError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.responses import Response
 
 log = logging.getLogger(__name__)
 
@@ -340,6 +342,12 @@ def install(app: FastAPI) -> None:
         )
         return problem_response(error.problem(request.url.path), error.headers)
 
+    async def on_client_gone(request: Request, exc: Exception) -> Response:
+        # The client hung up before its body arrived: nobody reads an answer, and it is no
+        # failure of the service (it logged two tracebacks, one a client could repeat at will).
+        log.info("client disconnected before its request body ended: %s", request.url.path)
+        return Response(status_code=400)
+
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error", extra={"path": request.url.path}, exc_info=exc)
         error = ServiceError("the service failed while handling this request; see its log")
@@ -349,6 +357,7 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, on_validation_error)
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(OperationalError, on_database_down)
+    app.add_exception_handler(ClientDisconnect, on_client_gone)
     app.add_exception_handler(Exception, on_unexpected)
 
 

@@ -208,6 +208,29 @@ def test_requests_during_swaps_over_http_all_succeed(
     assert all(s > 0 for s in statuses), sorted(set(statuses))
 
 
+def test_a_client_hanging_up_mid_body_is_one_log_line(server: Server) -> None:
+    """A client that sent part of a body and closed its connection logged two tracebacks
+    ('unhandled error', then uvicorn's 'Exception in ASGI application'): any client could
+    flood the log. (Before the first token closes open mode: the body must be read.)"""
+    before = server.log.read_text()
+    port = int(server.url.rsplit(":", 1)[1])
+    for _ in range(3):
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            sock.sendall(
+                b"POST /objects/pulley/grasps HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                b"Content-Type: application/json\r\nContent-Length: 1000\r\n\r\n"
+                b'{"stable_pose": 0, '
+            )
+    with server.client() as client:  # the service still answers
+        assert client.sample("pulley", stable_pose=0, n=2).grasps
+    deadline = time.monotonic() + 10
+    while server.log.read_text().count("client disconnected", len(before)) < 3:
+        assert time.monotonic() < deadline, server.log.read_text()[len(before):]
+        time.sleep(0.1)
+    added = server.log.read_text()[len(before):]
+    assert "Traceback" not in added and "Exception in ASGI application" not in added, added
+
+
 def test_the_first_token_closes_open_mode(server: Server) -> None:
     env = dict(os.environ, HGG_DATABASE_URL=server.database_url)
     made = subprocess.run(
