@@ -67,6 +67,17 @@ def queue_sampled(
     return ids, batch_id
 
 
+def _outcome_out(outcome: Outcome) -> OutcomeOut:
+    """The section 6 record, with the pose and the trial profile the worker ran it in."""
+    extra = outcome.record or {}
+    pose, profile = extra.get("stable_pose"), extra.get("trial_profile")
+    return OutcomeOut(
+        **outcome.to_json(),
+        stable_pose=pose if isinstance(pose, int) and not isinstance(pose, bool) else None,
+        trial_profile=profile if isinstance(profile, str) else None,
+    )
+
+
 def record(candidate: Candidate, outcome: Outcome | None) -> GraspRecord:
     grasp = candidate.grasp_vector()
     return GraspRecord(
@@ -86,7 +97,7 @@ def record(candidate: Candidate, outcome: Outcome | None) -> GraspRecord:
         batch_id=candidate.batch_id,
         attempts=candidate.attempts,
         last_error=candidate.last_error,
-        outcome=None if outcome is None else OutcomeOut(**outcome.to_json()),
+        outcome=None if outcome is None else _outcome_out(outcome),
         created_at=candidate.created_at,
         updated_at=candidate.updated_at,
     )

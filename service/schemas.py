@@ -318,6 +318,10 @@ class OutcomeOut(BaseModel):
     wall_seconds: float
     sim_version: str
     quality: float | None = None
+    stable_pose: int | None = None
+    """The stable pose the part rested in for the trial."""
+    trial_profile: str | None = None
+    """`full` (design.md section 6) or `fast` (the pool's `HGG_SIM_TRIAL_PROFILE`)."""
 
 
 class GraspRecord(BaseModel):

@@ -272,12 +272,14 @@ def test_validate_stores_candidates_and_follows_them_to_their_outcome(
         complete_candidate(session, ids[0], "test-worker", {
             "success": True, "reason": "success", "lift_height_m": 0.149, "slip_m": 0.002,
             "slip_deg": 0.8, "contacts": 3, "sim_seconds": 3.1, "wall_seconds": 0.4,
-            "sim_version": "mujoco-test", "quality": 0.875,
+            "sim_version": "mujoco-test", "quality": 0.875, "stable_pose": 1,
+            "trial_profile": "full",
         })
     done = api.get(f"/grasps/{ids[0]}").json()
     assert done["status"] == "done"
     assert done["outcome"]["success"] is True and done["outcome"]["quality"] == 0.875
     assert done["outcome"]["reason"] == "success" and done["outcome"]["contacts"] == 3
+    assert done["outcome"]["stable_pose"] == 1 and done["outcome"]["trial_profile"] == "full"
     assert api.get(f"/grasps/{ids[1]}").json()["status"] == "running"
 
     listed = api.get("/objects/pulley/grasps", params={"status": "running"}).json()
