@@ -75,6 +75,20 @@ def redact(url: str | URL) -> str:
     return normalize_url(url).render_as_string(hide_password=True)
 
 
+POSTGRES_CONNECT_ARGS: dict[str, Any] = {
+    "connect_timeout": 5,
+    "keepalives": 1,
+    "keepalives_idle": 10,
+    "keepalives_interval": 5,
+    "keepalives_count": 3,
+}
+"""libpq settings of every Postgres connection: a server that does not answer a new
+connection is an error after 5 s (there was no limit: a request waited as long as the
+operating system's TCP timeout, minutes), and one lost mid-connection (a network cut, a
+dead host) is noticed by TCP keepalives within about 25 s. A server process that hangs with
+its host up (SIGSTOP) still holds the request: only its own restart ends that."""
+
+
 def make_engine(
     url: str | URL | None = None,
     *,
@@ -91,7 +105,8 @@ def make_engine(
     if parsed.get_backend_name() == "sqlite":
         return _sqlite_engine(parsed, echo=echo, busy_timeout_s=sqlite_busy_timeout_s, **kwargs)
     kwargs.setdefault("pool_pre_ping", True)
-    return sa.create_engine(parsed, echo=echo, **kwargs)
+    connect_args = {**POSTGRES_CONNECT_ARGS, **kwargs.pop("connect_args", {})}
+    return sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
 
 
 def is_sqlite(engine: Engine | Connection) -> bool:

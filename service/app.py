@@ -23,6 +23,7 @@ from prometheus_client.core import GaugeMetricFamily, Metric
 
 from db.engine import make_engine, session_factory
 from db.models import Candidate, Job
+from db.outage import OutageLog
 from db.queue import queue_counts
 from service import errors
 from service.auth import AuthState, check_startup
@@ -158,6 +159,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 async def _refresh_forever(registry: ModelRegistry, auth: AuthState, period_s: float) -> None:
     """The background task: newly active models and the open/closed auth state."""
+    outage = OutageLog(log, "auth refresh")
     while True:
         await asyncio.sleep(period_s)
         with contextlib.suppress(Exception):  # the registry logs its own failures
@@ -165,7 +167,9 @@ async def _refresh_forever(registry: ModelRegistry, auth: AuthState, period_s: f
         try:
             await asyncio.to_thread(auth.refresh)
         except Exception as exc:
-            log.warning("auth refresh failed: %s", str(exc).splitlines()[0] if str(exc) else exc)
+            outage.failed(str(exc).splitlines()[0] if str(exc) else repr(exc))
+        else:
+            outage.succeeded()
 
 
 def _state_metrics(app: FastAPI) -> Iterator[Metric]:

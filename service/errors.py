@@ -28,6 +28,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
@@ -293,6 +294,10 @@ def _allowed_methods(request: Request, given: str | None) -> list[str]:
 _HTTP_METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
 
 
+UNWRITABLE_DATABASE = ("disk is full", "readonly database", "read-only", "disk i/o error")
+"""Words of a database error that a retry will not cure (SQLite's and Postgres's)."""
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers that make every error a problem+json document."""
 
@@ -337,9 +342,23 @@ def install(app: FastAPI) -> None:
     async def on_database_down(request: Request, exc: Exception) -> JSONResponse:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         log.error("database error: %s", first, extra={"path": request.url.path})
-        error = NotReady(
-            "the database is unavailable; retry shortly", headers={"Retry-After": "1"}
-        )
+        if any(words in first.lower() for words in UNWRITABLE_DATABASE):
+            # Not a moment's lock or a restart: retrying in a second will not help.
+            error = NotReady(
+                f"the database cannot be written ({first}); an operator must free space or "
+                "make it writable",
+                headers={"Retry-After": "60"},
+            )
+        elif isinstance(exc, PoolTimeout):
+            error = NotReady(
+                "the service is waiting on the database for every connection it has; retry "
+                "shortly",
+                headers={"Retry-After": "1"},
+            )
+        else:
+            error = NotReady(
+                "the database is unavailable; retry shortly", headers={"Retry-After": "1"}
+            )
         return problem_response(error.problem(request.url.path), error.headers)
 
     async def on_client_gone(request: Request, exc: Exception) -> Response:
@@ -357,6 +376,7 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(RequestValidationError, on_validation_error)
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(OperationalError, on_database_down)
+    app.add_exception_handler(PoolTimeout, on_database_down)
     app.add_exception_handler(ClientDisconnect, on_client_gone)
     app.add_exception_handler(Exception, on_unexpected)
 

@@ -38,6 +38,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.model_versions import PRIMITIVES_UP_TO_METRIC
 from db.models import ModelKind, ModelVersion, ObjectRecord, Primitive, utcnow
+from db.outage import OutageLog
 from grasp.objects import hulls_from_bytes
 from service import pipeline
 from service.anchors import latent_anchors
@@ -327,6 +328,7 @@ class ModelRegistry:
         """(object, kind) -> the version `try_load` loaded, for the next refresh to serve if
         it is the one activated (an activation loaded every model twice, 0.5 s)."""
         self._lock = threading.Lock()  # one refresh at a time (the task, or a direct call)
+        self._outage = OutageLog(log, "model refresh")  # every 0.5 s: not a line each time
         self._refreshed_once = False
         self.last_refresh_error: str | None = None
 
@@ -382,8 +384,9 @@ class ModelRegistry:
                 report = self._refresh()
             except Exception as exc:  # database down: keep serving what is loaded
                 self.last_refresh_error = f"{type(exc).__name__}: {exc}".splitlines()[0]
-                log.warning("model refresh failed: %s", self.last_refresh_error)
+                self._outage.failed(self.last_refresh_error)
                 raise
+            self._outage.succeeded()
             self.last_refresh_error = None
             self._refreshed_once = True
             return report

@@ -88,6 +88,7 @@ from db.model_versions import (
     add_model_version,
 )
 from db.models import Job, JobKind, ModelKind, ModelVersion, ObjectRecord, Primitive
+from db.outage import OutageLog
 from grasp.objects import ObjectModel
 from grasp.plane import closest_plane, planes_close
 from grasp.vector import Grasp, GraspError
@@ -645,6 +646,10 @@ class _ProgressReport:
         self.trainer._progress(self.job, self.start + self.span * done / max(total, 1))
 
 
+PROGRESS_LOCK_WAIT_S = 0.25
+"""How long a progress write waits for SQLite's write lock before it is skipped."""
+
+
 class Trainer:
     """The trainer process's loop (see the module docstring)."""
 
@@ -657,6 +662,16 @@ class Trainer:
         )
         self.sessions = session_factory(self.engine)
         self.read_sessions = session_factory(self.engine, read_only=True)
+        # Progress is advisory and written from inside training loops: on SQLite a writer
+        # holding the lock made each write wait the full busy timeout (epochs 1250-1500 of
+        # a training took 48 s instead of 4 with the lock held 45 s). Its own engine waits
+        # `PROGRESS_LOCK_WAIT_S` at most, and an outage is logged once, not every second.
+        self._progress_engine = make_engine(
+            settings.database_url,
+            sqlite_busy_timeout_s=min(PROGRESS_LOCK_WAIT_S, settings.sqlite_busy_timeout_s),
+        )
+        self._progress_sessions = session_factory(self._progress_engine)
+        self._progress_outage = OutageLog(log, "progress report")
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.interruptible = False
         self._runners: dict[str, tuple[str, TrialRunner]] = {}
@@ -708,6 +723,7 @@ class Trainer:
                     self.stop.wait(self.settings.poll_s)
         finally:
             self.engine.dispose()
+            self._progress_engine.dispose()
         return code
 
     def step(self) -> JobReport | None:
@@ -766,12 +782,14 @@ class Trainer:
 
     def _progress(self, job: ClaimedJob, value: float) -> None:
         try:
-            with self.sessions.begin() as session:
+            with self._progress_sessions.begin() as session:
                 queue.set_progress(
                     session, job.id, self.worker_id, value, lease_s=self.settings.lease_s
                 )
         except DATABASE_ERRORS as exc:  # progress is advisory; the heartbeat keeps the lease
-            log.warning("%s: progress not recorded: %s", self.worker_id, describe_error(exc))
+            self._progress_outage.failed(f"{self.worker_id}: {describe_error(exc)}")
+        else:
+            self._progress_outage.succeeded()
 
     # --- one job -------------------------------------------------------------------------
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -172,3 +173,57 @@ def test_every_answer_is_unsniffed_uncached_and_unframed(api: TestClient) -> Non
     viewer = api.get("/")  # built by `make install`
     assert viewer.status_code == 200 and viewer.headers["cache-control"] == "no-cache"
     assert "default-src 'self'" in viewer.headers["content-security-policy"]
+
+
+def _swap_database(api: TestClient, engine: Engine) -> None:
+    """The routes' database (dependencies and the sampling route's own) for `engine`."""
+    from dataclasses import replace
+
+    state = api.app.state  # type: ignore[attr-defined]
+    state.database = Database(
+        engine, session_factory(engine), session_factory(engine, read_only=True)
+    )
+    state.service = replace(state.service, database=state.database)
+
+
+def test_a_connection_pool_run_dry_is_a_503_not_a_500(api: TestClient) -> None:
+    """Every pooled connection waiting on a locked (or hung) database: the next request's
+    `QueuePool limit ... reached` was a 500 'unhandled error' with two tracebacks."""
+    url = api.app.state.database.engine.url  # type: ignore[attr-defined]
+    small = make_engine(url, pool_size=1, max_overflow=0, pool_timeout=0.2)
+    _swap_database(api, small)
+    held = small.connect()
+    try:
+        problem = assert_problem(api.get("/objects/pulley"), 503)
+        assert "waiting on the database for every connection" in problem["detail"]
+    finally:
+        held.close()
+        small.dispose()
+
+
+def test_a_database_that_cannot_be_written_says_so_and_not_retry_in_a_second(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A full disk or a read-only file answered 'unavailable; retry shortly' with
+    Retry-After: 1, which no retry cures."""
+    if pulley_db.dialect.name != "sqlite":
+        pytest.skip("a read-only SQLite file stands for a full disk here")
+    from sqlalchemy import event
+
+    read_only = make_engine(pulley_db.url)
+
+    @event.listens_for(read_only, "connect")
+    def _read_only(dbapi_connection: Any, _record: Any) -> None:
+        dbapi_connection.execute("PRAGMA query_only = ON")  # writes: "readonly database"
+
+    _swap_database(api, read_only)
+    try:
+        response = api.post(
+            "/objects/pulley/grasps", json={"stable_pose": 0, "n": 2, "validate": True}
+        )
+        problem = assert_problem(response, 503)
+        assert "the database cannot be written (" in problem["detail"]
+        assert "readonly database" in problem["detail"]
+        assert response.headers["retry-after"] == "60"
+    finally:
+        read_only.dispose()

@@ -766,3 +766,40 @@ def test_stored_planes_near_their_stable_pose_s_train_on_it_and_a_stray_one_is_n
     with trainer_db.sessions() as session, pytest.raises(JobDataError) as raised:
         load_training_data(session, OBJECT_ID)
     assert f"primitive {first_id} of {OBJECT_ID!r}" in str(raised.value)
+
+
+def test_progress_reports_neither_stall_training_nor_flood_the_log(
+    sqlite_database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """With another writer holding SQLite's lock, each progress write inside the training
+    loop waited the whole busy timeout (30 s) and logged a warning; an outage of progress
+    writes is now a short wait each, one warning, and one line when they work again."""
+    import sqlite3
+
+    from training.worker import ClaimedJob
+
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue()
+    trainer = Trainer(TrainerSettings(database_url=sqlite_database_url))
+    job = ClaimedJob(job_id, OBJECT_ID, {}, 1, 3)
+    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", timeout=1)
+    holder.isolation_level = None
+    try:
+        holder.execute("BEGIN EXCLUSIVE")
+        started = time.monotonic()
+        with caplog.at_level("WARNING", logger="training.worker"):
+            for step in range(5):
+                trainer._progress(job, 0.1 * step)
+        assert time.monotonic() - started < 10  # 5 x 30 s before
+        holder.execute("ROLLBACK")
+        with caplog.at_level("WARNING", logger="training.worker"):
+            trainer._progress(job, 0.6)
+    finally:
+        holder.close()
+        trainer.engine.dispose()
+        trainer._progress_engine.dispose()
+    lines = [r.getMessage() for r in caplog.records if "progress report" in r.getMessage()]
+    assert len(lines) == 2, lines
+    assert "progress report failed" in lines[0] and "database is locked" in lines[0]
+    assert "progress report works again after" in lines[1] and "(5 failed attempts)" in lines[1]
+    db.engine.dispose()
