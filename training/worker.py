@@ -722,9 +722,13 @@ class Trainer:
                 if report is None:
                     self.stop.wait(self.settings.poll_s)
         finally:
-            self.engine.dispose()
-            self._progress_engine.dispose()
+            self.close()
         return code
+
+    def close(self) -> None:
+        """Close the trainer's database connections (`run` does when it returns)."""
+        self.engine.dispose()
+        self._progress_engine.dispose()
 
     def step(self) -> JobReport | None:
         with self.sessions.begin() as session:

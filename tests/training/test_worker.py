@@ -489,7 +489,7 @@ def test_an_evaluator_refit_holds_no_transaction_open_while_it_fits(
     try:
         report = trainer.step()
     finally:
-        trainer.engine.dispose()
+        trainer.close()
     assert report is not None and report.status == "done", report
     assert report.seconds > 2 * IDLE_IN_TRANSACTION_TIMEOUT_S  # else this proves nothing
     job = db.job(job_id)
@@ -530,7 +530,7 @@ def test_an_evaluator_refit_names_the_version_it_is_stored_as(
     try:
         report = trainer.step()
     finally:
-        trainer.engine.dispose()
+        trainer.close()
     assert report is not None and report.status == "done", report
     job = db.job(job_id)
     assert job.result is not None and job.result["evaluator_version"] == 2
@@ -796,8 +796,7 @@ def test_progress_reports_neither_stall_training_nor_flood_the_log(
             trainer._progress(job, 0.6)
     finally:
         holder.close()
-        trainer.engine.dispose()
-        trainer._progress_engine.dispose()
+        trainer.close()
     lines = [r.getMessage() for r in caplog.records if "progress report" in r.getMessage()]
     assert len(lines) == 2, lines
     assert "progress report failed" in lines[0] and "database is locked" in lines[0]
