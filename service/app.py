@@ -28,6 +28,7 @@ from db.queue import queue_counts
 from service import errors
 from service.auth import AuthState, check_startup
 from service.deps import Database, Service
+from service.gate import GateMiddleware
 from service.head import HeadAsGetMiddleware
 from service.headers import DefaultHeadersMiddleware
 from service.limits import BodyLimitMiddleware
@@ -134,11 +135,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer, docs):
         app.include_router(module.router)
-    # Outermost last: metrics see every response, 413s of the body limit included, and
-    # HEAD requests as HEAD (they become GETs innermost).
+    # Outermost last: metrics see every response, 413s of the body limit and the gate's
+    # 401s included, and HEAD requests as HEAD (they become GETs innermost). The gate
+    # answers from the headers, so it comes before anything that reads the body.
     app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(EmptyQueryValuesMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
+    app.add_middleware(GateMiddleware, state=app.state)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(DefaultHeadersMiddleware)
 

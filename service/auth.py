@@ -4,11 +4,17 @@ Roles are ordered: `cell` (sample grasps, read everything), `operator` (+ regist
 add primitives, seed, activate models), `admin` (+ manage tokens). Tokens are stored as their
 SHA-256 only (`db.tokens`).
 
-Open mode: with no live token in the database and the service bound to loopback, every
-request is allowed (as `admin`) and the start-up log says so loudly. Bound to any other
-interface the service refuses to start without a token (`check_startup`). Open mode is
-re-evaluated by the registry's refresh loop (`AuthState.refresh`), so creating the first
-token closes it within `HGG_MODEL_REFRESH_S` without a restart.
+Open mode: while no token was ever created in the database and the service is bound to
+loopback, every request is allowed (as `admin`) and the start-up log says so loudly. A revoked
+token still counts (`db.tokens` marks revoked tokens, it never deletes them): revoking the last
+one leaves the service closed, not open to anyone who asks `POST /tokens` for an admin token;
+`python -m service token create` is the way back in. Bound to any other interface the service
+refuses to start without a live token (`check_startup`). The registry's refresh loop
+(`AuthState.refresh`) ends open mode within `HGG_MODEL_REFRESH_S` of the first token, without
+a restart, and nothing in a running process opens it again.
+
+`service.gate` authenticates each request from its headers before its body is read, and hands
+the caller on in the scope (`PRINCIPAL_SCOPE_KEY`) to the routes' role checks.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from db.engine import SQLITE_BUSY_TIMEOUT_S, is_sqlite, session_factory
-from db.models import Role, utcnow
+from db.models import Role, Token, utcnow
 from db.tokens import LAST_USED_RESOLUTION_S, has_tokens, lookup_token
 from service.errors import Forbidden, NotAuthenticated
 
@@ -60,26 +66,49 @@ class Principal:
 
 OPEN_PRINCIPAL = Principal(name="open-mode", role=Role.ADMIN.value, token_id=None)
 
+PRINCIPAL_SCOPE_KEY = "hgg.principal"
+"""The ASGI scope key under which `service.gate` leaves the request's `Principal`."""
+
+
+def tokens_ever_created(session: Session) -> bool:
+    """Whether the tokens table holds any token, revoked ones included: open mode is for a
+    database that never had one. (Here rather than in `db.tokens`, whose `has_tokens` counts
+    live tokens only.)"""
+    return session.scalar(sa.select(Token.id).limit(1)) is not None
+
 
 def check_startup(engine: Engine, host: str, loopback: bool, *, announce: bool = True) -> bool:
     """Whether the service runs open; raises `StartupRefused` for a public bind without
     tokens. With `announce`, logs the mode (open mode loudly)."""
     with session_factory(engine, read_only=True)() as session:
-        tokens = has_tokens(session)
-    if tokens:
+        live = has_tokens(session)
+        ever = live or tokens_ever_created(session)
+    if live:
         if announce:
             log.info("authentication: bearer tokens required")
         return False
     if not loopback:
+        why = "every API token is revoked" if ever else "no API token exists"
         raise StartupRefused(
-            f"refusing to serve on {host} without API tokens: create one with "
+            f"refusing to serve on {host} without API tokens ({why}): create one with "
             "`python -m service token create --role admin`, or bind to 127.0.0.1"
         )
+    if ever:
+        if announce:
+            log.warning(
+                "authentication: bearer tokens required, and every API token is revoked, so "
+                "no request on %s will be allowed: the service runs open only while its "
+                "database never held a token. Create one with `python -m service token "
+                "create --role admin`.",
+                host,
+            )
+        return False
     if announce:
         log.warning(
-            "OPEN MODE: no API token exists, so every request on %s is allowed without "
-            "authentication. Create a token (`python -m service token create --role admin`) "
-            "to require them.",
+            "OPEN MODE: no API token was ever created, so every request on %s is allowed "
+            "without authentication (from loopback names and same-origin pages only). Create "
+            "a token (`python -m service token create --role admin`) to require them; open "
+            "mode then ends for good, revoked tokens included.",
             host,
         )
     return True
@@ -100,15 +129,15 @@ class AuthState:
         self._touched_lock = threading.Lock()
 
     def refresh(self) -> None:
+        """End open mode once a token exists. Never the other way: a token revoked, or
+        deleted by hand, leaves the service closed."""
+        if not self.open_mode:
+            return
         with self._read() as session:
-            tokens = has_tokens(session)
-        now_open = self.loopback and not tokens
-        if now_open != self.open_mode:
-            if now_open:
-                log.warning("OPEN MODE: the last API token was revoked; requests are open")
-            else:
-                log.info("authentication: a token exists now; bearer tokens required")
-        self.open_mode = now_open
+            ever = tokens_ever_created(session)
+        if ever:
+            log.info("authentication: a token exists now; bearer tokens required")
+            self.open_mode = False
 
     def authenticate(self, authorization: str | None) -> Principal:
         """The caller of a request with this `Authorization` header (blocking: one query, and
@@ -145,7 +174,6 @@ class AuthState:
                 headers={"WWW-Authenticate": 'Bearer error="invalid_token"'},
             )
         return principal
-
 
     def _touch_due(self, token_id: int | None) -> bool:
         if token_id is None:

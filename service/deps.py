@@ -20,7 +20,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.models import Role
-from service.auth import AuthState, Principal, require
+from service.auth import PRINCIPAL_SCOPE_KEY, AuthState, Principal, require
 from service.errors import MalformedJSON, PayloadTooLarge, UnsupportedMediaType
 from service.metrics import Metrics
 from service.registry import ModelRegistry
@@ -98,13 +98,17 @@ def service_of(request: Request) -> Service:
 
 async def authorize(request: Request, role: str) -> Principal:
     """Authenticate the caller and require `role` (`CellRole` and friends call this; the
-    sampling route calls it directly, see there)."""
-    auth: AuthState = request.app.state.auth
-    header = request.headers.get("authorization")
-    if header is None and auth.open_mode:
-        principal = auth.authenticate(None)  # no database access in open mode
-    else:
-        principal = await run_in_threadpool(auth.authenticate, header)
+    sampling route calls it directly, see there). `service.gate` has authenticated the
+    caller already, before the body, and left it in the scope; a request it did not (its
+    authentication failed on something else than the token) is authenticated here."""
+    principal: Principal | None = request.scope.get(PRINCIPAL_SCOPE_KEY)
+    if principal is None:
+        auth: AuthState = request.app.state.auth
+        header = request.headers.get("authorization")
+        if header is None and auth.open_mode:
+            principal = auth.authenticate(None)  # no database access in open mode
+        else:
+            principal = await run_in_threadpool(auth.authenticate, header)
     if principal.allows(role):  # the usual case: no need to build the message's URL
         return principal
     return require(principal, role, f"{request.method} {request.url.path}")

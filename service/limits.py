@@ -2,8 +2,11 @@
 
 A declared `Content-Length` over the limit is answered 413 before the body is read. A body
 without one (chunked) is counted as it streams in; the chunk that crosses the limit raises
-`PayloadTooLarge` inside the request's handling, which the one error handler turns into the
-same 413 problem document. Nothing of an oversized body is parsed or stored.
+`PayloadTooLarge` inside the request's handling. Whoever reads the body may not let that
+through as it is (FastAPI's own body reader turns any error into a 400 "There was an error
+parsing the body"), so once the limit is crossed this middleware answers itself: the response
+the app then starts is replaced by the same 413 problem document, with `max_bytes`, on every
+route. Nothing of an oversized body is parsed or stored.
 """
 
 from __future__ import annotations
@@ -44,14 +47,45 @@ class BodyLimitMiddleware:
             await response(scope, receive, send)
             return
         received = 0
+        exceeded: PayloadTooLarge | None = None  # set once the body crossed the limit
+        app_started = False  # whether the app's own response began before that
+        answered = False  # whether the 413 went out
 
         async def counting_receive() -> Message:
-            nonlocal received
+            nonlocal received, exceeded
+            if exceeded is not None:
+                raise exceeded
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
-                    raise self._error(f"over {received} bytes")
+                    exceeded = self._error(f"over {received} bytes")
+                    raise exceeded
             return message
 
-        await self.app(scope, counting_receive, send)
+        async def answer_413() -> None:
+            nonlocal answered
+            if not answered:
+                answered = True
+                assert exceeded is not None
+                response = problem_response(exceeded.problem(scope.get("path")))
+                await response(scope, receive, send)
+
+        async def guarded_send(message: Message) -> None:
+            nonlocal app_started
+            if exceeded is None or app_started:
+                app_started = app_started or message["type"] == "http.response.start"
+                await send(message)
+            elif message["type"] == "http.response.start":
+                await answer_413()  # instead of whatever the app made of the error
+            # else: the rest of the replaced response, dropped
+
+        try:
+            await self.app(scope, counting_receive, guarded_send)
+        except Exception:
+            if exceeded is None or app_started:
+                raise
+            await answer_413()  # the error escaped the app's handlers: same answer
+        else:
+            if exceeded is not None and not app_started:
+                await answer_413()  # the app sent nothing at all

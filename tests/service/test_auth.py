@@ -2,20 +2,34 @@
 
 from __future__ import annotations
 
+import os
+import re
+import signal
+import socket
 import sqlite3
+import subprocess
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine, make_url
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from db.engine import make_engine, session_factory
+from db.migrate import upgrade
 from db.tokens import create_token, list_tokens, revoke_token
 from service.app import create_app
 from service.auth import StartupRefused
+from service.gate import is_public
 from service.settings import Settings
 from tests.service.factories import add_decoder, add_object, assert_problem, row_counts
+
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def tokens(engine: Engine) -> dict[str, str]:
@@ -154,3 +168,277 @@ def test_a_write_locked_database_does_not_hold_up_sampling(
     skipped = [r for r in caplog.records if "last_used_at not recorded" in r.getMessage()]
     assert len(skipped) == 1, [r.getMessage() for r in caplog.records]  # not once a request
     assert "cell-fresh" in skipped[0].getMessage()
+
+
+class BodyReads:
+    """The app, counting the request body messages it asks for (`http.request`)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+        self.reads = 0
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def counted() -> Message:
+            message = await receive()
+            if message["type"] == "http.request":
+                self.reads += 1
+            return message
+
+        await self.app(scope, counted, send)
+
+
+def test_without_a_valid_token_the_answer_comes_before_the_body(
+    database_url: str, pulley_db: Engine
+) -> None:
+    """A request to a route that needs a role and no valid token is a 401 before its body is
+    read: FastAPI read and parsed a declared body (up to HGG_MAX_UPLOAD_BYTES) on the event
+    loop before the role dependency ran, and answered a malformed one 400, a text one 415."""
+    raw = tokens(pulley_db)
+    app = BodyReads(create_app(Settings(database_url=database_url)))
+    big = {"primitives": [{"position": [0.0, 0.0, 0.1]}] * 20_000}
+    json_type = {"Content-Type": "application/json"}
+    requests: list[tuple[str, str, dict[str, Any]]] = [
+        ("POST", "/tokens", {"content": b"{bad", "headers": json_type}),
+        ("POST", "/tokens", {"content": b"role=admin", "headers": {"Content-Type": "text/plain"}}),
+        ("POST", "/objects/pulley/primitives", {"json": big}),
+        ("POST", "/objects/pulley/seed", {"json": {"count": 5}}),
+        ("POST", "/objects/pulley/grasps", {"json": {"stable_pose": 0, "n": 2}}),
+        ("POST", "/objects", {"files": {"mesh": ("box.stl", b"solid x\n" * 1000)}}),
+        ("DELETE", "/tokens/1", {}),
+    ]
+    with TestClient(app, raise_server_exceptions=False) as api:
+        before = row_counts(pulley_db)
+        for method, path, kwargs in requests:
+            for auth in ({}, bearer("not-a-token"), {"Authorization": "Basic dXNlcjpwdw=="}):
+                headers = {**kwargs.get("headers", {}), **auth}
+                answer = api.request(method, path, **{**kwargs, "headers": headers})
+                problem = assert_problem(answer, 401, "Authorization")
+                assert problem["type"] == "/problems/not-authenticated"
+                assert "bearer" in answer.headers["www-authenticate"].lower()
+                assert app.reads == 0, (method, path, auth)
+        assert row_counts(pulley_db) == before
+
+        # Bodies of authenticated requests are read as before, and judged.
+        admin = bearer(raw["admin"])
+        bad = api.post("/tokens", content=b"{bad", headers={**admin, **json_type})
+        assert_problem(bad, 400)
+        assert app.reads > 0
+        made = api.post("/tokens", json={"role": "cell", "name": "c2"}, headers=admin)
+        assert made.status_code == 201, made.text
+        sampled = api.post("/objects/pulley/grasps", json={"stable_pose": 0, "n": 2},
+                           headers=bearer(raw["cell"]))
+        assert sampled.status_code == 200, sampled.text
+        # The public paths need no token.
+        assert api.get("/healthz").status_code == 200
+        assert api.get("/readyz").json()["auth"] == "tokens"
+        assert api.get("/problems/not-authenticated").status_code == 200
+        assert api.get("/openapi.json").status_code == 200
+        assert api.get("/viewer/gripper.json").status_code == 200
+
+
+def test_the_gate_lets_through_exactly_the_routes_that_need_no_token(
+    database_url: str,
+) -> None:
+    """`service.gate`'s public paths are the routes without a role: a route that needs one
+    listed there would read its body first; one that needs none missing there would be a
+    401 once tokens exist."""
+    app = create_app(Settings(database_url=database_url))
+    operations = app.openapi()["paths"]
+    checked = 0
+    routes = list(app.routes)
+    for route in routes:
+        # FastAPI keeps an included router as one entry holding its routes.
+        routes.extend(getattr(getattr(route, "original_router", None), "routes", ()))
+        path = getattr(route, "path", None)
+        if not isinstance(path, str):
+            continue
+        concrete = re.sub(r"\{[^}]+\}", "x1", path)
+        methods = sorted(getattr(route, "methods", None) or {"GET"})
+        for method in methods:
+            documented = operations.get(path, {}).get(method.lower(), {})
+            needs_token = "401" in documented.get("responses", {})
+            assert is_public(concrete) is not needs_token, (method, path)
+            checked += 1
+    assert checked > 20
+
+
+def test_revoking_the_last_token_does_not_reopen_the_api(
+    pulley_db: Engine, make_client: Callable[..., TestClient], caplog: pytest.LogCaptureFixture
+) -> None:
+    """Open mode is for a database that never held a token: revoking the only one (`python -m
+    service token revoke`) left the API open to anyone asking POST /tokens for an admin
+    token within one refresh."""
+    api = make_client()
+    assert api.get("/readyz").json()["auth"] == "open"
+    with session_factory(pulley_db).begin() as session:
+        create_token(session, "admin", "only")
+        (only,) = list_tokens(session)
+    api.app.state.auth.refresh()  # type: ignore[attr-defined]  # the refresh task's step
+    assert_problem(api.get("/objects"), 401)
+    with session_factory(pulley_db).begin() as session:
+        assert revoke_token(session, only.id)
+    api.app.state.auth.refresh()  # type: ignore[attr-defined]
+    before = row_counts(pulley_db)
+    assert_problem(api.post("/tokens", json={"role": "admin", "name": "me"}), 401)
+    assert_problem(api.post("/objects", json={"asset": "cinder_block"}), 401)
+    assert row_counts(pulley_db) == before
+    assert api.get("/readyz").json()["auth"] == "tokens"
+
+    # A restart on that database stays closed, and says why.
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="service.auth"):
+        restarted = make_client()
+    assert not any("OPEN MODE" in r.getMessage() for r in caplog.records)
+    assert any("every API token is revoked" in r.getMessage() for r in caplog.records)
+    assert_problem(restarted.post("/tokens", json={"role": "admin", "name": "me"}), 401)
+    assert restarted.get("/readyz").json()["auth"] == "tokens"
+    with pytest.raises(StartupRefused, match="every API token is revoked"):
+        make_client(host="0.0.0.0")
+    # The way back in: a new token.
+    with session_factory(pulley_db).begin() as session:
+        raw = create_token(session, "cell", "again")
+    assert restarted.get("/objects", headers=bearer(raw)).status_code == 200
+
+
+def test_open_mode_refuses_other_hosts_and_cross_site_writes(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """Open on loopback, any page a developer visits could post a form or a bodiless POST
+    (no CORS preflight for either), and through DNS rebinding (its own name resolving to
+    127.0.0.1, a foreign Host) read the answers and ask POST /tokens for an admin token."""
+    api = make_client()
+    evil = {"Origin": "http://evil.example"}
+    mesh = {"mesh": ("box.stl", b"solid box\nendsolid box\n")}
+    before = row_counts(pulley_db)
+
+    upload = api.post("/objects", files=mesh, data={"name": "x"}, headers=evil)
+    problem = assert_problem(upload, 403, "Origin")
+    assert problem["type"] == "/problems/cross-site-request"
+    assert "http://evil.example" in problem["detail"] and "open" in problem["detail"]
+    assert_problem(api.post("/objects/pulley/models/2/activate", headers=evil), 403, "Origin")
+    assert_problem(api.post("/objects/pulley/models/2/activate",
+                            headers={"Referer": "http://evil.example/page"}), 403, "Referer")
+    assert_problem(api.post("/objects/pulley/models/2/activate",
+                            headers={"Origin": "null"}), 403, "Origin")
+    assert_problem(api.delete("/tokens/1", headers=evil), 403, "Origin")
+    # Another port of localhost is another origin (some other dev server's page).
+    assert_problem(api.post("/objects/pulley/models/2/activate", headers={
+        "Host": "localhost:8000", "Origin": "http://localhost:3000"}), 403, "Origin")
+
+    for host in ("evil.example:8000", "evil.example", "127.0.0.1.evil.example", "[::2]:80",
+                 "localhost.evil.example:8000"):
+        rebound = {"Host": host, "Origin": f"http://{host}"}
+        refused = assert_problem(api.post("/tokens", json={"role": "admin", "name": "x"},
+                                          headers=rebound), 421, "Host")
+        assert refused["type"] == "/problems/misdirected-request"
+        assert_problem(api.post("/objects/pulley/models/2/activate", headers=rebound), 421)
+        assert_problem(api.get("/objects", headers={"Host": host}), 421, "Host")
+    assert row_counts(pulley_db) == before
+    assert api.get("/problems/cross-site-request").json()["status"] == 403
+
+    # Without Origin (curl, service.client) and from the service's own origin, all works.
+    assert api.get("/objects").status_code == 200
+    assert api.post("/objects/pulley/models/2/activate").status_code == 200
+    assert api.post("/objects/pulley/models/1/activate",
+                    headers={"Origin": "http://testserver"}).status_code == 200
+    for host in ("127.0.0.1:8000", "localhost:8000", "[::1]:8000", "127.0.0.2", "LOCALHOST"):
+        same = {"Host": host, "Origin": f"http://{host}"}
+        assert api.get("/objects", headers={"Host": host}).status_code == 200, host
+        activated = api.post("/objects/pulley/models/1/activate", headers=same)
+        assert activated.status_code == 200, (host, activated.text)
+    assert api.post("/objects/pulley/models/1/activate", headers={
+        "Host": "127.0.0.1:8000", "Referer": "http://127.0.0.1:8000/"}).status_code == 200
+    assert api.post("/objects/pulley/models/1/activate", headers={
+        "Host": "127.0.0.1", "Origin": "http://127.0.0.1:80"}).status_code == 200
+    created = api.post("/objects", files=mesh, data={"name": "x"},
+                       headers={"Host": "127.0.0.1:8000", "Origin": "http://127.0.0.1:8000"})
+    assert created.status_code != 403 and created.status_code != 421, created.text
+
+    # With tokens the bearer token is the protection (a browser never sends one by itself).
+    raw = tokens(pulley_db)
+    api.app.state.auth.refresh()  # type: ignore[attr-defined]
+    foreign = {**evil, "Host": "grasps.cell.example", **bearer(raw["operator"])}
+    assert api.post("/objects/pulley/models/2/activate", headers=foreign).status_code == 200
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
+    tmp_path: Path,
+) -> None:
+    """The real server (`python -m service`, uvicorn): clients that declare 30 MB bodies, or
+    stream one, and send no token get their 401 while most of the body is still unsent, and
+    meanwhile /healthz answers. (Each waited for its whole body to be read and parsed on the
+    event loop, holding up every other request.)"""
+    database_url = f"sqlite:///{tmp_path / 'hgg.db'}"
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    try:
+        with session_factory(engine).begin() as session:
+            create_token(session, "admin", "admin")
+    finally:
+        engine.dispose()
+    port = _free_port()
+    env = dict(os.environ, HGG_DATABASE_URL=database_url, HGG_PORT=str(port),
+               HGG_BOOTSTRAP_DEMO="false", HGG_LOG_LEVEL="warning")
+    log = tmp_path / "server.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env,
+                                   stdout=out, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if process.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the service did not start:\n{log.read_text()[-3000:]}")
+            time.sleep(0.2)
+
+        declared_bytes = 30_000_000
+        start = b'{"primitives": [' + b'{"position": [0, 0, 0.1]}, ' * 2000
+        requests = [
+            (f"POST /objects/pulley/primitives HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+             f"Content-Type: application/json\r\nContent-Length: {declared_bytes}\r\n\r\n"
+             ).encode() + start,
+            (f"POST /objects/pulley/seed HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+             f"Content-Type: application/json\r\nContent-Length: {declared_bytes}\r\n\r\n"
+             ).encode() + start,
+            (f"POST /tokens HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+             "Content-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+             ).encode() + f"{len(start):x}\r\n".encode() + start + b"\r\n",
+        ]
+        clients = [socket.create_connection(("127.0.0.1", port), timeout=20) for _ in requests]
+        try:
+            for client, request in zip(clients, requests, strict=True):
+                client.sendall(request)  # and nothing more: the rest of the body never comes
+            assert httpx.get(f"{base}/healthz", timeout=20).status_code == 200
+            for client in clients:
+                answer = b""
+                while b"\r\n\r\n" not in answer:
+                    chunk = client.recv(65536)  # a timeout (20 s) here: it waits for the body
+                    assert chunk, answer
+                    answer += chunk
+                assert answer.startswith(b"HTTP/1.1 401 "), answer[:200]
+                assert b"application/problem+json" in answer
+        finally:
+            for client in clients:
+                client.close()
+    finally:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()

@@ -332,7 +332,12 @@ def test_the_client_reports_lost_connections_and_foreign_answers_by_its_own_erro
 
 
 def test_ids_are_escaped_into_the_path(server: Server) -> None:
-    with server.client() as client:
+    made = subprocess.run(  # a token: the first token's test closed open mode
+        [sys.executable, "-m", "service", "token", "create", "--role", "cell", "--name", "ids"],
+        cwd=ROOT, env=dict(os.environ, HGG_DATABASE_URL=server.database_url),
+        capture_output=True, text=True, timeout=60, check=True,
+    )  # fmt: skip
+    with server.client(made.stdout.strip()) as client:
         for sneaky in ("../healthz", "..", "a/b"):
             with pytest.raises(ProblemError) as error:  # not GET /healthz's 200
                 client.sample(sneaky, stable_pose=0, n=1)

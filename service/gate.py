@@ -1,0 +1,212 @@
+"""The gate every request passes before any route reads its body (design.md section 9).
+
+`GateMiddleware` is plain ASGI, so it decides from the request line and headers alone:
+
+- Tokens required (the service is not open): a request to any path but the public ones
+  (`PUBLIC_PATHS`, `PUBLIC_PREFIXES`: probes, metrics, problem types, the OpenAPI document,
+  the docs page and the viewer's files) is authenticated here, and one without a valid token
+  gets its 401 before a byte of its body is read. FastAPI reads and parses a declared body
+  (up to `HGG_MAX_UPLOAD_BYTES`) on the event loop before a route's role dependency runs, so
+  anyone could hold the server up with large posts and no token. The caller found here is
+  handed on in the scope (`auth.PRINCIPAL_SCOPE_KEY`); the routes keep their own role checks
+  (`deps.authorize`), which use it instead of looking the token up again.
+- Open mode (no token was ever created, loopback only): every request is allowed, so what
+  stands between a web page the developer visits and the API is the browser's same-origin
+  rule. Two holes in it are closed here: a request whose `Host` is not a loopback name is a
+  421 (DNS rebinding gives an attacker's name a loopback address, making the attacker's page
+  same-origin with the service), and a state-changing request (POST, PUT, PATCH, DELETE)
+  whose `Origin` (or, without one, `Referer`) is another origin than the service's own is a
+  403 (a form post or a bodiless fetch needs no CORS preflight). Requests without either
+  header (curl, `service.client`) and the viewer's own (same origin) pass.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from typing import Any
+
+from fastapi.concurrency import run_in_threadpool
+from starlette.datastructures import State
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.auth import OPEN_PRINCIPAL, PRINCIPAL_SCOPE_KEY, AuthState
+from service.errors import ServiceError, problem_response
+from service.settings import is_loopback
+
+log = logging.getLogger(__name__)
+
+PUBLIC_PATHS = frozenset(
+    {"/", "/favicon.ico", "/healthz", "/readyz", "/metrics", "/openapi.json", "/docs"}
+)
+"""Paths no token is needed for (`service.routes.health`, `.viewer`, `.docs`; FastAPI's
+`/openapi.json`). `tests/service/test_auth.py` checks this list against the routes."""
+PUBLIC_PREFIXES = ("/problems/", "/docs/static/", "/viewer/")
+"""Path prefixes no token is needed for: problem types, Swagger UI's files, the viewer's."""
+
+STATE_CHANGING_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+DEFAULT_PORTS = {"http": "80", "https": "443"}
+
+
+class MisdirectedRequest(ServiceError):
+    status, slug, title = 421, "misdirected-request", "Misdirected request"
+    description = (
+        "The service runs open (no API token) on loopback and answers only requests addressed "
+        "to a loopback name (localhost, 127.0.0.1, [::1]): a page of another name that "
+        "resolves to this machine (DNS rebinding) is not this service's own."
+    )
+
+
+class CrossSiteRequest(ServiceError):
+    status, slug, title = 403, "cross-site-request", "Cross-site request"
+    description = (
+        "The service runs open (no API token), so it refuses state-changing requests sent "
+        "by a page of another origin: any site a developer visits could otherwise act here."
+    )
+
+
+def is_public(path: str) -> bool:
+    """Whether `path` is served without a token."""
+    return path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES)
+
+
+@functools.lru_cache(maxsize=256)
+def _loopback_host(host: str) -> bool:
+    """Whether a `Host` header value (`name[:port]`, `[v6][:port]`) names a loopback
+    interface: localhost, 127.0.0.0/8, ::1. (Cached: a client sends the same one over and
+    over; the bound keeps a flood of made-up ones from growing it.)"""
+    name = host.strip().lower()
+    if name.startswith("["):
+        name, bracket, port = name[1:].partition("]")
+        if not bracket or (port and not port.startswith(":")):
+            return False
+        port = port[1:]
+    else:
+        name, _, port = name.partition(":")  # a bare IPv6 address is no valid Host: refused
+    if port and not port.isdigit():
+        return False
+    return is_loopback(name)
+
+
+def _origin(url: str) -> tuple[str, str] | None:
+    """`(scheme, host[:port])` of an `Origin` or `Referer` value, the port dropped when it
+    is the scheme's default; None for `null` or what is not an absolute URL."""
+    scheme, sep, rest = url.strip().lower().partition("://")
+    if not sep or not scheme or not rest:
+        return None
+    netloc = rest.split("/", 1)[0].split("?", 1)[0].split("#", 1)[0].rpartition("@")[2]
+    return scheme, _without_default_port(scheme, netloc)
+
+
+def _without_default_port(scheme: str, netloc: str) -> str:
+    default = DEFAULT_PORTS.get(scheme)
+    if default is not None and netloc.endswith(":" + default):
+        return netloc[: -len(default) - 1]
+    return netloc
+
+
+def _headers(scope: Scope) -> tuple[str | None, str | None, str | None, str | None]:
+    """`Authorization`, `Host`, `Origin` and `Referer` (the first of each), in one pass."""
+    authorization = host = origin = referer = None
+    for name, value in scope["headers"]:
+        if name == b"authorization":
+            if authorization is None:
+                authorization = value.decode("latin-1")
+        elif name == b"host":
+            if host is None:
+                host = value.decode("latin-1")
+        elif name == b"origin":
+            if origin is None:
+                origin = value.decode("latin-1")
+        elif name == b"referer" and referer is None:
+            referer = value.decode("latin-1")
+    return authorization, host, origin, referer
+
+
+def open_mode_refusal(
+    scope: Scope, host: str | None, origin: str | None, referer: str | None
+) -> ServiceError | None:
+    """Why open mode refuses this request (a foreign `Host`, or a state-changing request
+    from another origin), or None."""
+    if host is not None and not _loopback_host(host):
+        # The address the server reports listening on is no rebinding name either: under
+        # uvicorn it is the loopback socket's, in-process test transports name their own.
+        server = scope.get("server")
+        served = server is not None and host.strip().lower() in (
+            str(server[0]).lower(),
+            f"{server[0]}:{server[1]}".lower(),
+        )
+        if not served:
+            return MisdirectedRequest(
+                f"this service runs open (no API token) and answers only requests addressed "
+                f"to a loopback name (localhost, 127.0.0.1, [::1]); Host {host!r} is not one. "
+                "Use http://127.0.0.1:<port>/, or create a token (`python -m service token "
+                "create --role admin`) to serve other names",
+                field="Host",
+            )
+    if scope["method"] not in STATE_CHANGING_METHODS:
+        return None
+    field, claimed = ("Origin", origin) if origin is not None else ("Referer", referer)
+    if claimed is None:
+        return None  # not sent by a browser page (curl, service.client)
+    scheme = str(scope.get("scheme", "http"))
+    own_origin = None if host is None else (
+        scheme, _without_default_port(scheme, host.strip().lower())
+    )
+    if own_origin is not None and _origin(claimed) == own_origin:
+        return None
+    own = "://".join(own_origin) if own_origin is not None else "this service's own origin"
+    return CrossSiteRequest(
+        f"this service runs open (no API token), so it takes no {scope['method']} from a "
+        f"page of another origin: {field} {claimed.strip()[:200]!r} is not {own}. Send it "
+        "without a browser (curl, service.client), from the viewer this service serves at /, "
+        "or create a token (`python -m service token create --role admin`)",
+        field=field,
+    )
+
+
+class GateMiddleware:
+    """Authenticates before the body (tokens required) or guards open mode's origin; see
+    the module's docstring. `state` is the app's, where the lifespan puts `auth`."""
+
+    def __init__(self, app: ASGIApp, state: State) -> None:
+        self.app = app
+        self.state = state
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        auth: AuthState | None = getattr(self.state, "auth", None)
+        if scope["type"] != "http" or auth is None:
+            await self.app(scope, receive, send)
+            return
+        authorization, host, origin, referer = _headers(scope)
+        open_mode = auth.open_mode
+        if open_mode:
+            refused = open_mode_refusal(scope, host, origin, referer)
+            if refused is not None:
+                await _answer(refused, scope, receive, send)
+                return
+        path: str = scope["path"]
+        if is_public(path):
+            await self.app(scope, receive, send)
+            return
+        if authorization is None and open_mode:
+            principal: Any = OPEN_PRINCIPAL  # no database access in open mode
+        else:
+            try:
+                principal = await run_in_threadpool(auth.authenticate, authorization)
+            except ServiceError as exc:
+                await _answer(exc, scope, receive, send)
+                return
+            except Exception as exc:
+                # The database failing (say): the route authenticates again, and the app's
+                # handlers turn the same failure into their 503 or 500.
+                log.debug("gate: authentication failed (%s); the route will retry", exc)
+                principal = None
+        if principal is not None:
+            scope[PRINCIPAL_SCOPE_KEY] = principal
+        await self.app(scope, receive, send)
+
+
+async def _answer(error: ServiceError, scope: Scope, receive: Receive, send: Send) -> None:
+    response = problem_response(error.problem(scope.get("path")), error.headers)
+    await response(scope, receive, send)
