@@ -131,9 +131,11 @@ def add_candidates(
     batch_id: str | None = None,
     max_attempts: int | None = None,
     now: datetime | None = None,
+    ids: Sequence[str] | None = None,
 ) -> list[str]:
     """Queue candidates for trial: `vectors` is `(N, 12)` `x y z qx qy qz qw theta a b c d`
-    (already validated). Returns their new ids in order. One multi-row INSERT."""
+    (already validated). Returns their new ids in order (`ids` when given, one a row). One
+    multi-row INSERT."""
     arr = np.asarray(vectors, dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != len(GRASP_WITH_PLANE_COLUMNS):
         raise ValueError(f"candidates must be (N, 12) grasp + plane rows, got {arr.shape}")
@@ -146,7 +148,9 @@ def add_candidates(
         return []
     now = _now(now)
     limit = default_retry_policy().max_attempts if max_attempts is None else max_attempts
-    ids = [new_uuid() for _ in range(n)]
+    if ids is not None and len(ids) != n:
+        raise ValueError("ids must have one entry per candidate")
+    ids = list(ids) if ids is not None else [new_uuid() for _ in range(n)]
     rows = []
     for i in range(n):
         row: dict[str, Any] = dict(zip(GRASP_WITH_PLANE_COLUMNS, map(float, arr[i]), strict=True))

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import uuid
+from dataclasses import replace
+
 import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -9,13 +12,74 @@ from sqlalchemy.orm import Session
 from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
 from db.queue import add_candidates
 from grasp.vector import approach_vectors, pre_grasp_positions
-from service.errors import InvalidInput, UnknownGrasp, ValidationQueueFull
+from service.errors import (
+    IdempotencyKeyReused,
+    InvalidInput,
+    UnknownGrasp,
+    ValidationQueueFull,
+)
 from service.pagination import decode_time_cursor, encode_cursor
 from service.sampler import SampleResult
 from service.schemas import GraspRecord, OutcomeOut
 
 VALIDATION_RETRY_AFTER_S = 30
 """What a request refused for a full validation queue is told to wait."""
+
+
+IDEMPOTENCY_NAMESPACE = uuid.UUID("8f3b0a52-6c1e-4d3e-9a57-2f0b1c9d4e61")
+"""Batch ids of requests with an `Idempotency-Key` are UUID 5 of this, the object and the
+key; their candidates' ids UUID 5 of the batch and their place in it."""
+
+MAX_IDEMPOTENCY_KEY_LENGTH = 200
+
+
+def idempotent_batch_id(object_id: str, key: str) -> str:
+    """The batch a validating request with this `Idempotency-Key` stores (or stored)."""
+    if not 0 < len(key) <= MAX_IDEMPOTENCY_KEY_LENGTH or not key.isprintable():
+        raise InvalidInput(
+            f"Idempotency-Key is 1 to {MAX_IDEMPOTENCY_KEY_LENGTH} printable characters",
+            field="Idempotency-Key",
+        )
+    return str(uuid.uuid5(IDEMPOTENCY_NAMESPACE, f"{object_id}\n{key}"))
+
+
+def stored_batch(session: Session, batch_id: str, result: SampleResult) -> SampleResult | None:
+    """The batch a request with the same `Idempotency-Key` stored already, as a result in
+    its stored order (None when there is none); `IdempotencyKeyReused` when it was stored
+    for another table."""
+    rows = {
+        c.id: c
+        for c in session.scalars(sa.select(Candidate).where(Candidate.batch_id == batch_id))
+    }
+    if not rows:
+        return None
+    stored = [rows[i] for i in _batch_ids(batch_id, len(rows)) if i in rows]
+    if len(stored) != len(rows) or not np.allclose(stored[0].plane(), result.table.plane):
+        raise IdempotencyKeyReused(
+            f"Idempotency-Key was sent with another request (batch {batch_id}: "
+            f"{len(rows)} grasps on table {np.round(stored[0].plane(), 4).tolist()}); use a "
+            "new key for a new request",
+            field="Idempotency-Key",
+            batch_id=batch_id,
+        )
+    grasps = np.stack([c.grasp_vector() for c in stored])
+    scores = [c.score for c in stored]
+    return replace(
+        result,
+        rows=np.column_stack(
+            [grasps, pre_grasp_positions(grasps), approach_vectors(grasps[:, 3:7])]
+        ),
+        scores=None if any(s is None for s in scores) else np.asarray(scores, dtype=np.float64),
+    )
+
+
+def _batch_ids(batch_id: str, k: int) -> list[str]:
+    return [str(uuid.uuid5(uuid.UUID(batch_id), str(i))) for i in range(k)]
+
+
+def batch_candidate_ids(batch_id: str, result: SampleResult) -> list[str]:
+    """The ids of an idempotent batch's candidates, in its order."""
+    return _batch_ids(batch_id, result.grasps.shape[0])
 
 
 def queue_sampled(
@@ -25,11 +89,16 @@ def queue_sampled(
     result: SampleResult,
     *,
     max_pending: int | None = None,
+    batch_id: str | None = None,
 ) -> tuple[list[str], str]:
     """Store `result`'s grasps as pending candidates of one batch; their ids and the batch.
     `ValidationQueueFull` when the object would have more than `max_pending` waiting or
-    running (in the same transaction as the insert)."""
-    batch_id = new_uuid()
+    running (in the same transaction as the insert). With `batch_id` (an idempotent
+    request's, `idempotent_batch_id`) the candidates' ids follow from it."""
+    ids: list[str] | None = None
+    if batch_id is not None:
+        ids = _batch_ids(batch_id, result.grasps.shape[0])
+    batch_id = batch_id or new_uuid()
     k = result.grasps.shape[0]
     if max_pending is not None:
         waiting = int(
@@ -63,6 +132,7 @@ def queue_sampled(
         scores=None if result.scores is None else result.scores.tolist(),
         model_version=model_version,
         batch_id=batch_id,
+        ids=ids,
     )
     return ids, batch_id
 

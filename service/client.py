@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import uuid
 from collections.abc import Iterable, Mapping, Sequence
 from email.utils import parsedate_to_datetime
 from pathlib import Path
@@ -60,9 +61,9 @@ DEFAULT_TIMEOUT_S = SQLITE_BUSY_TIMEOUT_S + 15.0
 """Longer than the service may hold a request before its own 503: a write waits up to the
 SQLite busy timeout for the lock (30 s; the service's `HGG_SQLITE_BUSY_TIMEOUT_S`, raise this
 with it), then rolls back and answers 503, safe to retry. A client that gave up sooner would
-see an ambiguous timeout ("may or may not have applied") on a validation the service then
-writes; 15 s more covers the rest of the request (authentication's bookkeeping write waits
-0.25 s at most, sampling takes milliseconds to a second)."""
+see a timeout where the service's 503 would say that nothing was written (a validation's
+retry is safe either way: its Idempotency-Key); 15 s more covers the rest of the request
+(authentication's bookkeeping write waits 0.25 s at most, sampling a second at most)."""
 UPLOAD_TIMEOUT_S = 120.0
 """Uploads run the mesh preparation (repair, stable poses, convex decomposition) in-line."""
 
@@ -250,8 +251,11 @@ class GraspClient:
         validate: bool = False,
         seed: int | None = None,
         min_score: float | None = None,
+        idempotency_key: str | None = None,
     ) -> SampleResponse:
-        """`POST /objects/{id}/grasps`: n grasps for a stable pose or a table plane."""
+        """`POST /objects/{id}/grasps`: n grasps for a stable pose or a table plane. A
+        validating request carries an `Idempotency-Key` (`idempotency_key`, else a new
+        random one), so that its retries store its batch once."""
         body: dict[str, Any] = {"n": n, "validate": validate}
         if stable_pose is not None:
             body["stable_pose"] = stable_pose
@@ -264,13 +268,16 @@ class GraspClient:
             body["seed"] = seed
         if min_score is not None:
             body["min_score"] = min_score
-        # Sampling without validation writes nothing, so it may be retried after a timeout.
+        # Sampling without validation writes nothing, and a validating request's key makes
+        # the service answer a retry with the batch it stored: both may be retried after a
+        # timeout.
+        headers = {"Idempotency-Key": idempotency_key or uuid.uuid4().hex} if validate else {}
         return self._call(
             SampleResponse,
             "POST",
             f"/objects/{_segment(object_id)}/grasps",
             json=body,
-            idempotent=not validate,
+            headers=headers,
         )
 
     def validate(
@@ -281,10 +288,20 @@ class GraspClient:
         n: int = 8,
         seed: int | None = None,
         min_score: float | None = None,
+        idempotency_key: str | None = None,
     ) -> SampleResponse:
-        """Sample and queue the grasps for simulated trials; each grasp has an `id`."""
+        """Sample and queue the grasps for simulated trials; each grasp has an `id`. Retried
+        after a lost answer, the service returns the batch it stored (the request's
+        `Idempotency-Key`), never a second one."""
         return self.sample(
-            object_id, stable_pose, table_plane, n, validate=True, seed=seed, min_score=min_score
+            object_id,
+            stable_pose,
+            table_plane,
+            n,
+            validate=True,
+            seed=seed,
+            min_score=min_score,
+            idempotency_key=idempotency_key,
         )
 
     def grasp(self, grasp_id: str, *, deadline: float | None = None) -> GraspRecord:

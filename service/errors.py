@@ -139,6 +139,14 @@ class SeedingInProgress(ServiceError):
     )
 
 
+class IdempotencyKeyReused(ServiceError):
+    status, slug, title = 409, "idempotency-key-reused", "Idempotency key reused"
+    description = (
+        "The Idempotency-Key was sent before with another request (another table or number "
+        "of grasps); a key stands for one request and its retries."
+    )
+
+
 class ValidationQueueFull(ServiceError):
     status, slug, title = 429, "validation-queue-full", "Validation queue full"
     description = (

@@ -190,14 +190,21 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     elif body.validate_:
 
         cap = service.settings.max_pending_validations
+        key = request.headers.get("idempotency-key")
+        batch = None if key is None else candidates.idempotent_batch_id(object_id, key)
 
-        def queue() -> tuple[list[str], str]:
+        def queue() -> tuple[list[str], str, SampleResult]:
             with db.write() as session:
-                return candidates.queue_sampled(
-                    session, object_id, model.version, result, max_pending=cap
+                if batch is not None:  # a retry of a request that stored its batch
+                    stored = candidates.stored_batch(session, batch, result)
+                    if stored is not None:
+                        return candidates.batch_candidate_ids(batch, stored), batch, stored
+                ids, batch_id = candidates.queue_sampled(
+                    session, object_id, model.version, result, max_pending=cap, batch_id=batch
                 )
+                return ids, batch_id, result
 
-        ids, batch_id = await run_in_threadpool(queue)
+        ids, batch_id, result = await run_in_threadpool(queue)
     metrics.observe_sample(
         object_id, body.n, len(result.grasps), result.decoded, len(ids or ())
     )

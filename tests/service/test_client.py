@@ -213,8 +213,9 @@ def test_wait_rides_out_a_restart_and_keeps_what_it_collected(
 def test_a_proxy_answering_502_while_the_service_is_away(
     queued: tuple[str, list[str]], tmp_path: Path
 ) -> None:
-    """GETs retry a 502 like a refused connection; a validation is never sent twice; `wait`
-    rides out 502s however long until the service is back."""
+    """GETs retry a 502 like a refused connection, and so does a validation (its retries
+    carry its Idempotency-Key: the service stores its batch once); `wait` rides out 502s
+    however long until the service is back."""
     database_url, ids = queued
     service = Outage(database_url, free_port(), tmp_path / "service.log")
     service.start()
@@ -228,9 +229,9 @@ def test_a_proxy_answering_502_while_the_service_is_away(
                 client.grasp(ids[0])
             assert away.value.status == 502 and proxy.requests == {"GET": 3}
             proxy.requests.clear()
-            with pytest.raises(ProblemError) as not_sent_twice:
+            with pytest.raises(ProblemError) as retried:
                 client.validate(OBJECT_ID, stable_pose=0, n=2)
-            assert not_sent_twice.value.status == 502 and proxy.requests == {"POST": 1}
+            assert retried.value.status == 502 and proxy.requests == {"POST": 3}
 
             def back_with_outcomes() -> None:
                 finish(database_url, 3)

@@ -351,3 +351,32 @@ def test_a_large_request_gives_the_same_grasps_off_the_event_loop(api: TestClien
     n = EVENT_LOOP_MAX_N + 36
     big = [api.post(PULLEY, json={"stable_pose": 1, "n": n, "seed": 5}).json() for _ in "ab"]
     assert len(big[0]["grasps"]) == n and big[0]["grasps"] == big[1]["grasps"]
+
+
+def test_a_validating_request_retried_with_its_idempotency_key_is_stored_once(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A client whose validate timed out could not tell whether its batch was queued, and a
+    retry queued another. With `Idempotency-Key` the retry answers the batch stored (the
+    same ids and grasps, whatever it drew this time) and stores nothing more."""
+    request = {"stable_pose": 0, "n": 4, "validate": True, "seed": 1}
+    key = {"Idempotency-Key": "cell-7/pick-0042"}
+    first = api.post(PULLEY, json=request, headers=key)
+    assert first.status_code == 200, first.text
+    after_first = row_counts(pulley_db)
+    again = api.post(PULLEY, json={**request, "seed": 2}, headers=key)
+    assert again.status_code == 200, again.text
+    assert again.json()["batch_id"] == first.json()["batch_id"]
+    assert [g["id"] for g in again.json()["grasps"]] == [g["id"] for g in first.json()["grasps"]]
+    for name in ("position", "quaternion", "spread", "pre_grasp_position", "approach"):
+        got = [g[name] for g in again.json()["grasps"]]
+        np.testing.assert_allclose(got, [g[name] for g in first.json()["grasps"]], atol=1e-12)
+    assert row_counts(pulley_db) == after_first
+    other_table = api.post(PULLEY, json={**request, "stable_pose": 1}, headers=key)
+    problem = assert_problem(other_table, 409, "Idempotency-Key")
+    assert problem["type"].endswith("/idempotency-key-reused")
+    fresh = api.post(PULLEY, json=request, headers={"Idempotency-Key": "cell-7/pick-0043"})
+    assert fresh.json()["batch_id"] != first.json()["batch_id"]
+    too_long = api.post(PULLEY, json=request, headers={"Idempotency-Key": "k" * 201})
+    assert_problem(too_long, 422, "Idempotency-Key")
+    assert row_counts(pulley_db)["candidates"] == after_first["candidates"] + 4
