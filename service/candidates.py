@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import uuid
 from dataclasses import replace
 
@@ -31,13 +32,15 @@ IDEMPOTENCY_NAMESPACE = uuid.UUID("8f3b0a52-6c1e-4d3e-9a57-2f0b1c9d4e61")
 key; their candidates' ids UUID 5 of the batch and their place in it."""
 
 MAX_IDEMPOTENCY_KEY_LENGTH = 200
+IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]([\x20-\x7e]*[\x21-\x7e])?$"
+"""Printable ASCII, no space at either end (HTTP strips those)."""
 
 
 def idempotent_batch_id(object_id: str, key: str) -> str:
     """The batch a validating request with this `Idempotency-Key` stores (or stored)."""
-    if not 0 < len(key) <= MAX_IDEMPOTENCY_KEY_LENGTH or not key.isprintable():
+    if len(key) > MAX_IDEMPOTENCY_KEY_LENGTH or not re.fullmatch(IDEMPOTENCY_KEY_PATTERN, key):
         raise InvalidInput(
-            f"Idempotency-Key is 1 to {MAX_IDEMPOTENCY_KEY_LENGTH} printable characters",
+            f"Idempotency-Key is 1 to {MAX_IDEMPOTENCY_KEY_LENGTH} printable ASCII characters",
             field="Idempotency-Key",
         )
     return str(uuid.uuid5(IDEMPOTENCY_NAMESPACE, f"{object_id}\n{key}"))

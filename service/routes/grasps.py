@@ -139,7 +139,24 @@ def _body(
     "/objects/{object_id}/grasps",
     response_model=SampleResponse,
     responses=problem_responses(*AUTH_PROBLEMS, *JSON_BODY_PROBLEMS, 404, 409, 429),
-    openapi_extra=json_request_body(SampleRequest),
+    openapi_extra={
+        **json_request_body(SampleRequest),
+        "parameters": [
+            {
+                "name": "Idempotency-Key",
+                "in": "header",
+                "required": False,
+                "description": "with validate: a retry with the same key answers the batch "
+                "the first request stored, and stores nothing more",
+                "schema": {
+                    "type": "string",
+                    "minLength": 1,
+                    "maxLength": candidates.MAX_IDEMPOTENCY_KEY_LENGTH,
+                    "pattern": candidates.IDEMPOTENCY_KEY_PATTERN,
+                },
+            }
+        ],
+    },
 )
 async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     """Sample n grasps of the object on a table from its active decoder."""
