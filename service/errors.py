@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import InternalError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
@@ -385,6 +385,16 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, on_http_error)
     app.add_exception_handler(OperationalError, on_database_down)
     app.add_exception_handler(PoolTimeout, on_database_down)
+
+    async def on_database_internal(request: Request, exc: Exception) -> Response:
+        # Postgres refusing writes (a standby after a failover: "cannot execute INSERT in a
+        # read-only transaction") is an InternalError; the rest of those are the service's.
+        first = str(exc).strip().splitlines()[0].lower() if str(exc).strip() else ""
+        if any(words in first for words in UNWRITABLE_DATABASE):
+            return await on_database_down(request, exc)
+        return await on_unexpected(request, exc)
+
+    app.add_exception_handler(InternalError, on_database_internal)
     app.add_exception_handler(ClientDisconnect, on_client_gone)
     app.add_exception_handler(Exception, on_unexpected)
 

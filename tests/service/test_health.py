@@ -205,16 +205,24 @@ def test_a_database_that_cannot_be_written_says_so_and_not_retry_in_a_second(
     api: TestClient, pulley_db: Engine
 ) -> None:
     """A full disk or a read-only file answered 'unavailable; retry shortly' with
-    Retry-After: 1, which no retry cures."""
-    if pulley_db.dialect.name != "sqlite":
-        pytest.skip("a read-only SQLite file stands for a full disk here")
+    Retry-After: 1, which no retry cures. (A database that refuses writes stands for them:
+    SQLite's `query_only`, Postgres's read-only transactions.)"""
     from sqlalchemy import event
 
     read_only = make_engine(pulley_db.url)
+    refuse_writes = (
+        "PRAGMA query_only = ON"  # "attempt to write a readonly database"
+        if pulley_db.dialect.name == "sqlite"
+        else "SET default_transaction_read_only = on"  # "... in a read-only transaction"
+    )
 
     @event.listens_for(read_only, "connect")
     def _read_only(dbapi_connection: Any, _record: Any) -> None:
-        dbapi_connection.execute("PRAGMA query_only = ON")  # writes: "readonly database"
+        cursor = dbapi_connection.cursor()
+        cursor.execute(refuse_writes)
+        cursor.close()
+        if pulley_db.dialect.name != "sqlite":
+            dbapi_connection.commit()
 
     _swap_database(api, read_only)
     try:
@@ -223,7 +231,7 @@ def test_a_database_that_cannot_be_written_says_so_and_not_retry_in_a_second(
         )
         problem = assert_problem(response, 503)
         assert "the database cannot be written (" in problem["detail"]
-        assert "readonly database" in problem["detail"]
+        assert "read" in problem["detail"] and "only" in problem["detail"]
         assert response.headers["retry-after"] == "60"
     finally:
         read_only.dispose()
