@@ -308,12 +308,17 @@ def test_the_client_reports_lost_connections_and_foreign_answers_by_its_own_erro
     dropping = MisbehavingServer(None)
     try:
         with GraspClient(dropping.url, retries=2, backoff_s=0.01) as client:
+            primitive = {"position": [0.0, 0.0, 0.1], "quaternion": [0.0, 0.0, 0.0, 1.0],
+                         "spread": 0.5, "stable_pose": 0}  # fmt: skip
             with pytest.raises(ServiceUnreachable, match="may or may not have applied"):
-                client.validate("pulley", stable_pose=0, n=2)  # changes data: not retried
+                client.upload_primitives("pulley", [primitive])  # changes data: not retried
             assert dropping.requests == 1
             with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
                 client.sample("pulley", stable_pose=0, n=2)  # changes nothing: retried
             assert dropping.requests == 4
+            with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
+                client.validate("pulley", stable_pose=0, n=2)  # its Idempotency-Key: retried
+            assert dropping.requests == 7
     finally:
         dropping.close()
     page = b"<html>proxy says hello</html>"
