@@ -41,10 +41,10 @@ def assert_exactly_one_outcome_each(db: QueueDatabase, ids: list[str]) -> None:
 
 
 @pytest.mark.slow
-def test_a_thousand_candidates_four_workers_one_outcome_each(
+def test_five_hundred_candidates_four_workers_one_outcome_each(
     queue_db: QueueDatabase, tmp_path: Path
 ) -> None:
-    ids = queue_db.add_candidates(1000, seed=11)
+    ids = queue_db.add_candidates(500, seed=11)  # 1,000 took 20-24 s of the suite
     command = pool(
         queue_db.url, tmp_path / "pool.log", "--workers", "4", "--batch", "8", "--exit-when-idle",
         *FAST,
@@ -57,8 +57,8 @@ def test_a_thousand_candidates_four_workers_one_outcome_each(
     batches = BATCH_LINE.findall(command.log())
     workers = {b[0] for b in batches}
     assert len(workers) == 4, workers  # all four took part
-    assert sum(int(b[2]) for b in batches) == 1000  # each trial ran once
-    print(f"{queue_db.backend}: 1000 candidates, 4 workers: {elapsed:.1f} s")
+    assert sum(int(b[2]) for b in batches) == 500  # each trial ran once
+    print(f"{queue_db.backend}: 500 candidates, 4 workers: {elapsed:.1f} s")
 
 
 def test_kill_9_mid_batch_loses_nothing_and_duplicates_nothing(

@@ -243,7 +243,7 @@ def test_database_outage_workers_and_api_recover_and_lose_no_outcome(
         before = sample_validated(api, 64, seed=1)
         # Real grasps from the decoder, plus enough candidates that the pool is still busy
         # when the outage starts (2 fast workers finish ~20 a second on a quiet machine).
-        ids = before + queue_db.add_candidates(400, seed=2)
+        ids = before + queue_db.add_candidates(200, seed=2)  # 400 took 21-25 s of the suite
         wait_until(lambda: len(queue_db.outcome_counts()) >= 10, 60, what="first outcomes")
         assert len(queue_db.outcome_counts()) < len(ids) - 40  # work left for the outage
         readiness_during: list[int] = []

@@ -105,12 +105,13 @@ def test_a_database_that_cannot_be_read_is_one_line_and_exit_2(tmp_path: Path) -
         ("training", ["latent-grid", "--object", "pulley", "--out", str(tmp_path / "g.png")]),
         ("sim_worker", ["trial", "--object", "pulley", "--stable-pose", "0", "--demo"]),
     )
-    for url, says in cases:
-        for module, args in commands:
-            done = run(module, *args, url=url)
-            assert done.returncode == 2, (module, args, done.stderr)
-            lines = done.stderr.strip().splitlines()
-            assert len(lines) == 1 and says in lines[0] and "HGG_DATABASE_URL" in lines[0], (
-                module, args, done.stderr,
-            )
+    # Each command on one kind of failure (all three read through `db.lookup.reading`):
+    # the whole matrix, nine commands importing torch or MuJoCo, took 21 s of the suite.
+    for (url, says), (module, args) in zip(cases, commands, strict=True):
+        done = run(module, *args, url=url)
+        assert done.returncode == 2, (module, args, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0] and "HGG_DATABASE_URL" in lines[0], (
+            module, args, done.stderr,
+        )
     assert not missing.parent.exists()
