@@ -49,7 +49,7 @@ from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
 from training.outcomes import bundled_trials, labelled_from_database
-from training.worker import Trainer, TrainerSettings
+from training.worker import JobReport, Trainer, TrainerSettings
 
 SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
 LENIENT = {"max_pos_err_m": 0.05, "max_ori_err_deg": 45.0}
@@ -103,6 +103,17 @@ def run_once(db: TrainerDatabase, **overrides: object) -> int:
     values.update(overrides)
     trainer = Trainer(TrainerSettings(**values))  # type: ignore[arg-type]
     return trainer.run(once=True)
+
+
+def step_once(url: str) -> JobReport:
+    """One step of a trainer with the default settings on `url`, which must finish a job."""
+    trainer = Trainer(TrainerSettings(database_url=url))
+    try:
+        report = trainer.step()
+    finally:
+        trainer.close()
+    assert report is not None and report.status == "done", report
+    return report
 
 
 # ---- gates (pure) ------------------------------------------------------------------------
@@ -485,12 +496,7 @@ def test_an_evaluator_refit_holds_no_transaction_open_while_it_fits(
     add_labelled_outcomes(db, 2000)  # fewer fit in a second once torch is warm
     with db.sessions.begin() as session:
         job_id = enqueue_job(session, "fit_evaluator", OBJECT_ID).id
-    trainer = Trainer(TrainerSettings(database_url=url))
-    try:
-        report = trainer.step()
-    finally:
-        trainer.close()
-    assert report is not None and report.status == "done", report
+    report = step_once(url)
     assert report.seconds > 2 * IDLE_IN_TRANSACTION_TIMEOUT_S  # else this proves nothing
     job = db.job(job_id)
     assert job.status == "done" and job.attempts == 1 and job.result is not None
@@ -526,12 +532,7 @@ def test_an_evaluator_refit_names_the_version_it_is_stored_as(
         return fitted
 
     monkeypatch.setattr(worker_module, "fit_stored_outcomes", fit_while_another_is_stored)
-    trainer = Trainer(TrainerSettings(database_url=sqlite_database_url))
-    try:
-        report = trainer.step()
-    finally:
-        trainer.close()
-    assert report is not None and report.status == "done", report
+    step_once(sqlite_database_url)
     job = db.job(job_id)
     assert job.result is not None and job.result["evaluator_version"] == 2
     with db.sessions() as session:
