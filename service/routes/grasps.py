@@ -11,6 +11,7 @@ from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
 from db.models import ModelKind, Role
+from grasp.plane import closest_plane
 from service import candidates, catalog
 from service.deps import (
     DEFAULT_LIMIT,
@@ -77,14 +78,11 @@ def _missing_model(db: Database, registry: ModelRegistry, object_id: str) -> NoA
 def _unsimulated_plane(model: LoadedModel, table: TablePlane) -> BadPlane:
     """The error for `validate` on a plane of no stable pose: the sim workers rest the part
     in its stable poses, so its outcome would be of another table (the nearest pose's)."""
-    nearest, angle_deg, offset_mm = min(
-        (
-            (k, float(np.degrees(np.arccos(np.clip(p[:3] @ table.plane[:3], -1.0, 1.0)))),
-             1000 * abs(float(p[3] - table.plane[3])))
-            for k, p in model.planes.items()
-        ),
-        key=lambda t: (t[1], t[2]),
-    )
+    poses = sorted(model.planes)
+    nearest = poses[closest_plane([model.planes[k] for k in poses], table.plane)]
+    pose_plane = model.planes[nearest]
+    angle_deg = float(np.degrees(np.arccos(np.clip(pose_plane[:3] @ table.plane[:3], -1, 1))))
+    offset_mm = 1000 * abs(float(pose_plane[3] - table.plane[3]))
     return BadPlane(
         f"table_plane {np.round(table.plane, 4).tolist()} is none of the object's stable poses "
         f"(nearest: pose {nearest}, {angle_deg:.1f} deg and {offset_mm:.1f} mm off), and the sim "
