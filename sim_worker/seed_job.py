@@ -238,29 +238,36 @@ class SeedJobs:
         return True
 
     def run(self, job_id: str, object_id: str, payload: Mapping[str, Any]) -> str:
-        """Run a claimed job; returns `done`, `failed`, `retry`, `released` or `lost`."""
+        """Run a claimed job; returns `done`, `failed`, `retry`, `released`, `lost`, or
+        `unsettled` (the database did not take its release or failure)."""
         started = time.perf_counter()
         beat = _JobHeartbeat(self.sessions, self.worker_id, job_id, self.settings.lease_s)
         beat.start()
-        status, detail = "done", ""
+        status, detail, settled = "done", "", True
         try:
             detail = self._run(job_id, object_id, payload, beat)
         except _Stop:
             status = "released"
-            self._settle(job_id, lambda s: queue.release(s, Job, [job_id], self.worker_id))
+            settled = self._settle(
+                job_id, lambda s: queue.release(s, Job, [job_id], self.worker_id)
+            )
         except _Lost:
             status = "lost"
         except SeedJobDataError as exc:
             status, detail = "failed", str(exc)
-            self._settle(
+            settled = self._settle(
                 job_id, lambda s: queue.fail_job(s, job_id, self.worker_id, detail, retry=False)
             )
         except Exception as exc:
             log.exception("%s: seed job %s raised", self.worker_id, job_id)
             status, detail = "retry", describe_error(exc)
-            self._settle(job_id, lambda s: queue.fail_job(s, job_id, self.worker_id, detail))
+            settled = self._settle(
+                job_id, lambda s: queue.fail_job(s, job_id, self.worker_id, detail)
+            )
         finally:
             beat.stop()
+        if not settled:  # nothing written: its lease frees it, whatever happened to it
+            status, detail = "unsettled", f"{status}, not written: it runs again after its lease"
         log.info(
             "%s: seed job %s of %s: %s%s, %.1f s",
             self.worker_id,
@@ -400,8 +407,9 @@ class SeedJobs:
                 )
                 self.stop.wait(delay)
 
-    def _settle(self, job_id: str, apply: Callable[[Session], object]) -> None:
-        """Release or fail the job; one try when stopping (the lease does it later anyway)."""
+    def _settle(self, job_id: str, apply: Callable[[Session], object]) -> bool:
+        """Release or fail the job, and whether that was written; one try when stopping (the
+        lease does it later anyway)."""
         try:
             if self.stop.is_set():
                 with self.sessions.begin() as session:
@@ -413,6 +421,8 @@ class SeedJobs:
                 "%s: seed job %s not settled (%s); it runs again after its lease",
                 self.worker_id, job_id, describe_error(exc),
             )
+            return False
+        return True
 
 
 def _load(session: Session, object_id: str) -> tuple[ObjectModel, int]:

@@ -590,7 +590,8 @@ class JobReport:
     job_id: str
     object_id: str
     status: str
-    """`done`, `failed`, `retry`, `released` or `lost`."""
+    """`done`, `failed`, `retry`, `released`, `lost`, or `unsettled` (the database did not
+    take the release or failure: the job runs again after its lease)."""
     version: int | None = None
     activated: bool = False
     reasons: list[str] = field(default_factory=list)
@@ -716,7 +717,10 @@ class Trainer:
                     continue
                 self.backoff.reset()
                 if once:
-                    if report is not None and report.status in ("failed", "retry"):
+                    failed = ("failed", "retry") if self.stop.is_set() else (
+                        "failed", "retry", "unsettled"
+                    )
+                    if report is not None and report.status in failed:
                         code = 1
                     break
                 if report is None:
@@ -809,26 +813,23 @@ class Trainer:
                 self._run_job(job, beat, report)
         except Shutdown:
             self.interruptible = False
-            report.status = "released"
-            self._settle(job, "release")
+            report.status = self._settled("released", self._settle(job, "release"))
         except JobLost:
             self.interruptible = False
             report.status = "lost"
         except JobDataError as exc:
             self.interruptible = False
-            report.status, report.reasons = "failed", [str(exc)]
-            self._settle(job, "fail", str(exc), retry=False)
+            report.reasons = [str(exc)]
+            report.status = self._settled("failed", self._settle(job, "fail", str(exc), False))
         except Diverged as exc:
             self.interruptible = False
-            report.status, report.reasons = "retry", [exc.error]
-            if not self._settle(job, "fail", exc.error, retry=True):
-                report.status = "failed"
+            report.reasons = [exc.error]
+            report.status = self._settled("retry", self._settle(job, "fail", exc.error))
         except Exception as exc:
             self.interruptible = False
             log.exception("%s: job %s failed", self.worker_id, job.id)
-            report.status, report.reasons = "retry", [describe_error(exc)]
-            if not self._settle(job, "fail", describe_error(exc), retry=True):
-                report.status = "failed"  # its last attempt: the queue gave up
+            report.reasons = [describe_error(exc)]
+            report.status = self._settled("retry", self._settle(job, "fail", report.reasons[0]))
         finally:
             beat.stop()
         report.seconds = time.perf_counter() - started
@@ -837,6 +838,7 @@ class Trainer:
             "failed": "failed for good",
             "retry": "failed (will retry)",
             "released": "released (stopping)",
+            "unsettled": "not settled: it runs again after its lease",
             "lost": "taken over by another trainer",
         }[report.status]
         version = f" version {report.version}" if report.version is not None else ""
@@ -854,9 +856,19 @@ class Trainer:
         )
         return report
 
-    def _settle(self, job: ClaimedJob, action: str, error: str = "", retry: bool = True) -> bool:
-        """Release or fail the job; whether it will run again (the queue's retry decision;
-        True too when it could not be settled: it runs again after its lease)."""
+    @staticmethod
+    def _settled(status: str, will_run_again: bool | None) -> str:
+        """The report's status after `_settle`: `status`, `failed` when the queue gave up on
+        a job it was to retry (its last attempt), `unsettled` when nothing was written."""
+        if will_run_again is None:
+            return "unsettled"
+        return "failed" if status == "retry" and not will_run_again else status
+
+    def _settle(
+        self, job: ClaimedJob, action: str, error: str = "", retry: bool = True
+    ) -> bool | None:
+        """Release or fail the job; whether it will run again (the queue's retry decision),
+        or None when it could not be settled (it runs again after its lease)."""
 
         def apply(session: Session) -> bool:
             if action == "release":
@@ -880,7 +892,7 @@ class Trainer:
                 job.id,
                 describe_error(exc),
             )
-        return True
+        return None
 
     def _train_config(self, job: ClaimedJob, active_onnx: bytes | None = None) -> TrainConfig:
         """`default_train_config()`, with the active version's latent size and beta (a

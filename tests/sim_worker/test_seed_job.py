@@ -4,17 +4,19 @@ a stopping worker gives the job back. Real database, real trials (small budgets)
 
 from __future__ import annotations
 
+import sqlite3
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
 from db.engine import make_engine, session_factory
 from db.models import Candidate, Job, JobKind, Primitive
-from db.queue import enqueue_job
+from db.queue import claim_jobs, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
 from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
 from tests.faults.factories import OBJECT_ID, add_demo_object
@@ -114,6 +116,32 @@ def test_a_stopping_worker_gives_the_job_back(sqlite_database_url: str, sessions
         job = _job(session, job_id)
         assert job.status == "pending" and job.attempts == 0  # the attempt given back
         assert session.scalar(sa.select(sa.func.count()).select_from(Primitive)) == 0
+
+
+def test_a_stop_the_database_does_not_take_is_reported_as_unsettled(
+    sqlite_database_url: str, sessions: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Stopping while another writer holds the database's lock: the release is not written,
+    so the job is left to its lease, and the log says that (not "released")."""
+    job_id = _queue(sessions, {"count": 6})
+    worker = SimWorker(settings(sqlite_database_url, sqlite_busy_timeout_s=0.2), 0, StopFlag())
+    with sessions.begin() as session:
+        [row] = claim_jobs(session, worker.worker_id, kinds=[JobKind.SEED], lease_s=60)
+    worker.stop.set()  # takes effect after the first batch of trials
+    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
+    caplog.set_level("INFO")
+    try:
+        holder.execute("BEGIN IMMEDIATE")
+        status = worker.seed_jobs.run(row.id, OBJECT_ID, {"count": 6})
+        holder.execute("ROLLBACK")
+    finally:
+        holder.close()
+    assert status == "unsettled"
+    [line] = [r.getMessage() for r in caplog.records if f"seed job {job_id} of" in r.getMessage()]
+    assert "unsettled (released, not written: it runs again after its lease)" in line
+    with sessions() as session:
+        job = _job(session, job_id)
+        assert job.status == "running" and job.lease_until is not None  # the lease frees it
 
 
 def test_unknown_seed_overrides_are_refused_at_start() -> None:

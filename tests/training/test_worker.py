@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import signal
+import sqlite3
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -49,7 +50,7 @@ from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
 from training.outcomes import bundled_trials, labelled_from_database
-from training.worker import JobReport, Trainer, TrainerSettings
+from training.worker import ClaimedJob, JobReport, Trainer, TrainerSettings
 
 SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
 LENIENT = {"max_pos_err_m": 0.05, "max_ori_err_deg": 45.0}
@@ -565,6 +566,37 @@ def test_sigterm_releases_the_job_and_exits_0(sqlite_database_url: str, tmp_path
     assert job.status == "pending" and job.attempts == 0  # released, attempt given back
     assert db.versions() == []
     assert "released (stopping)" in trainer.log()
+    db.engine.dispose()
+
+
+def test_stopped_while_the_database_is_locked_says_the_job_was_not_released(
+    sqlite_database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A stop the trainer cannot write down (the database holds its lock past the wait)
+    leaves the job to its lease, and the log says so, not "released"."""
+    db = make_db(sqlite_database_url)
+    job_id = db.enqueue()
+    trainer = Trainer(TrainerSettings(database_url=db.url, sqlite_busy_timeout_s=0.2))
+    holder = sqlite3.connect(make_url(db.url).database or "", isolation_level=None)
+    try:
+        with trainer.sessions.begin() as session:
+            [row] = claim_jobs(session, trainer.worker_id, kinds=["train"], lease_s=60)
+            job = ClaimedJob.from_row(row)
+        trainer.stop.set()
+        holder.execute("BEGIN IMMEDIATE")  # another writer holds the lock throughout
+        caplog.set_level("INFO")
+        report = trainer.run_job(job)
+        holder.execute("ROLLBACK")
+    finally:
+        holder.close()
+        trainer.close()
+    assert report.status == "unsettled", report
+    lines = [r.getMessage() for r in caplog.records if job_id in r.getMessage()]
+    assert any("could not release job" in line for line in lines), lines
+    assert any("not settled: it runs again after its lease" in line for line in lines)
+    assert not any("released (stopping)" in line for line in lines), lines
+    claimed = db.job(job_id)
+    assert claimed.status == "running" and claimed.lease_until is not None  # its lease frees it
     db.engine.dispose()
 
 
