@@ -96,6 +96,23 @@ class Forbidden(ServiceError):
     description = "The token's role does not allow this operation."
 
 
+class MisdirectedRequest(ServiceError):
+    status, slug, title = 421, "misdirected-request", "Misdirected request"
+    description = (
+        "The service runs open (no API token) on loopback and answers only requests addressed "
+        "to a loopback name (localhost, 127.0.0.1, [::1]): a page of another name that "
+        "resolves to this machine (DNS rebinding) is not this service's own."
+    )
+
+
+class CrossSiteRequest(ServiceError):
+    status, slug, title = 403, "cross-site-request", "Cross-site request"
+    description = (
+        "The service runs open (no API token), so it refuses state-changing requests sent "
+        "by a page of another origin: any site a developer visits could otherwise act here."
+    )
+
+
 class NotFound(ServiceError):
     status, slug, title = 404, "not-found", "Not found"
     description = "Nothing of that name here."

@@ -31,7 +31,12 @@ from starlette.datastructures import State
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.auth import OPEN_PRINCIPAL, PRINCIPAL_SCOPE_KEY, AuthState
-from service.errors import ServiceError, problem_response
+from service.errors import (
+    CrossSiteRequest,
+    MisdirectedRequest,
+    ServiceError,
+    problem_response,
+)
 from service.settings import is_loopback
 
 log = logging.getLogger(__name__)
@@ -46,23 +51,6 @@ PUBLIC_PREFIXES = ("/problems/", "/docs/static/", "/viewer/")
 
 STATE_CHANGING_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 DEFAULT_PORTS = {"http": "80", "https": "443"}
-
-
-class MisdirectedRequest(ServiceError):
-    status, slug, title = 421, "misdirected-request", "Misdirected request"
-    description = (
-        "The service runs open (no API token) on loopback and answers only requests addressed "
-        "to a loopback name (localhost, 127.0.0.1, [::1]): a page of another name that "
-        "resolves to this machine (DNS rebinding) is not this service's own."
-    )
-
-
-class CrossSiteRequest(ServiceError):
-    status, slug, title = 403, "cross-site-request", "Cross-site request"
-    description = (
-        "The service runs open (no API token), so it refuses state-changing requests sent "
-        "by a page of another origin: any site a developer visits could otherwise act here."
-    )
 
 
 def is_public(path: str) -> bool:
