@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import re
 import shutil
-import socket
 import sqlite3
 import subprocess
 import threading
@@ -30,18 +29,12 @@ from db.model_versions import active_version, add_model_version
 from db.models import Job
 from tests.faults.conftest import QueueDatabase
 from tests.faults.factories import OBJECT_ID, UPSIDE_DOWN_POSE, demo_variants
-from tests.faults.processes import Command, pool, wait_until
+from tests.faults.processes import Command, free_port, pool, wait_until
 from tests.service.factories import tiny_decoder_onnx
 
 PG_VERSION = "15"
 PG_CLUSTER = "main"
 OUTAGE_S = 4.0
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="session")

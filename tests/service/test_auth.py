@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import os
 import re
-import signal
 import socket
 import sqlite3
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -27,9 +23,8 @@ from service.app import create_app
 from service.auth import StartupRefused
 from service.gate import is_public
 from service.settings import Settings
+from tests.faults.processes import Command, free_port, wait_until
 from tests.service.factories import add_decoder, add_object, assert_problem, row_counts
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def tokens(engine: Engine) -> dict[str, str]:
@@ -365,12 +360,6 @@ def test_open_mode_refuses_other_hosts_and_cross_site_writes(
     assert api.post("/objects/pulley/models/2/activate", headers=foreign).status_code == 200
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
     tmp_path: Path,
 ) -> None:
@@ -386,25 +375,21 @@ def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
             create_token(session, "admin", "admin")
     finally:
         engine.dispose()
-    port = _free_port()
-    env = dict(os.environ, HGG_DATABASE_URL=database_url, HGG_PORT=str(port),
-               HGG_BOOTSTRAP_DEMO="false", HGG_LOG_LEVEL="warning")
-    log = tmp_path / "server.log"
-    with log.open("wb") as out:
-        process = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env,
-                                   stdout=out, stderr=subprocess.STDOUT)
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
+    server = Command("service", [], tmp_path / "server.log", {
+        "HGG_DATABASE_URL": database_url, "HGG_PORT": str(port),
+        "HGG_BOOTSTRAP_DEMO": "false", "HGG_LOG_LEVEL": "warning",
+    })  # fmt: skip
+    with server:
+        def answers() -> bool:
+            assert server.alive(), f"the service did not start:\n{server.log()[-3000:]}"
             try:
-                if httpx.get(f"{base}/healthz", timeout=2).status_code == 200:
-                    break
+                return httpx.get(f"{base}/healthz", timeout=2).status_code == 200
             except httpx.HTTPError:
-                pass
-            if process.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"the service did not start:\n{log.read_text()[-3000:]}")
-            time.sleep(0.2)
+                return False
+
+        wait_until(answers, 60, 0.2, "the service to answer")
 
         declared_bytes = 30_000_000
         start = b'{"primitives": [' + b'{"position": [0, 0, 0.1]}, ' * 2000
@@ -435,10 +420,3 @@ def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
         finally:
             for client in clients:
                 client.close()
-    finally:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()

@@ -35,7 +35,7 @@ from service.client import (
 )
 from service.settings import Settings
 from tests.faults.factories import OBJECT_ID, add_candidate_rows, add_demo_object, demo_object
-from tests.faults.processes import Command, wait_until
+from tests.faults.processes import Command, free_port, wait_until
 from tests.service.factories import add_decoder, add_object
 
 OUTCOME = {
@@ -45,12 +45,6 @@ OUTCOME = {
 }
 OUTAGE_S = 4.4
 """The audit's restart: the service away this long (plus its own start-up)."""
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def healthy(url: str) -> bool:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import subprocess
 import sys
 import time
@@ -21,15 +20,9 @@ import pytest
 
 from service.client import GraspClient, ProblemError
 from service.onboard import REPORT_KEYS, STAGES, MeshUpload, OnboardInputError, onboard
-from tests.faults.processes import ROOT, Command, wait_until
+from tests.faults.processes import ROOT, Command, free_port, wait_until
 
 UNSEEN = ROOT / "assets" / "unseen.py"
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def _write_unseen(out_dir: Path, shape: str) -> Path:
@@ -52,7 +45,7 @@ def _onboard_cli(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedPro
 @pytest.fixture
 def service_url(sqlite_database_url: str, tmp_path: Path) -> Iterator[str]:
     """`python -m service` on a fresh database, no demo objects."""
-    port = _free_port()
+    port = free_port()
     env = {
         "HGG_DATABASE_URL": sqlite_database_url,
         "HGG_PORT": str(port),
@@ -82,7 +75,7 @@ def test_missing_mesh_is_a_one_line_usage_error(tmp_path: Path) -> None:
 def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
     mesh = tmp_path / "part.stl"
     mesh.write_bytes(b"solid x\nendsolid x\n")
-    done = _onboard_cli("--mesh", str(mesh), "--url", f"http://127.0.0.1:{_free_port()}",
+    done = _onboard_cli("--mesh", str(mesh), "--url", f"http://127.0.0.1:{free_port()}",
                         "--quiet")
     assert done.returncode == 1
     assert "cannot reach the service" in done.stderr and "Traceback" not in done.stderr
@@ -160,7 +153,7 @@ TRAIN_OVERRIDES = {"max_epochs": 1500}
 @pytest.mark.timeout(480)
 def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None:
     mesh = _write_unseen(tmp_path / "meshes", "mug")
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     db = {"HGG_DATABASE_URL": sqlite_database_url, "HGG_LOG_LEVEL": "info"}
     api = Command("service", [], tmp_path / "service.log",

@@ -18,6 +18,7 @@ import pytest
 from db.engine import make_engine, session_factory
 from db.queue import claim_candidates, claim_jobs, complete_candidate, complete_job
 from service.client import BadResponse, GraspClient, ProblemError, ServiceUnreachable
+from tests.faults.processes import free_port
 from tests.service.factories import add_decoder, pulley_planes, synthetic_primitives
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -28,12 +29,6 @@ OUTCOME = {
     "slip_deg": 0.5, "contacts": 3, "sim_seconds": 3.0, "wall_seconds": 0.5,
     "sim_version": "mujoco-test",
 }
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class Server:

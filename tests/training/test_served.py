@@ -9,7 +9,6 @@ give the same figures.
 from __future__ import annotations
 
 import json
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -19,18 +18,12 @@ import pytest
 from sqlalchemy.engine import Engine
 
 from grasp.primitives import write_primitives
-from tests.faults.processes import Command, wait_until
+from tests.faults.processes import Command, free_port, wait_until
 from tests.service.factories import add_decoder, add_object, pulley_planes, tiny_decoder_onnx
 from training.cli import main
 from training.dataset import primitives_from_arrays
 from training.outcomes import load_labelled_csv
 from training.served import SERVED_KEYS
-
-
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def _evaluate(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
@@ -62,7 +55,7 @@ def test_bad_served_arguments_are_one_line_usage_errors(
 def test_an_unreachable_service_is_a_one_line_failure(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    code, out, err = _evaluate(capsys, "--url", f"http://127.0.0.1:{_free_port()}")
+    code, out, err = _evaluate(capsys, "--url", f"http://127.0.0.1:{free_port()}")
     assert code == 1 and out == ""
     assert "ConnectError" in err and err.strip().count("\n") == 0
 
@@ -89,7 +82,7 @@ def pulley_service(
     rows, poses, types = synthetic_primitives(pulley_planes(), per_plane=10)
     csv = tmp_path / "pulley.csv"
     write_primitives(csv, primitives_from_arrays(rows, poses, types))
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}"
     env = {
         "HGG_DATABASE_URL": sqlite_database_url,
