@@ -9,6 +9,7 @@ cardinality stays bounded.
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 LATENCY_BUCKETS_S = (
@@ -120,13 +122,17 @@ class MetricsMiddleware:
 
     FastAPI's routes say which one matched (`scope["route"]`); a plain Starlette route, such
     as FastAPI's own `/openapi.json`, does not, and is labelled by its path when that is one
-    of the app's fixed paths. Anything else is `unmatched` (404s of unknown paths)."""
+    of the app's fixed paths. A request answered before routing (the gate's 401, 403 and
+    421, the body limit's 413) is labelled by the template of the route its path would have
+    reached (matched here, for those requests only). Anything else is `unmatched` (404s of
+    unknown paths)."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
         self.app = app
         self.metrics = metrics
         self._children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
         self._fixed_paths: frozenset[str] | None = None
+        self._templates: list[tuple[re.Pattern[str], str]] | None = None
 
     def _fixed_path(self, scope: Scope) -> str | None:
         """`scope`'s path when the app has a plain route of exactly that path."""
@@ -139,6 +145,17 @@ class MetricsMiddleware:
             )
         path = scope.get("path")
         return path if path in self._fixed_paths else None
+
+    def _route_template(self, scope: Scope) -> str | None:
+        """The template of the documented path `scope`'s path matches (what a request the
+        gate or the body limit answered would have reached), or None."""
+        if self._templates is None:
+            openapi = getattr(scope.get("app"), "openapi", None)
+            paths = openapi().get("paths", {}) if openapi is not None else {}
+            fixed_first = sorted(paths, key=lambda path: ("{" in path, path))
+            self._templates = [(compile_path(path)[0], path) for path in fixed_first]
+        path = scope.get("path", "")
+        return next((t for regex, t in self._templates if regex.match(path)), None)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -157,7 +174,12 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_watch)
         finally:
             route: Any = scope.get("route")
-            template = getattr(route, "path", None) or self._fixed_path(scope) or "unmatched"
+            template = (
+                getattr(route, "path", None)
+                or self._fixed_path(scope)
+                or self._route_template(scope)
+                or "unmatched"
+            )
             key = (str(scope.get("method", "")), template, status)
             children = self._children.get(key)
             if children is None:  # `labels()` costs a few microseconds: look it up once
@@ -168,3 +190,4 @@ class MetricsMiddleware:
                 )
             children[0].inc()
             children[1].observe(time.perf_counter() - started)
+

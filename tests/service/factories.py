@@ -7,6 +7,7 @@ Only the tests import torch (through `training`); the service under test never d
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from datetime import UTC, datetime
@@ -180,3 +181,16 @@ def tilted_plane(plane: Any, angle: float) -> np.ndarray:
     axis /= np.linalg.norm(axis)
     turned = n * np.cos(angle) + np.cross(axis, n) * np.sin(angle)
     return np.array([*turned, p[3]])
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    """The value of one sample in Prometheus text (0 when absent)."""
+    wanted = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
+    for line in text.splitlines():
+        match = re.fullmatch(r"([a-zA-Z_:][\w:]*)(?:\{(.*)\})? (\S+)", line)
+        if not match or match.group(1) != name:
+            continue
+        got = ",".join(sorted((match.group(2) or "").split(","))) if match.group(2) else ""
+        if got == wanted:
+            return float(match.group(3))
+    return 0.0

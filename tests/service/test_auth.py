@@ -24,7 +24,13 @@ from service.auth import StartupRefused
 from service.gate import is_public
 from service.settings import Settings
 from tests.faults.processes import Command, free_port, wait_until
-from tests.service.factories import add_decoder, add_object, assert_problem, row_counts
+from tests.service.factories import (
+    add_decoder,
+    add_object,
+    assert_problem,
+    metric,
+    row_counts,
+)
 
 
 def tokens(engine: Engine) -> dict[str, str]:
@@ -233,6 +239,22 @@ def test_without_a_valid_token_the_answer_comes_before_the_body(
         assert api.get("/problems/not-authenticated").status_code == 200
         assert api.get("/openapi.json").status_code == 200
         assert api.get("/viewer/gripper.json").status_code == 200
+
+
+def test_requests_the_gate_refuses_are_counted_under_their_route(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    tokens(pulley_db)
+    api = make_client()
+    assert api.post("/objects/pulley/grasps", json={"n": 2}).status_code == 401
+    assert api.get("/jobs/some-job").status_code == 401
+    assert api.get("/no/such/path").status_code == 401  # no route: still unmatched
+    text = api.get("/metrics").text
+    requests = "hgg_http_requests_total"
+    route = "/objects/{object_id}/grasps"
+    assert metric(text, requests, method="POST", route=route, status="401") == 1
+    assert metric(text, requests, method="GET", route="/jobs/{job_id}", status="401") == 1
+    assert metric(text, requests, method="GET", route="unmatched", status="401") == 1
 
 
 def test_the_gate_lets_through_exactly_the_routes_that_need_no_token(

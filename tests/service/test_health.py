@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -14,20 +13,7 @@ from sqlalchemy.engine import Engine
 from db.engine import make_engine, session_factory
 from db.migrate import upgrade
 from service.deps import Database
-from tests.service.factories import assert_problem, started_clients
-
-
-def metric(text: str, name: str, **labels: str) -> float:
-    """The value of one sample in Prometheus text (0 when absent)."""
-    wanted = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
-    for line in text.splitlines():
-        match = re.fullmatch(r"([a-zA-Z_:][\w:]*)(?:\{(.*)\})? (\S+)", line)
-        if not match or match.group(1) != name:
-            continue
-        got = ",".join(sorted((match.group(2) or "").split(","))) if match.group(2) else ""
-        if got == wanted:
-            return float(match.group(3))
-    return 0.0
+from tests.service.factories import assert_problem, metric, started_clients
 
 
 def test_probes(api: TestClient) -> None:
