@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -111,6 +112,41 @@ def make_engine(
 
 def is_sqlite(engine: Engine | Connection) -> bool:
     return engine.dialect.name == "sqlite"
+
+
+@contextlib.contextmanager
+def brief_lock_wait(engine: Engine, wait_s: float) -> Iterator[Session]:
+    """A session in a transaction whose statements wait at most `wait_s` for a lock, for
+    bookkeeping writes that must not stall the work they ride on (a token's `last_used_at`,
+    a job's progress): SQLite's busy timeout on this connection (the engine's own again
+    after the block), Postgres's `lock_timeout` for this transaction. A lock not had in
+    time raises the driver's error (an `OperationalError`) like any other."""
+    with engine.connect() as conn:
+        if not is_sqlite(conn):
+            with Session(bind=conn) as session, session.begin():
+                session.execute(sa.text(f"SET LOCAL lock_timeout = '{int(wait_s * 1000)}ms'"))
+                yield session
+            return
+        # The pragma goes through the driver's own cursor: a statement through `conn` outside
+        # a transaction would begin one, and every transaction here takes the write lock.
+        dbapi = conn.connection.dbapi_connection
+        assert dbapi is not None
+        cursor = dbapi.cursor()
+        try:
+            cursor.execute("PRAGMA busy_timeout")
+            (previous_ms,) = cursor.fetchone() or (int(SQLITE_BUSY_TIMEOUT_S * 1000),)
+            cursor.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
+            try:
+                with Session(bind=conn) as session, session.begin():
+                    yield session
+            finally:
+                try:
+                    cursor.execute(f"PRAGMA busy_timeout = {int(previous_ms)}")
+                except Exception:
+                    conn.invalidate()  # never hand the short timeout back to the pool
+                    raise
+        finally:
+            cursor.close()
 
 
 def sqlite_file(url: str | URL | None) -> Path | None:

@@ -22,17 +22,15 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import timedelta
 
 import sqlalchemy as sa
-from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.engine import Engine
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
-from db.engine import SQLITE_BUSY_TIMEOUT_S, is_sqlite, session_factory
+from db.engine import brief_lock_wait, session_factory
 from db.models import Role, Token, utcnow
 from db.tokens import LAST_USED_RESOLUTION_S, has_tokens, lookup_token
 from service.errors import Forbidden, NotAuthenticated
@@ -190,12 +188,8 @@ class AuthState:
         """Record the token's use (`last_used_at`), best effort: a write that cannot take the
         lock within `TOUCH_LOCK_WAIT_S` is logged and skipped, never the request's failure."""
         try:
-            with self._engine.connect() as conn, _lock_wait(conn, TOUCH_LOCK_WAIT_S):
-                with Session(bind=conn) as session, session.begin():
-                    if not is_sqlite(conn):
-                        wait_ms = int(TOUCH_LOCK_WAIT_S * 1000)
-                        session.execute(sa.text(f"SET LOCAL lock_timeout = '{wait_ms}ms'"))
-                    lookup_token(session, raw, touch=True)
+            with brief_lock_wait(self._engine, TOUCH_LOCK_WAIT_S) as session:
+                lookup_token(session, raw, touch=True)
         except SQLAlchemyError as exc:
             reason = str(exc).strip().splitlines()[0] if str(exc).strip() else repr(exc)
             log.warning(
@@ -206,32 +200,6 @@ class AuthState:
                 reason,
                 extra={"token_id": principal.token_id},
             )
-
-
-@contextmanager
-def _lock_wait(conn: Connection, wait_s: float) -> Iterator[None]:
-    """On SQLite, this connection's busy timeout is `wait_s` inside the block (and the pool's
-    again after it). Elsewhere nothing: Postgres takes `SET LOCAL lock_timeout`."""
-    if not is_sqlite(conn):
-        yield
-        return
-    dbapi = conn.connection.dbapi_connection
-    assert dbapi is not None
-    cursor = dbapi.cursor()
-    try:
-        cursor.execute("PRAGMA busy_timeout")
-        (previous_ms,) = cursor.fetchone() or (int(SQLITE_BUSY_TIMEOUT_S * 1000),)
-        cursor.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
-        try:
-            yield
-        finally:
-            try:
-                cursor.execute(f"PRAGMA busy_timeout = {int(previous_ms)}")
-            except Exception:
-                conn.invalidate()  # never hand the short timeout back to the pool
-                raise
-    finally:
-        cursor.close()
 
 
 def require(principal: Principal, role: str, action: str) -> Principal:

@@ -76,6 +76,7 @@ from db.engine import (
     DEFAULT_DATABASE_URL,
     SQLITE_BUSY_TIMEOUT_S,
     DatabaseURLError,
+    brief_lock_wait,
     make_engine,
     normalize_url,
     redact,
@@ -648,7 +649,8 @@ class _ProgressReport:
 
 
 PROGRESS_LOCK_WAIT_S = 0.25
-"""How long a progress write waits for SQLite's write lock before it is skipped."""
+"""How long a progress write waits for the write lock (SQLite's database lock, a Postgres row
+lock) before it is skipped."""
 
 
 class Trainer:
@@ -665,13 +667,9 @@ class Trainer:
         self.read_sessions = session_factory(self.engine, read_only=True)
         # Progress is advisory and written from inside training loops: on SQLite a writer
         # holding the lock made each write wait the full busy timeout (epochs 1250-1500 of
-        # a training took 48 s instead of 4 with the lock held 45 s). Its own engine waits
+        # a training took 48 s instead of 4 with the lock held 45 s). A progress write waits
         # `PROGRESS_LOCK_WAIT_S` at most, and an outage is logged once, not every second.
-        self._progress_engine = make_engine(
-            settings.database_url,
-            sqlite_busy_timeout_s=min(PROGRESS_LOCK_WAIT_S, settings.sqlite_busy_timeout_s),
-        )
-        self._progress_sessions = session_factory(self._progress_engine)
+        self._progress_wait_s = min(PROGRESS_LOCK_WAIT_S, settings.sqlite_busy_timeout_s)
         self._progress_outage = OutageLog(log, "progress report")
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.interruptible = False
@@ -732,7 +730,6 @@ class Trainer:
     def close(self) -> None:
         """Close the trainer's database connections (`run` does when it returns)."""
         self.engine.dispose()
-        self._progress_engine.dispose()
 
     def step(self) -> JobReport | None:
         with self.sessions.begin() as session:
@@ -790,7 +787,7 @@ class Trainer:
 
     def _progress(self, job: ClaimedJob, value: float) -> None:
         try:
-            with self._progress_sessions.begin() as session:
+            with brief_lock_wait(self.engine, self._progress_wait_s) as session:
                 queue.set_progress(
                     session, job.id, self.worker_id, value, lease_s=self.settings.lease_s
                 )

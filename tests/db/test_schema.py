@@ -21,7 +21,13 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
-from db.engine import DatabaseURLError, make_engine, normalize_url, session_factory
+from db.engine import (
+    DatabaseURLError,
+    brief_lock_wait,
+    make_engine,
+    normalize_url,
+    session_factory,
+)
 from db.migrate import (
     SchemaNotReady,
     current_revision,
@@ -282,6 +288,44 @@ def test_sqlite_writes_take_the_lock_up_front_and_reads_do_not(sqlite_database_u
     finally:
         holder.dispose()
         impatient.dispose()
+
+
+def test_a_brief_lock_wait_gives_up_soon_and_leaves_the_pool_as_it_was(
+    database_url: str,
+) -> None:
+    """`brief_lock_wait`: a write that another transaction's lock blocks fails after the
+    brief wait (0.1 s), not the engine's (30 s); the pooled connection then waits the
+    engine's again; and without a lock held the write goes through."""
+    engine = make_engine(database_url, pool_size=1, max_overflow=0)  # one pooled connection
+    other = make_engine(database_url)
+    try:
+        with session_factory(engine).begin() as session:
+            add_box(session, "held")
+        with session_factory(other)() as holder:
+            holder.execute(  # holds the SQLite write lock, or the Postgres row lock
+                sa.update(ObjectRecord).where(ObjectRecord.id == "held").values(name="held 2")
+            )
+            started = time.monotonic()
+            with pytest.raises(OperationalError), brief_lock_wait(engine, 0.1) as session:
+                session.execute(
+                    sa.update(ObjectRecord).where(ObjectRecord.id == "held").values(name="x")
+                )
+            assert time.monotonic() - started < 10.0  # the engine's own wait is 30 s
+            holder.rollback()
+        with engine.connect() as conn:
+            if engine.dialect.name == "sqlite":
+                assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() == 30000
+            else:
+                assert conn.exec_driver_sql("SHOW lock_timeout").scalar() == "0"
+        with brief_lock_wait(engine, 0.1) as session:
+            session.execute(
+                sa.update(ObjectRecord).where(ObjectRecord.id == "held").values(name="free")
+            )
+        with session_factory(engine)() as check:
+            assert check.get(ObjectRecord, "held").name == "free"  # type: ignore[union-attr]
+    finally:
+        engine.dispose()
+        other.dispose()
 
 
 def test_sqlite_writer_waits_for_the_lock_within_busy_timeout(sqlite_database_url: str) -> None:
