@@ -6,8 +6,10 @@ from `assets/primitives/<name>.csv` when the file exists, and its committed deco
 `models_onnx/<name>.onnx` when that exists (as active version 1, with the metrics in the
 ONNX metadata), and its committed success evaluator `models_onnx/<name>.evaluator.onnx`
 when that exists (active evaluator version 1: the service ranks the object's samples from
-the first request). An object with primitives but no decoder gets a training job, so the
-trainer builds one. Whatever is missing is logged, not fatal.
+the first request). A bundled decoder's offline training is recorded as a `done` train job of
+its object (so its primitives, sent again, are covered by it and queue no retrain); an object
+with primitives but no decoder gets a pending training job, so the trainer builds one.
+Whatever is missing is logged, not fatal.
 
 Everything is read and checked first (an asset that cannot be loaded is logged and left
 out) and then written in ONE transaction: a bootstrap that fails leaves the database empty,
@@ -27,10 +29,20 @@ from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
 
 from db.engine import session_factory
 from db.model_versions import PRIMITIVES_UP_TO_METRIC, add_model_version
-from db.models import JobKind, ModelKind, ObjectRecord, Primitive, PrimitiveSource
+from db.models import (
+    JobKind,
+    ModelKind,
+    ModelVersion,
+    ObjectRecord,
+    Primitive,
+    PrimitiveSource,
+    QueueStatus,
+    utcnow,
+)
 from db.queue import enqueue_job
 from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from service import catalog
@@ -160,6 +172,35 @@ def _metrics(metadata: dict[str, str]) -> dict[str, Any]:
     return metrics if isinstance(metrics, dict) else {}
 
 
+def _bundled_training(session: Session, name: str, row: ModelVersion) -> str:
+    """A `done` train job standing for the offline training of the bundled decoder `row`
+    (its record: GET /jobs/{id}), so that the object's primitives are covered by a training
+    job like those of any trained object: the set sent again (`POST .../primitives`, all
+    duplicates) answers this job instead of queueing a retrain of what the decoder learned."""
+    job = enqueue_job(
+        session,
+        JobKind.TRAIN,
+        name,
+        {"reason": f"demo bootstrap: the bundled decoder models_onnx/{name}.onnx"},
+    )
+    now = utcnow()
+    job.status, job.progress = QueueStatus.DONE.value, 1.0
+    job.claimed_by, job.started_at, job.finished_at = "demo bootstrap", now, now
+    job.result = {
+        "model_version": row.version,
+        "activated": True,
+        "notes": f"the bundled decoder models_onnx/{name}.onnx, trained offline by `python -m "
+        f"training train` (its model card: models_onnx/{name}.json)",
+        "metrics": {k: row.metrics[k] for k in _CARD_METRICS if k in row.metrics},
+        "onnx_sha256": row.sha256,
+    }
+    session.flush()
+    return job.id
+
+
+_CARD_METRICS = ("pos_err_m", "ori_err_deg", "used_latents", "n_primitives")
+
+
 def bootstrap_demo(
     engine: Engine,
     *,
@@ -204,6 +245,8 @@ def bootstrap_demo(
                     activate_it=True,
                 )
                 report.models[name] = row.version
+                if demo.primitives is not None:
+                    row.training_job_id = _bundled_training(session, name, row)
             elif demo.primitives is not None:
                 job = enqueue_job(session, JobKind.TRAIN, name, {"reason": "demo bootstrap"})
                 report.training_jobs[name] = job.id

@@ -14,6 +14,7 @@ from db.engine import session_factory
 from db.model_versions import active_version
 from db.models import Job, Primitive
 from grasp.objects import OBJECTS_DIR, load_asset
+from service import catalog
 from service.bootstrap import bootstrap_demo, database_is_empty, onnx_metadata
 from service.errors import InvalidInput
 from service.registry import ModelRegistry
@@ -77,13 +78,31 @@ def test_bootstrap_registers_objects_primitives_and_decoders(
         assert "bundled models_onnx/pulley.onnx" in model.notes
         sources = set(session.scalars(sa.select(Primitive.source).distinct()))
         assert sources == {"expert"}
-        jobs = list(session.scalars(sa.select(Job)))
-        assert [(j.kind, j.object_id) for j in jobs] == [("train", "cinder_block")]
+        jobs = {j.object_id: j for j in session.scalars(sa.select(Job))}
+        assert sorted(jobs) == ["cinder_block", "pulley"]
+        assert jobs["cinder_block"].status == "pending"  # primitives, but no usable decoder
+        bundled = jobs["pulley"]  # the offline training of the bundled decoder
+        assert (bundled.kind, bundled.status) == ("train", "done")
+        assert model.training_job_id == bundled.id
+        assert bundled.result is not None and bundled.result["model_version"] == 1
+        assert "models_onnx/pulley.onnx" in bundled.payload["reason"]
         stored = session.scalars(
             sa.select(Primitive).where(Primitive.object_id == "pulley").order_by(Primitive.id)
         ).first()
         assert stored is not None and stored.stable_pose == 0
         np.testing.assert_allclose(np.linalg.norm(stored.vector()[3:7]), 1.0)
+
+    # The bundled set sent again (all duplicates) is covered by that job: no retrain queued.
+    # (Queued, it retrained the shipped decoder on what it had learned: 133 s for the pulley.)
+    with session_factory(engine).begin() as session:
+        row = catalog.get_object(session, "pulley")
+        again = catalog.validate_primitives(
+            "pulley", catalog.planes_of(row),
+            catalog.read_primitives_csv(primitives_dir / "pulley.csv"), catalog.part_bounds(row),
+        )  # fmt: skip
+        added = catalog.add_primitives(session, "pulley", again, source="api")
+        assert (added.stored, added.training_job) == (0, bundled.id)
+        assert session.scalar(sa.select(sa.func.count()).select_from(Job)) == 2
 
     registry = ModelRegistry(engine)
     registry.refresh()

@@ -168,8 +168,10 @@ def test_upload_primitives_and_follow_the_training_job(server: Server) -> None:
             engine.dispose()
         finished = client.wait_job(job.id, timeout_s=10, poll_s=0.1)
         assert finished.status == "done" and finished.result == {"model_version": 7}
-        (listed,) = client.jobs("pulley", kind="train").jobs
-        assert listed.id == job.id and listed.status == "done"
+        listed = {j.id: j for j in client.jobs("pulley", kind="train").jobs}
+        assert len(listed) == 2 and listed.pop(job.id).status == "done"
+        [bundled] = listed.values()  # the bootstrap's record of the bundled decoder
+        assert bundled.status == "done" and "bundled decoder" in bundled.payload["reason"]
         assert client.jobs("pulley", status="pending").jobs == []
 
 
