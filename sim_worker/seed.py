@@ -637,11 +637,11 @@ def add_seed_arguments(parser: argparse.ArgumentParser, *, object_help: str) -> 
         help=f"start no batch of trials after this long (default {SeedConfig.time_budget_s:g})",
     )
     parser.add_argument(
-        "--density", type=float, default=DEFAULT_MESH_DENSITY_KG_M3, metavar="KG_M3",
+        "--density", type=float, metavar="KG_M3",
         help=f"--mesh only: density (default {DEFAULT_MESH_DENSITY_KG_M3:g} kg/m^3)",
     )
     parser.add_argument(
-        "--friction", type=float, default=DEFAULT_MESH_FRICTION, metavar="MU",
+        "--friction", type=float, metavar="MU",
         help=f"--mesh only: pad friction on the part (default {DEFAULT_MESH_FRICTION:g})",
     )
     parser.add_argument(
@@ -722,16 +722,28 @@ def run_seed_command(args: argparse.Namespace) -> int:
         raise CliError(f"--max-trials must be at least 1, got {args.max_trials}")
     if args.time_budget is not None and not args.time_budget > 0:
         raise CliError(f"--time-budget must be positive, got {args.time_budget}")
-    if not (args.density > 0 and math.isfinite(args.density)):
-        raise CliError(f"--density must be a positive number, got {args.density}")
-    if not (args.friction > 0 and math.isfinite(args.friction)):
-        raise CliError(f"--friction must be a positive number, got {args.friction}")
+    mesh_only = {
+        "--density": args.density is not None,
+        "--friction": args.friction is not None,
+        "--units": args.units is not None,
+        "--keep-pose": bool(args.keep_poses),
+    }
+    given = [flag for flag, set_ in mesh_only.items() if set_]
+    if args.mesh is None and given:
+        raise CliError(
+            f"{', '.join(given)}: for --mesh only; --object {args.object} has its own density, "
+            "friction, units and stable poses"
+        )
+    density = DEFAULT_MESH_DENSITY_KG_M3 if args.density is None else args.density
+    friction = DEFAULT_MESH_FRICTION if args.friction is None else args.friction
+    if not (density > 0 and math.isfinite(density)):
+        raise CliError(f"--density must be a positive number, got {density}")
+    if not (friction > 0 and math.isfinite(friction)):
+        raise CliError(f"--friction must be a positive number, got {friction}")
     out = _csv_out(args.out)
     if args.mesh is not None:
         try:
-            obj = mesh_object(
-                args.mesh, args.density, args.friction, args.units, args.keep_poses
-            )
+            obj = mesh_object(args.mesh, density, friction, args.units, args.keep_poses)
         except MeshError as exc:
             raise CliError(f"{args.mesh}: {exc}") from None
     else:

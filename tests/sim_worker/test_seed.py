@@ -138,6 +138,11 @@ def test_bad_meshes_exit_2_with_the_reason(
         (["--object", "pulley", "--count", "0"], "--count must be at least 1"),
         (["--object", "pulley", "--out", "nowhere/x.csv"], "--out directory does not exist"),
         (["--object", "pulley", "--out", "x.json"], "--out must end in .csv"),
+        (  # the part's own values would be used, silently
+            ["--object", "pulley", "--density", "5", "--units", "mm"],
+            "--density, --units: for --mesh only; --object pulley has its own",
+        ),
+        (["--object", "pulley", "--keep-pose", "1,0,0"], "--keep-pose: for --mesh only"),
     ],
 )
 def test_bad_arguments_exit_2_in_one_line(
