@@ -89,7 +89,10 @@ class Grasp:
             raise GraspError(
                 f"a grasp has 8 numbers x,y,z,qx,qy,qz,qw,theta; got {arr.size}"
             )
-        row = validate_grasp_array(arr[None, :])[0]
+        try:
+            row = validate_grasp_array(arr[None, :])[0]
+        except GraspError as exc:  # one grasp: "row 0: " names nothing
+            raise GraspError(str(exc).removeprefix("row 0: ")) from None
         return cls(
             position=(float(row[0]), float(row[1]), float(row[2])),
             quaternion=(float(row[3]), float(row[4]), float(row[5]), float(row[6])),

@@ -1139,8 +1139,8 @@ def _configure_latent_grid(parser: argparse.ArgumentParser) -> None:
 
 
 def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
-    """The decoder of `--model` (or the committed one) when it has 2 latents, else one trained
-    now on the primitives with 2 latents and the other defaults."""
+    """The decoder of `--model` (which must have 2 latents), else the committed one when it has
+    2, else one trained now on the primitives with 2 latents and the other defaults."""
     from training.evaluate import EvaluationError, OnnxDecoder
 
     log = logging.getLogger("training.latent_grid")
@@ -1157,6 +1157,12 @@ def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
             raise CommandError(f"{candidate} is a decoder for {trained_for!r}, not {args.object!r}")
         if decoder.latent_size == 2:
             return decoder
+        if args.model is not None:  # asked for by name: drawing another would mislead
+            raise CommandError(
+                f"--model {args.model} has {decoder.latent_size} latents; the latent grid is "
+                "of a 2-latent decoder (train one with `train --latent 2`, or leave out --model "
+                "to have one trained now)"
+            )
         log.info("%s has %d latents: training a 2-latent decoder", candidate, decoder.latent_size)
     else:
         log.info("no decoder at %s: training a 2-latent decoder", candidate)
@@ -1320,6 +1326,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(message)s",
         stream=sys.stderr,
     )
+    # PyOpenGL (under MuJoCo's renderer) says at INFO that an optional speed-up is missing.
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
     prog = f"python -m training {args.command}"
     try:
         code: int = args.run(args)

@@ -439,7 +439,7 @@ def evaluate_decoder(
     log.info("training metrics from %s", source)
     poses, grasps = decode_samples(decoder, obj, samples, seed)
     log.info(
-        "evaluating %s: %d grasps from z ~ N(0, I) (seed %d) over stable poses %s, %d worker(s)",
+        "evaluating %s: %d grasps from z ~ N(0, I) (seed %d) over stable poses %s; %d worker(s)",
         decoder.model_version,
         samples,
         seed,

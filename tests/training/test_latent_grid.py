@@ -75,3 +75,18 @@ def test_latent_grid_refuses_an_unknown_stable_pose(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert "no stable pose 7" in proc.stderr
+
+
+def test_latent_grid_refuses_a_named_decoder_without_two_latents(tmp_path: Path) -> None:
+    """(It trained and drew another decoder instead, named as if it were the one asked for.)"""
+    model = tiny_pulley_decoder(tmp_path / "pulley3.onnx", latent_size=3).path
+    proc = subprocess.run(
+        [
+            sys.executable, "-m", "training", "latent-grid", "--object", "pulley",
+            "--model", str(model), "--out", str(tmp_path / "g.png"),
+        ],
+        cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+    )
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "has 3 latents; the latent grid is of a 2-latent decoder" in proc.stderr
+    assert not (tmp_path / "g.png").exists()
