@@ -36,11 +36,11 @@ def add_model_version(
 ) -> ModelVersion:
     """Store `onnx` as the next version (1, 2, ...) of `object_id`'s `kind` model.
 
-    The object's row is locked first (`_lock_object`), so concurrent registrations get
+    The object's row is locked first (`lock_object`), so concurrent registrations get
     distinct numbers. With `activate_it` the new version becomes the active one in the same
     transaction.
     """
-    _lock_object(session, object_id)
+    lock_object(session, object_id)
     latest = session.scalar(
         sa.select(sa.func.max(ModelVersion.version)).where(
             ModelVersion.object_id == object_id, ModelVersion.kind == str(kind)
@@ -69,13 +69,13 @@ def add_model_version(
 def activate(session: Session, object_id: str, kind: str, version: int) -> ModelVersion:
     """Make `version` the active model of (`object_id`, `kind`), atomically.
 
-    The object's row is locked (`_lock_object`), the active version is cleared, then the
+    The object's row is locked (`lock_object`), the active version is cleared, then the
     chosen one is set, within the caller's transaction: other sessions see the old or the
     new active version, never none or two (the partial unique index guarantees "never two"
     even against code that skips this function). Raises `UnknownModelVersionError`.
     """
     kind = str(kind)
-    _lock_object(session, object_id)
+    lock_object(session, object_id)
     rows = session.scalars(
         sa.select(ModelVersion)
         .where(ModelVersion.object_id == object_id, ModelVersion.kind == kind)
@@ -98,15 +98,17 @@ def activate(session: Session, object_id: str, kind: str, version: int) -> Model
     return target
 
 
-def _lock_object(session: Session, object_id: str) -> None:
-    """Serialise model-version changes of one object.
+def lock_object(session: Session, object_id: str) -> None:
+    """Serialise changes of one object's model versions and of its primitives (whose
+    duplicates are left out by reading the stored ones first: two posts of the same set at
+    once each stored it in full).
 
     Postgres: `SELECT ... FOR NO KEY UPDATE` on the object's row: ONE lock per object, so
     concurrent activations queue instead of deadlocking on row locks taken in different
-    orders, and inserts of candidates or primitives (which take `KEY SHARE` on the object for
-    their foreign key) are not blocked. SQLite: write transactions are serial already
-    (`BEGIN IMMEDIATE`). After the lock, READ COMMITTED reads see the previous holder's
-    commit. Raises `UnknownModelVersionError` for an unknown object.
+    orders, and inserts of candidates (which take `KEY SHARE` on the object for their foreign
+    key) are not blocked. SQLite: write transactions are serial already (`BEGIN IMMEDIATE`).
+    After the lock, READ COMMITTED reads see the previous holder's commit. Raises
+    `UnknownModelVersionError` for an unknown object.
     """
     found = session.execute(
         sa.select(ObjectRecord.id)

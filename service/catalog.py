@@ -23,6 +23,7 @@ from pydantic import ValidationError
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
+from db.model_versions import lock_object
 from db.models import (
     Job,
     JobKind,
@@ -431,6 +432,7 @@ def add_primitives(
     training job is the one that covers them: the pending or running one, else the last one
     if it succeeded; after a failed one (or none) a new one is queued, so sending the set
     again is how training is asked for again."""
+    lock_object(session, object_id)  # the stored set is read, then added to: one at a time
     columns = [getattr(Primitive, c) for c in GRASP_COLUMNS]
     known = {
         _grasp_key(row[:8], row[8])

@@ -4,6 +4,8 @@ on SQLite and PostgreSQL."""
 from __future__ import annotations
 
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -101,6 +103,28 @@ def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
     (stored,) = api.get("/objects/pulley/primitives").json()["primitives"][-1:]
     assert stored["stable_pose"] == 0
     np.testing.assert_allclose(stored["table_plane"], pose, atol=1e-12)
+
+
+def test_the_same_set_sent_several_times_at_once_is_stored_once(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A client retrying while its first try still runs, or two API replicas: on Postgres
+    each of 8 posts at once read the stored set before any had written, and 5 stored it."""
+    items = primitive_items(6)
+    start = threading.Barrier(8)
+
+    def post(_: int) -> dict[str, Any]:
+        start.wait()
+        response = api.post("/objects/pulley/primitives", json={"primitives": items})
+        assert response.status_code == 202, response.text
+        return dict(response.json())
+
+    with ThreadPoolExecutor(8) as pool:
+        answers = list(pool.map(post, range(8)))
+    assert sorted(a["stored"] for a in answers) == [0] * 7 + [6]
+    assert sum(a["duplicates"] for a in answers) == 7 * 6
+    assert len({a["training_job"] for a in answers}) == 1
+    assert row_counts(pulley_db)["primitives"] == 6
 
 
 def test_primitives_sent_again_point_at_their_training_or_ask_for_it_again(
