@@ -10,6 +10,7 @@ import orjson
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
+from db.model_versions import lock_object
 from db.models import ModelKind, Role
 from grasp.plane import closest_plane
 from service import candidates, catalog
@@ -211,6 +212,9 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
         def queue() -> tuple[list[str], str, SampleResult]:
             with db.write() as session:
                 if batch is not None:  # a retry of a request that stored its batch
+                    # One at a time (a retry sent while the first try still runs would
+                    # find no batch and insert the same ids: a unique violation).
+                    lock_object(session, object_id)
                     stored = candidates.stored_batch(session, batch, result)
                     if stored is not None:
                         return candidates.batch_candidate_ids(batch, stored), batch, stored

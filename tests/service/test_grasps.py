@@ -4,7 +4,10 @@ on SQLite and PostgreSQL."""
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import pytest
@@ -351,6 +354,27 @@ def test_a_large_request_gives_the_same_grasps_off_the_event_loop(api: TestClien
     n = EVENT_LOOP_MAX_N + 36
     big = [api.post(PULLEY, json={"stable_pose": 1, "n": n, "seed": 5}).json() for _ in "ab"]
     assert len(big[0]["grasps"]) == n and big[0]["grasps"] == big[1]["grasps"]
+
+
+def test_a_retry_sent_while_the_first_try_still_runs_answers_the_same_batch(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """Requests with one Idempotency-Key at once: each found no stored batch, and all but one
+    failed inserting the same candidate ids."""
+    request = {"stable_pose": 0, "n": 4, "validate": True, "seed": 1}
+    start = threading.Barrier(6)
+
+    def post(i: int) -> Any:
+        start.wait()
+        return api.post(PULLEY, json={**request, "seed": i}, headers={"Idempotency-Key": "k1"})
+
+    with ThreadPoolExecutor(6) as pool:
+        answers = list(pool.map(post, range(6)))
+    assert [a.status_code for a in answers] == [200] * 6, [a.text for a in answers]
+    batches = {a.json()["batch_id"] for a in answers}
+    ids = {tuple(g["id"] for g in a.json()["grasps"]) for a in answers}
+    assert len(batches) == 1 and len(ids) == 1
+    assert row_counts(pulley_db)["candidates"] == 4
 
 
 def test_a_validating_request_retried_with_its_idempotency_key_is_stored_once(
