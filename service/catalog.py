@@ -13,6 +13,7 @@ import logging
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -474,8 +475,30 @@ def add_primitives(
         if last is not None and last.status != QueueStatus.FAILED.value:
             return StoredPrimitives(0, duplicates, last.id)
     reason = f"{len(values)} primitives added" if values else "primitives sent again"
-    job = enqueue_job(session, JobKind.TRAIN, object_id, {"reason": reason})
+    job = enqueue_job(
+        session,
+        JobKind.TRAIN,
+        object_id,
+        {"reason": reason, "primitives_added": len(values)},
+        now=now,
+    )
+    if values and job.created_at < now:  # they join the job waiting: it is a new try now
+        _join_pending_training(session, job, len(values), now)
     return StoredPrimitives(len(values), duplicates, job.id)
+
+
+def _join_pending_training(session: Session, job: Job, added: int, now: datetime) -> None:
+    """New primitives joining the object's pending train job: its payload counts them, and a
+    job waiting to retry a failed attempt gets its attempts back and runs at once (the new
+    rows had otherwise only the attempts that were left, and none after its last)."""
+    total = int(job.payload.get("primitives_added") or 0) + added
+    payload = {**job.payload, "primitives_added": total, "reason": f"{total} primitives added"}
+    session.execute(
+        sa.update(Job)
+        .where(Job.id == job.id, Job.status == QueueStatus.PENDING.value)
+        .values(payload=payload, attempts=0, run_after=now, updated_at=now),
+        execution_options={"synchronize_session": False},
+    )
 
 
 def primitive_out(row: Primitive) -> PrimitiveOut:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from datetime import timedelta
 from typing import Any
 
 import numpy as np
@@ -13,8 +14,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
 from db.engine import session_factory
-from db.models import Job
-from db.queue import claim_jobs, complete_job
+from db.models import Job, utcnow
+from db.queue import claim_jobs, complete_job, fail_job
 from service.errors import MAX_LISTED_ERRORS
 from service.pagination import decode_cursor, encode_cursor
 from tests.service.factories import (
@@ -125,6 +126,34 @@ def test_the_same_set_sent_several_times_at_once_is_stored_once(
     assert sum(a["duplicates"] for a in answers) == 7 * 6
     assert len({a["training_job"] for a in answers}) == 1
     assert row_counts(pulley_db)["primitives"] == 6
+
+
+def test_primitives_joining_a_training_that_waits_to_retry_give_it_its_attempts_back(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """The job waiting after two failed attempts took new primitives in with the one attempt
+    it had left, and after that one failed nothing trained them."""
+    items = primitive_items(8)
+    job_id = api.post("/objects/pulley/primitives", json={"primitives": items[:4]}).json()[
+        "training_job"
+    ]
+    for attempt in (1, 2):  # each once the backoff before it is over
+        later = utcnow() + timedelta(hours=attempt)
+        with session_factory(pulley_db).begin() as session:
+            (job,) = claim_jobs(session, "trainer-1", kinds=["train"], now=later)
+            assert job.attempts == attempt
+            fail_job(session, job.id, "trainer-1", "training diverged", now=later)
+    waiting = api.get(f"/jobs/{job_id}").json()
+    assert (waiting["status"], waiting["attempts"]) == ("pending", 2)
+    joined = api.post("/objects/pulley/primitives", json={"primitives": items[4:]}).json()
+    assert (joined["stored"], joined["training_job"]) == (4, job_id)
+    job = api.get(f"/jobs/{job_id}").json()
+    assert (job["status"], job["attempts"]) == ("pending", 0)
+    assert job["payload"]["primitives_added"] == 8
+    assert job["payload"]["reason"] == "8 primitives added"
+    with session_factory(pulley_db).begin() as session:  # runs at once, not after a backoff
+        (claimed,) = claim_jobs(session, "trainer-1", kinds=["train"])
+        assert claimed.id == job_id and claimed.attempts == 1
 
 
 def test_primitives_sent_again_point_at_their_training_or_ask_for_it_again(
