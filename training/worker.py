@@ -103,7 +103,7 @@ from sim_worker.pool import (
     describe_error,
     trial_config,
 )
-from training.dataset import DatasetError, PrimitiveSet, primitives_from_arrays
+from training.dataset import MIN_PRIMITIVES, DatasetError, PrimitiveSet, primitives_from_arrays
 from training.evaluator import (
     DEFAULT_REFIT_NEW_OUTCOMES,
     EvaluatorError,
@@ -332,8 +332,14 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
             sa.select(Primitive).where(Primitive.object_id == object_id).order_by(Primitive.id)
         )
     )
-    if not prims:
-        raise JobDataError(f"object {object_id!r} has no primitives to train on")
+    if len(prims) < MIN_PRIMITIVES:
+        have = f"only {len(prims)} primitives" if prims else "no primitives"
+        raise JobDataError(
+            f"object {object_id!r} has {have}; training needs at least {MIN_PRIMITIVES}: "
+            f"add {MIN_PRIMITIVES - len(prims)} more (POST /objects/{object_id}/primitives, "
+            "which queues training again) or have them found (POST "
+            f"/objects/{object_id}/seed)"
+        )
     vectors = np.array([p.vector() for p in prims], dtype=np.float64).reshape(-1, 12)
     poses = [stable_pose_of(obj, p.stable_pose, v[8:]) for p, v in zip(prims, vectors, strict=True)]
     # A set has one plane per stable pose. Rows stored before the API kept the pose's own

@@ -454,13 +454,22 @@ def test_strict_reconstruction_gate_keeps_the_object_without_a_model(
     db.engine.dispose()
 
 
-def test_object_without_primitives_fails_for_good(sqlite_database_url: str) -> None:
-    db = make_db(sqlite_database_url, primitives=0)
+@pytest.mark.parametrize(
+    ("primitives", "words"),
+    [
+        (0, "has no primitives; training needs at least 20: add 20 more (POST /objects/"),
+        (6, "has only 6 primitives; training needs at least 20: add 14 more (POST /objects/"),
+    ],
+)
+def test_too_few_primitives_fail_for_good_saying_how_many_more(
+    sqlite_database_url: str, primitives: int, words: str
+) -> None:
+    db = make_db(sqlite_database_url, primitives=primitives)
     job_id = db.enqueue()
     assert run_once(db) == 1  # --once reports the failed job
     job = db.job(job_id)
     assert job.status == "failed" and job.attempts == 1
-    assert job.error is not None and "no primitives" in job.error
+    assert job.error is not None and words in job.error, job.error
     assert db.versions() == []
     db.engine.dispose()
 
