@@ -490,7 +490,10 @@ def set_progress(
     """Record a running job's progress (clamped to 0..1); with `lease_s`, extend its lease
     too (progress reports make good heartbeats). False when the worker no longer holds it."""
     now = _now(now)
-    values: dict[str, Any] = {"progress": min(max(float(progress), 0.0), 1.0), "updated_at": now}
+    # Four decimals: a hundredth of a percent is finer than any stage reports, and the float
+    # sums of stage shares read "0.34149999999999997" otherwise.
+    share = round(min(max(float(progress), 0.0), 1.0), 4)
+    values: dict[str, Any] = {"progress": share, "updated_at": now}
     if lease_s is not None:
         values["lease_until"] = now + timedelta(seconds=lease_s)
     result = session.execute(

@@ -335,6 +335,9 @@ def test_job_lifecycle(session: Session) -> None:
     session.commit()
     row = reload(session, Job, job.id)
     assert row.progress == pytest.approx(0.4) and row.lease_until == at(50)
+    assert set_progress(session, job.id, "trainer", 0.3 + 0.0415, now=at(21))
+    session.commit()
+    assert reload(session, Job, job.id).progress == 0.3415  # not 0.34149999999999997
     assert complete_job(session, job.id, "trainer", {"model_version": 1}, now=at(40))
     assert not complete_job(session, job.id, "trainer", {"model_version": 2}, now=at(41))
     session.commit()
