@@ -659,6 +659,18 @@ PROGRESS_LOCK_WAIT_S = 0.25
 lock) before it is skipped."""
 
 
+def _next_step(job: ClaimedJob, row: ModelVersion, active: ModelVersion | None) -> str:
+    """What an operator can do about a version the gates refused (the job's `next_step`)."""
+    serving = (
+        f"version {active.version} keeps serving" if active is not None else "nothing serves"
+    )
+    return (
+        f"{serving}. To serve version {row.version} anyway: POST "
+        f"/objects/{job.object_id}/models/{row.version}/activate (operator). To train again: "
+        "add primitives (the same set trains the same version again)"
+    )
+
+
 class Trainer:
     """The trainer process's loop (see the module docstring)."""
 
@@ -1417,6 +1429,7 @@ class Trainer:
                     if k in metrics
                 },
                 "onnx_sha256": row.sha256,
+                **({} if decision.passed else {"next_step": _next_step(job, row, current)}),
             },
         )
         return row.version, decision

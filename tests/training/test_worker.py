@@ -437,6 +437,11 @@ def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> No
     assert oldest.active  # version 1 keeps serving
     assert newest.notes.startswith("not activated") and "quick_sim_success_share" in newest.notes
     assert newest.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
+    assert job.result["next_step"] == (
+        f"version 1 keeps serving. To serve version 2 anyway: POST /objects/{OBJECT_ID}/models/2/"
+        "activate (operator). To train again: add primitives (the same set trains the same "
+        "version again)"
+    )
     db.engine.dispose()
 
 
@@ -449,6 +454,7 @@ def test_strict_reconstruction_gate_keeps_the_object_without_a_model(
     job = db.job(job_id)
     assert job.result is not None and job.result["activated"] is False
     assert "pos_err_m" in job.result["reasons"][0]
+    assert job.result["next_step"].startswith("nothing serves. To serve version 1 anyway: POST")
     with db.sessions() as session:
         assert active_version(session, OBJECT_ID) is None
     db.engine.dispose()
