@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any, TypeVar
 
@@ -753,6 +754,38 @@ def queue_counts(
     for status, count in session.execute(query):
         counts[status] = int(count)
     return counts
+
+
+@dataclass(frozen=True)
+class QueueHealth:
+    """Signs that no worker is taking a queue's rows (`queue_health`)."""
+
+    oldest_ready_s: float
+    """Age of the oldest pending row due to run (its `run_after` passed), 0 when none: it
+    grows while no worker claims."""
+    expired_leases: int
+    """Running rows whose lease has expired: their worker is gone, and none has claimed them
+    again yet."""
+
+
+def queue_health(
+    session: Session, model: type[Candidate] | type[Job], *, now: datetime | None = None
+) -> QueueHealth:
+    now = _now(now)
+    oldest = session.scalar(
+        sa.select(sa.func.min(model.run_after)).where(
+            model.status == PENDING, model.run_after <= now
+        )
+    )
+    expired = session.scalar(
+        sa.select(sa.func.count())
+        .select_from(model)
+        .where(model.status == RUNNING, model.lease_until < now)
+    )
+    if oldest is not None and oldest.tzinfo is None:  # SQLite hands back naive UTC
+        oldest = oldest.replace(tzinfo=now.tzinfo)
+    age = 0.0 if oldest is None else max((now - oldest).total_seconds(), 0.0)
+    return QueueHealth(oldest_ready_s=age, expired_leases=int(expired or 0))
 
 
 def _jsonable(value: Any) -> Any:

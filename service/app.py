@@ -24,7 +24,7 @@ from prometheus_client.core import GaugeMetricFamily, Metric
 from db.engine import make_engine, session_factory
 from db.models import Candidate, Job
 from db.outage import OutageLog
-from db.queue import queue_counts
+from db.queue import queue_counts, queue_health
 from service import errors
 from service.auth import AuthState, check_startup
 from service.deps import Database, Service
@@ -193,12 +193,22 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
     depth = GaugeMetricFamily(
         "hgg_queue_items", "Queue rows per table and status.", labels=["table", "status"]
     )
+    waiting = GaugeMetricFamily(
+        "hgg_queue_oldest_ready_seconds",
+        "Age of the oldest pending row due to run, per table (0: none): it grows while no "
+        "worker or trainer claims.",
+        labels=["table"],
+    )
+    expired = GaugeMetricFamily(
+        "hgg_queue_expired_leases",
+        "Running rows whose lease expired (their worker is gone), per table.",
+        labels=["table"],
+    )
+    tables: dict[str, type[Candidate] | type[Job]] = {"candidates": Candidate, "jobs": Job}
     try:
         with database.read() as session:
-            counts = {
-                "candidates": queue_counts(session, Candidate),
-                "jobs": queue_counts(session, Job),
-            }
+            counts = {name: queue_counts(session, model) for name, model in tables.items()}
+            health = {name: queue_health(session, model) for name, model in tables.items()}
     except Exception:
         up.add_metric([], 0)
         yield up
@@ -207,8 +217,12 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
     for table, by_status in counts.items():
         for status, count in sorted(by_status.items()):
             depth.add_metric([table, status], count)
+        waiting.add_metric([table], round(health[table].oldest_ready_s, 3))
+        expired.add_metric([table], health[table].expired_leases)
     yield up
     yield depth
+    yield waiting
+    yield expired
 
 
 def _problems_as_problem_json(schema: dict[str, Any]) -> dict[str, Any]:

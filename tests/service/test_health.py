@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,8 @@ from sqlalchemy.engine import Engine
 
 from db.engine import make_engine, session_factory
 from db.migrate import upgrade
+from db.models import utcnow
+from db.queue import claim_jobs, enqueue_job
 from service.deps import Database
 from tests.service.factories import assert_problem, metric, started_clients
 
@@ -91,6 +94,29 @@ def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -
     assert metric(text, "hgg_model_version_serving", object_id="pulley", kind="decoder") == 1
     assert metric(text, "hgg_queue_items", table="candidates", status="pending") == 2
     assert metric(text, "hgg_database_up") == 1
+
+
+def test_metrics_show_a_queue_no_worker_takes(api: TestClient, pulley_db: Engine) -> None:
+    """With only the API running, a training job waited forever with nothing to tell: the
+    age of the oldest job due and the leases that expired say no trainer is taking them."""
+    text = api.get("/metrics").text
+    assert metric(text, "hgg_queue_oldest_ready_seconds", table="jobs") == 0
+    now = utcnow()
+    with session_factory(pulley_db).begin() as session:
+        waiting = enqueue_job(session, "train", "pulley", now=now - timedelta(minutes=10))
+        enqueue_job(  # queued 2 h ago, backing off until an hour from now: not due
+            session, "fit_evaluator", "pulley", now=now - timedelta(hours=2),
+            run_after=now + timedelta(hours=1),
+        )  # fmt: skip
+        enqueue_job(session, "seed", "pulley", {"count": 5}, now=now)
+        (abandoned,) = claim_jobs(session, "gone", kinds=["seed"], lease_s=1, now=now)
+        session.flush()
+        abandoned.lease_until = now - timedelta(seconds=5)  # its worker died
+    text = api.get("/metrics").text
+    age = metric(text, "hgg_queue_oldest_ready_seconds", table="jobs")
+    assert 600 <= age < 700, (age, waiting.id)
+    assert metric(text, "hgg_queue_expired_leases", table="jobs") == 1
+    assert metric(text, "hgg_queue_expired_leases", table="candidates") == 0
 
 
 def test_metrics_label_the_openapi_document_by_its_path_and_unknown_paths_unmatched(
