@@ -365,6 +365,13 @@ def sample(
             f"only {rows.shape[0]} of {n} grasps cleared the table after {rounds} rounds "
             f"({decoded} decoded, {passed / max(decoded, 1):.0%} passed)"
         )
+        pose = table.stable_pose
+        if pose is not None and model.anchors and pose not in model.anchors:
+            learnt = ", ".join(str(k) for k in sorted(model.anchors))
+            notes.append(
+                f"decoder version {model.version} learnt no grasp of stable pose {pose} (only "
+                f"of {learnt}): add primitives of pose {pose} for the next training"
+            )
 
     scores: FloatArray | None = None
     if scorer is not None:

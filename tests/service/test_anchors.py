@@ -106,6 +106,29 @@ def test_sampling_around_the_anchors_stays_near_the_primitives_and_is_seeded(
     )
 
 
+def test_a_short_answer_on_a_pose_the_decoder_learnt_nothing_of_says_so(
+    pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
+) -> None:
+    """Primitives of one stable pose only: sampling another gave "only 0 of 3 grasps cleared
+    the table" and no hint why."""
+    model, _, _ = pulley
+    one_pose = replace(model, anchors={0: model.anchors[0]})
+    # (The decoder clears pose 1's own table with every draw; on this tilted one many fail,
+    # which is what a pose the decoder knows nothing of looks like.)
+    own = np.asarray(model.planes[1])
+    tilted = np.array([np.sin(0.9), 0.0, np.copysign(np.cos(0.9), own[2]), own[3]])
+    table = TablePlane(plane=tilted, stable_pose=1)
+    config = SamplerConfig(max_rounds=1, oversample=1.0)  # one round: short if any fails
+    short = sample(one_pose, table, 400, seed=2, config=config)
+    assert short.grasps.shape[0] < 400
+    assert short.detail is not None and (
+        "decoder version 1 learnt no grasp of stable pose 1 (only of 0): add primitives of "
+        "pose 1 for the next training"
+    ) in short.detail
+    learnt_both = sample(model, table, 400, seed=2, config=config)
+    assert learnt_both.grasps.shape[0] < 400 and "learnt no grasp" not in str(learnt_both.detail)
+
+
 def test_draws_around_the_anchors_are_decoded_with_a_smaller_first_round(
     pulley: tuple[LoadedModel, np.ndarray, list[int | None]],
 ) -> None:
