@@ -23,7 +23,7 @@ Semantics every worker relies on:
 - **Attempts are counted at claim**, not at failure, so a row that kills its worker (a
   segfault in the simulator) still uses up its attempts. Claiming a row whose attempts have
   reached `max_attempts` marks it `failed` instead of handing it out; `last_error` keeps
-  the history ("gave up after 3 attempts: lease of worker-7 expired").
+  the history ("gave up after 3 of 3 attempts: lease of worker-7 expired").
 - **Leases**: a claim sets `lease_until = now + lease_s` and `claimed_by = worker_id`.
   `heartbeat` extends the leases a worker still holds and tells it which ones it lost.
   Pick `lease_s` a few times longer than the heartbeat period.
@@ -336,9 +336,11 @@ def claim(
         + sa.func.coalesce(model.claimed_by, "an unknown worker")
         + sa.literal(" expired")
     )
-    gave_up = (
+    gave_up = (  # worded as `db.retry` words it
         sa.literal("gave up after ")
         + sa.cast(model.attempts, sa.String)
+        + sa.literal(" of ")
+        + sa.cast(model.max_attempts, sa.String)
         + sa.literal(" attempts: ")
     )
     last_error = sa.case(
@@ -426,7 +428,7 @@ def claim_jobs(
             continue
         note = f"superseded by train job {newer.id} ({newer.status}), queued since"
         _finish_failed(session, row, f"{note}; {row.last_error}" if row.last_error else note,
-                       now=now)  # fmt: skip
+                       now=now, unrun=True)  # fmt: skip
         session.refresh(row)
     return kept
 
@@ -720,11 +722,17 @@ def _requeue(
         return False
 
 
-def _finish_failed(session: Session, row: Candidate | Job, error: str, *, now: datetime) -> None:
+def _finish_failed(
+    session: Session, row: Candidate | Job, error: str, *, now: datetime, unrun: bool = False
+) -> None:
+    """Fail `row` for good; `unrun`: the attempt its claim just counted never ran (a
+    superseded job), and is given back."""
     model = type(row)
     values: dict[str, Any] = dict(
         status=FAILED, lease_until=None, last_error=error, updated_at=now
     )
+    if unrun:
+        values["attempts"] = max(row.attempts - 1, 0)
     if isinstance(row, Job):
         values.update(error=error, finished_at=now)
     session.execute(

@@ -200,7 +200,7 @@ def test_a_row_that_keeps_killing_workers_runs_out_of_attempts(session: Session)
     session.commit()
     row = reload(session, Candidate, cid)
     assert (row.status, row.attempts, row.lease_until) == ("failed", 2, None)
-    assert row.last_error == "gave up after 2 attempts: lease of worker-b expired"
+    assert row.last_error == "gave up after 2 of 2 attempts: lease of worker-b expired"
 
 
 def test_outcome_write_is_idempotent(session: Session) -> None:
@@ -413,6 +413,7 @@ def test_a_train_job_reclaimed_after_a_newer_one_trained_is_superseded(session: 
     row = reload(session, Job, old.id)
     assert row.status == "failed" and row.error is not None
     assert row.error.startswith(f"superseded by train job {newer.id} (done)"), row.error
+    assert row.attempts == 1  # the one that ran (worker-a's), not the claim that ended it
     # A fit_evaluator job is never superseded so.
     fit = enqueue_job(session, "fit_evaluator", "test-box", now=at(21))
     session.commit()
