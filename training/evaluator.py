@@ -1167,20 +1167,29 @@ def enqueue_due_evaluator_jobs(
     object ids queued. The trainer calls this between jobs."""
     import sqlalchemy as sa
 
+    from db.model_versions import lock_object
     from db.models import Job, JobKind, ObjectRecord, QueueStatus
     from db.queue import enqueue_job
 
-    busy = set(
-        session.scalars(
-            sa.select(Job.object_id).where(
+    def busy(object_id: str) -> bool:
+        return session.scalar(
+            sa.select(sa.func.count())
+            .select_from(Job)
+            .where(
+                Job.object_id == object_id,
                 Job.kind == JobKind.FIT_EVALUATOR.value,
                 Job.status.in_([QueueStatus.PENDING.value, QueueStatus.RUNNING.value]),
             )
-        )
-    )
+        ) != 0
+
     queued: list[str] = []
-    for object_id in session.scalars(sa.select(ObjectRecord.id).order_by(ObjectRecord.id)):
-        if object_id in busy or not evaluator_due(session, object_id, min_new=min_new):
+    for object_id in list(session.scalars(sa.select(ObjectRecord.id).order_by(ObjectRecord.id))):
+        if busy(object_id) or not evaluator_due(session, object_id, min_new=min_new):
+            continue
+        # Two idle trainers (Postgres) both saw no job and queued two refits: the object's
+        # lock (taken in id order by every trainer) makes the second see the first's.
+        lock_object(session, object_id)
+        if busy(object_id):
             continue
         enqueue_job(session, JobKind.FIT_EVALUATOR, object_id, {"min_new": min_new})
         queued.append(object_id)

@@ -8,9 +8,13 @@ import math
 import os
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -20,7 +24,7 @@ import torch
 
 from db.engine import make_engine, session_factory
 from db.model_versions import active_version
-from db.models import ModelKind
+from db.models import Job, ModelKind
 from db.queue import add_candidates, complete_candidate
 from grasp import quaternion as quat
 from grasp.finger_clearance import finger_clearance_m, hull_planes, point_coefficients
@@ -432,6 +436,48 @@ def test_simulated_labels_are_the_trial_outcomes() -> None:
 
 
 # --------------------------------------------------------------------------- database
+
+
+def test_two_idle_trainers_queue_one_refit(
+    fresh_database_url: Callable[[str], str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Postgres: two trainers looking for due refits at once each found none waiting and
+    queued one (two fits of the same outcomes). Both are held here after that look (SQLite
+    serialises the whole transaction, so the race is Postgres's)."""
+    import training.evaluator as evaluator_module
+
+    engine = make_engine(fresh_database_url("postgres"))
+    sessions = session_factory(engine)
+    labelled = rule_set(20)
+    rows = np.concatenate([labelled.grasps, labelled.planes], axis=1)
+    with sessions.begin() as session:
+        add_box(session, "box")
+        ids = add_candidates(session, "box", rows, origin="sample", stable_poses=[0] * 20)
+        for i, cid in enumerate(ids):
+            record = {**trial_record(bool(labelled.success[i])), "trial_profile": "full"}
+            complete_candidate(session, cid, "w", record)
+    both_looked = threading.Barrier(2, timeout=20)
+    real_due = evaluator_module.evaluator_due
+
+    def due_once_both_have_looked(session: Any, object_id: str, *, min_new: int) -> bool:
+        both_looked.wait()
+        return real_due(session, object_id, min_new=min_new)
+
+    monkeypatch.setattr(evaluator_module, "evaluator_due", due_once_both_have_looked)
+
+    def trainer(_: int) -> list[str]:
+        with sessions.begin() as session:
+            return enqueue_due_evaluator_jobs(session, min_new=10)
+
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            queued = sorted(pool.map(trainer, range(2)))
+        assert queued == [[], ["box"]]
+        with sessions() as session:
+            kinds = session.scalars(sa.select(Job.kind).where(Job.object_id == "box")).all()
+            assert kinds == ["fit_evaluator"]
+    finally:
+        engine.dispose()
 
 
 def test_database_outcomes_feed_the_evaluator_and_its_versions(database_url: str) -> None:
