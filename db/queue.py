@@ -258,6 +258,13 @@ def enqueue_job(
     raise RuntimeError(f"could not enqueue a {kind} job for {object_id!r}: conflicts persist")
 
 
+def job_finished(session: Session, job_id: str) -> bool:
+    """Whether the job is `done` or `failed`: a heartbeat that no longer holds a job its
+    worker has just ended is late, not taken over."""
+    status = session.scalar(sa.select(Job.status).where(Job.id == job_id))
+    return status in (DONE, FAILED)
+
+
 def pending_train_job(session: Session, object_id: str) -> Job | None:
     return session.scalars(
         sa.select(Job)

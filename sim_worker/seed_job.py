@@ -193,11 +193,21 @@ class _JobHeartbeat(threading.Thread):
                 )
                 continue
             if self.job_id not in held:
-                log.warning(
-                    "%s: seed job %s was taken over by another worker", self.worker_id, self.job_id
-                )
-                self.lost.set()
+                if not self._finished():  # not just completed by this worker, a beat late
+                    log.warning(
+                        "%s: seed job %s was taken over by another worker",
+                        self.worker_id,
+                        self.job_id,
+                    )
+                    self.lost.set()
                 return
+
+    def _finished(self) -> bool:
+        try:
+            with self.sessions() as session:
+                return queue.job_finished(session, self.job_id)
+        except Exception:
+            return False
 
     def stop(self) -> None:
         self.done.set()

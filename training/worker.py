@@ -625,11 +625,19 @@ class JobHeartbeat(threading.Thread):
                 log.warning("%s: heartbeat failed: %s", t.worker_id, describe_error(exc))
                 continue
             if self.job_id not in held:
-                log.warning(
-                    "%s: job %s was taken over by another trainer", t.worker_id, self.job_id
-                )
-                self.lost.set()
+                if not self._finished():  # not just ended by this trainer, a beat late
+                    log.warning(
+                        "%s: job %s was taken over by another trainer", t.worker_id, self.job_id
+                    )
+                    self.lost.set()
                 return
+
+    def _finished(self) -> bool:
+        try:
+            with self.trainer.read_sessions() as session:
+                return queue.job_finished(session, self.job_id)
+        except Exception:
+            return False
 
     def stop(self) -> None:
         self.done.set()

@@ -5,6 +5,7 @@ a stopping worker gives the job back. Real database, real trials (small budgets)
 from __future__ import annotations
 
 import sqlite3
+import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -16,9 +17,9 @@ from sqlalchemy.orm import Session
 
 from db.engine import make_engine, session_factory
 from db.models import Candidate, Job, JobKind, Primitive
-from db.queue import claim_jobs, enqueue_job
+from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
-from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
+from sim_worker.seed_job import SEEDED_TRAIN_CONFIG, _JobHeartbeat
 from tests.faults.factories import OBJECT_ID, add_demo_object
 from training.outcomes import labelled_from_database
 
@@ -142,6 +143,31 @@ def test_a_stop_the_database_does_not_take_is_reported_as_unsettled(
     with sessions() as session:
         job = _job(session, job_id)
         assert job.status == "running" and job.lease_until is not None  # the lease frees it
+
+
+def test_a_heartbeat_after_the_job_ended_is_not_a_take_over(
+    sessions: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A beat landing after the worker completed its job warned "taken over by another
+    worker" at the end of a good seeding; a job another worker holds still is one."""
+    ended = _queue(sessions, {"count": 6})
+    with sessions.begin() as session:
+        [row] = claim_jobs(session, "w-1", kinds=[JobKind.SEED], lease_s=60)
+        complete_job(session, row.id, "w-1", {"primitives": 6})
+    late = _JobHeartbeat(sessions, "w-1", ended, lease_s=0.2)
+    late.start()
+    time.sleep(0.3)
+    late.stop()
+    assert not late.lost.is_set()
+    assert "taken over" not in caplog.text
+    with sessions.begin() as session:
+        other = enqueue_job(session, JobKind.SEED, OBJECT_ID, {"count": 6})
+        claim_jobs(session, "w-3", kinds=[JobKind.SEED], lease_s=60)
+    held_elsewhere = _JobHeartbeat(sessions, "w-2", other.id, lease_s=0.2)
+    held_elsewhere.start()
+    assert held_elsewhere.lost.wait(5)
+    held_elsewhere.stop()
+    assert "taken over by another worker" in caplog.text
 
 
 def test_unknown_seed_overrides_are_refused_at_start() -> None:
