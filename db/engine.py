@@ -16,6 +16,8 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import sqlite3
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -95,16 +97,26 @@ def make_engine(
     *,
     echo: bool = False,
     sqlite_busy_timeout_s: float = SQLITE_BUSY_TIMEOUT_S,
+    create_sqlite_file: bool = True,
     **kwargs: Any,
 ) -> Engine:
     """An engine for `url` set up as the module docstring describes.
 
-    For a file SQLite database the parent directory is created. Extra keyword arguments go
-    to `sqlalchemy.create_engine`.
+    For a file SQLite database the parent directory is created, and the file at the first
+    connection; with `create_sqlite_file` False (the processes that do not migrate: the sim
+    workers, the trainer) a missing file is not created, and connecting fails ("unable to
+    open database file") until the API has made it: a mistyped path stays a typo instead of
+    becoming an empty database. Extra keyword arguments go to `sqlalchemy.create_engine`.
     """
     parsed = normalize_url(url)
     if parsed.get_backend_name() == "sqlite":
-        return _sqlite_engine(parsed, echo=echo, busy_timeout_s=sqlite_busy_timeout_s, **kwargs)
+        return _sqlite_engine(
+            parsed,
+            echo=echo,
+            busy_timeout_s=sqlite_busy_timeout_s,
+            create_file=create_sqlite_file,
+            **kwargs,
+        )
     kwargs.setdefault("pool_pre_ping", True)
     connect_args = {**POSTGRES_CONNECT_ARGS, **kwargs.pop("connect_args", {})}
     return sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
@@ -160,10 +172,12 @@ def sqlite_file(url: str | URL | None) -> Path | None:
     return Path(database).expanduser()
 
 
-def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any) -> Engine:
+def _sqlite_engine(
+    url: URL, *, echo: bool, busy_timeout_s: float, create_file: bool = True, **kwargs: Any
+) -> Engine:
     file = sqlite_file(url)
     in_memory = file is None
-    if file is not None:
+    if file is not None and create_file:
         file.resolve().parent.mkdir(parents=True, exist_ok=True)
     # A file this engine creates (at its first connection) is made owner-only, as a Postgres
     # data directory is: it holds the parts, the models and the tokens' hashes. SQLite gives
@@ -174,6 +188,15 @@ def _sqlite_engine(url: URL, *, echo: bool, busy_timeout_s: float, **kwargs: Any
     # Connections may be handed between threads by the pool (FastAPI runs sync routes in a
     # thread pool); each is still used by one thread at a time.
     connect_args.setdefault("check_same_thread", False)
+    if file is not None and not create_file:
+        path = file.expanduser()
+
+        def open_existing() -> sqlite3.Connection:  # "mode=rw": never creates the file
+            return sqlite3.connect(
+                f"file:{urllib.parse.quote(str(path))}?mode=rw", uri=True, **connect_args
+            )
+
+        kwargs["creator"] = open_existing
     engine = sa.create_engine(url, echo=echo, connect_args=connect_args, **kwargs)
 
     @event.listens_for(engine, "connect")

@@ -686,8 +686,10 @@ class Trainer:
         self.settings = settings
         self.stop = stop or StopFlag()
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}:trainer"
-        self.engine = make_engine(
-            settings.database_url, sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s
+        self.engine = make_engine(  # a missing SQLite file is the API's to create
+            settings.database_url,
+            sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s,
+            create_sqlite_file=False,
         )
         self.sessions = session_factory(self.engine)
         self.read_sessions = session_factory(self.engine, read_only=True)

@@ -56,6 +56,7 @@ from db.queue import enqueue_job
 from db.tokens import create_token, has_tokens, lookup_token, revoke_token
 from tests.conftest import TEST_DB_PREFIX, postgres_reachable
 from tests.db.factories import add_box, box_model
+from tests.faults.processes import Command, wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -169,6 +170,39 @@ def test_workers_refuse_a_database_that_is_not_this_codes_schema(tmp_path: Path)
     require_schema(good)
     with pytest.raises(SchemaNotReady, match="not migrated"):
         require_schema(f"sqlite:///{empty}")
+
+
+def test_workers_waiting_for_a_missing_sqlite_file_do_not_create_it(tmp_path: Path) -> None:
+    """As services they wait for the API to create the database; their first connection
+    used to create an empty file there (and the parent directories), so a mistyped path
+    became a database, and the next start's hint that it is a typo was gone. Once the file
+    exists, migrated, they work on it."""
+    missing = tmp_path / "later" / "hgg.db"
+    url = f"sqlite:///{missing}"
+    pool = Command("sim_worker", ["pool", "--workers", "1", "--database-url", url],
+                   tmp_path / "pool.log")  # fmt: skip
+    trainer = Command("training", ["worker", "--database-url", url], tmp_path / "trainer.log",
+                      {"HGG_TRAINER_DB_RETRY_MAX_S": "1"})  # fmt: skip
+    with pool, trainer:
+        time.sleep(5.0)  # the start check, then the workers' first connections
+        assert pool.alive() and trainer.alive(), pool.log() + trainer.log()
+        assert not missing.parent.exists(), sorted(p.name for p in missing.parent.iterdir())
+        assert "no database file there" in pool.log() + trainer.log()
+        upgrade(url)  # what the API does at its start
+        engine = make_engine(url)
+        try:
+            with session_factory(engine).begin() as session:
+                add_box(session, "box")
+                job_id = enqueue_job(session, "train", "box").id
+
+            def failed() -> bool:  # the trainer took it: the box has no primitives
+                with session_factory(engine)() as session:
+                    job = session.get(Job, job_id)
+                    return job is not None and job.status == "failed"
+
+            wait_until(failed, 60.0, 0.25, "the trainer to take the job")
+        finally:
+            engine.dispose()
 
 
 def test_migrate_check_holds_the_recorded_revision_to_this_code_s(tmp_path: Path) -> None:
