@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -618,17 +620,34 @@ _worker_runner: TrialRunner | None = None
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
+PARENT_CHECK_S = 1.0
+"""How often a trial process looks whether the process that started it still lives."""
+
+
 def _init_worker(obj: ObjectModel, config: TrialConfig | None) -> None:
     global _worker_runner
     # Ctrl-C and a stop sent to the whole process group (`timeout`, systemd) are for the
     # process that started these to act on: a pool worker finishes the batch in flight and
     # gives its seeding job back. Dying here instead broke the batch (BrokenProcessPool, the
-    # job's attempt counted). Without their parent they end on their queue's EOF. They
-    # start with the signals blocked (`run_trials`): one sent while they import is dropped.
+    # job's attempt counted). They start with the signals blocked (`run_trials`): one sent
+    # while they import is dropped.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+    # So without their parent (killed: kill -9, the OOM killer) nothing would end them: they
+    # never see their task queue close, since each holds its write end too. They end
+    # themselves once they are orphaned.
+    parent = os.getppid()
+    threading.Thread(
+        target=_exit_when_orphaned, args=(parent,), name="parent-watch", daemon=True
+    ).start()
     _worker_runner = TrialRunner(obj, config)
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(PARENT_CHECK_S)
+    os._exit(1)
 
 
 def _end_now(pool: ProcessPoolExecutor) -> None:

@@ -8,6 +8,7 @@ queue's behaviour, which is what these tests are about.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -163,3 +164,64 @@ def test_ctrl_c_to_the_process_group_gives_a_running_seeding_job_back(
         assert job is not None
         assert (job.status, job.attempts, job.claimed_by) == ("pending", 0, None), job.last_error
     engine.dispose()
+
+
+ORPHAN_SCRIPT = """
+from grasp.objects import load_asset
+from grasp.vector import Grasp
+from sim_worker.cli import DEMO_GRASPS
+from sim_worker.trial import run_trials
+grasp = Grasp.parse(DEMO_GRASPS["pulley"].grasp)  # a whole trial each: lifted and shaken
+run_trials(load_asset("pulley"), [(0, grasp)] * 5000, processes=2)
+"""
+
+
+def _gone(pid: int) -> bool:
+    """Not running: no such process, or a zombie waiting for its new parent to reap it."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return True
+    return stat.rsplit(")", 1)[1].split()[0] in ("Z", "X")
+
+
+def test_trial_processes_end_when_the_process_that_started_them_is_killed(
+    tmp_path: Path,
+) -> None:
+    """A pool worker killed with -9 mid-seeding left its two trial processes running for
+    good (they ignore SIGTERM and SIGINT, and never see their task queue close: each holds
+    its write end): 76 MB each, until someone found them."""
+    log_path = tmp_path / "trials.log"
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": "egl"}
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-c", ORPHAN_SCRIPT],
+            cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    children: list[int] = []
+    try:
+        def trial_processes() -> list[int]:
+            return [
+                pid for pid in child_pids(process.pid)
+                if "spawn_main" in Path(f"/proc/{pid}/cmdline").read_text(errors="replace")
+            ]  # fmt: skip
+
+        def both_started() -> list[int]:
+            found = trial_processes()
+            return found if len(found) == 2 else []
+
+        children += wait_until(both_started, 120, 0.2, "two trial processes")
+        time.sleep(2.0)  # into their trials
+        assert process.poll() is None, log_path.read_text()[-2000:]
+        process.kill()
+        process.wait(10)
+        wait_until(lambda: all(_gone(pid) for pid in children), 20, 0.2,
+                   "the orphaned trial processes to end")  # fmt: skip
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(10)
+        for pid in children:  # left running (the failure this test is for): not for good
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
