@@ -44,6 +44,10 @@ IntArray = NDArray[np.int64]
 PRIMITIVE_COLUMNS = (*GRASP_WITH_PLANE_COLUMNS, "stable_pose", "grasp_type")
 """The CSV header, in this order (design.md section 7)."""
 
+MIN_TRAINING_PRIMITIVES = 20
+"""Fewer primitives than this cannot train a VAE worth serving (the paper uses 118-145); the
+trainer refuses them, and the API refuses a seeding that would leave an object below it."""
+
 MAX_LISTED_PROBLEMS = 8
 """A message lists this many problems and counts the rest."""
 

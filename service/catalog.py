@@ -501,6 +501,11 @@ def _join_pending_training(session: Session, job: Job, added: int, now: datetime
     )
 
 
+def primitive_count(session: Session, object_id: str) -> int:
+    query = sa.select(sa.func.count()).select_from(Primitive)
+    return int(session.scalar(query.where(Primitive.object_id == object_id)) or 0)
+
+
 def primitive_out(row: Primitive) -> PrimitiveOut:
     v = row.vector()
     return PrimitiveOut(

@@ -28,6 +28,7 @@ import sqlalchemy as sa
 from pydantic import ValidationError
 
 from grasp.meshes import parse_table_normal
+from grasp.primitives import MIN_TRAINING_PRIMITIVES
 from service.client import DEFAULT_URL
 from service.onboard import default_onboard_config
 from service.settings import Settings
@@ -315,6 +316,11 @@ def onboard_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--mesh {mesh}: no such file")
     if mesh.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise UsageError(f"--mesh {mesh}: not an STL, OBJ or PLY file")
+    if args.count < MIN_TRAINING_PRIMITIVES:  # a new object: its training would fail
+        raise UsageError(
+            f"--count is {args.count}; the new object's training needs at least "
+            f"{MIN_TRAINING_PRIMITIVES} primitives"
+        )
     if args.request_n > 1024:
         raise UsageError(f"--request-n is {args.request_n}; a request returns at most 1024")
     if args.seed is not None and args.seed < 0:

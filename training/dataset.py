@@ -54,7 +54,7 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-MIN_PRIMITIVES = 20
+MIN_PRIMITIVES = _primitives.MIN_TRAINING_PRIMITIVES
 """Fewer primitives than this cannot train a VAE worth serving (the paper uses 118-145)."""
 
 POSITION_MARGIN_FRACTION = 0.1

@@ -72,6 +72,13 @@ def test_missing_mesh_is_a_one_line_usage_error(tmp_path: Path) -> None:
     assert "no such file" in done.stderr and "Traceback" not in done.stderr
 
 
+def test_a_count_too_small_to_train_is_a_one_line_usage_error(tmp_path: Path) -> None:
+    mesh = _write_unseen(tmp_path, "mug")
+    done = _onboard_cli("--mesh", str(mesh), "--count", "10")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+    assert "--count is 10; the new object's training needs at least 20" in done.stderr
+
+
 def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
     mesh = tmp_path / "part.stl"
     mesh.write_bytes(b"solid x\nendsolid x\n")

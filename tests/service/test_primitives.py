@@ -280,6 +280,22 @@ def test_seeding_queues_a_seed_job(api: TestClient, pulley_db: Engine) -> None:
     assert_problem(api.get("/jobs/not-a-job"), 404, "job_id")
 
 
+def test_a_seeding_too_small_to_train_is_refused(api: TestClient, pulley_db: Engine) -> None:
+    """`count` 10 on an object without primitives: the job succeeded, its training failed
+    at once ("only 10 primitives; at least 20 are needed"), and nothing had said so."""
+    before = row_counts(pulley_db)
+    refused = assert_problem(api.post("/objects/pulley/seed", json={"count": 10}), 422, "count")
+    assert refused["detail"] == (
+        "object 'pulley' has 0 primitives; 10 more would leave it under the 20 its training "
+        "needs (the seeded ones queue it): ask for at least 20"
+    )
+    assert row_counts(pulley_db) == before
+    items = primitive_items(12)
+    assert api.post("/objects/pulley/primitives", json={"primitives": items}).status_code == 202
+    assert_problem(api.post("/objects/pulley/seed", json={"count": 7}), 422, "count")
+    assert api.post("/objects/pulley/seed", json={"count": 8}).status_code == 202  # 12 + 8
+
+
 def test_one_seeding_job_at_a_time_per_object(api: TestClient, pulley_db: Engine) -> None:
     """Sent three times, `seed` queued three jobs, and two pool workers claiming two of a new
     object drew the same proposal seed and stored the same primitives twice. Now the same
