@@ -135,7 +135,7 @@ def brief_lock_wait(engine: Engine, wait_s: float) -> Iterator[Session]:
     time raises the driver's error (an `OperationalError`) like any other."""
     with engine.connect() as conn:
         if not is_sqlite(conn):
-            with Session(bind=conn) as session, session.begin():
+            with Session(bind=conn, expire_on_commit=False) as session, session.begin():
                 session.execute(sa.text(f"SET LOCAL lock_timeout = '{int(wait_s * 1000)}ms'"))
                 yield session
             return
@@ -149,7 +149,7 @@ def brief_lock_wait(engine: Engine, wait_s: float) -> Iterator[Session]:
             (previous_ms,) = cursor.fetchone() or (int(SQLITE_BUSY_TIMEOUT_S * 1000),)
             cursor.execute(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
             try:
-                with Session(bind=conn) as session, session.begin():
+                with Session(bind=conn, expire_on_commit=False) as session, session.begin():
                     yield session
             finally:
                 try:

@@ -57,6 +57,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Literal, TypeVar
@@ -72,6 +73,7 @@ from db.engine import (
     DEFAULT_DATABASE_URL,
     SQLITE_BUSY_TIMEOUT_S,
     DatabaseURLError,
+    brief_lock_wait,
     make_engine,
     normalize_url,
     redact,
@@ -487,6 +489,15 @@ class BatchReport:
     seconds: float = 0.0
 
 
+BATCH_WRITE_LOCK_WAIT_S = 1.0
+"""How long a result written between the trials of a batch waits for the write lock before
+it is kept for later (waiting the 30 s busy timeout stalled the batch, and a stop sent
+meanwhile waited with it: the signal is handled after the wait)."""
+
+MIN_STOP_LOCK_WAIT_S = 0.1
+"""A stopping worker's writes wait at least this long for the lock, past its deadline too."""
+
+
 class SimWorker:
     """One worker process's loop (see the module docstring)."""
 
@@ -506,6 +517,7 @@ class SimWorker:
         self.cache = RunnerCache(self.config)
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.batches = 0
+        self._stop_deadline: float | None = None
         from sim_worker.seed_job import SeedJobs  # local: it imports this module
 
         self.seed_jobs = SeedJobs(settings, self.worker_id, self.sessions, stop)
@@ -694,11 +706,14 @@ class SimWorker:
         taken only for milliseconds). Not blocking: stop at the first database error and keep
         the rest for later. Blocking: retry until written, or at shutdown for
         `shutdown_grace_s` (what is left is redone by another worker after the lease)."""
-        deadline: float | None = None
         while pending:
             write = pending[0]
             try:
-                with self.sessions.begin() as session:
+                with (
+                    self._write_session()
+                    if block or self.stop.is_set()
+                    else brief_lock_wait(self.engine, BATCH_WRITE_LOCK_WAIT_S)
+                ) as session:
                     self._write(session, write)
             except DATABASE_ERRORS as exc:
                 if not block:  # the batch goes on; the next trial's write or the end retries
@@ -711,9 +726,7 @@ class SimWorker:
                     )
                     return
                 if self.stop.is_set():
-                    now = time.monotonic()
-                    deadline = deadline or now + self.settings.shutdown_grace_s
-                    if now >= deadline:
+                    if time.monotonic() >= self._shutdown_deadline():
                         log.error(
                             "%s: database still unavailable at shutdown; %d result(s) not "
                             "written (their candidates run again after the lease)",
@@ -775,25 +788,35 @@ class SimWorker:
     ) -> T:
         """`fn(session)` in a transaction, retried while the database is unavailable. Raises
         `_Stopped` when the pool stops first (after `shutdown_grace_s` with `grace`)."""
-        sessions = self.read_sessions if read else self.sessions
-        deadline: float | None = None
         while True:
             try:
-                with sessions.begin() as session:
+                with self.read_sessions.begin() if read else self._write_session() as session:
                     result = fn(session)
                 self.backoff.reset()
                 return result
             except DATABASE_ERRORS as exc:
                 if self.stop.is_set():
-                    if not grace:
-                        raise _Stopped(doing) from exc
-                    now = time.monotonic()
-                    deadline = deadline or now + self.settings.shutdown_grace_s
-                    if now >= deadline:
+                    if not grace or time.monotonic() >= self._shutdown_deadline():
                         raise _Stopped(doing) from exc
                     time.sleep(self.backoff.next_delay())
                     continue
                 self._database_down(doing, exc)
+
+    def _shutdown_deadline(self) -> float:
+        """When the writes of a stopping worker give up: `shutdown_grace_s` after its first
+        write once stopping (one deadline for all of them: the outcomes, then the release)."""
+        if self._stop_deadline is None:
+            self._stop_deadline = time.monotonic() + self.settings.shutdown_grace_s
+        return self._stop_deadline
+
+    def _write_session(self) -> AbstractContextManager[Session]:
+        """A write transaction; while stopping, one whose lock waits end by the shutdown
+        deadline (each waited the 30 s busy timeout: a stop with the SQLite file locked took
+        36.7 s and the supervisor killed the worker, its finished trial unwritten)."""
+        if not self.stop.is_set():
+            return self.sessions.begin()
+        left = self._shutdown_deadline() - time.monotonic()
+        return brief_lock_wait(self.engine, max(left, MIN_STOP_LOCK_WAIT_S))
 
 
 class _Stopped(Exception):

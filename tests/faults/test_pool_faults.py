@@ -12,6 +12,7 @@ import contextlib
 import os
 import re
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -21,13 +22,14 @@ from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import selectinload
 
 from db.engine import make_engine, session_factory
 from db.models import Candidate, Job, JobKind
 from db.queue import enqueue_job
 from tests.faults.conftest import QueueDatabase
-from tests.faults.factories import OBJECT_ID, add_demo_object
+from tests.faults.factories import OBJECT_ID, add_demo_object, demo_object
 from tests.faults.processes import ROOT, child_pids, pool, wait_until
 
 FAST = ("--trial-profile", "fast")
@@ -102,6 +104,40 @@ def test_kill_9_mid_batch_loses_nothing_and_duplicates_nothing(
             # Taken over only once the dead worker's lease had expired.
             assert row.outcome is not None and row.outcome.created_at >= orphans[row.id]
     assert "exited with code -9; restarting" in command.log()
+
+
+def test_a_stop_while_the_sqlite_file_is_locked_ends_within_the_grace(
+    fresh_database_url: Callable[[str], str], tmp_path: Path
+) -> None:
+    """SIGTERM while another process held the SQLite write lock: each of the stopping
+    worker's writes waited the 30 s busy timeout, so the stop took 36.7 s and the supervisor
+    killed the worker ("did not stop in time"). Its writes now give up at the grace's end."""
+    url = fresh_database_url("sqlite")
+    engine = make_engine(url)
+    sessions = session_factory(engine)
+    with sessions.begin() as session:
+        add_demo_object(session)
+    db = QueueDatabase(url, "sqlite", engine, sessions, demo_object())
+    db.add_candidates(40, seed=3)
+    command = pool(url, tmp_path / "pool.log", "--workers", "1", "--batch", "20",
+                   "--lease-s", "20", *FAST, env={"HGG_SIM_SHUTDOWN_GRACE_S": "3"})  # fmt: skip
+    holder = sqlite3.connect(make_url(url).database or "", isolation_level=None, timeout=30)
+    try:
+        with command:
+            wait_until(lambda: db.done_by_worker(), 120, 0.1, "the first outcomes")
+            holder.execute("BEGIN EXCLUSIVE")  # held until the pool has stopped
+            command.signal(signal.SIGTERM)
+            started = time.monotonic()
+            code = command.wait(60)
+            stopped_s = time.monotonic() - started
+            holder.execute("ROLLBACK")
+    finally:
+        holder.close()
+        engine.dispose()
+    log = command.log()
+    assert code == 0, log[-3000:]
+    assert "did not stop in time" not in log, log[-3000:]
+    assert stopped_s < 20.0, (stopped_s, log[-3000:])  # 3 s of grace, not 2 x 30 s of waits
 
 
 def held_rows(db: QueueDatabase, worker: str) -> dict[str, datetime]:
