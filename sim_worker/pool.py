@@ -80,6 +80,7 @@ from db.engine import (
     session_factory,
 )
 from db.models import Candidate, ObjectRecord, QueueStatus
+from db.outage import OutageLog
 from grasp.objects import ObjectModel, UnknownObjectError
 from grasp.plane import closest_plane
 from grasp.vector import Grasp
@@ -518,6 +519,9 @@ class SimWorker:
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.batches = 0
         self._stop_deadline: float | None = None
+        # An outage is logged when it starts, every 30 s while it lasts, and when it ends
+        # (each worker logged every retry, up to one line a second, and nothing at the end).
+        self._outage = OutageLog(log, f"{self.worker_id}: database access")
         from sim_worker.seed_job import SeedJobs  # local: it imports this module
 
         self.seed_jobs = SeedJobs(settings, self.worker_id, self.sessions, stop)
@@ -544,7 +548,7 @@ class SimWorker:
                     log.exception("%s: unexpected error; retrying", self.worker_id)
                     self.stop.wait(self.backoff.next_delay())
                     continue
-                self.backoff.reset()
+                self._database_back()
                 if worked:
                     continue
                 if self.settings.exit_when_idle and self._idle():
@@ -578,15 +582,12 @@ class SimWorker:
         return counts[QueueStatus.PENDING] == 0 and counts[QueueStatus.RUNNING] == 0 and not seeding
 
     def _database_down(self, doing: str, exc: BaseException) -> None:
-        delay = self.backoff.next_delay()
-        log.warning(
-            "%s: database unavailable (%s: %s); retrying in %.1f s",
-            self.worker_id,
-            doing,
-            describe_error(exc),
-            delay,
-        )
-        self.stop.wait(delay)
+        self._outage.failed(f"database unavailable ({doing}: {describe_error(exc)})")
+        self.stop.wait(self.backoff.next_delay())
+
+    def _database_back(self) -> None:
+        self.backoff.reset()
+        self._outage.succeeded()
 
     # --- one batch -----------------------------------------------------------------------
 
@@ -717,12 +718,9 @@ class SimWorker:
                     self._write(session, write)
             except DATABASE_ERRORS as exc:
                 if not block:  # the batch goes on; the next trial's write or the end retries
-                    log.warning(
-                        "%s: database unavailable (writing %d result(s): %s); keeping them "
-                        "for after the next trial",
-                        self.worker_id,
-                        len(pending),
-                        describe_error(exc),
+                    self._outage.failed(
+                        f"database unavailable (writing {len(pending)} result(s): "
+                        f"{describe_error(exc)}); keeping them for after the next trial"
                     )
                     return
                 if self.stop.is_set():
@@ -735,12 +733,9 @@ class SimWorker:
                         )
                         return
                 delay = self.backoff.next_delay()
-                log.warning(
-                    "%s: database unavailable (writing %d result(s): %s); retrying in %.1f s",
-                    self.worker_id,
-                    len(pending),
-                    describe_error(exc),
-                    delay,
+                self._outage.failed(
+                    f"database unavailable (writing {len(pending)} result(s): "
+                    f"{describe_error(exc)})"
                 )
                 if self.stop.is_set():
                     time.sleep(delay)  # stopping: wait out the grace period anyway
@@ -749,7 +744,7 @@ class SimWorker:
                 continue
             except queue.UnknownCandidateError:
                 log.warning("%s: candidate %s is gone (object deleted?)", self.worker_id, write)
-            self.backoff.reset()
+            self._database_back()
             pending.pop(0)
             state.mark_written(write.candidate_id)
 
@@ -792,7 +787,7 @@ class SimWorker:
             try:
                 with self.read_sessions.begin() if read else self._write_session() as session:
                     result = fn(session)
-                self.backoff.reset()
+                self._database_back()
                 return result
             except DATABASE_ERRORS as exc:
                 if self.stop.is_set():

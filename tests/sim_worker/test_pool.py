@@ -215,6 +215,10 @@ def test_pool_started_before_the_database_exists_waits_and_recovers(tmp_path: Pa
         assert command.stop() == 0
     assert {r.id for r in outcomes(url)} == set(ids)
     engine.dispose()
+    # The wait is one line when it starts and one when it ends, not one every retry.
+    log = command.log()
+    assert log.count("database unavailable") <= 2, log
+    assert re.search(r"sim-0: database access works again after \d+ s", log), log
 
 
 @pytest.mark.parametrize(
