@@ -283,14 +283,18 @@ def _train(
                     "epoch": epoch + 1,
                     "step": step,
                 }
-            bar.set_postfix(train=f"{train_loss:.4g}", val=f"{val_loss:.4g}", best=best_epoch)
+            # Without held-out rows the checkpoint is chosen on the training loss: no "val".
+            shown: dict[str, object] = {"train": f"{train_loss:.4g}"}
+            if has_val:
+                shown["val"] = f"{val_loss:.4g}"
+            bar.set_postfix(ordered_dict={**shown, "best": best_epoch})
             if (epoch + 1) % config.log_interval == 0:
                 logger.info(
-                    "epoch %d lr %.2e train %.5f val %.5f best %.5f@%d",
+                    "epoch %d lr %.2e train %.5f%s best %.5f@%d",
                     epoch + 1,
                     lr,
                     train_loss,
-                    val_loss,
+                    f" val {val_loss:.5f}" if has_val else "",
                     best_loss,
                     best_epoch,
                 )
