@@ -151,7 +151,10 @@ class MetricsMiddleware:
         gate or the body limit answered would have reached), or None."""
         if self._templates is None:
             openapi = getattr(scope.get("app"), "openapi", None)
-            paths = openapi().get("paths", {}) if openapi is not None else {}
+            try:  # built once, at the first request routing did not match
+                paths = openapi().get("paths", {}) if openapi is not None else {}
+            except Exception:  # a label is not worth failing over
+                paths = {}
             fixed_first = sorted(paths, key=lambda path: ("{" in path, path))
             self._templates = [(compile_path(path)[0], path) for path in fixed_first]
         path = scope.get("path", "")
