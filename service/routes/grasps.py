@@ -211,10 +211,12 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
 
         def queue() -> tuple[list[str], str, SampleResult]:
             with db.write() as session:
+                # One at a time per object (Postgres; SQLite's writes are serial anyway): a
+                # retry sent while its first try still ran found no batch and inserted the
+                # same ids, and requests at once each counted the queue before any stored
+                # its grasps, passing the cap together.
+                lock_object(session, object_id)
                 if batch is not None:  # a retry of a request that stored its batch
-                    # One at a time (a retry sent while the first try still runs would
-                    # find no batch and insert the same ids: a unique violation).
-                    lock_object(session, object_id)
                     stored = candidates.stored_batch(session, batch, result)
                     if stored is not None:
                         return candidates.batch_candidate_ids(batch, stored), batch, stored

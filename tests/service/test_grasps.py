@@ -346,6 +346,25 @@ def test_the_validation_queue_of_an_object_is_capped(
     assert fits.status_code == 200 and len(fits.json()["grasps"]) == 4
 
 
+def test_validations_sent_at_once_do_not_pass_the_cap_together(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """Each of several validating requests at once counted the waiting grasps before any had
+    stored its own (Postgres), so together they passed the cap."""
+    api = make_client(max_pending_validations=10)
+    start = threading.Barrier(6)
+
+    def post(i: int) -> int:
+        start.wait()
+        body = {"stable_pose": 0, "n": 4, "validate": True, "seed": i}
+        return int(api.post(PULLEY, json=body).status_code)
+
+    with ThreadPoolExecutor(6) as pool:
+        codes = sorted(pool.map(post, range(6)))
+    assert codes == [200, 200, 429, 429, 429, 429], codes  # 8 of the 10, then full
+    assert row_counts(pulley_db)["candidates"] == 8
+
+
 def test_a_large_request_gives_the_same_grasps_off_the_event_loop(api: TestClient) -> None:
     """n above `EVENT_LOOP_MAX_N` is sampled in a worker thread: the same seed still gives
     the same grasps."""
