@@ -447,6 +447,7 @@ class Heartbeat(threading.Thread):
         self.period_s = period_s
         self.done = threading.Event()
         self.beats = 0
+        self._outage = OutageLog(log, f"{worker_id}: heartbeat")
 
     def run(self) -> None:
         while not self.done.wait(self.period_s):
@@ -459,8 +460,9 @@ class Heartbeat(threading.Thread):
                         session, Candidate, ids, self.worker_id, lease_s=self.lease_s
                     )
             except Exception as exc:  # the batch goes on; the next beat tries again
-                log.warning("%s: heartbeat failed: %s", self.worker_id, describe_error(exc))
+                self._outage.failed(describe_error(exc))
                 continue
+            self._outage.succeeded()
             self.beats += 1
             lost = self.state.mark_lost(ids - held)
             if lost:

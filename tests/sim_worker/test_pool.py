@@ -8,19 +8,24 @@ from __future__ import annotations
 
 import re
 import signal
+import sqlite3
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import selectinload
 
 from db.engine import make_engine, session_factory
 from db.migrate import upgrade
 from db.models import Candidate, ObjectRecord, Outcome
-from db.queue import add_candidates
+from db.queue import add_candidates, claim_candidates
 from grasp.objects import UnknownStablePoseError
 from sim_worker.pool import (
+    BatchState,
+    Heartbeat,
     PoolSettings,
     RunnerCache,
     SimWorker,
@@ -298,3 +303,35 @@ def test_workers_stop_and_release_when_the_supervisor_is_killed(
     assert running() == 0  # they released what they held before going
     assert "supervisor" in command.log() and "is gone; stopping" in command.log()
     engine.dispose()
+
+
+def test_heartbeats_failing_through_an_outage_log_its_start_and_end(
+    sqlite_database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Each failed beat logged a warning (every few seconds through an outage), and nothing
+    said when they worked again."""
+    engine = make_engine(sqlite_database_url, sqlite_busy_timeout_s=0.05)
+    sessions = session_factory(engine)
+    obj = demo_object()
+    with sessions.begin() as session:
+        add_demo_object(session, obj)
+        add_candidate_rows(session, obj, 3)
+        ids = [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
+    beat = Heartbeat(sessions, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05)
+    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
+    caplog.set_level("WARNING")
+    try:
+        holder.execute("BEGIN EXCLUSIVE")  # every beat fails on the lock
+        beat.start()
+        time.sleep(1.0)
+        holder.execute("ROLLBACK")
+        wait_until(lambda: beat.beats > 0, 10, 0.05, "a beat that works")
+    finally:
+        beat.stop()
+        holder.close()
+        engine.dispose()
+    lines = [r.getMessage() for r in caplog.records if "w-1: heartbeat" in r.getMessage()]
+    assert len(lines) == 2, lines
+    assert lines[0].startswith("w-1: heartbeat failed: ")
+    assert lines[1].startswith("w-1: heartbeat works again after ")
+
