@@ -438,6 +438,18 @@ def test_simulated_labels_are_the_trial_outcomes() -> None:
 # --------------------------------------------------------------------------- database
 
 
+def box_with_outcomes(session: Any, labelled: Any) -> None:
+    """The box, and `labelled`'s grasps as its sampled candidates with their full-profile
+    outcomes (successes as labelled)."""
+    add_box(session, "box")
+    rows = np.concatenate([labelled.grasps, labelled.planes], axis=1)
+    n = rows.shape[0]
+    ids = add_candidates(session, "box", rows, origin="sample", stable_poses=[0] * n)
+    for i, cid in enumerate(ids):
+        record = {**trial_record(bool(labelled.success[i])), "trial_profile": "full"}
+        complete_candidate(session, cid, "w", record)
+
+
 def test_two_idle_trainers_queue_one_refit(
     fresh_database_url: Callable[[str], str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -448,14 +460,8 @@ def test_two_idle_trainers_queue_one_refit(
 
     engine = make_engine(fresh_database_url("postgres"))
     sessions = session_factory(engine)
-    labelled = rule_set(20)
-    rows = np.concatenate([labelled.grasps, labelled.planes], axis=1)
     with sessions.begin() as session:
-        add_box(session, "box")
-        ids = add_candidates(session, "box", rows, origin="sample", stable_poses=[0] * 20)
-        for i, cid in enumerate(ids):
-            record = {**trial_record(bool(labelled.success[i])), "trial_profile": "full"}
-            complete_candidate(session, cid, "w", record)
+        box_with_outcomes(session, rule_set(20))
     both_looked = threading.Barrier(2, timeout=20)
     real_due = evaluator_module.evaluator_due
 
@@ -595,14 +601,9 @@ def test_the_trainer_queues_a_refit_and_serves_the_evaluator_it_fits(database_ur
     engine = make_engine(database_url)
     sessions = session_factory(engine)
     labelled = rule_set(300)
-    rows = np.concatenate([labelled.grasps, labelled.planes], axis=1)
     try:
         with sessions.begin() as session:
-            add_box(session, "box")
-            ids = add_candidates(session, "box", rows, origin="sample", stable_poses=[0] * 300)
-            for i, cid in enumerate(ids):
-                record = {**trial_record(bool(labelled.success[i])), "trial_profile": "full"}
-                complete_candidate(session, cid, "w", record)
+            box_with_outcomes(session, labelled)
         trainer = Trainer(
             TrainerSettings(
                 database_url=database_url, evaluator_refit_outcomes=200, evaluator_check_s=0.01
