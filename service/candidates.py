@@ -10,6 +10,7 @@ import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
+from db.model_versions import lock_object
 from db.models import Candidate, CandidateOrigin, Outcome, QueueStatus, new_uuid
 from db.queue import add_candidates
 from grasp.vector import approach_vectors, pre_grasp_positions
@@ -138,6 +139,32 @@ def queue_sampled(
         ids=ids,
     )
     return ids, batch_id
+
+
+def queue_validation(
+    session: Session,
+    object_id: str,
+    model_version: int,
+    result: SampleResult,
+    *,
+    max_pending: int | None = None,
+    batch_id: str | None = None,
+) -> tuple[list[str], str, SampleResult]:
+    """A validating request's grasps queued (`queue_sampled`), or, for an idempotent batch
+    stored already (`batch_id`), that batch: its ids, its batch id and the result answered.
+
+    One at a time per object (its lock; SQLite's writes are serial anyway): a retry sent
+    while its first try still ran found no batch and inserted the same ids, and requests at
+    once each counted the queue before any stored its grasps, passing the cap together."""
+    lock_object(session, object_id)
+    if batch_id is not None:
+        stored = stored_batch(session, batch_id, result)
+        if stored is not None:
+            return batch_candidate_ids(batch_id, stored), batch_id, stored
+    ids, batch = queue_sampled(
+        session, object_id, model_version, result, max_pending=max_pending, batch_id=batch_id
+    )
+    return ids, batch, result
 
 
 def _outcome_out(outcome: Outcome) -> OutcomeOut:

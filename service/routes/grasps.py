@@ -10,7 +10,6 @@ import orjson
 from fastapi import APIRouter, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 
-from db.model_versions import lock_object
 from db.models import ModelKind, Role
 from grasp.plane import closest_plane
 from service import candidates, catalog
@@ -211,19 +210,9 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
 
         def queue() -> tuple[list[str], str, SampleResult]:
             with db.write() as session:
-                # One at a time per object (Postgres; SQLite's writes are serial anyway): a
-                # retry sent while its first try still ran found no batch and inserted the
-                # same ids, and requests at once each counted the queue before any stored
-                # its grasps, passing the cap together.
-                lock_object(session, object_id)
-                if batch is not None:  # a retry of a request that stored its batch
-                    stored = candidates.stored_batch(session, batch, result)
-                    if stored is not None:
-                        return candidates.batch_candidate_ids(batch, stored), batch, stored
-                ids, batch_id = candidates.queue_sampled(
+                return candidates.queue_validation(
                     session, object_id, model.version, result, max_pending=cap, batch_id=batch
                 )
-                return ids, batch_id, result
 
         ids, batch_id, result = await run_in_threadpool(queue)
     metrics.observe_sample(
