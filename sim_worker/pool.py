@@ -712,11 +712,7 @@ class SimWorker:
         while pending:
             write = pending[0]
             try:
-                with (
-                    self._write_session()
-                    if block or self.stop.is_set()
-                    else brief_lock_wait(self.engine, BATCH_WRITE_LOCK_WAIT_S)
-                ) as session:
+                with self._write_session(between_trials=not block) as session:
                     self._write(session, write)
             except DATABASE_ERRORS as exc:
                 if not block:  # the batch goes on; the next trial's write or the end retries
@@ -806,11 +802,15 @@ class SimWorker:
             self._stop_deadline = time.monotonic() + self.settings.shutdown_grace_s
         return self._stop_deadline
 
-    def _write_session(self) -> AbstractContextManager[Session]:
+    def _write_session(self, *, between_trials: bool = False) -> AbstractContextManager[Session]:
         """A write transaction; while stopping, one whose lock waits end by the shutdown
         deadline (each waited the 30 s busy timeout: a stop with the SQLite file locked took
-        36.7 s and the supervisor killed the worker, its finished trial unwritten)."""
+        36.7 s and the supervisor killed the worker, its finished trial unwritten);
+        `between_trials` (a result kept for later if not written), one that waits at most
+        `BATCH_WRITE_LOCK_WAIT_S`."""
         if not self.stop.is_set():
+            if between_trials:
+                return brief_lock_wait(self.engine, BATCH_WRITE_LOCK_WAIT_S)
             return self.sessions.begin()
         left = self._shutdown_deadline() - time.monotonic()
         return brief_lock_wait(self.engine, max(left, MIN_STOP_LOCK_WAIT_S))
