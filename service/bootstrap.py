@@ -40,10 +40,8 @@ from db.models import (
     ObjectRecord,
     Primitive,
     PrimitiveSource,
-    QueueStatus,
-    utcnow,
 )
-from db.queue import enqueue_job
+from db.queue import complete_job, enqueue_job
 from grasp.objects import OBJECTS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from service import catalog
 from service.errors import ServiceError
@@ -183,10 +181,7 @@ def _bundled_training(session: Session, name: str, row: ModelVersion) -> str:
         name,
         {"reason": f"demo bootstrap: the bundled decoder models_onnx/{name}.onnx"},
     )
-    now = utcnow()
-    job.status, job.progress = QueueStatus.DONE.value, 1.0
-    job.claimed_by, job.started_at, job.finished_at = "demo bootstrap", now, now
-    job.result = {
+    result = {
         "model_version": row.version,
         "activated": True,
         "notes": f"the bundled decoder models_onnx/{name}.onnx, trained offline by `python -m "
@@ -194,7 +189,7 @@ def _bundled_training(session: Session, name: str, row: ModelVersion) -> str:
         "metrics": {k: row.metrics[k] for k in _CARD_METRICS if k in row.metrics},
         "onnx_sha256": row.sha256,
     }
-    session.flush()
+    complete_job(session, job.id, "demo bootstrap", result)
     return job.id
 
 
