@@ -32,6 +32,8 @@ GROUP_WIDTH_RATIO = 0.5
 """Width of each per-group input/output network relative to the main networks' width."""
 
 QUATERNION_NORM_EPS = 1e-8
+NORMAL_LENGTH_EPS = 1e-9
+"""A table normal shorter than this is taken as this long (a zero normal is no plane)."""
 
 
 @dataclass(frozen=True)
@@ -231,7 +233,9 @@ class PhysicalDecoder(nn.Module):
         self.spread_scale = float(normalizer.spread_scale)
 
     def forward(self, z: Tensor, plane: Tensor) -> Tensor:
-        normal = torch.linalg.vector_norm(plane[:, 0:3], dim=1, keepdim=True).clamp_min(1e-9)
+        normal = torch.linalg.vector_norm(plane[:, 0:3], dim=1, keepdim=True).clamp_min(
+            NORMAL_LENGTH_EPS
+        )
         table = torch.tanh(nn.functional.linear(plane / normal, self.plane_weight, self.plane_bias))
         hidden = self.dec_main(torch.cat([z, table], dim=1))
         heads = torch.tanh(nn.functional.linear(hidden, self.head_weight, self.head_bias))
