@@ -19,7 +19,9 @@ Semantics every worker relies on:
   SQLite (no `FOR UPDATE`) the statement runs inside `BEGIN IMMEDIATE` (see `db.engine`), so
   claimers queue on the write lock for up to the busy timeout. A row is claimable when it is
   `pending` with `run_after <= now`, or `running` with an expired lease (`lease_until < now`:
-  its worker died or hung); expired leases go first, then `run_after` order.
+  its worker died or hung); expired leases go first, one a claim and alone (a row that
+  killed its worker must not spend the attempts of the batch it was claimed with), then
+  `run_after` order.
 - **Attempts are counted at claim**, not at failure, so a row that kills its worker (a
   segfault in the simulator) still uses up its attempts. Claiming a row whose attempts have
   reached `max_attempts` marks it `failed` instead of handing it out; `last_error` keeps
@@ -307,9 +309,10 @@ def claim(
 ) -> list[QueueRow]:
     """Claim up to `limit` rows of `model` for `worker_id` in one statement.
 
-    Returns the rows now `running` for this worker, oldest `run_after` first (expired leases
-    come first: they have waited longest). Rows found exhausted are marked `failed` by the
-    same statement and not returned. `where` narrows the candidates (e.g. one object).
+    Returns the rows now `running` for this worker, oldest `run_after` first. A row whose
+    lease expired comes first (it has waited longest) and alone: one claim takes over one
+    such row and nothing else. Rows found exhausted are marked `failed` by the same
+    statement and not returned. `where` narrows the candidates (e.g. one object).
     """
     if limit < 1:
         return []
@@ -318,17 +321,25 @@ def claim(
     # Two index-ordered picks (ix_<table>_status_run_after), expired leases first, instead
     # of one OR: the OR makes both backends sort the whole backlog on every claim. Each pick
     # locks with SKIP LOCKED on Postgres; on SQLite the statement holds the write lock.
+    # A lease taken over is claimed alone (and nothing with it): its worker may have died of
+    # that very row, and a batch claimed together again would spend the attempts of rows
+    # that never ran with it (a poison row would fail its whole batch).
     expired_pick = (
         sa.select(model.id)
         .where(model.status == RUNNING, model.lease_until < now, *where)
         .order_by(model.run_after, model.id)
-        .limit(limit)
+        .limit(1)
         .with_for_update(skip_locked=True)
         .cte("expired_pick")
     )
     pending_pick = (
         sa.select(model.id)
-        .where(model.status == PENDING, model.run_after <= now, *where)
+        .where(
+            model.status == PENDING,
+            model.run_after <= now,
+            *where,
+            ~sa.exists(sa.select(expired_pick.c.id)),
+        )
         .order_by(model.run_after, model.id)
         .limit(limit)
         .with_for_update(skip_locked=True)

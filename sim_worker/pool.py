@@ -23,7 +23,9 @@ Failure handling:
   running, writes what is done, releases the rest of its claim (`db.queue.release`: back to
   `pending` at once, the attempt given back) and exits 0; the supervisor then exits 0.
 - A worker killed outright (kill -9, out of memory) loses nothing: its leases expire and other
-  workers claim its candidates again; the supervisor starts a replacement.
+  workers claim its candidates again, one a claim (a candidate that kills every worker that
+  runs it fails by itself after its attempts; its batch mates run); the supervisor starts a
+  replacement.
 - Database unavailable (down, restarting, locked past the busy timeout, not migrated yet):
   the worker logs it, backs off (capped exponential, jittered) and retries forever. Trial
   results computed meanwhile are kept in memory and written once the database is back; if a

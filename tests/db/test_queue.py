@@ -155,7 +155,8 @@ def test_heartbeat_extends_only_the_workers_own_leases(session: Session) -> None
     assert reload(session, Candidate, mine[0]).lease_until == at(110)
     # Past the original lease but inside the extended one: still worker-a's.
     assert claim_candidates(session, "worker-b", limit=2, now=at(100)) == []
-    assert len(claim_candidates(session, "worker-b", limit=2, now=at(111))) == 2
+    taken = [claim_candidates(session, "worker-b", limit=2, now=at(111)) for _ in range(2)]
+    assert sorted(r.id for (r,) in taken) == sorted(mine)  # a lease taken over: one a claim
 
 
 def test_failure_retries_with_backoff_then_fails_for_good(session: Session) -> None:
@@ -201,6 +202,56 @@ def test_a_row_that_keeps_killing_workers_runs_out_of_attempts(session: Session)
     row = reload(session, Candidate, cid)
     assert (row.status, row.attempts, row.lease_until) == ("failed", 2, None)
     assert row.last_error == "gave up after 2 of 2 attempts: lease of worker-b expired"
+
+
+def test_a_worker_killer_fails_alone_and_its_batch_mates_run(session: Session) -> None:
+    """A row that kills its worker every time (a simulator segfault) used to take its whole
+    batch with it: claimed together again after each death, the rows that never ran spent
+    their attempts as well. A lease taken over is now claimed alone."""
+    add_box(session)
+    (poison,) = add_pending_candidates(session, "test-box", 1, max_attempts=3, now=at(0))
+    healthy = add_pending_candidates(session, "test-box", 3, max_attempts=3, now=at(1))
+    session.commit()
+    t = 0.0
+    done: list[str] = []
+    for _ in range(10):  # each worker runs its claim in order and dies on the poison row
+        t += 11.0
+        claimed = claim_candidates(session, f"worker-{t:.0f}", limit=4, lease_s=10, now=at(t))
+        session.commit()
+        if not claimed and len(done) == len(healthy):
+            break
+        for row in claimed:
+            if row.id == poison:
+                break
+            complete_candidate(session, row.id, row.claimed_by or "", trial_record(), now=at(t))
+            done.append(row.id)
+        session.commit()
+    assert sorted(done) == sorted(healthy)
+    for cid in healthy:
+        row = reload(session, Candidate, cid)
+        assert (row.status, row.attempts) == ("done", 2)
+    dead = reload(session, Candidate, poison)
+    assert (dead.status, dead.attempts) == ("failed", 3)
+    assert (dead.last_error or "").startswith("gave up after 3 of 3 attempts: lease of")
+
+
+def test_a_lease_taken_over_is_claimed_alone(session: Session) -> None:
+    add_box(session)
+    held = add_pending_candidates(session, "test-box", 3, now=at(0))
+    session.commit()
+    claim_candidates(session, "worker-a", limit=3, lease_s=10, now=at(0))
+    waiting = add_pending_candidates(session, "test-box", 2, now=at(1))
+    session.commit()
+    # worker-a died holding three. Each is taken over alone, then the queue goes on in batches.
+    taken = []
+    for _ in held:
+        (row,) = claim_candidates(session, "worker-b", limit=8, lease_s=10, now=at(20))
+        assert row.attempts == 2
+        taken.append(row.id)
+    assert sorted(taken) == sorted(held)
+    assert sorted(r.id for r in claim_candidates(session, "worker-b", limit=8, now=at(20))) == (
+        sorted(waiting)
+    )
 
 
 def test_outcome_write_is_idempotent(session: Session) -> None:
