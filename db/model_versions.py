@@ -22,6 +22,16 @@ replace it, and the service anchors its draws on exactly those primitives, so th
 gives the same grasps from a version whatever was posted since."""
 
 
+REFUSED_NOTE = "not activated"
+"""How the notes of a version its gates refused begin (the trainer's decoders and evaluators
+alike): activating such a version by hand is allowed, and its answer says what was refused."""
+
+
+def refused_by_gates(row: ModelVersion) -> bool:
+    """Whether `row`'s gates refused it when it was registered (its notes say why)."""
+    return row.notes.startswith(REFUSED_NOTE)
+
+
 def add_model_version(
     session: Session,
     object_id: str,
@@ -119,9 +129,9 @@ def lock_object(session: Session, object_id: str) -> None:
         raise UnknownModelVersionError(f"unknown object {object_id!r}")
 
 
-def active_version(session: Session, object_id: str, kind: str = ModelKind.DECODER) -> (
-    ModelVersion | None
-):
+def active_version(
+    session: Session, object_id: str, kind: str = ModelKind.DECODER
+) -> ModelVersion | None:
     """The active version of (`object_id`, `kind`), or None."""
     return session.scalars(
         sa.select(ModelVersion).where(

@@ -366,6 +366,11 @@ class ModelOut(BaseModel):
     primitives_sha256: str | None
     training_job_id: str | None
     serving: bool = Field(description="this process has the version loaded and answering")
+    warning: str | None = Field(
+        None,
+        description="on an activation only: set when the version's gates refused it when it "
+        "was trained (why, from its notes); it is active all the same",
+    )
 
 
 class ModelList(BaseModel):

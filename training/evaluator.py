@@ -1116,11 +1116,11 @@ def register_evaluator(
     """Store `onnx` as the object's next evaluator version, activated only if it passes
     `evaluator_gates`; `outcome_count` (the stored outcomes it was fit on) goes into its
     metrics, so `evaluator_due` can tell when enough new ones have arrived."""
-    from db.model_versions import add_model_version
+    from db.model_versions import REFUSED_NOTE, add_model_version
     from db.models import ModelKind
 
     passed, reasons = evaluator_gates(metrics, gates)
-    verdict = "activated" if passed else "not activated: " + "; ".join(reasons)
+    verdict = "activated" if passed else f"{REFUSED_NOTE}: " + "; ".join(reasons)
     return add_model_version(
         session,
         object_id,

@@ -27,6 +27,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from db.model_versions import REFUSED_NOTE
+
 QUICK_SIM_METRIC = "quick_sim_success_share"
 """Metric name of the share of quick-sim trials that succeed (see `training.worker`)."""
 
@@ -64,7 +66,7 @@ class GateDecision:
 
     def notes(self) -> str:
         """One line for the model version's `notes`."""
-        verdict = "activated" if self.passed else "not activated"
+        verdict = "activated" if self.passed else REFUSED_NOTE
         return f"{verdict}: " + "; ".join(c.text for c in self.checks)
 
     def to_json(self) -> dict[str, Any]:

@@ -4,11 +4,12 @@ also how to roll back)."""
 from __future__ import annotations
 
 import contextlib
+import logging
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Path, Query
 
-from db.model_versions import UnknownModelVersionError, activate, list_versions
+from db.model_versions import UnknownModelVersionError, activate, list_versions, refused_by_gates
 from db.models import ModelVersion
 from service import catalog
 from service.deps import CellRole, DatabaseDep, ObjectIdPath, OperatorRole, RegistryDep
@@ -16,6 +17,7 @@ from service.errors import AUTH_PROBLEMS, ModelUnloadable, UnknownModelVersion, 
 from service.registry import ModelLoadError, ModelRegistry
 from service.schemas import ModelList, ModelOut
 
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["models"])
 
 ModelKindQuery = Annotated[Literal["decoder", "evaluator"], Query(description="model kind")]
@@ -74,7 +76,9 @@ def activate_model(
 
     A version this service cannot load (corrupt or foreign ONNX bytes) is refused with a
     409 before anything changes: activating it would leave this replica serving the old
-    version and every replica started later serving none."""
+    version and every replica started later serving none. A version its gates refused when
+    it was trained is activated (an operator may know better), with a `warning` saying what
+    they refused."""
     with db.read() as session:
         catalog.get_object(session, object_id)
     try:
@@ -93,4 +97,11 @@ def activate_model(
     # is logged by the registry; the activation itself is committed either way.
     with contextlib.suppress(Exception):
         registry.refresh()
-    return model_out(row, registry)
+    out = model_out(row, registry)
+    if refused_by_gates(row):
+        out.warning = (
+            f"{object_id} {kind} version {version} is active as asked, but its gates refused it "
+            f"when it was trained ({row.notes})"
+        )
+        log.warning("%s", out.warning, extra={"object_id": object_id, "version": version})
+    return out

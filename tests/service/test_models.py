@@ -113,6 +113,26 @@ def test_a_version_that_does_not_load_is_not_activated(
     assert api.post("/objects/pulley/models/2/activate").json()["serving"]
 
 
+def test_activating_a_version_its_gates_refused_says_so(
+    api: TestClient, pulley_db: Engine, decoders: tuple[bytes, bytes]
+) -> None:
+    refusal = "not activated: pos_err_m 0.0052 m > 0.004 m"
+    refused = add_decoder(pulley_db, decoders[1], activate=False, notes=refusal)
+    answer = api.post(f"/objects/pulley/models/{refused}/activate")
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert body["active"] and body["serving"]
+    assert body["warning"] == (
+        f"pulley decoder version {refused} is active as asked, but its gates refused it when it "
+        f"was trained ({refusal})"
+    )
+    assert api.post(PULLEY, json=REQUEST).json()["model_version"] == refused
+    back = api.post("/objects/pulley/models/1/activate").json()
+    assert back["active"] and back["warning"] is None
+    listed = api.get("/objects/pulley/models").json()["models"]
+    assert all(m["warning"] is None for m in listed)  # said on the activation only
+
+
 def test_an_active_version_that_fails_to_load_leaves_the_old_one_serving(
     api: TestClient, pulley_db: Engine, make_client: Callable[..., TestClient]
 ) -> None:
