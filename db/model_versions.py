@@ -22,6 +22,20 @@ replace it, and the service anchors its draws on exactly those primitives, so th
 gives the same grasps from a version whatever was posted since."""
 
 
+QUICK_SIM_METRIC = "quick_sim_success_share"
+"""Metric of a trained decoder version: the share of its quick-sim trials that succeed."""
+
+JOB_RESULT_METRICS = (
+    "pos_err_m",
+    "ori_err_deg",
+    "used_latents",
+    QUICK_SIM_METRIC,
+    "active_quick_sim_success_share",
+    "n_primitives",
+)
+"""The metrics of a decoder version a train job's result repeats (those the version has):
+the trainer's jobs and the bootstrap's record of a bundled decoder's training alike."""
+
 REFUSED_NOTE = "not activated"
 """How the notes of a version its gates refused begin (the trainer's decoders and evaluators
 alike): activating such a version by hand is allowed, and its answer says what was refused."""

@@ -32,7 +32,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from db.engine import session_factory
-from db.model_versions import PRIMITIVES_UP_TO_METRIC, add_model_version
+from db.model_versions import JOB_RESULT_METRICS, PRIMITIVES_UP_TO_METRIC, add_model_version
 from db.models import (
     JobKind,
     ModelKind,
@@ -186,14 +186,11 @@ def _bundled_training(session: Session, name: str, row: ModelVersion) -> str:
         "activated": True,
         "notes": f"the bundled decoder models_onnx/{name}.onnx, trained offline by `python -m "
         f"training train` (its model card: models_onnx/{name}.json)",
-        "metrics": {k: row.metrics[k] for k in _CARD_METRICS if k in row.metrics},
+        "metrics": {k: row.metrics[k] for k in JOB_RESULT_METRICS if k in row.metrics},
         "onnx_sha256": row.sha256,
     }
     complete_job(session, job.id, "demo bootstrap", result)
     return job.id
-
-
-_CARD_METRICS = ("pos_err_m", "ori_err_deg", "used_latents", "n_primitives")
 
 
 def bootstrap_demo(

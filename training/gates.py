@@ -27,10 +27,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from db.model_versions import REFUSED_NOTE
-
-QUICK_SIM_METRIC = "quick_sim_success_share"
-"""Metric name of the share of quick-sim trials that succeed (see `training.worker`)."""
+from db.model_versions import QUICK_SIM_METRIC, REFUSED_NOTE
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,7 @@ from db.engine import (
     session_factory,
 )
 from db.model_versions import (
+    JOB_RESULT_METRICS,
     PRIMITIVES_UP_TO_METRIC,
     activate,
     active_version,
@@ -1426,18 +1427,7 @@ class Trainer:
                 "activated": decision.passed,
                 "reasons": decision.reasons,
                 "notes": row.notes,
-                "metrics": {
-                    k: metrics[k]
-                    for k in (
-                        "pos_err_m",
-                        "ori_err_deg",
-                        "used_latents",
-                        QUICK_SIM_METRIC,
-                        "active_quick_sim_success_share",
-                        "n_primitives",
-                    )
-                    if k in metrics
-                },
+                "metrics": {k: metrics[k] for k in JOB_RESULT_METRICS if k in metrics},
                 "onnx_sha256": row.sha256,
                 **({} if decision.passed else {"next_step": _next_step(job, row, current)}),
             },
