@@ -262,3 +262,19 @@ def ping(engine: Engine) -> None:
         )
     with engine.connect().execution_options(**{READ_ONLY_OPTION: True}) as conn:
         conn.execute(sa.text("SELECT 1"))
+
+
+NOT_MIGRATED_HINT = (
+    " (the database has no tables of this service: run `python -m db.migrate upgrade`, or "
+    "start the API, which migrates; or HGG_DATABASE_URL names the wrong database)"
+)
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line: the exception type and the first line of its message, with what to do
+    when the database is not migrated (SQLite 'no such table', Postgres UndefinedTable)."""
+    text = str(exc).strip().splitlines()
+    line = f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+    if "no such table" in line or "UndefinedTable" in line:
+        line += NOT_MIGRATED_HINT
+    return line

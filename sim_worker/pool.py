@@ -76,6 +76,7 @@ from db.engine import (
     SQLITE_BUSY_TIMEOUT_S,
     DatabaseURLError,
     brief_lock_wait,
+    describe_error,
     make_engine,
     normalize_url,
     redact,
@@ -294,22 +295,6 @@ class Backoff:
 
     def reset(self) -> None:
         self.failures = 0
-
-
-NOT_MIGRATED_HINT = (
-    " (the database has no tables of this service: run `python -m db.migrate upgrade`, or "
-    "start the API, which migrates; or HGG_DATABASE_URL names the wrong database)"
-)
-
-
-def describe_error(exc: BaseException) -> str:
-    """One line: the exception type and the first line of its message, with what to do
-    when the database is not migrated (SQLite 'no such table', Postgres UndefinedTable)."""
-    text = str(exc).strip().splitlines()
-    line = f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
-    if "no such table" in line or "UndefinedTable" in line:
-        line += NOT_MIGRATED_HINT
-    return line
 
 
 def trial_stable_pose(obj: ObjectModel, stable_pose: int | None, plane: Iterable[float]) -> int:

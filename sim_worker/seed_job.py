@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields, replace
@@ -47,10 +46,12 @@ import sqlalchemy as sa
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queue
+from db.engine import describe_error
+from db.lease import JobHeartbeat
 from db.models import Job, JobKind, ObjectRecord, Primitive, PrimitiveSource, QueueStatus
 from grasp.objects import ObjectModel
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS
-from sim_worker.pool import DATABASE_ERRORS, Backoff, PoolSettings, StopFlag, describe_error
+from sim_worker.pool import DATABASE_ERRORS, Backoff, PoolSettings, StopFlag
 
 if TYPE_CHECKING:
     from sim_worker.seed import SeedConfig, SeedResult
@@ -166,54 +167,6 @@ def _count_and_seed(payload: Mapping[str, Any]) -> tuple[int, int | None]:
     return count, seed
 
 
-class _JobHeartbeat(threading.Thread):
-    """Extends the job's lease every `lease_s / 4`; sets `lost` when another worker has it."""
-
-    def __init__(
-        self, sessions: sessionmaker[Session], worker_id: str, job_id: str, lease_s: float
-    ) -> None:
-        super().__init__(name=f"seed-heartbeat-{job_id}", daemon=True)
-        self.sessions = sessions
-        self.worker_id = worker_id
-        self.job_id = job_id
-        self.lease_s = lease_s
-        self.done = threading.Event()
-        self.lost = threading.Event()
-
-    def run(self) -> None:
-        while not self.done.wait(self.lease_s / 4.0):
-            try:
-                with self.sessions.begin() as session:
-                    held = queue.heartbeat(
-                        session, Job, [self.job_id], self.worker_id, lease_s=self.lease_s
-                    )
-            except Exception as exc:  # the next beat tries again
-                log.warning(
-                    "%s: seed job heartbeat failed: %s", self.worker_id, describe_error(exc)
-                )
-                continue
-            if self.job_id not in held:
-                if not self._finished():  # not just completed by this worker, a beat late
-                    log.warning(
-                        "%s: seed job %s was taken over by another worker",
-                        self.worker_id,
-                        self.job_id,
-                    )
-                    self.lost.set()
-                return
-
-    def _finished(self) -> bool:
-        try:
-            with self.sessions() as session:
-                return queue.job_finished(session, self.job_id)
-        except Exception:
-            return False
-
-    def stop(self) -> None:
-        self.done.set()
-        self.join(timeout=40.0)
-
-
 class SeedJobs:
     """A pool worker's seeding: `step()` claims and runs one `seed` job (module docstring)."""
 
@@ -251,7 +204,9 @@ class SeedJobs:
         """Run a claimed job; returns `done`, `failed`, `retry`, `released`, `lost`, or
         `unsettled` (the database did not take its release or failure)."""
         started = time.perf_counter()
-        beat = _JobHeartbeat(self.sessions, self.worker_id, job_id, self.settings.lease_s)
+        beat = JobHeartbeat(
+            self.sessions, self.worker_id, job_id, self.settings.lease_s, what="seed job"
+        )
         beat.start()
         status, detail, settled = "done", "", True
         try:
@@ -293,7 +248,7 @@ class SeedJobs:
     # --- the work ------------------------------------------------------------------------
 
     def _run(
-        self, job_id: str, object_id: str, payload: Mapping[str, Any], beat: _JobHeartbeat
+        self, job_id: str, object_id: str, payload: Mapping[str, Any], beat: JobHeartbeat
     ) -> str:
         from sim_worker.seed import SeedError, seed_primitives
 
@@ -383,7 +338,7 @@ class SeedJobs:
 
     # --- plumbing ------------------------------------------------------------------------
 
-    def _check(self, beat: _JobHeartbeat) -> None:
+    def _check(self, beat: JobHeartbeat) -> None:
         if self.stop.is_set():
             raise _Stop()
         if beat.lost.is_set():

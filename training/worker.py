@@ -56,7 +56,6 @@ import os
 import re
 import signal
 import socket
-import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -77,11 +76,13 @@ from db.engine import (
     SQLITE_BUSY_TIMEOUT_S,
     DatabaseURLError,
     brief_lock_wait,
+    describe_error,
     make_engine,
     normalize_url,
     redact,
     session_factory,
 )
+from db.lease import JobHeartbeat
 from db.model_versions import (
     JOB_RESULT_METRICS,
     PRIMITIVES_UP_TO_METRIC,
@@ -101,7 +102,6 @@ from sim_worker.pool import (
     StopFlag,
     TrialProfile,
     configure_logging,
-    describe_error,
     trial_config,
 )
 from training.dataset import MIN_PRIMITIVES, DatasetError, PrimitiveSet, primitives_from_arrays
@@ -606,45 +606,6 @@ class JobReport:
     seconds: float = 0.0
 
 
-class JobHeartbeat(threading.Thread):
-    def __init__(self, trainer: Trainer, job_id: str) -> None:
-        super().__init__(name=f"heartbeat-{job_id}", daemon=True)
-        self.trainer = trainer
-        self.job_id = job_id
-        self.done = threading.Event()
-        self.lost = threading.Event()
-
-    def run(self) -> None:
-        t = self.trainer
-        while not self.done.wait(t.settings.lease_s / 4.0):
-            try:
-                with t.sessions.begin() as session:
-                    held = queue.heartbeat(
-                        session, Job, [self.job_id], t.worker_id, lease_s=t.settings.lease_s
-                    )
-            except Exception as exc:
-                log.warning("%s: heartbeat failed: %s", t.worker_id, describe_error(exc))
-                continue
-            if self.job_id not in held:
-                if not self._finished():  # not just ended by this trainer, a beat late
-                    log.warning(
-                        "%s: job %s was taken over by another trainer", t.worker_id, self.job_id
-                    )
-                    self.lost.set()
-                return
-
-    def _finished(self) -> bool:
-        try:
-            with self.trainer.read_sessions() as session:
-                return queue.job_finished(session, self.job_id)
-        except Exception:
-            return False
-
-    def stop(self) -> None:
-        self.done.set()
-        self.join(timeout=40.0)
-
-
 class _ProgressReport:
     """Steps of long work (training epochs, refinement steps) as job progress from `start`
     to `start + span`, at most one write a second (each also extends the job's lease)."""
@@ -830,7 +791,14 @@ class Trainer:
     def run_job(self, job: ClaimedJob) -> JobReport:
         started = time.perf_counter()
         report = JobReport(job.id, job.object_id, "done")
-        beat = JobHeartbeat(self, job.id)
+        beat = JobHeartbeat(
+            self.sessions,
+            self.worker_id,
+            job.id,
+            self.settings.lease_s,
+            read_sessions=self.read_sessions,
+            holder="trainer",
+        )
         beat.start()
         try:
             if job.kind == JobKind.FIT_EVALUATOR.value:

@@ -16,10 +16,11 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
 from db.engine import make_engine, session_factory
+from db.lease import JobHeartbeat
 from db.models import Candidate, Job, JobKind, Primitive
 from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
-from sim_worker.seed_job import SEEDED_TRAIN_CONFIG, _JobHeartbeat
+from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
 from tests.faults.factories import OBJECT_ID, add_demo_object
 from training.outcomes import labelled_from_database
 
@@ -154,7 +155,7 @@ def test_a_heartbeat_after_the_job_ended_is_not_a_take_over(
     with sessions.begin() as session:
         [row] = claim_jobs(session, "w-1", kinds=[JobKind.SEED], lease_s=60)
         complete_job(session, row.id, "w-1", {"primitives": 6})
-    late = _JobHeartbeat(sessions, "w-1", ended, lease_s=0.2)
+    late = JobHeartbeat(sessions, "w-1", ended, lease_s=0.2, what="seed job")
     late.start()
     time.sleep(0.3)
     late.stop()
@@ -163,11 +164,11 @@ def test_a_heartbeat_after_the_job_ended_is_not_a_take_over(
     with sessions.begin() as session:
         other = enqueue_job(session, JobKind.SEED, OBJECT_ID, {"count": 6})
         claim_jobs(session, "w-3", kinds=[JobKind.SEED], lease_s=60)
-    held_elsewhere = _JobHeartbeat(sessions, "w-2", other.id, lease_s=0.2)
+    held_elsewhere = JobHeartbeat(sessions, "w-2", other.id, lease_s=0.2, what="seed job")
     held_elsewhere.start()
     assert held_elsewhere.lost.wait(5)
     held_elsewhere.stop()
-    assert "taken over by another worker" in caplog.text
+    assert f"w-2: seed job {other.id} was taken over by another worker" in caplog.text
 
 
 def test_unknown_seed_overrides_are_refused_at_start() -> None:
