@@ -30,7 +30,17 @@ def encode_cursor(listing: str, *key: Any) -> str:
 def _is_key(value: Any, kind: type) -> bool:
     if isinstance(value, bool) or not isinstance(value, kind):
         return False
+    if isinstance(value, str):  # JSON can spell a lone surrogate ("\ud800"); no id holds one
+        return _is_text(value)
     return not isinstance(value, int) or INT64[0] <= value <= INT64[1]
+
+
+def _is_text(value: str) -> bool:
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 def decode_cursor(cursor: str, listing: str, types: tuple[type, ...]) -> tuple[Any, ...]:

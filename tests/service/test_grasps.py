@@ -314,6 +314,8 @@ def test_grasp_lookups_that_fail(api: TestClient) -> None:
         encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", 10**30),
         encode_cursor("primitives:pulley", 10**40),  # another listing's, and too large
         encode_cursor("grasps:bent_pipe", "2026-01-01T00:00:00+00:00", "x"),  # another object's
+        # A lone surrogate (JSON may spell one) could not be bound: a 500 from the driver.
+        encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", "\ud800"),
     ):
         problem = assert_problem(
             api.get("/objects/pulley/grasps", params={"cursor": forged}), 422, "cursor"

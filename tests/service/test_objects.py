@@ -18,6 +18,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
 from grasp.objects import OBJECTS_DIR, load_asset
+from service.pagination import encode_cursor
 from tests.service.factories import assert_problem, row_counts
 
 
@@ -93,6 +94,8 @@ def test_list_objects_a_page_at_a_time(make_client: Callable[..., TestClient]) -
     assert second["next_cursor"] is None
     assert len(api.get("/objects").json()["objects"]) == 3
     assert_problem(api.get("/objects", params={"cursor": "not-a-cursor"}), 422, "cursor")
+    surrogate = encode_cursor("objects", "\ud800")  # was a 500 (the driver cannot bind it)
+    assert_problem(api.get("/objects", params={"cursor": surrogate}), 422, "cursor")
     assert_problem(api.get("/objects", params={"limit": 0}), 422, "limit")
 
 

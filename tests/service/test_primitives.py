@@ -370,6 +370,8 @@ def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
     assert_problem(
         api.get("/objects/pulley/jobs", params={"cursor": grasps_cursor}), 422, "cursor"
     )
+    surrogate = encode_cursor("jobs:pulley", "2026-01-01T00:00:00+00:00", "\ud800")
+    assert_problem(api.get("/objects/pulley/jobs", params={"cursor": surrogate}), 422, "cursor")
     assert_problem(api.get("/objects/pulley/jobs", params={"kind": "bake"}), 422, "kind")
     assert_problem(api.get("/objects/nope/jobs"), 404)
     assert job.id == trained["training_job"]
