@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 import uuid
-from dataclasses import replace
+from dataclasses import dataclass
 
 import numpy as np
 import sqlalchemy as sa
@@ -21,7 +21,7 @@ from service.errors import (
     ValidationQueueFull,
 )
 from service.pagination import decode_time_cursor, encode_cursor
-from service.sampler import SampleResult
+from service.sampler import SampleResult, TablePlane
 from service.schemas import GraspRecord, OutcomeOut
 
 VALIDATION_RETRY_AFTER_S = 30
@@ -47,18 +47,34 @@ def idempotent_batch_id(object_id: str, key: str) -> str:
     return str(uuid.uuid5(IDEMPOTENCY_NAMESPACE, f"{object_id}\n{key}"))
 
 
-def stored_batch(session: Session, batch_id: str, result: SampleResult) -> SampleResult | None:
-    """The batch a request with the same `Idempotency-Key` stored already, as a result in
-    its stored order (None when there is none); `IdempotencyKeyReused` when it was stored
-    for another table."""
+@dataclass(frozen=True)
+class ValidationBatch:
+    """A validating request's stored grasps: its batch, their ids in order, the result to
+    answer and the decoder version that drew them (`replayed`: a batch an earlier request
+    with the same `Idempotency-Key` stored, answered again)."""
+
+    batch_id: str
+    ids: list[str]
+    result: SampleResult
+    model_version: int | None
+    replayed: bool = False
+
+
+def stored_batch(
+    session: Session, batch_id: str, table: TablePlane, requested: int
+) -> ValidationBatch | None:
+    """The batch a request with the same `Idempotency-Key` stored already, in its stored
+    order, answered for `table` and `requested` (None when there is none);
+    `IdempotencyKeyReused` when it was stored for another table."""
     rows = {
         c.id: c
         for c in session.scalars(sa.select(Candidate).where(Candidate.batch_id == batch_id))
     }
     if not rows:
         return None
-    stored = [rows[i] for i in _batch_ids(batch_id, len(rows)) if i in rows]
-    if len(stored) != len(rows) or not np.allclose(stored[0].plane(), result.table.plane):
+    ids = [i for i in _batch_ids(batch_id, len(rows)) if i in rows]
+    stored = [rows[i] for i in ids]
+    if len(stored) != len(rows) or not np.allclose(stored[0].plane(), table.plane):
         raise IdempotencyKeyReused(
             f"Idempotency-Key was sent with another request (batch {batch_id}: "
             f"{len(rows)} grasps on table {np.round(stored[0].plane(), 4).tolist()}); use a "
@@ -68,22 +84,73 @@ def stored_batch(session: Session, batch_id: str, result: SampleResult) -> Sampl
         )
     grasps = np.stack([c.grasp_vector() for c in stored])
     scores = [c.score for c in stored]
-    return replace(
-        result,
+    k = len(stored)
+    result = SampleResult(
         rows=np.column_stack(
             [grasps, pre_grasp_positions(grasps), approach_vectors(grasps[:, 3:7])]
         ),
         scores=None if any(s is None for s in scores) else np.asarray(scores, dtype=np.float64),
+        table=table,
+        requested=requested,
+        decoded=0,
+        rounds=0,
+        detail=None
+        if k == requested
+        else f"the batch stored under this Idempotency-Key holds {k} grasps, not the "
+        f"{requested} asked for now; a new key samples again",
     )
+    return ValidationBatch(batch_id, ids, result, stored[0].model_version, replayed=True)
 
 
 def _batch_ids(batch_id: str, k: int) -> list[str]:
     return [str(uuid.uuid5(uuid.UUID(batch_id), str(i))) for i in range(k)]
 
 
-def batch_candidate_ids(batch_id: str, result: SampleResult) -> list[str]:
-    """The ids of an idempotent batch's candidates, in its order."""
-    return _batch_ids(batch_id, result.grasps.shape[0])
+def _check_room(session: Session, object_id: str, k: int, max_pending: int) -> None:
+    """`ValidationQueueFull` when `k` more would give the object more than `max_pending`
+    waiting or running."""
+    waiting = int(
+        session.scalar(
+            sa.select(sa.func.count())
+            .select_from(Candidate)
+            .where(
+                Candidate.status.in_((QueueStatus.PENDING, QueueStatus.RUNNING)),
+                Candidate.object_id == object_id,
+            )
+        )
+        or 0
+    )
+    if waiting + k > max_pending:
+        raise ValidationQueueFull(
+            f"object {object_id!r} has {waiting:,} grasps waiting for the sim workers; "
+            f"{k:,} more would pass the {max_pending:,} this service queues "
+            "(HGG_MAX_PENDING_VALIDATIONS): ask again later, or without validate",
+            field="validate",
+            headers={"Retry-After": str(VALIDATION_RETRY_AFTER_S)},
+            pending=waiting,
+            max_pending=max_pending,
+        )
+
+
+def precheck_validation(
+    session: Session,
+    object_id: str,
+    table: TablePlane,
+    requested: int,
+    *,
+    max_pending: int | None = None,
+    batch_id: str | None = None,
+) -> ValidationBatch | None:
+    """Before a validating request samples: the batch its `Idempotency-Key` stored already
+    (answered as it is: nothing is drawn again), else `ValidationQueueFull` when `requested`
+    more would pass the cap, else None. A read only: `queue_validation` decides again."""
+    if batch_id is not None:
+        stored = stored_batch(session, batch_id, table, requested)
+        if stored is not None:
+            return stored
+    if max_pending is not None:
+        _check_room(session, object_id, requested, max_pending)
+    return None
 
 
 def queue_sampled(
@@ -105,27 +172,7 @@ def queue_sampled(
     batch_id = batch_id or new_uuid()
     k = result.grasps.shape[0]
     if max_pending is not None:
-        waiting = int(
-            session.scalar(
-                sa.select(sa.func.count())
-                .select_from(Candidate)
-                .where(
-                    Candidate.status.in_((QueueStatus.PENDING, QueueStatus.RUNNING)),
-                    Candidate.object_id == object_id,
-                )
-            )
-            or 0
-        )
-        if waiting + k > max_pending:
-            raise ValidationQueueFull(
-                f"object {object_id!r} has {waiting:,} grasps waiting for the sim workers; "
-                f"{k:,} more would pass the {max_pending:,} this service queues "
-                "(HGG_MAX_PENDING_VALIDATIONS): ask again later, or without validate",
-                field="validate",
-                headers={"Retry-After": str(VALIDATION_RETRY_AFTER_S)},
-                pending=waiting,
-                max_pending=max_pending,
-            )
+        _check_room(session, object_id, k, max_pending)
     rows = np.column_stack([result.grasps, np.broadcast_to(result.table.plane, (k, 4))])
     ids = add_candidates(
         session,
@@ -149,22 +196,25 @@ def queue_validation(
     *,
     max_pending: int | None = None,
     batch_id: str | None = None,
-) -> tuple[list[str], str, SampleResult]:
+) -> ValidationBatch | None:
     """A validating request's grasps queued (`queue_sampled`), or, for an idempotent batch
-    stored already (`batch_id`), that batch: its ids, its batch id and the result answered.
+    stored already (`batch_id`), that batch; None when there is neither (no grasp came
+    back: no batch is stored for nothing).
 
     One at a time per object (its lock; SQLite's writes are serial anyway): a retry sent
     while its first try still ran found no batch and inserted the same ids, and requests at
     once each counted the queue before any stored its grasps, passing the cap together."""
     lock_object(session, object_id)
     if batch_id is not None:
-        stored = stored_batch(session, batch_id, result)
+        stored = stored_batch(session, batch_id, result.table, result.requested)
         if stored is not None:
-            return batch_candidate_ids(batch_id, stored), batch_id, stored
+            return stored
+    if result.grasps.shape[0] == 0:
+        return None
     ids, batch = queue_sampled(
         session, object_id, model_version, result, max_pending=max_pending, batch_id=batch_id
     )
-    return ids, batch, result
+    return ValidationBatch(batch, ids, result, model_version)
 
 
 def _outcome_out(outcome: Outcome) -> OutcomeOut:

@@ -34,6 +34,7 @@ from service.errors import (
     NoActiveModel,
     problem_responses,
 )
+from service.metrics import Metrics
 from service.registry import LoadedModel, ModelRegistry
 from service.sampler import SampleResult, TablePlane, resolve_table, sample
 from service.schemas import (
@@ -94,7 +95,7 @@ def _unsimulated_plane(model: LoadedModel, table: TablePlane) -> BadPlane:
 
 def _body(
     object_id: str,
-    model: LoadedModel,
+    model_version: int,
     evaluator: LoadedModel | None,
     result: SampleResult,
     ids: list[str] | None,
@@ -120,7 +121,7 @@ def _body(
             item["id"] = grasp_id
     return {
         "object_id": object_id,
-        "model_version": model.version,
+        "model_version": model_version,
         "evaluator_version": evaluator.version if result.ranked and evaluator else None,
         "ranked": result.ranked,
         "stable_pose": result.table.stable_pose,
@@ -182,6 +183,23 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     if body.validate_ and table.stable_pose is None:
         raise _unsimulated_plane(model, table)
     evaluator = service.registry.get(object_id, EVALUATOR)
+    key = request.headers.get("idempotency-key")
+    batch = None if key is None else candidates.idempotent_batch_id(object_id, key)
+    cap = service.settings.max_pending_validations
+    if body.validate_:
+        # Before any drawing: a retry answers its stored batch as it is, and a full queue
+        # refuses at once (n = 1024 took 0.35 s of sampling to be refused).
+
+        def precheck() -> candidates.ValidationBatch | None:
+            with db.read() as session:
+                return candidates.precheck_validation(
+                    session, object_id, table, body.n, max_pending=cap, batch_id=batch
+                )
+
+        stored = await run_in_threadpool(precheck)
+        if stored is not None:
+            return _answer(metrics, object_id, stored.model_version or model.version, None,
+                           stored.result, stored)  # fmt: skip
 
     def draw() -> SampleResult:
         return sample(
@@ -198,29 +216,46 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     # which on the event loop would hold up every other request; a small one costs less
     # than the hand-off to a thread.
     result = await run_in_threadpool(draw) if body.n > EVENT_LOOP_MAX_N else draw()
-    ids: list[str] | None = None
-    batch_id: str | None = None
-    if body.validate_ and result.grasps.shape[0] == 0:
-        ids = []  # nothing to validate: no batch either (an id no grasp belongs to)
-    elif body.validate_:
+    if not body.validate_:
+        return _answer(metrics, object_id, model.version, evaluator, result, None)
 
-        cap = service.settings.max_pending_validations
-        key = request.headers.get("idempotency-key")
-        batch = None if key is None else candidates.idempotent_batch_id(object_id, key)
+    def queue() -> candidates.ValidationBatch | None:
+        with db.write() as session:
+            return candidates.queue_validation(
+                session, object_id, model.version, result, max_pending=cap, batch_id=batch
+            )
 
-        def queue() -> tuple[list[str], str, SampleResult]:
-            with db.write() as session:
-                return candidates.queue_validation(
-                    session, object_id, model.version, result, max_pending=cap, batch_id=batch
-                )
+    queued = await run_in_threadpool(queue)
+    if queued is None:  # nothing to validate: no batch either (an id no grasp belongs to)
+        return _answer(metrics, object_id, model.version, evaluator, result, None, validated=True)
+    if queued.replayed:  # stored while this one sampled (the same key at once)
+        return _answer(metrics, object_id, queued.model_version or model.version, None,
+                       queued.result, queued)  # fmt: skip
+    return _answer(metrics, object_id, model.version, evaluator, queued.result, queued)
 
-        ids, batch_id, result = await run_in_threadpool(queue)
+
+def _answer(
+    metrics: Metrics,
+    object_id: str,
+    model_version: int,
+    evaluator: LoadedModel | None,
+    result: SampleResult,
+    batch: candidates.ValidationBatch | None,
+    *,
+    validated: bool = False,
+) -> Response:
+    """The response of `sample_grasps`, counted in the metrics. A batch answered again
+    (`evaluator` None) names the decoder version that drew it; which evaluator ranked it is
+    not stored."""
+    ids = batch.ids if batch is not None else ([] if validated else None)
     metrics.observe_sample(
-        object_id, body.n, len(result.grasps), result.decoded, len(ids or ())
+        object_id, result.requested, len(result.grasps), result.decoded, len(ids or ())
     )
     # orjson: the standard encoder spends ~0.5 us on each float's repr, 300 us for n = 32.
-    content = orjson.dumps(_body(object_id, model, evaluator, result, ids, batch_id))
-    return Response(content, media_type="application/json")
+    document = _body(
+        object_id, model_version, evaluator, result, ids, None if batch is None else batch.batch_id
+    )
+    return Response(orjson.dumps(document), media_type="application/json")
 
 
 GraspIdPath = Annotated[str, Path(min_length=1, max_length=64, description="grasp id")]

@@ -424,4 +424,53 @@ def test_a_validating_request_retried_with_its_idempotency_key_is_stored_once(
     assert fresh.json()["batch_id"] != first.json()["batch_id"]
     too_long = api.post(PULLEY, json=request, headers={"Idempotency-Key": "k" * 201})
     assert_problem(too_long, 422, "Idempotency-Key")
+    unvalidated = {**request, "validate": False}  # the header's schema holds without validate
+    assert_problem(api.post(PULLEY, json=unvalidated, headers={"Idempotency-Key": "k" * 201}),
+                   422, "Idempotency-Key")  # fmt: skip
     assert row_counts(pulley_db)["candidates"] == after_first["candidates"] + 4
+    # The same key asking for more: the stored batch, saying why it is short.
+    more = api.post(PULLEY, json={**request, "n": 10}, headers=key).json()
+    assert [g["id"] for g in more["grasps"]] == [g["id"] for g in first.json()["grasps"]]
+    assert not more["complete"] and more["requested"] == 10
+    assert "holds 4 grasps, not the 10 asked for now" in more["detail"]
+
+
+def test_a_stored_batch_answered_again_names_the_version_that_drew_it(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """Stored under version 1, answered again once version 2 was active, the batch said
+    `model_version: 2` while `GET /grasps/{id}` said 1."""
+    request = {"stable_pose": 0, "n": 3, "validate": True, "seed": 4}
+    key = {"Idempotency-Key": "cell-1/pick-77"}
+    first = api.post(PULLEY, json=request, headers=key).json()
+    assert first["model_version"] == 1
+    assert api.post("/objects/pulley/models/2/activate").json()["serving"]
+    again = api.post(PULLEY, json=request, headers=key).json()
+    assert again["model_version"] == 1 and again["batch_id"] == first["batch_id"]
+    assert api.get(f"/grasps/{again['grasps'][0]['id']}").json()["model_version"] == 1
+    assert api.post(PULLEY, json={**request, "validate": False}).json()["model_version"] == 2
+
+
+def test_a_full_queue_refuses_before_drawing(
+    pulley_db: Engine, make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A validate the queue has no room for was refused only after its draw (n = 1024:
+    0.35 s of sampling for a 429)."""
+    import service.routes.grasps as route
+
+    api = make_client(max_pending_validations=20)
+    assert api.post(PULLEY, json={"stable_pose": 0, "n": 16, "validate": True}).status_code == 200
+    draws: list[int] = []
+    real = route.sample
+
+    def counted(*args: Any, **kwargs: Any) -> Any:  # the real sampler, its calls counted
+        draws.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(route, "sample", counted)
+    problem = assert_problem(
+        api.post(PULLEY, json={"stable_pose": 0, "n": 16, "validate": True}), 429, "validate"
+    )
+    assert problem["pending"] == 16 and draws == []
+    assert api.post(PULLEY, json={"stable_pose": 0, "n": 4, "validate": True}).status_code == 200
+    assert draws == [1]

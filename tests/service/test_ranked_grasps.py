@@ -140,3 +140,27 @@ def test_an_activated_evaluator_is_picked_up_without_a_restart(
     assert body["ranked"] is True and all(g["score"] is not None for g in body["grasps"])
     ready = api.get("/readyz").json()
     assert ready["models"] == {"pulley": 1} and ready["evaluators"] == {"pulley": 1}
+
+
+def test_a_retry_whose_own_draw_comes_up_empty_answers_the_stored_batch(
+    ranked_api: TestClient,
+) -> None:
+    """The retry of a validate with a high `min_score` answered `grasps: []` and no batch
+    when its own draw kept nothing, while the first try's grasp waited in the queue: a
+    client whose first answer was lost lost track of it."""
+    key = {"Idempotency-Key": "cell-3/pick-9"}
+    first = None
+    for seed in range(40):  # a draw that keeps one grasp at this floor
+        request = {"stable_pose": 1, "n": 1, "validate": True, "min_score": 0.9995, "seed": seed}
+        answer = ranked_api.post(PULLEY, json=request, headers=key).json()
+        if answer["grasps"]:
+            first = answer
+            break
+        assert answer["batch_id"] is None
+    assert first is not None
+    for seed in range(40):
+        again = ranked_api.post(PULLEY, json={**request, "seed": seed}, headers=key)
+        assert again.status_code == 200, again.text
+        assert again.json()["batch_id"] == first["batch_id"]
+        assert [g["id"] for g in again.json()["grasps"]] == [g["id"] for g in first["grasps"]]
+        assert again.json()["detail"] is None and again.json()["complete"]
