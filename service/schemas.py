@@ -293,7 +293,9 @@ class SampleResponse(BaseModel):
     object_id: str
     model_version: int
     evaluator_version: int | None = Field(
-        default=None, description="the evaluator version that ranked the grasps, when ranked"
+        default=None,
+        description="the evaluator version that ranked the grasps, when ranked (null for a "
+        "batch stored under an Idempotency-Key answered again: it is not recorded)",
     )
     ranked: bool
     stable_pose: int | None
