@@ -1,4 +1,10 @@
-"""The request body size limit (`HGG_MAX_UPLOAD_BYTES`), for every route.
+"""The request body size limit (`HGG_MAX_UPLOAD_BYTES`) and its content coding, for every
+route.
+
+A request with a `Content-Encoding` other than `identity` (gzip, br, ...) is answered 415
+naming the header: bodies are read as sent, so a gzip body failed as "malformed JSON" on one
+route and as FastAPI's "There was an error parsing the body" on another, and a `br` header on
+a plain body passed unnoticed.
 
 A declared `Content-Length` over the limit is answered 413 before the body is read. A body
 without one (chunked) is counted as it streams in; the chunk that crosses the limit raises
@@ -13,7 +19,11 @@ from __future__ import annotations
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import PayloadTooLarge, problem_response
+from service.errors import PayloadTooLarge, UnsupportedMediaType, problem_response
+
+
+def _content_codings(value: bytes) -> list[str]:
+    return [c.strip().lower() for c in value.decode("latin-1").split(",") if c.strip()]
 
 
 class BodyLimitMiddleware:
@@ -34,13 +44,23 @@ class BodyLimitMiddleware:
             await self.app(scope, receive, send)
             return
         declared = None
+        codings: list[str] = []
         for key, value in scope.get("headers", ()):
-            if key == b"content-length":
+            if key == b"content-length" and declared is None:
                 try:
                     declared = int(value)
                 except ValueError:
                     declared = None
-                break
+            elif key == b"content-encoding":
+                codings += _content_codings(value)
+        if any(c != "identity" for c in codings):
+            refused = UnsupportedMediaType(
+                f"Content-Encoding {', '.join(codings)}: this service reads request bodies as "
+                "they are sent; send the body without a content coding",
+                field="Content-Encoding",
+            )
+            await problem_response(refused.problem(scope.get("path")))(scope, receive, send)
+            return
         if declared is not None and declared > self.max_bytes:
             error = self._error(f"{declared} bytes")
             response = problem_response(error.problem(scope.get("path")))

@@ -80,3 +80,26 @@ def test_an_oversized_chunked_upload_is_a_413_in_open_mode(
                       headers={"Content-Type": "multipart/form-data; boundary=b"})
     assert assert_problem(upload, 413, "body")["max_bytes"] == LIMIT_BYTES
     assert row_counts(pulley_db) == before
+
+
+@pytest.mark.parametrize("path", JSON_ROUTES)
+def test_a_compressed_body_is_a_415_naming_the_header_on_every_route(
+    path: str, pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """A gzip body was a 400 "malformed JSON" on the grasp route and FastAPI's "There was an
+    error parsing the body" on the seed route; `br` on a plain body passed unnoticed."""
+    import gzip
+
+    api = make_client()
+    before = row_counts(pulley_db)
+    body = b'{"stable_pose": 0, "n": 2}'
+    for coding, content in (("gzip", gzip.compress(body)), ("br", body), ("identity, gzip", body)):
+        answer = api.post(path, content=content, headers={
+            "Content-Type": "application/json", "Content-Encoding": coding})  # fmt: skip
+        problem = assert_problem(answer, 415, "Content-Encoding")
+        assert problem["type"] == "/problems/unsupported-media-type"
+        assert coding in problem["detail"]
+    assert row_counts(pulley_db) == before
+    plain = api.post("/objects/pulley/grasps", content=body,
+                     headers={"Content-Type": "application/json", "Content-Encoding": "identity"})
+    assert plain.status_code == 200, plain.text
