@@ -177,6 +177,9 @@ def invalid_body(exc: ValidationError) -> RequestValidationError:
     )
 
 
+UTF8_BOM = b"\xef\xbb\xbf"
+
+
 async def json_body(request: Request, model: type[Body], max_bytes: int | None = None) -> Body:
     """The request's JSON body as `model`, checked as FastAPI checks a declared body (after
     the 415 of `require_json`); for routes that parse it themselves. A body over `max_bytes`
@@ -189,6 +192,8 @@ async def json_body(request: Request, model: type[Body], max_bytes: int | None =
             field="body",
             max_bytes=max_bytes,
         )
+    if raw.startswith(UTF8_BOM):  # as FastAPI's own reader takes it (`json.loads` of bytes)
+        raw = raw[len(UTF8_BOM) :]
     try:
         return model.model_validate_json(raw)
     except ValidationError as exc:

@@ -333,6 +333,18 @@ def test_an_empty_json_body_is_a_400_on_every_json_route(
     assert row_counts(pulley_db) == before
 
 
+def test_a_byte_order_mark_is_taken_on_every_json_route(api: TestClient) -> None:
+    """The grasp route, which parses its own body, answered a UTF-8 BOM with a 400 where the
+    others (FastAPI's reader) took it."""
+    headers = {"Content-Type": "application/json"}
+    bom = b"\xef\xbb\xbf"
+    sampled = api.post("/objects/pulley/grasps", content=bom + b'{"stable_pose": 0, "n": 2}',
+                       headers=headers)  # fmt: skip
+    assert sampled.status_code == 200 and len(sampled.json()["grasps"]) == 2, sampled.text
+    seeded = api.post("/objects/pulley/seed", content=bom + b'{"count": 40}', headers=headers)
+    assert seeded.status_code == 202, seeded.text
+
+
 
 def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
     api: TestClient, pulley_db: Engine
