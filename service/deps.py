@@ -135,9 +135,7 @@ async def require_json(request: Request) -> None:
     then 400 when it is empty, as on the routes that parse their body themselves (FastAPI
     would answer an empty declared body with a 422 'Field required')."""
     content_type = request.headers.get("content-type")
-    if content_type == "application/json" or (
-        content_type is not None and content_type.startswith("application/json;")
-    ):
+    if content_type == "application/json":
         await _require_some_body(request)
         return
     if content_type is None:
@@ -153,6 +151,14 @@ async def require_json(request: Request) -> None:
         raise UnsupportedMediaType(
             f"this operation takes JSON, not {message.get_content_type()}: send "
             "'Content-Type: application/json'",
+            field="Content-Type",
+        )
+    charset = message.get_param("charset")
+    if isinstance(charset, str) and charset.strip().lower() not in ("utf-8", "utf8"):
+        # The body is read as UTF-8 whatever the header says (RFC 8259 section 8.1).
+        raise UnsupportedMediaType(
+            f"JSON bodies are UTF-8; charset={charset} is not taken: send the body as UTF-8 "
+            "with 'Content-Type: application/json'",
             field="Content-Type",
         )
     await _require_some_body(request)

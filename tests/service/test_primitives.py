@@ -387,3 +387,20 @@ def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
     assert_problem(api.get("/objects/pulley/jobs", params={"kind": "bake"}), 422, "kind")
     assert_problem(api.get("/objects/nope/jobs"), 404)
     assert job.id == trained["training_job"]
+
+
+def test_a_json_body_in_another_charset_is_a_415(api: TestClient, pulley_db: Engine) -> None:
+    """`charset=latin-1` or `utf-16` was taken and the body read as UTF-8 all the same."""
+    before = row_counts(pulley_db)
+    body = '{"count": 40}'
+    for charset in ("latin-1", "utf-16"):
+        for path in ("/objects/pulley/seed", "/objects/pulley/grasps"):
+            answer = api.post(path, content=body.encode(charset),
+                              headers={"Content-Type": f"application/json; charset={charset}"})
+            problem = assert_problem(answer, 415, "Content-Type")
+            assert f"charset={charset} is not taken" in problem["detail"], path
+    assert row_counts(pulley_db) == before
+    for charset in ("utf-8", "UTF-8", '"utf-8"'):
+        sampled = api.post("/objects/pulley/grasps", content=b'{"stable_pose": 0, "n": 1}',
+                           headers={"Content-Type": f"application/json; charset={charset}"})
+        assert sampled.status_code == 200, sampled.text
