@@ -502,10 +502,27 @@ def _check_size(vertices: FloatArray, units_hint: str | None) -> None:
     )
 
 
-def _open_edge_count(mesh: Any) -> int:
+def _open_edges(mesh: Any) -> NDArray[np.int64]:
+    """`(k, 2)` vertex indices of the edges of one face only (a hole's rim)."""
     from trimesh.grouping import group_rows
 
-    return len(group_rows(mesh.edges_sorted, require_count=1))
+    once = group_rows(mesh.edges_sorted, require_count=1)
+    return np.asarray(mesh.edges_sorted[once], dtype=np.int64).reshape(-1, 2)
+
+
+def _open_edge_count(mesh: Any) -> int:
+    return int(_open_edges(mesh).shape[0])
+
+
+def _open_edges_place(mesh: Any) -> str:
+    """Where the open edges are, for an error: their span and centre (mesh units)."""
+    corners = np.asarray(mesh.vertices, dtype=np.float64)[np.unique(_open_edges(mesh))]
+    if corners.size == 0:
+        return ""
+    return (
+        f", spanning {float(np.ptp(corners, axis=0).max()):.3g} m around "
+        f"{_fmt_vector(corners.mean(axis=0))} m"
+    )
 
 
 def _make_watertight(mesh: Any) -> list[str]:
@@ -537,7 +554,8 @@ def _make_watertight(mesh: Any) -> list[str]:
     if not mesh.is_watertight:
         raise MeshError(
             "mesh is not watertight (it has holes or edges shared by more than two faces) "
-            f"after repair: {_open_edge_count(mesh)} open edges; close it in a CAD tool"
+            f"after repair: {_open_edge_count(mesh)} open edges{_open_edges_place(mesh)}; close "
+            "it in a CAD tool"
         )
     if not mesh.is_winding_consistent or mesh.volume <= 0.0:
         trimesh.repair.fix_normals(mesh)

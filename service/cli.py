@@ -35,6 +35,8 @@ from service.settings import Settings
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
+EXIT_INTERRUPTED = 130
+"""128 + SIGINT, as a shell reports a command Ctrl-C stopped."""
 
 log = logging.getLogger("service")
 
@@ -374,10 +376,16 @@ def onboard_command(args: argparse.Namespace) -> int:
 
 
 def _onboard(args: argparse.Namespace) -> int:
-    from service.onboard import OnboardError
+    from service.onboard import OnboardError, OnboardInterrupted
 
     try:
         return onboard_command(args)
+    except OnboardInterrupted as exc:  # not a success: a script must not take it for one
+        print(f"python -m service onboard: {exc}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except KeyboardInterrupt:  # before the onboarding started
+        print("python -m service onboard: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
     except OnboardError as exc:
         print(f"python -m service onboard: failed: {exc}", file=sys.stderr)
         return EXIT_FAILURE

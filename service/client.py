@@ -326,9 +326,9 @@ class GraspClient:
                 try:
                     record = self.grasp(grasp_id, deadline=deadline)
                 except (ServiceUnreachable, ProblemError) as exc:
-                    if not _transient(exc):
+                    if not is_transient(exc):
                         raise
-                    pause, last_error = self._outage_pause(exc, poll_s), exc
+                    pause, last_error = self.outage_pause(exc, poll_s), exc
                     break
                 if record.status in TERMINAL_STATES:
                     out[grasp_id] = record
@@ -348,7 +348,7 @@ class GraspClient:
                 )
             time.sleep(min(pause, left))
 
-    def _outage_pause(self, exc: Exception, poll_s: float) -> float:
+    def outage_pause(self, exc: Exception, poll_s: float) -> float:
         """How long a poll that found the service away waits before asking again."""
         after = exc.retry_after_s if isinstance(exc, ProblemError) else None
         return min(max(poll_s, self.backoff_s, after or 0.0), MAX_RETRY_AFTER_S)
@@ -502,9 +502,9 @@ class GraspClient:
             try:
                 job = self._call(JobOut, "GET", f"/jobs/{_segment(job_id)}", deadline=deadline)
             except (ServiceUnreachable, ProblemError) as exc:
-                if not _transient(exc):
+                if not is_transient(exc):
                     raise
-                pause, state = self._outage_pause(exc, poll_s), f"unknown ({exc})"
+                pause, state = self.outage_pause(exc, poll_s), f"unknown ({exc})"
             else:
                 if job.status in TERMINAL_STATES:
                     return job
@@ -527,7 +527,7 @@ class GraspClient:
         return response.status_code == 200
 
 
-def _transient(exc: Exception) -> bool:
+def is_transient(exc: Exception) -> bool:
     """A failure that a later poll may not meet: no answer, or a 502, 503 or 504."""
     return isinstance(exc, ServiceUnreachable) or (
         isinstance(exc, ProblemError) and exc.status in RETRY_STATUSES

@@ -54,16 +54,18 @@ import logging
 import math
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from service.client import GraspClient, ProblemError
+from service.client import GraspClient, ProblemError, ServiceUnreachable, is_transient
 from service.schemas import GraspRecord, JobOut, ModelOut, ObjectOut
 
 log = logging.getLogger(__name__)
+Read = TypeVar("Read")
 
 STAGES = ("upload", "seed", "train", "calibrate", "sample", "validate")
 
@@ -100,6 +102,10 @@ SERVING_GRACE_S = 120.0
 
 class OnboardError(Exception):
     """Onboarding stopped: a stage failed or timed out (the message says which and why)."""
+
+
+class OnboardInterrupted(OnboardError):
+    """Ctrl-C during onboarding: what was done stays on the service (the message says what)."""
 
 
 class OnboardInputError(OnboardError):
@@ -234,8 +240,25 @@ class Onboarding:
         self.deadline = self.started + self.config.timeout_s
         self.seed_outcomes = 0
         """Labelled trials the seeding stored (its job result's `outcomes`)."""
+        self.stage: str | None = None
 
     def run(self) -> OnboardReport:
+        try:
+            return self._run()
+        except KeyboardInterrupt:
+            raise OnboardInterrupted(self._interrupted()) from None
+
+    def _interrupted(self) -> str:
+        stage = self.stage or "start"
+        if self.report.object_id is None:
+            return f"interrupted during {stage}: nothing was registered"
+        return (
+            f"interrupted during {stage}: object {self.report.object_id!r} stays registered "
+            "with what was done; its seeding, training and validation jobs go on on the "
+            f"workers (GET /objects/{self.report.object_id}/jobs)"
+        )
+
+    def _run(self) -> OnboardReport:
         with self._stage("upload"):
             obj = self._upload()
         with self._stage("seed"):
@@ -260,6 +283,7 @@ class Onboarding:
     @contextmanager
     def _stage(self, name: str) -> Iterator[None]:
         started = time.monotonic()
+        self.stage = name
         log.info("stage %s ...", name)
         try:
             yield
@@ -325,7 +349,12 @@ class Onboarding:
         version = result.get("model_version")
         if not result.get("activated"):
             reasons = "; ".join(str(r) for r in result.get("reasons", [])) or "no reason given"
-            raise OnboardError(f"model version {version} was not activated: {reasons}")
+            step = result.get("next_step")
+            raise OnboardError(
+                f"model version {version} of {object_id!r} was not activated: {reasons}"
+                + (f"; next: {step}" if isinstance(step, str) and step else "")
+                + f" (the object and its {self.report.primitives} primitives stay registered)"
+            )
         assert isinstance(version, int)
         self.report.model_version = version
         serving = self._wait_serving(object_id, version)
@@ -346,7 +375,7 @@ class Onboarding:
         """The model entry of `version` once this API process serves it."""
         deadline = min(self.deadline, time.monotonic() + SERVING_GRACE_S)
         while True:
-            models = self.client.models(object_id).models
+            models = self._read("models", lambda: self.client.models(object_id).models)
             entry = next((m for m in models if m.version == version), None)
             if entry is None:
                 raise OnboardError(f"model version {version} of {object_id} is not listed")
@@ -427,7 +456,9 @@ class Onboarding:
         way."""
         deadline = min(self.deadline, time.monotonic() + self.config.evaluator_wait_s)
         while True:
-            models = self.client.models(object_id, kind="evaluator").models
+            models = self._read(
+                "evaluators", lambda: self.client.models(object_id, kind="evaluator").models
+            )
             fresh = [m for m in models if int(m.metrics.get("outcome_count", 0)) >= outcomes]
             serving = next((m for m in reversed(models) if m.serving), None)
             if fresh and fresh[-1].serving:
@@ -507,7 +538,7 @@ class Onboarding:
         ) as bar:
             while pending:
                 for grasp_id in pending[:POLL_WINDOW]:
-                    record = self.client.grasp(grasp_id)
+                    record = self._read(label, partial(self.client.grasp, grasp_id))
                     if record.status in ("done", "failed"):
                         done[grasp_id] = record
                 if done:
@@ -566,6 +597,36 @@ class Onboarding:
         )
         self.report.coverage, self.report.novelty_mm = coverage, novelty
 
+    # --- polling --------------------------------------------------------------------------
+
+    def _read(self, what: str, call: Callable[[], Read]) -> Read:
+        """`call()` (a read of a polling loop), riding out a service that is away (restarted,
+        a 502-504) until the onboarding's timeout: a restart of the API ended onboarding
+        after the client's few retries, its jobs going on without it."""
+        away_since: float | None = None
+        while True:
+            try:
+                value = call()
+            except (ServiceUnreachable, ProblemError) as exc:
+                if not is_transient(exc):
+                    raise
+                now = time.monotonic()
+                if away_since is None:
+                    away_since = now
+                    log.warning("%s: the service is away (%s); asking again", what, exc)
+                left = self.deadline - now
+                if left <= 0:
+                    raise OnboardError(
+                        f"{what}: the service has been away for {now - away_since:.0f} s, past "
+                        f"the onboarding timeout of {self.config.timeout_s:.0f} s: {exc}"
+                    ) from exc
+                time.sleep(min(self.client.outage_pause(exc, self.config.poll_s), left))
+                continue
+            if away_since is not None:
+                log.info("%s: the service is back after %.0f s", what,
+                         time.monotonic() - away_since)  # fmt: skip
+            return value
+
     # --- jobs -----------------------------------------------------------------------------
 
     def _follow(self, job_id: str, label: str) -> JobOut:
@@ -578,7 +639,7 @@ class Onboarding:
         ) as bar:
             shown = 0
             while True:
-                job = self.client.get_job(job_id)
+                job = self._read(label, lambda: self.client.get_job(job_id))
                 now = int(round(100 * job.progress))
                 if now > shown:
                     bar.update(now - shown)

@@ -3,6 +3,7 @@ mass properties and hulls."""
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import Path
 from typing import Any
@@ -315,8 +316,11 @@ def test_a_mesh_that_cannot_be_closed_names_its_open_edges() -> None:
     edge = mesh.edges_unique[0]
     fin = np.vstack([mesh.faces, [[edge[0], edge[1], len(fin_vertices) - 1]]])
     broken = trimesh.Trimesh(fin_vertices, fin, process=False)
-    with pytest.raises(MeshError, match=r"not watertight .* after repair: \d+ open edges"):
+    with pytest.raises(MeshError, match=r"not watertight .* after repair: \d+ open edges") as e:
         prepare(broken)
+    # ... and where they are (the README promised it; the message gave a count only)
+    assert re.search(r"open edges, spanning [\d.e-]+ m around \[[-\d.e, ]+\] m; close it",
+                     str(e.value)), str(e.value)
 
 
 # ----------------------------------------------------------------------------- refusals

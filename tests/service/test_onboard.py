@@ -19,7 +19,16 @@ from pathlib import Path
 import pytest
 
 from service.client import GraspClient, ProblemError
-from service.onboard import REPORT_KEYS, STAGES, MeshUpload, OnboardInputError, onboard
+from service.onboard import (
+    REPORT_KEYS,
+    STAGES,
+    MeshUpload,
+    OnboardError,
+    Onboarding,
+    OnboardInputError,
+    default_onboard_config,
+    onboard,
+)
 from tests.faults.processes import ROOT, Command, free_port, wait_until
 
 UNSEEN = ROOT / "assets" / "unseen.py"
@@ -135,6 +144,67 @@ def test_an_upload_keeps_the_poses_it_names(service_url: str, tmp_path: Path) ->
     done = _onboard_cli("--mesh", str(bar), "--url", service_url, "--keep-pose", "1,0", "--quiet")
     assert done.returncode == 2 and "--keep-pose" in done.stderr, done.stderr
     assert done.stderr.strip().count("\n") == 0
+
+
+def test_ctrl_c_is_not_a_success_and_says_what_stays(service_url: str, tmp_path: Path) -> None:
+    """Ctrl-C exited 0 with nothing said: a script took it for a success, and the operator
+    did not learn the object id of what was registered."""
+    import signal
+
+    mesh = _write_unseen(tmp_path, "mug")
+    log = tmp_path / "onboard.log"
+    with log.open("w") as err:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "service", "onboard", "--mesh", str(mesh), "--url",
+             service_url, "--count", "40", "--timeout-min", "5"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+        )  # fmt: skip
+        try:  # no pool runs here: it waits for its seeding job
+            wait_until(lambda: "stage seed ..." in log.read_text(), 60.0, 0.2,
+                       "the seed stage")  # fmt: skip
+            run.send_signal(signal.SIGINT)
+            out, _ = run.communicate(timeout=30)
+        finally:
+            run.kill()
+    assert run.returncode == 130
+    assert out == ""
+    with GraspClient(service_url) as client:
+        [obj] = client.objects().objects
+        [job] = client.jobs(obj.id).jobs
+    assert job.kind == "seed" and job.status == "pending"  # the workers would take it
+    last = log.read_text().strip().splitlines()[-1]
+    assert last == (
+        f"python -m service onboard: interrupted during seed: object {obj.id!r} stays "
+        "registered with what was done; its seeding, training and validation jobs go on on "
+        f"the workers (GET /objects/{obj.id}/jobs)"
+    )
+
+
+def test_a_poll_rides_out_a_service_restart(sqlite_database_url: str, tmp_path: Path) -> None:
+    """A restart of the API of a few seconds ended onboarding ("cannot reach the service
+    ... after 4 attempts") while its jobs went on: its polls now wait for the service, until
+    the onboarding's own timeout."""
+    import threading
+
+    port = free_port()
+    env = {"HGG_DATABASE_URL": sqlite_database_url, "HGG_PORT": str(port),
+           "HGG_BOOTSTRAP_DEMO": "false", "HGG_LOG_LEVEL": "warning"}  # fmt: skip
+    api = Command("service", [], tmp_path / "service.log", env)
+    later = threading.Timer(3.0, api.__enter__)  # the service comes up 3 s from now
+    config = default_onboard_config()
+    with GraspClient(f"http://127.0.0.1:{port}", retries=1, backoff_s=0.2) as client:
+        onboarding = Onboarding(client, MeshUpload(tmp_path / "x.stl", "x"), config, False)
+        later.start()
+        try:
+            started = time.monotonic()
+            listed = onboarding._read("objects", client.objects)
+            assert listed.objects == [] and time.monotonic() - started >= 2.5
+        finally:
+            later.join()
+            api.__exit__(None, None, None)
+        onboarding.deadline = time.monotonic() + 1.0  # and gives up at its timeout
+        with pytest.raises(OnboardError, match="past the onboarding timeout"):
+            onboarding._read("objects", client.objects)
 
 
 def test_onboarding_imports_neither_torch_nor_mujoco() -> None:
