@@ -225,8 +225,13 @@ def add_onboard_parser(commands: Any) -> None:
         "seconds). Needs `python -m service`, `python -m sim_worker` and `python -m training "
         "worker` running on one database. Progress goes to stderr.",
     )
-    onboard.add_argument("--mesh", required=True, type=Path, metavar="FILE",
-                         help="STL, OBJ or PLY file")
+    source = onboard.add_mutually_exclusive_group(required=True)
+    source.add_argument("--mesh", type=Path, metavar="FILE", help="STL, OBJ or PLY file")
+    source.add_argument("--resume", metavar="ID",
+                        help="go on with an object registered already (an onboarding that was "
+                        "interrupted, or whose refused first decoder was activated by hand): "
+                        "seeding and training are skipped where done, calibration and the "
+                        "measurement run again")  # fmt: skip
     onboard.add_argument("--name", help="display name (default: the file's stem)")
     onboard.add_argument("--url", default=os.environ.get("HGG_URL", DEFAULT_URL),
                          help=f"the service (default $HGG_URL or {DEFAULT_URL})")
@@ -311,12 +316,30 @@ def onboard_command(args: argparse.Namespace) -> int:
     import json
 
     from service.client import BadResponse, GraspClient, ProblemError, ServiceUnreachable
-    from service.onboard import MeshUpload, OnboardConfig, OnboardError, OnboardInputError, onboard
+    from service.onboard import (
+        MeshUpload,
+        OnboardConfig,
+        OnboardError,
+        OnboardInputError,
+        Resume,
+        onboard,
+    )
 
-    mesh: Path = args.mesh
-    if not mesh.is_file():
+    mesh: Path | None = args.mesh
+    if mesh is None:
+        given = [flag for flag, value in (
+            ("--name", args.name), ("--id", args.object_id),
+            ("--density-kg-m3", args.density_kg_m3), ("--friction", args.friction),
+            ("--units", args.units), ("--keep-pose", args.keep_poses),
+        ) if value]  # fmt: skip
+        if given:
+            raise UsageError(
+                f"{', '.join(given)}: a mesh's options, and --resume uploads none (the object "
+                "has its mesh and properties)"
+            )
+    elif not mesh.is_file():
         raise UsageError(f"--mesh {mesh}: no such file")
-    if mesh.suffix.lower() not in (".stl", ".obj", ".ply"):
+    elif mesh.suffix.lower() not in (".stl", ".obj", ".ply"):
         raise UsageError(f"--mesh {mesh}: not an STL, OBJ or PLY file")
     if args.count < MIN_TRAINING_PRIMITIVES:  # a new object: its training would fail
         raise UsageError(
@@ -345,7 +368,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         evaluator_wait_s=args.evaluator_wait_s,
         timeout_s=60.0 * args.timeout_min,
     )
-    upload = MeshUpload(
+    upload = Resume(args.resume) if mesh is None else MeshUpload(
         path=mesh,
         name=args.name or mesh.stem,
         object_id=args.object_id,

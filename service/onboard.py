@@ -28,6 +28,10 @@ service. The stages, each timed:
    `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
 6. `validate`: wait until every served grasp's trial outcome is in (`GET /grasps/{id}`).
 
+`Resume` (`onboard --resume ID`) goes on with an object registered already: stages 2 and 3
+are skipped where they are done (a job of theirs in progress is followed), 4 to 6 run again.
+Polls ride out a restart of the API until the onboarding's timeout.
+
 The report (one JSON line, `OnboardReport.line()`):
 
 - `served_success_share`: of all grasps the service RETURNED in stage 4 (after its table
@@ -152,6 +156,17 @@ def default_onboard_config() -> OnboardConfig:
 
 
 @dataclass(frozen=True)
+class Resume:
+    """Onboarding of an object registered already (`onboard --resume ID`): a run that was
+    interrupted, or whose first decoder was activated by hand after its gates refused it.
+    Seeding is skipped when the object has primitives enough to train (a seeding job in
+    progress is followed), training when it has an active decoder (a training job in
+    progress is followed); calibration and the measurement run again."""
+
+    object_id: str
+
+
+@dataclass(frozen=True)
 class MeshUpload:
     path: Path
     name: str
@@ -227,7 +242,7 @@ class Onboarding:
     def __init__(
         self,
         client: GraspClient,
-        upload: MeshUpload,
+        upload: MeshUpload | Resume,
         config: OnboardConfig | None = None,
         progress: bool = True,
     ) -> None:
@@ -235,7 +250,8 @@ class Onboarding:
         self.upload = upload
         self.config = config or default_onboard_config()
         self.progress = progress
-        self.report = OnboardReport(name=upload.name, min_score=self.config.min_score)
+        name = upload.name if isinstance(upload, MeshUpload) else upload.object_id
+        self.report = OnboardReport(name=name, min_score=self.config.min_score)
         self.started = time.monotonic()
         self.deadline = self.started + self.config.timeout_s
         self.seed_outcomes = 0
@@ -255,16 +271,21 @@ class Onboarding:
         return (
             f"interrupted during {stage}: object {self.report.object_id!r} stays registered "
             "with what was done; its seeding, training and validation jobs go on on the "
-            f"workers (GET /objects/{self.report.object_id}/jobs)"
+            f"workers (GET /objects/{self.report.object_id}/jobs); go on with `onboard "
+            f"--resume {self.report.object_id}`"
         )
 
     def _run(self) -> OnboardReport:
+        resume = self.upload if isinstance(self.upload, Resume) else None
         with self._stage("upload"):
-            obj = self._upload()
+            obj = self._upload() if resume is None else self._registered(resume.object_id)
         with self._stage("seed"):
-            training_job = self._seed(obj.id)
+            training_job = self._seed(obj.id) if resume is None else self._seeded(obj.id)
         with self._stage("train"):
-            version = self._train(obj.id, training_job)
+            if training_job is None:  # resumed, seeding done before
+                version = self._trained(obj.id)
+            else:
+                version = self._train(obj.id, training_job)
         with self._stage("calibrate"):
             self._calibrate(obj)
         with self._stage("sample"):
@@ -295,6 +316,7 @@ class Onboarding:
 
     def _upload(self) -> ObjectOut:
         u = self.upload
+        assert isinstance(u, MeshUpload)
         try:
             obj = self.client.upload_mesh(
                 u.path,
@@ -319,11 +341,49 @@ class Onboarding:
         )
         return obj
 
+    def _registered(self, object_id: str) -> ObjectOut:
+        """The object a resumed onboarding goes on with."""
+        try:
+            obj = self.client.get_object(object_id)
+        except ProblemError as exc:
+            if exc.status in (404, 422):
+                raise OnboardInputError(f"--resume {object_id}: {exc.detail}") from exc
+            raise
+        self.report.object_id, self.report.name = obj.id, obj.name
+        self.report.stable_poses = len(obj.stable_poses)
+        log.info("resuming %s (%s): %d stable poses", obj.id, obj.name, len(obj.stable_poses))
+        return obj
+
     # --- 2. seed --------------------------------------------------------------------------
+
+    def _seeded(self, object_id: str) -> str | None:
+        """A resumed onboarding's seeding: the object's seeding job in progress followed, or
+        none needed (primitives enough to train: None, the training stage finds the rest),
+        or a new one. Its training job, or None."""
+        from grasp.primitives import MIN_TRAINING_PRIMITIVES
+
+        jobs = self._read("jobs", lambda: self.client.jobs(object_id, kind="seed").jobs)
+        running = [j for j in jobs if j.status in ("pending", "running")]
+        if running:
+            log.info("seeding job %s is %s: following it", running[0].id, running[0].status)
+            return self._seed_result(self._follow(running[0].id, "seed"))
+        primitives = len(primitive_set(self.client, object_id).grasps)
+        if primitives < MIN_TRAINING_PRIMITIVES:
+            log.info("%s has %d primitives: seeding %d", object_id, primitives,
+                     self.config.count)  # fmt: skip
+            return self._seed(object_id)
+        self.report.primitives = primitives
+        done = next((j for j in jobs if j.status == "done"), None)  # newest first
+        self.seed_outcomes = int((done.result or {}).get("outcomes", 0)) if done else 0
+        log.info("%s has %d primitives: no seeding", object_id, primitives)
+        return None
 
     def _seed(self, object_id: str) -> str:
         accepted = self.client.seed(object_id, self.config.count)
-        job = self._follow(accepted.seeding_job, "seed")
+        return self._seed_result(self._follow(accepted.seeding_job, "seed"))
+
+    def _seed_result(self, job: JobOut) -> str:
+        """The training job a finished seeding job queued; `OnboardError` if it failed."""
         if job.status != "done":
             raise OnboardError(f"seeding job {job.id} failed: {job.error or job.last_error}")
         result = job.result or {}
@@ -341,6 +401,21 @@ class Onboarding:
 
     # --- 3. train -------------------------------------------------------------------------
 
+    def _trained(self, object_id: str) -> int:
+        """A resumed onboarding's training: the active decoder, else the object's newest
+        training job followed to its end (`_train`)."""
+        obj = self._read("object", lambda: self.client.get_object(object_id))
+        if obj.active_model_version is not None:
+            log.info("%s: decoder version %d is active", object_id, obj.active_model_version)
+            return self._served(object_id, obj.active_model_version)
+        jobs = self._read("jobs", lambda: self.client.jobs(object_id, kind="train").jobs)
+        if not jobs:
+            raise OnboardError(
+                f"{object_id} has no active decoder and no training job: post primitives "
+                f"(POST /objects/{object_id}/primitives) or seed it again"
+            )
+        return self._train(object_id, jobs[0].id)
+
     def _train(self, object_id: str, training_job: str) -> int:
         job = self._follow(training_job, "train")
         if job.status != "done":
@@ -353,9 +428,14 @@ class Onboarding:
             raise OnboardError(
                 f"model version {version} of {object_id!r} was not activated: {reasons}"
                 + (f"; next: {step}" if isinstance(step, str) and step else "")
-                + f" (the object and its {self.report.primitives} primitives stay registered)"
+                + f" (the object and its {self.report.primitives} primitives stay registered: "
+                f"once a version is active, `onboard --resume {object_id}` goes on)"
             )
         assert isinstance(version, int)
+        return self._served(object_id, version)
+
+    def _served(self, object_id: str, version: int) -> int:
+        """`version` once served, its raw share in the report."""
         self.report.model_version = version
         serving = self._wait_serving(object_id, version)
         metrics = serving.metrics
@@ -401,6 +481,12 @@ class Onboarding:
         per_pose = [cfg.calibrate_trials // poses + (i < cfg.calibrate_trials % poses)
                     for i in range(poses)]
         labelled = self.seed_outcomes
+        if isinstance(self.upload, Resume):  # outcomes of the runs before count as well
+            evaluators = self._read(
+                "evaluators", lambda: self.client.models(obj.id, kind="evaluator").models
+            )
+            fitted = [int(m.metrics.get("outcome_count", 0)) for m in evaluators]
+            labelled = max([labelled, *fitted])
         stage_started = time.monotonic()
         last_round_s = 0.0
         for round_ in range(max(1, cfg.calibrate_rounds)):
@@ -690,7 +776,7 @@ def primitive_set(client: GraspClient, object_id: str) -> Any:
 
 def onboard(
     client: GraspClient,
-    upload: MeshUpload,
+    upload: MeshUpload | Resume,
     config: OnboardConfig | None = None,
     progress: bool = True,
 ) -> OnboardReport:

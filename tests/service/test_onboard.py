@@ -176,8 +176,33 @@ def test_ctrl_c_is_not_a_success_and_says_what_stays(service_url: str, tmp_path:
     assert last == (
         f"python -m service onboard: interrupted during seed: object {obj.id!r} stays "
         "registered with what was done; its seeding, training and validation jobs go on on "
-        f"the workers (GET /objects/{obj.id}/jobs)"
+        f"the workers (GET /objects/{obj.id}/jobs); go on with `onboard --resume {obj.id}`"
     )
+
+    # --resume goes on with that object: it follows the seeding job, uploads nothing.
+    log = tmp_path / "resume.log"
+    with log.open("w") as err:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "service", "onboard", "--resume", obj.id, "--url",
+             service_url, "--timeout-min", "5"],
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+        )  # fmt: skip
+        try:
+            wait_until(lambda: f"seeding job {job.id} is pending: following it"
+                       in log.read_text(), 60.0, 0.2, "the resumed seed stage")  # fmt: skip
+            run.send_signal(signal.SIGINT)
+            run.communicate(timeout=30)
+        finally:
+            run.kill()
+    assert run.returncode == 130, log.read_text()
+    with GraspClient(service_url) as client:
+        assert [o.id for o in client.objects().objects] == [obj.id]
+        assert [j.id for j in client.jobs(obj.id).jobs] == [job.id]
+    unknown = _onboard_cli("--resume", "no-such-part", "--url", service_url, "--quiet")
+    assert unknown.returncode == 2 and "--resume no-such-part:" in unknown.stderr
+    assert unknown.stderr.strip().count("\n") == 0, unknown.stderr
+    mixed = _onboard_cli("--resume", obj.id, "--name", "x", "--url", service_url, "--quiet")
+    assert mixed.returncode == 2 and "--name: a mesh's options" in mixed.stderr
 
 
 def test_a_poll_rides_out_a_service_restart(sqlite_database_url: str, tmp_path: Path) -> None:
@@ -322,6 +347,22 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             assert report["sim_versions"] and not any(
                 v.endswith("+fast") for v in report["sim_versions"]
             )
+        # --resume of the onboarded object: no seeding, no training, the measurement again.
+        again = _onboard_cli(
+            "--resume", report["object_id"], "--url", url, "--calibrate", "0", "--per-pose",
+            "2", "--request-n", "2", "--timeout-min", "3", timeout_s=200.0,
+        )  # fmt: skip
+        assert again.returncode == 0, again.stderr[-3000:]
+        resumed = json.loads(again.stdout.strip().splitlines()[-1])
+        assert resumed["object_id"] == report["object_id"] and resumed["name"] == "mug"
+        assert resumed["model_version"] == report["model_version"]
+        assert resumed["primitives"] == report["primitives"]
+        assert resumed["served_trials"] == 2 * len(obj.stable_poses)
+        assert f"{obj.id} has {report['primitives']} primitives: no seeding" in again.stderr
+        with GraspClient(url) as client:
+            assert [o.id for o in client.objects().objects] == [obj.id]
+            assert len(client.jobs(obj.id, kind="seed").jobs) == 1
+            assert len(client.jobs(obj.id, kind="train").jobs) == 1
     assert 0.0 <= report["coverage"] <= 1.0
     assert (report["novelty_mm"] is None) == (successes == 0)
     stages = report["stages"]
