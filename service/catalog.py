@@ -122,6 +122,21 @@ def active_versions(session: Session, object_ids: Sequence[str]) -> dict[str, in
     return {r.object_id: r.version for r in rows}
 
 
+def same_mesh_objects(session: Session, row: ObjectRecord) -> list[str]:
+    """Ids of the other objects uploaded from the very file `row` was (byte for byte)."""
+    return list(
+        session.scalars(
+            sa.select(ObjectRecord.id)
+            .where(
+                sa.func.length(ObjectRecord.mesh_bytes) == len(row.mesh_bytes),
+                ObjectRecord.mesh_bytes == row.mesh_bytes,
+                ObjectRecord.id != row.id,
+            )
+            .order_by(ObjectRecord.id)
+        )
+    )
+
+
 def object_out(row: ObjectRecord, active_version: int | None) -> ObjectOut:
     meta = row.metadata_json
     props = dict(meta.get("properties", {}))

@@ -333,6 +333,12 @@ class Onboarding:
             raise
         self.report.object_id = obj.id
         self.report.stable_poses = len(obj.stable_poses)
+        if obj.same_as:
+            log.warning(
+                "%s was uploaded from the mesh file of %s: onboarding it as a new object; "
+                "`onboard --resume %s` goes on with the first one instead",
+                obj.id, ", ".join(obj.same_as), obj.same_as[0],
+            )  # fmt: skip
         log.info(
             "uploaded %s as %s: %d stable poses (%s), %.3f kg, %s hulls",
             u.path.name, obj.id, len(obj.stable_poses),

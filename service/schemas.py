@@ -122,6 +122,12 @@ class ObjectOut(BaseModel):
         description="the decoder version serving this object, null before the first training"
     )
     properties: dict[str, Any]
+    same_as: list[str] = Field(
+        default_factory=list,
+        description="on an upload only: objects uploaded before from the same mesh file (byte "
+        "for byte): the upload made another object all the same, with its own primitives and "
+        "models to come (a part in another material is one)",
+    )
 
 
 class ObjectList(BaseModel):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import logging
 from email.message import Message
 from typing import Annotated, Any, Literal
 
@@ -35,6 +36,7 @@ from service.errors import (
 )
 from service.schemas import OBJECT_ID_REGEX, AssetRequest, ObjectList, ObjectOut
 
+log = logging.getLogger(__name__)
 router = APIRouter(tags=["objects"])
 
 MESH_MEDIA_TYPES = {
@@ -177,7 +179,12 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
                 mesh_bytes=data,
                 mesh_format=kind,
             )
-            return catalog.object_out(row, None)
+            out = catalog.object_out(row, None)
+            out.same_as = catalog.same_mesh_objects(session, row)
+        if out.same_as:
+            log.warning("object %s was uploaded from the mesh file of %s", out.id,
+                        ", ".join(out.same_as))  # fmt: skip
+        return out
 
     return await run_in_threadpool(store)
 

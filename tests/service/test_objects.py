@@ -144,6 +144,23 @@ def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
     )
     assert named.status_code == 201, named.text
     assert named.json()["id"] == "cube-1" and named.json()["mesh_format"] == "obj"
+    assert body["same_as"] == [] and named.json()["same_as"] == []
+
+    # The same part again made another object without a word: the answer names the first.
+    again = api.post(
+        "/objects",
+        files={"mesh": ("block.stl", box_stl(), "model/stl")},
+        data={"name": "Test Block", "density_kg_m3": "700", "friction": "0.7"},
+    )
+    assert again.status_code == 201, again.text
+    assert again.json()["id"] != body["id"] and again.json()["same_as"] == [body["id"]]
+    assert api.get(f"/objects/{body['id']}").json()["same_as"] == []  # said on upload only
+    other = api.post(
+        "/objects",
+        files={"mesh": ("block.stl", box_stl(), "model/stl")},
+        data={"name": "Test Block", "density_kg_m3": "900", "friction": "0.7"},
+    )
+    assert other.json()["same_as"] == sorted([body["id"], again.json()["id"]])  # the file
 
 
 def test_an_upload_may_name_an_improbable_stable_pose_to_keep(
