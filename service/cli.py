@@ -50,6 +50,19 @@ class UsageError(Exception):
     """Bad configuration or arguments: one line, exit 2."""
 
 
+def _settings_help() -> str:
+    """Every setting of the API (`service.settings.Settings`), for `serve --help`."""
+    import textwrap
+
+    lines = ["settings (environment variables; --host and --port override theirs):"]
+    for name, field in Settings.model_fields.items():
+        default = field.get_default(call_default_factory=True)
+        about = f"(default {default!r})" + (f": {field.description}" if field.description else "")
+        lines += textwrap.wrap(about, 88, initial_indent=f"  HGG_{name.upper()} ",
+                               subsequent_indent="      ")  # fmt: skip
+    return "\n".join(lines)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="python -m service",
@@ -63,6 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
         "serve", help="migrate, bootstrap and serve (the default)",
         description="Migrate the database, register the demo data on an empty database, "
         "and serve the API.",
+        epilog=_settings_help(), formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     serve.add_argument("--host", help="interface to bind (default $HGG_HOST or 127.0.0.1)")
     serve.add_argument("--port", type=int, help="port (default $HGG_PORT or 8000)")

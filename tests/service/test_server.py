@@ -367,6 +367,19 @@ def test_bad_configuration_exits_2_with_one_line(tmp_path: Path) -> None:
     assert bad_port.returncode == 2 and len(bad_port.stderr.strip().splitlines()) == 1
 
 
+def test_serve_help_lists_every_setting_with_its_default() -> None:
+    """The README sent operators to `--help` for the settings, which named three."""
+    from service.settings import Settings
+
+    shown = subprocess.run(
+        [sys.executable, "-m", "service", "serve", "--help"], cwd=ROOT, capture_output=True,
+        text=True, timeout=60, check=True,
+    ).stdout
+    for name, field in Settings.model_fields.items():
+        default = field.get_default(call_default_factory=True)
+        assert f"HGG_{name.upper()} (default {default!r})" in shown, name
+
+
 def test_a_port_in_use_is_one_line_before_any_banner(tmp_path: Path) -> None:
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
