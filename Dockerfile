@@ -55,6 +55,13 @@ FROM base AS worker
 # [train] and [sim] extras come from PyPI.
 RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
     && pip install -c constraints.txt -e '.[train,sim]'
+# MuJoCo renders offscreen through EGL (MUJOCO_GL=egl, set by the workers): without these
+# `import mujoco` fails ("'NoneType' object has no attribute 'eglQueryString'") and no trial
+# runs. The same packages `make system-deps` installs, with what they recommend (Mesa's
+# software renderer, for `trial --render` on a machine without a GPU).
+RUN apt-get update \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y libegl1 libegl-mesa0 libgl1 \
+    && rm -rf /var/lib/apt/lists/*
 USER hgg
 # Workers hold no port: healthy means the database answers at the models' schema.
 HEALTHCHECK --interval=30s --timeout=20s --start-period=60s --retries=3 \

@@ -122,10 +122,11 @@ def _configure_logging(level: int) -> None:
     )
 
 
-def prepare_database(settings: Settings) -> None:
+def prepare_database(settings: Settings) -> bool:
     """Migrate, check the start-up rules (tokens off loopback) and, on an empty database,
-    register the demo objects. Replicas starting together on one empty database both try
-    the demo bootstrap; it is one transaction, so the loser finds the winner's whole set."""
+    register the demo objects; whether the service runs open (no token needed). Replicas
+    starting together on one empty database both try the demo bootstrap; it is one
+    transaction, so the loser finds the winner's whole set."""
     from db.engine import make_engine, redact
     from db.migrate import upgrade
     from service.auth import StartupRefused, check_startup
@@ -136,7 +137,7 @@ def prepare_database(settings: Settings) -> None:
     upgrade(settings.database_url)
     engine = make_engine(settings.database_url)
     try:
-        check_startup(engine, settings.host, settings.loopback, announce=False)
+        open_mode = check_startup(engine, settings.host, settings.loopback, announce=False)
         if settings.bootstrap_demo and database_is_empty(engine):
             try:
                 bootstrap_demo(engine)
@@ -146,6 +147,7 @@ def prepare_database(settings: Settings) -> None:
         raise UsageError(str(exc)) from None
     finally:
         engine.dispose()
+    return open_mode
 
 
 def _listening_socket(host: str, port: int, base: str) -> socket.socket:
@@ -174,12 +176,14 @@ def serve(host: str | None, port: int | None) -> int:
     _configure_logging(settings.log_level_number)
     shown_host = f"[{settings.host}]" if ":" in settings.host else settings.host
     base = f"http://{shown_host}:{settings.port}"
-    prepare_database(settings)
+    open_mode = prepare_database(settings)
     sock = _listening_socket(settings.host, settings.port, base)
     print(f"HGG grasp service on {base} (docs: {base}/docs)", flush=True)
+    # Tokens required: the hint carries one (a cell token: `token create --role cell`).
+    token = "" if open_mode else " -H \"Authorization: Bearer $HGG_TOKEN\""
     print(
         f"  try: curl -s -X POST {base}/objects/pulley/grasps -H 'Content-Type: "
-        "application/json' -d '{\"stable_pose\": 0, \"n\": 4}'",
+        f"application/json'{token} -d '{{\"stable_pose\": 0, \"n\": 4}}'",
         flush=True,
     )
     config = uvicorn.Config(

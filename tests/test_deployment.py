@@ -178,6 +178,20 @@ def test_dockerfile_targets_and_commands_match_compose(
     assert f'"{torch_pin}"' in pyproject  # the image installs the project's torch
 
 
+def test_the_worker_image_has_what_mujoco_renders_with() -> None:
+    """The worker stage installed no EGL or GL: `import mujoco` failed under MUJOCO_GL=egl
+    and the pool restarted its workers for ever. It needs what `make system-deps` installs."""
+    makefile = (ROOT / "Makefile").read_text()
+    (line,) = [x for x in makefile.splitlines() if "libegl1" in x]
+    wanted = set(re.findall(r"lib[\w.-]+", line.split("install", 1)[1]))
+    assert {"libegl1", "libegl-mesa0", "libgl1"} <= wanted
+    stages = re.split(r"^FROM ", DOCKERFILE.read_text(), flags=re.MULTILINE)
+    worker = next(s for s in stages if s.startswith("base AS worker"))
+    installs = " ".join(re.findall(r"apt-get install([^&]*)", worker.replace("\\\n", " ")))
+    assert wanted <= set(installs.split()), installs
+    assert worker.index("apt-get install") < worker.index("USER hgg")  # as root
+
+
 def test_every_install_takes_the_pinned_versions_and_they_pin_every_dependency() -> None:
     """The Makefile and each image install with `-c constraints.txt`, which the image copies
     in first, and the file names a version for every dependency pyproject.toml lists."""

@@ -95,6 +95,27 @@ def test_the_demo_bootstrap_registered_the_bundled_objects(server: Server) -> No
         pulley = client.get_object("pulley")
         assert [p.index for p in pulley.stable_poses] == [0, 1]
     assert "HGG grasp service on http://127.0.0.1" in server.log.read_text()
+    (hint,) = [x for x in server.log.read_text().splitlines() if x.startswith("  try: curl")]
+    assert "Authorization" not in hint  # open mode: the hint works as printed
+
+
+def test_the_start_hint_carries_a_token_when_tokens_are_required(tmp_path: Path) -> None:
+    """Bound where tokens are required, the banner's curl answered 401 as printed."""
+    env = dict(os.environ, HGG_DATABASE_URL=f"sqlite:///{tmp_path / 'x.db'}",
+               HGG_PORT=str(free_port()), HGG_BOOTSTRAP_DEMO="false")  # fmt: skip
+    subprocess.run([sys.executable, "-m", "service", "token", "create", "--role", "admin"],
+                   cwd=ROOT, env=env, capture_output=True, timeout=60, check=True)  # fmt: skip
+    api = subprocess.Popen([sys.executable, "-m", "service"], cwd=ROOT, env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert api.stdout is not None
+        lines = [api.stdout.readline(), api.stdout.readline()]
+    finally:
+        api.terminate()
+        api.wait(timeout=30)
+    assert lines[0].startswith("HGG grasp service on http://127.0.0.1:"), lines
+    assert lines[1].startswith("  try: curl")
+    assert '-H "Authorization: Bearer $HGG_TOKEN"' in lines[1]
 
 
 def test_sample_over_http(server: Server, pulley_version: Callable[[int], int]) -> None:
