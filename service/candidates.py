@@ -205,10 +205,11 @@ def queue_validation(
     while its first try still ran found no batch and inserted the same ids, and requests at
     once each counted the queue before any stored its grasps, passing the cap together."""
     lock_object(session, object_id)
-    if batch_id is not None:
-        stored = stored_batch(session, batch_id, result.table, result.requested)
-        if stored is not None:
-            return stored
+    stored = precheck_validation(
+        session, object_id, result.table, result.requested, batch_id=batch_id
+    )
+    if stored is not None:
+        return stored
     if result.grasps.shape[0] == 0:
         return None
     ids, batch = queue_sampled(

@@ -198,8 +198,7 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
 
         stored = await run_in_threadpool(precheck)
         if stored is not None:
-            return _answer(metrics, object_id, stored.model_version or model.version, None,
-                           stored.result, stored)  # fmt: skip
+            return _answer(metrics, object_id, model, evaluator, stored)
 
     def draw() -> SampleResult:
         return sample(
@@ -217,7 +216,7 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
     # than the hand-off to a thread.
     result = await run_in_threadpool(draw) if body.n > EVENT_LOOP_MAX_N else draw()
     if not body.validate_:
-        return _answer(metrics, object_id, model.version, evaluator, result, None)
+        return _answer(metrics, object_id, model, evaluator, result)
 
     def queue() -> candidates.ValidationBatch | None:
         with db.write() as session:
@@ -226,35 +225,36 @@ async def sample_grasps(object_id: ObjectIdPath, request: Request) -> Response:
             )
 
     queued = await run_in_threadpool(queue)
-    if queued is None:  # nothing to validate: no batch either (an id no grasp belongs to)
-        return _answer(metrics, object_id, model.version, evaluator, result, None, validated=True)
-    if queued.replayed:  # stored while this one sampled (the same key at once)
-        return _answer(metrics, object_id, queued.model_version or model.version, None,
-                       queued.result, queued)  # fmt: skip
-    return _answer(metrics, object_id, model.version, evaluator, queued.result, queued)
+    # None: nothing to validate, and no batch either (an id no grasp belongs to).
+    return _answer(metrics, object_id, model, evaluator, queued or result, validated=True)
 
 
 def _answer(
     metrics: Metrics,
     object_id: str,
-    model_version: int,
+    model: LoadedModel,
     evaluator: LoadedModel | None,
-    result: SampleResult,
-    batch: candidates.ValidationBatch | None,
+    answered: SampleResult | candidates.ValidationBatch,
     *,
     validated: bool = False,
 ) -> Response:
-    """The response of `sample_grasps`, counted in the metrics. A batch answered again
-    (`evaluator` None) names the decoder version that drew it; which evaluator ranked it is
-    not stored."""
-    ids = batch.ids if batch is not None else ([] if validated else None)
+    """The response of `sample_grasps` for a fresh draw or a stored batch, counted in the
+    metrics. A batch answered again (`replayed`: its first request's, or one stored under
+    the same key while this one sampled) names the decoder version that drew it and no
+    evaluator (which one ranked it is not stored)."""
+    model_version, batch_id = model.version, None
+    ids: list[str] | None = [] if validated else None
+    if isinstance(answered, candidates.ValidationBatch):
+        batch_id, ids, result = answered.batch_id, answered.ids, answered.result
+        if answered.replayed:
+            model_version, evaluator = answered.model_version or model.version, None
+    else:
+        result = answered
     metrics.observe_sample(
         object_id, result.requested, len(result.grasps), result.decoded, len(ids or ())
     )
     # orjson: the standard encoder spends ~0.5 us on each float's repr, 300 us for n = 32.
-    document = _body(
-        object_id, model_version, evaluator, result, ids, None if batch is None else batch.batch_id
-    )
+    document = _body(object_id, model_version, evaluator, result, ids, batch_id)
     return Response(orjson.dumps(document), media_type="application/json")
 
 
