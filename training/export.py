@@ -12,8 +12,8 @@ traced: onnxruntime spends some 0.4 us on every node whatever its size, and of t
 export it ran 25 nodes (the output maps in 15) where it runs 18 of this graph (the maps in
 8): 12 % less time at batch 64, 18 % at batch 1, 6 % at 1024 (medians of 2,000 calls of
 each, alternated in one process). It also leaves torch's deprecated TorchScript exporter
-out of the path. `PhysicalDecoder.forward` stays the reference: the
-bytes are checked against it before they are used.
+out of the path. `PhysicalDecoder.forward` stays the reference: the bytes are checked
+against it before they are used.
 
 Before anything is written the bytes are loaded in onnxruntime and checked on probe inputs
 against torch; the file then goes to a temporary name in the target directory and is renamed,
@@ -36,7 +36,7 @@ import numpy as np
 import torch
 
 from training.dataset import Normalizer
-from training.model import HGG, NORMAL_LENGTH_EPS, PhysicalDecoder
+from training.model import HGG, NORMAL_LENGTH_EPS, PhysicalDecoder, linear_layers
 from training.train import TrainResult
 
 ONNX_OPSET = 17
@@ -180,8 +180,7 @@ def serving_graph(decoder: PhysicalDecoder, latent_size: int) -> Any:
         "Tanh", [dense(unit, "table_linear", decoder.plane_weight, decoder.plane_bias)], "table"
     )
     hidden = node("Concat", ["z", table], "decoder_input", axis=1)
-    linears = [m for m in decoder.dec_main if isinstance(m, torch.nn.Linear)]
-    for i, layer in enumerate(linears):
+    for i, layer in enumerate(linear_layers(decoder.dec_main)):
         hidden = node(
             "Tanh", [dense(hidden, f"main{i}_linear", layer.weight, layer.bias)], f"main{i}"
         )

@@ -182,7 +182,8 @@ def hgg_loss(
     return reconstruction + beta * kl, reconstruction, kl
 
 
-def _linears(module: nn.Module) -> list[nn.Linear]:
+def linear_layers(module: nn.Module) -> list[nn.Linear]:
+    """The `nn.Linear` layers of `module`, in order."""
     return [m for m in module.modules() if isinstance(m, nn.Linear)]
 
 
@@ -213,12 +214,12 @@ class PhysicalDecoder(nn.Module):
     def __init__(self, model: HGG, normalizer: Normalizer) -> None:
         super().__init__()
         self.dec_main = copy.deepcopy(model.dec_main)
-        first = _linears(model.dec_plane)[0]
+        first = linear_layers(model.dec_plane)[0]
         std = torch.tensor(normalizer.plane_std)
         mean = torch.tensor(normalizer.plane_mean)
         heads = [model.dec_position, model.dec_orientation, model.dec_spread]
-        hidden = [_linears(head)[0] for head in heads]
-        out = [_linears(head)[-1] for head in heads]
+        hidden = [linear_layers(head)[0] for head in heads]
+        out = [linear_layers(head)[-1] for head in heads]
         with torch.no_grad():
             self.register_buffer("head_weight", torch.cat([lin.weight for lin in hidden]))
             self.register_buffer("head_bias", torch.cat([lin.bias for lin in hidden]))
