@@ -130,12 +130,15 @@ OperatorRole = Annotated[Principal, Depends(_role(Role.OPERATOR.value))]
 AdminRole = Annotated[Principal, Depends(_role(Role.ADMIN.value))]
 
 
+PLAIN_JSON = frozenset({"application/json", "application/json; charset=utf-8"})
+
+
 async def require_json(request: Request) -> None:
     """415 unless the body is declared JSON (`application/json` or `application/*+json`);
     then 400 when it is empty, as on the routes that parse their body themselves (FastAPI
     would answer an empty declared body with a 422 'Field required')."""
     content_type = request.headers.get("content-type")
-    if content_type == "application/json":
+    if content_type in PLAIN_JSON:  # the hot path: no header parsing for the usual two
         await _require_some_body(request)
         return
     if content_type is None:
