@@ -82,9 +82,12 @@ services:
       <<: *database
       HGG_SIM_BATCH: ${HGG_SIM_BATCH:-8}
       HGG_SIM_LEASE_S: ${HGG_SIM_LEASE_S:-60}
+      # The supervisor keeps its workers' status here; the health check reads it and fails
+      # when the supervisor is gone or hangs, or a worker keeps dying at start.
+      HGG_SIM_STATUS_FILE: /tmp/hgg-sim-pool.json
     depends_on: *after-migration
     healthcheck:
-      test: ["CMD", "python", "-m", "db.migrate", "check"]
+      test: ["CMD-SHELL", "python -m sim_worker health && python -m db.migrate check"]
       interval: 30s
       timeout: 20s
       start_period: 60s

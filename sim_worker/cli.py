@@ -242,7 +242,27 @@ PRIMITIVES_REPORT = Command(
     run=_run_report,
 )
 
-COMMANDS: list[Command] = [TRIAL, POOL, SEED, PRIMITIVES_REPORT]
+def _add_health_arguments(p: argparse.ArgumentParser) -> None:
+    from sim_worker.health import add_health_arguments
+
+    add_health_arguments(p)
+
+
+def _run_health(args: argparse.Namespace) -> int:
+    from sim_worker.health import run_health_command
+
+    return run_health_command(args)
+
+
+HEALTH = Command(
+    name="health",
+    help="exit 0 when the pool on this machine runs its workers, 1 when it is gone, hangs or "
+    "a worker crash-loops (reads HGG_SIM_STATUS_FILE)",
+    add_arguments=_add_health_arguments,
+    run=_run_health,
+)
+
+COMMANDS: list[Command] = [TRIAL, POOL, SEED, PRIMITIVES_REPORT, HEALTH]
 DEFAULT_COMMAND: str | None = "pool"
 """`python -m sim_worker --workers 4` runs the pool (design.md section 11)."""
 

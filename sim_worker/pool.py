@@ -31,6 +31,9 @@ Failure handling:
   results computed meanwhile are kept in memory and written once the database is back; if a
   lease expired meanwhile and another worker ran the same candidate, the first outcome
   written wins and the other write is a no-op.
+- A worker that dies at every start is restarted with a back-off for ever; with
+  `status_file` set the supervisor keeps its workers' status there, and `python -m sim_worker
+  health` (`sim_worker.health`) reports the crash loop, or a supervisor gone or hung.
 - A trial that raises (a broken mesh, an unknown stable pose) is recorded with
   `db.queue.fail`: retried with backoff, `failed` for good after `max_attempts`.
 
@@ -61,6 +64,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterable
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
@@ -87,6 +91,7 @@ from db.outage import OutageLog
 from grasp.objects import ObjectModel, UnknownObjectError
 from grasp.plane import closest_plane
 from grasp.vector import Grasp
+from sim_worker.health import STATUS_EVERY_S, PoolStatus, WorkerStatus, remove_status, write_status
 
 if TYPE_CHECKING:
     from multiprocessing.process import BaseProcess
@@ -209,6 +214,11 @@ class PoolSettings(BaseSettings):
         le=256,
         description="trial processes of a seeding job (sim_worker.seed_job; default: CPU count)",
     )
+    status_file: Path | None = Field(
+        None,
+        description="where the supervisor keeps its workers' status for `python -m sim_worker "
+        "health` (unset: no file)",
+    )
     seed_overrides: dict[str, Any] = Field(
         default_factory=dict,
         description='SeedConfig fields to change for seeding jobs, JSON: {"time_budget_s": 300}',
@@ -222,6 +232,11 @@ class PoolSettings(BaseSettings):
             return normalize_url(text).render_as_string(hide_password=False)
         except DatabaseURLError as exc:
             raise ValueError(str(exc)) from None
+
+    @field_validator("status_file", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value: object) -> object:
+        return None if value == "" else value
 
     @field_validator("log_level", mode="before")
     @classmethod
@@ -849,6 +864,48 @@ class _Slot:
     restarts: int = 0
     restart_at: float | None = None
     finished: bool = False
+    last_exit_code: int | None = None
+
+    def status(self, now: float) -> WorkerStatus:
+        process = self.process
+        alive = process is not None and process.is_alive()
+        return WorkerStatus(
+            index=self.index,
+            pid=None if process is None else process.pid,
+            alive=alive,
+            up_s=round(now - self.started_at, 1) if alive else 0.0,
+            quick_exits=self.restarts,
+            last_exit_code=self.last_exit_code,
+        )
+
+
+class _StatusWriter:
+    """The supervisor's side of `sim_worker.health`: rewrites the status file when a worker
+    starts or exits, and every `STATUS_EVERY_S` otherwise."""
+
+    def __init__(self, path: Path | None) -> None:
+        self.path = path
+        self.written_at = -math.inf
+
+    def write(self, slots: list[_Slot], *, changed: bool = False) -> None:
+        now = time.monotonic()
+        if self.path is None or not (changed or now - self.written_at >= STATUS_EVERY_S):
+            return
+        status = PoolStatus(
+            pid=os.getpid(),
+            written_at=time.time(),
+            stable_s=RESTART_STABLE_S,
+            workers=tuple(slot.status(now) for slot in slots),
+        )
+        try:
+            write_status(self.path, status)
+        except OSError as exc:
+            log.warning("pool: cannot write the status file %s: %s", self.path, exc)
+        self.written_at = now
+
+    def remove(self) -> None:
+        if self.path is not None:
+            remove_status(self.path, os.getpid())
 
 
 def run_pool(settings: PoolSettings) -> int:
@@ -860,6 +917,7 @@ def run_pool(settings: PoolSettings) -> int:
     _install_stop_handlers(stop)
     data = settings.model_dump()
     slots = [_Slot(i) for i in range(settings.workers)]
+    status = _StatusWriter(settings.status_file)
 
     def start(slot: _Slot) -> None:
         process = context.Process(
@@ -881,13 +939,31 @@ def run_pool(settings: PoolSettings) -> int:
     )
     for slot in slots:
         start(slot)
+    status.write(slots, changed=True)
+    try:
+        return _supervise(settings, slots, start, stop, shared, status)
+    finally:
+        status.remove()
+
+
+def _supervise(
+    settings: PoolSettings,
+    slots: list[_Slot],
+    start: Callable[[_Slot], None],
+    stop: StopFlag,
+    shared: ProcessEvent,
+    status: _StatusWriter,
+) -> int:
     while not stop.is_set():
+        changed = False
         for slot in slots:
             process = slot.process
             if slot.finished or process is None or process.is_alive():
                 continue
             if slot.restart_at is None:
+                changed = True
                 code = process.exitcode
+                slot.last_exit_code = code
                 if code == 0 and settings.exit_when_idle:
                     slot.finished = True
                     continue
@@ -906,6 +982,8 @@ def run_pool(settings: PoolSettings) -> int:
                 slot.restart_at = time.monotonic() + delay
             if time.monotonic() >= slot.restart_at:
                 start(slot)
+                changed = True
+        status.write(slots, changed=changed)
         if all(slot.finished for slot in slots):
             log.info("pool: every worker is done; exiting")
             return 0
@@ -994,6 +1072,12 @@ def add_pool_arguments(parser: argparse.ArgumentParser) -> None:
         help="exit once no candidate is pending or running (HGG_SIM_EXIT_WHEN_IDLE)",
     )
     parser.add_argument(
+        "--status-file",
+        metavar="PATH",
+        help="keep the workers' status in PATH for `python -m sim_worker health` "
+        "(HGG_SIM_STATUS_FILE; default: none)",
+    )
+    parser.add_argument(
         "--log-level", metavar="LEVEL", help="debug, info, warning, ... (HGG_LOG_LEVEL)"
     )
 
@@ -1011,6 +1095,7 @@ def settings_from_args(args: argparse.Namespace) -> PoolSettings:
             "trial_profile",
             "quality_trials",
             "exit_when_idle",
+            "status_file",
             "log_level",
         )
     }
@@ -1031,6 +1116,10 @@ def run_pool_command(args: argparse.Namespace) -> int:
         settings = settings_from_args(args)
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    if settings.status_file is not None and not settings.status_file.parent.is_dir():
+        raise CliError(
+            f"status file {settings.status_file}: no directory {settings.status_file.parent}"
+        )
     configure_logging(settings.log_level)
     try:
         check_schema_at_start(settings.database_url, batch=settings.exit_when_idle, who="pool")

@@ -8,6 +8,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -114,11 +115,10 @@ def test_api_healthcheck_asks_the_readiness_route(services: dict[str, dict[str, 
     assert services["api"]["ports"] == ["8000-8003:8000"]
 
 
-@pytest.mark.parametrize("name", ("sim-worker", "trainer"))
-def test_worker_healthcheck_is_the_schema_check_and_it_tells_a_migrated_database(
-    name: str, services: dict[str, dict[str, Any]], tmp_path: Path
+def test_trainer_healthcheck_is_the_schema_check_and_it_tells_a_migrated_database(
+    services: dict[str, dict[str, Any]], tmp_path: Path
 ) -> None:
-    test = services[name]["healthcheck"]["test"]
+    test = services["trainer"]["healthcheck"]["test"]
     assert test[0] == "CMD"
     argv = [sys.executable, *test[2:]]
     empty = run(argv, {"HGG_DATABASE_URL": f"sqlite:///{tmp_path / 'empty.db'}"})
@@ -127,6 +127,37 @@ def test_worker_healthcheck_is_the_schema_check_and_it_tells_a_migrated_database
     assert run([sys.executable, "-m", "db.migrate", "upgrade", "--url", migrated]).returncode == 0
     ok = run(argv, {"HGG_DATABASE_URL": migrated})
     assert ok.returncode == 0, ok.stdout + ok.stderr
+
+
+def test_pool_healthcheck_needs_a_live_pool_status_and_a_migrated_database(
+    services: dict[str, dict[str, Any]], tmp_path: Path
+) -> None:
+    """The pool's check used to be the schema check alone, which passed while every worker
+    crash-looped; it now reads the status file the supervisor keeps (sim_worker.health)."""
+    from sim_worker.health import PoolStatus, WorkerStatus, write_status
+
+    worker = services["sim-worker"]
+    test = worker["healthcheck"]["test"]
+    assert test[0] == "CMD-SHELL"
+    status_file = tmp_path / "pool.json"
+    shell = test[1].replace("python ", f"{sys.executable} ")
+    migrated = f"sqlite:///{tmp_path / 'migrated.db'}"
+    assert run([sys.executable, "-m", "db.migrate", "upgrade", "--url", migrated]).returncode == 0
+    env = {"HGG_SIM_STATUS_FILE": str(status_file)}
+
+    def check(url: str) -> subprocess.CompletedProcess[str]:
+        return run(["sh", "-c", shell], {**env, "HGG_DATABASE_URL": url})
+
+    assert worker["environment"]["HGG_SIM_STATUS_FILE"].startswith("/tmp/")
+    no_pool = check(migrated)
+    assert no_pool.returncode == 1 and "no pool status file" in no_pool.stdout, no_pool
+    write_status(status_file, PoolStatus(
+        pid=1, written_at=time.time(), stable_s=60.0,
+        workers=(WorkerStatus(0, 7, True, 2.0, 0, None),),
+    ))
+    assert check(migrated).returncode == 0
+    unmigrated = check(f"sqlite:///{tmp_path / 'empty.db'}")
+    assert unmigrated.returncode == 1, unmigrated
 
 
 def test_sim_workers_scale_and_stop_gracefully(services: dict[str, dict[str, Any]]) -> None:
