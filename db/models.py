@@ -499,6 +499,12 @@ class Job(QueueColumns, Base):
     """Why the job failed for good (set with status `failed`); `last_error` is per attempt."""
     progress: Mapped[float] = mapped_column(default=0.0)
     """0..1, written by the worker with `db.queue.set_progress`."""
+    checkpoint: Mapped[dict[str, Any] | None] = mapped_column(
+        sa.JSON(none_as_null=True), deferred=True
+    )
+    """Work a running job has done so far, for the next attempt to go on from
+    (`db.queue.save_checkpoint`; a seeding job's trials, `sim_worker.seed_job`); cleared when
+    the job ends. Deferred: it can hold a megabyte, and listings never need it."""
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 

@@ -499,6 +499,26 @@ def heartbeat(
     return set(result.scalars())
 
 
+def save_checkpoint(
+    session: Session,
+    job_id: str,
+    worker_id: str,
+    checkpoint: dict[str, Any] | None,
+    *,
+    now: datetime | None = None,
+) -> bool:
+    """Store a running job's checkpoint (None clears it). False, and nothing written, when the
+    worker no longer holds the job: a lost job's work is the new holder's to record."""
+    result = session.execute(
+        sa.update(Job)
+        .where(Job.id == job_id, Job.status == RUNNING, Job.claimed_by == worker_id)
+        .values(checkpoint=checkpoint, updated_at=_now(now))
+        .returning(Job.id),
+        execution_options={"synchronize_session": False},
+    )
+    return result.scalar_one_or_none() is not None
+
+
 def set_progress(
     session: Session,
     job_id: str,

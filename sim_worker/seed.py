@@ -87,6 +87,8 @@ MAX_CLUSTERS = 12
 MIN_CLUSTERS = 2
 
 ProgressCallback = Callable[[int, int, int], None]
+CheckpointCallback = Callable[[Sequence["TriedGrasp"], float], None]
+"""Called after every batch of trials with every trial so far and the seconds spent."""
 """`(trials run, trial budget, successes)`, called after each batch (a job's heartbeat)."""
 
 
@@ -177,6 +179,8 @@ class SeedResult:
     """Every simulated candidate with its trial record, successes and failures alike: the
     seeding job stores them as the object's first outcomes (origin `seed`), which is what
     its success evaluator is first fit on."""
+    replayed: int = 0
+    """Trials of `tried` taken from an earlier attempt's checkpoint instead of run again."""
 
     @property
     def success_rate(self) -> float:
@@ -196,6 +200,7 @@ class SeedResult:
             "successes": self.successes,
             "success_rate": round(self.success_rate, 4),
             "wall_seconds": round(self.wall_seconds, 1),
+            "replayed": self.replayed,
             "stopped": self.stopped,
             "per_pose": {
                 str(k): {
@@ -449,6 +454,26 @@ def propose(
 # -------------------------------------------------------------------------------- seeding
 
 
+REPLAY_TOLERANCE = 1e-9
+"""How far a proposal drawn again may be from the checkpoint's record of it (a JSON round
+trip of float64 is exact; this only absorbs a different float summation order)."""
+
+
+def _replay(
+    batch: Sequence[tuple[int, FloatArray]], canonical: Sequence[FloatArray],
+    recorded: Sequence[TriedGrasp], start: int,
+) -> int:
+    """How many of `batch`, from its first, are the recorded trials from `start` on."""
+    same = 0
+    for (pose, _), vector, record in zip(batch, canonical, recorded[start:], strict=False):
+        if pose != record.stable_pose or not np.allclose(
+            vector, record.grasp, rtol=0.0, atol=REPLAY_TOLERANCE
+        ):
+            break
+        same += 1
+    return same
+
+
 def _cluster_count(count: int) -> int:
     return max(MIN_CLUSTERS, min(MAX_CLUSTERS, round(count / GRASPS_PER_CLUSTER)))
 
@@ -460,13 +485,23 @@ def seed_primitives(
     seed: int = 0,
     progress: bool | ProgressCallback = False,
     config: SeedConfig | None = None,
+    resume: Sequence[TriedGrasp] = (),
+    elapsed_s: float = 0.0,
+    checkpoint: CheckpointCallback | None = None,
 ) -> SeedResult:
     """Find up to `count` successful, diverse primitives for `obj` (module docstring).
 
     `progress`: True for a tqdm bar on stderr, or a callback `(trials, budget, successes)`
     called after every batch (a job uses it to heartbeat). Raises `SeedError` when no
     candidate succeeds within the budgets. Deterministic for a given object, count, seed and
-    config when the time budget is not what stops it."""
+    config when the time budget is not what stops it.
+
+    Going on from an interrupted run: `checkpoint` is called after every batch with the
+    trials so far and the seconds spent; given back as `resume` and `elapsed_s` (same object,
+    count, seed and config), the proposals are drawn again in the same order and each one
+    the earlier run tried takes its recorded outcome instead of a new trial, so the result is
+    the uninterrupted run's. A proposal that differs from the record (other code, another
+    mesh) ends the replay there: the rest is tried for real."""
     from tqdm import tqdm
 
     from sim_worker.trial import run_trials
@@ -476,7 +511,9 @@ def seed_primitives(
     if workers < 1:
         raise SeedError(f"workers must be at least 1, got {workers}")
     cfg = config or default_seed_config()
-    started = time.perf_counter()
+    started = time.perf_counter() - max(elapsed_s, 0.0)
+    recorded = list(resume)
+    replayed = 0
     rng = np.random.default_rng(seed)
     surface = Surface.of(obj)
     pose_ids = [p.index for p in obj.stable_poses]
@@ -529,19 +566,35 @@ def seed_primitives(
             if not batch:
                 stopped = "no candidate clears the table"
                 break
-            outcomes = run_trials(
-                obj, [(p, Grasp.from_vector(g)) for p, g in batch], processes=workers
-            )
-            for (pose, g), outcome in zip(batch, outcomes, strict=True):
+            canonical = [Grasp.from_vector(g).as_vector() for _, g in batch]
+            known = _replay(batch, canonical, recorded, replayed)
+            if known < len(recorded) - replayed and known < len(batch):
+                log.warning(
+                    "seeding %s: trial %d differs from the checkpoint's; the %d recorded "
+                    "after it are tried again", obj.name, replayed + known,
+                    len(recorded) - replayed - known,
+                )
+                del recorded[replayed + known:]
+            records = [t.outcome for t in recorded[replayed:replayed + known]]
+            replayed += known
+            if known < len(batch):
+                records += [
+                    o.to_json() for o in run_trials(
+                        obj, [(p, Grasp.from_vector(g)) for p, g in batch[known:]],
+                        processes=workers,
+                    )
+                ]
+            for (pose, _), vector, record in zip(batch, canonical, records, strict=True):
                 ran[pose] += 1
-                canonical = Grasp.from_vector(g).as_vector()
-                tried.append(TriedGrasp(pose, canonical, outcome.to_json()))
-                if outcome.success:
+                tried.append(TriedGrasp(pose, vector, record))
+                if record["success"]:
                     won[pose] += 1
-                    grasps.append(canonical)
+                    grasps.append(vector)
                     poses.append(pose)
             bar.update(len(batch))
             bar.set_postfix(successes=sum(won.values()))
+            if checkpoint is not None and known < len(batch):
+                checkpoint(tried, time.perf_counter() - started)
             if callable(progress):
                 progress(sum(ran.values()), cfg.max_trials, sum(won.values()))
     finally:
@@ -595,6 +648,7 @@ def seed_primitives(
             p: PoseFigures(proposed[p], ran[p], won[p], kept[p]) for p in pose_ids
         },
         tried=tried,
+        replayed=replayed,
     )
     log.info("seeded %s: %s", obj.name, result.summary())
     return result

@@ -30,15 +30,24 @@ Failures: nothing succeeded within the budgets (`SeedError`), an unknown object 
 payload fail the job for good with the reason (no retry would help); any other error is
 retried with the queue's backoff. A stop (SIGTERM) takes effect after the batch of trials in
 flight: the job is released for another worker, with its attempt given back.
+
+Nothing an attempt simulated is lost: after every batch the job's trials so far go to its
+`checkpoint` (`db.queue.save_checkpoint`, with the object's sha256, the count, the seed and
+the seeding configuration they were made with). The next attempt, after a stop, a crash
+or a retry, replays them (`seed_primitives(resume=...)`: the same proposals, their recorded
+outcomes) and runs only the trials after them; the result is the uninterrupted run's
+(`replayed` in the job result says how many came from the checkpoint). A checkpoint made
+with another object version, count, seed or configuration is ignored, saying so.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import time
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, fields, replace
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
@@ -54,7 +63,7 @@ from grasp.vector import GRASP_WITH_PLANE_COLUMNS
 from sim_worker.pool import DATABASE_ERRORS, Backoff, PoolSettings, StopFlag
 
 if TYPE_CHECKING:
-    from sim_worker.seed import SeedConfig, SeedResult
+    from sim_worker.seed import SeedConfig, SeedResult, TriedGrasp
 
 log = logging.getLogger(__name__)
 
@@ -259,7 +268,23 @@ class SeedJobs:
             raise SeedJobDataError(f"HGG_SIM_SEED_OVERRIDES: {exc}") from None
         obj, seeded_before = self._database("load object", lambda s: _load(s, object_id))
         seed = seeded_before if seed is None else seed
+        stamp = _checkpoint_stamp(obj, count, seed, config)
+        saved = self._database("load checkpoint", lambda s: _load_checkpoint(s, job_id))
+        resume, elapsed_s = _resume_from(saved, stamp)
+        if resume:
+            log.info(
+                "%s: seed job %s goes on from its checkpoint: %d trials, %.0f s",
+                self.worker_id, job_id, len(resume), elapsed_s,
+            )
+        elif saved is not None:
+            log.warning(
+                "%s: seed job %s: its checkpoint is of another object version, count, seed "
+                "or seeding configuration; starting over", self.worker_id, job_id,
+            )
         self._progress(job_id, 0.01)
+
+        def on_checkpoint(tried: Sequence[TriedGrasp], spent_s: float) -> None:
+            self._checkpoint(job_id, _checkpoint_of(stamp, tried, spent_s))
 
         def on_batch(trials: int, budget: int, successes: int) -> None:
             self._check(beat)
@@ -277,6 +302,9 @@ class SeedJobs:
                 seed=seed,
                 progress=on_batch,
                 config=config,
+                resume=resume,
+                elapsed_s=elapsed_s,
+                checkpoint=on_checkpoint,
             )
         except SeedError as exc:
             raise SeedJobDataError(str(exc)) from None
@@ -284,7 +312,8 @@ class SeedJobs:
         stored, train_id = self._database(
             "store primitives", lambda s: self._store(s, job_id, obj, object_id, result, seed)
         )
-        return f"{stored} primitives, training job {train_id}"
+        replayed = f", {result.replayed} trials from the checkpoint" if result.replayed else ""
+        return f"{stored} primitives, training job {train_id}{replayed}"
 
     def _store(
         self,
@@ -322,6 +351,7 @@ class SeedJobs:
                 "train_config": dict(SEEDED_TRAIN_CONFIG),
             },
         )
+        queue.save_checkpoint(session, job_id, self.worker_id, None)
         queue.complete_job(
             session,
             job_id,
@@ -343,6 +373,15 @@ class SeedJobs:
             raise _Stop()
         if beat.lost.is_set():
             raise _Lost()
+
+    def _checkpoint(self, job_id: str, checkpoint: dict[str, Any]) -> None:
+        try:
+            with self.sessions.begin() as session:
+                queue.save_checkpoint(session, job_id, self.worker_id, checkpoint)
+        except DATABASE_ERRORS as exc:  # the next one has these trials too
+            log.warning(
+                "%s: seed checkpoint not recorded: %s", self.worker_id, describe_error(exc)
+            )
 
     def _progress(self, job_id: str, value: float) -> None:
         try:
@@ -401,6 +440,56 @@ def _load(session: Session, object_id: str) -> tuple[ObjectModel, int]:
         .where(Primitive.object_id == object_id, Primitive.source == PrimitiveSource.SEEDED.value)
     )
     return row.to_model(), int(seeded or 0)
+
+
+CHECKPOINT_FORMAT = 1
+
+
+def _checkpoint_stamp(
+    obj: ObjectModel, count: int, seed: int, config: SeedConfig
+) -> dict[str, Any]:
+    """What a checkpoint must have been made with to be replayed: the same object version,
+    count, seed and seeding configuration (JSON, as stored)."""
+    return json.loads(json.dumps({
+        "format": CHECKPOINT_FORMAT,
+        "object_sha256": obj.sha256,
+        "count": count,
+        "seed": seed,
+        "config": asdict(config),
+    }))
+
+
+def _checkpoint_of(
+    stamp: dict[str, Any], tried: Sequence[TriedGrasp], spent_s: float
+) -> dict[str, Any]:
+    return {
+        **stamp,
+        "elapsed_s": round(spent_s, 3),
+        "trials": [[t.stable_pose, [float(v) for v in t.grasp], t.outcome] for t in tried],
+    }
+
+
+def _load_checkpoint(session: Session, job_id: str) -> dict[str, Any] | None:
+    return session.scalar(sa.select(Job.checkpoint).where(Job.id == job_id))
+
+
+def _resume_from(
+    saved: dict[str, Any] | None, stamp: dict[str, Any]
+) -> tuple[list[TriedGrasp], float]:
+    """The trials and seconds of a checkpoint made with `stamp`; nothing otherwise."""
+    from sim_worker.seed import TriedGrasp
+
+    if not saved or {k: saved.get(k) for k in stamp} != stamp:
+        return [], 0.0
+    try:
+        tried = [
+            TriedGrasp(int(pose), np.asarray(grasp, dtype=np.float64).reshape(8), dict(outcome))
+            for pose, grasp, outcome in saved["trials"]
+        ]
+        return tried, float(saved["elapsed_s"])
+    except (KeyError, TypeError, ValueError) as exc:
+        log.warning("seed checkpoint unreadable (%s); starting over", exc)
+        return [], 0.0
 
 
 def store_seeding_trials(

@@ -44,6 +44,7 @@ from db.model_versions import (
     list_versions,
 )
 from db.models import (
+    Base,
     Candidate,
     Job,
     ModelVersion,
@@ -567,12 +568,14 @@ def test_the_seed_job_migration_keeps_each_objects_oldest_active_seeding_job(
                 for object_id in ("a", "b"):
                     add_box(session, object_id)
                 for object_id, kind, status, minutes in jobs:
-                    job = Job(kind=kind, object_id=object_id, status=status,
-                              created_at=start + timedelta(minutes=minutes),
-                              updated_at=start, run_after=start)
-                    session.add(job)
-                    session.flush()
-                    ids.append(job.id)
+                    # Core, not the ORM: the model's newer columns are not in 0001's table.
+                    table = Base.metadata.tables["jobs"]
+                    ids.append(session.execute(
+                        sa.insert(table).returning(table.c.id),
+                        dict(kind=kind, object_id=object_id, status=status,
+                             created_at=start + timedelta(minutes=minutes),
+                             updated_at=start, run_after=start),
+                    ).scalar_one())
             upgrade(url)
             with Session(engine) as session, session.begin():
                 after = {j.id: (j.status, j.error) for j in session.scalars(sa.select(Job))}

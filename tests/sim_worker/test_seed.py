@@ -220,3 +220,30 @@ def test_selection_balances_poses_and_clusters() -> None:
     assert common <= 4  # round-robin: 12 picks over 3 kinds, about 4 each
     assert sum(1 for i in in_pose0 if 200 <= i < 210) >= 4
     assert sum(1 for i in in_pose0 if 210 <= i < 220) >= 4
+
+
+def test_a_resumed_seeding_replays_what_matches_its_checkpoint_and_tries_the_rest() -> None:
+    """The checkpoint's record stops being replayed at the first proposal it does not hold
+    (another mesh, other code): from there the trials run again, and the result is still the
+    uninterrupted run's."""
+    from dataclasses import replace as copy
+
+    from sim_worker.seed import TriedGrasp, default_seed_config, seed_primitives
+    from tests.faults.factories import demo_object
+
+    obj = demo_object()
+    config = copy(default_seed_config(), batch_size=8, max_trials=16, time_budget_s=120.0)
+    saved: list[list[TriedGrasp]] = []
+    whole = seed_primitives(obj, 4, workers=1, config=config,
+                            checkpoint=lambda tried, _s: saved.append(list(tried)))
+    assert [len(s) for s in saved] == [8, 16] and whole.replayed == 0
+    record = saved[0]
+    moved = copy(record[5], grasp=record[5].grasp + np.array([0.001, 0, 0, 0, 0, 0, 0, 0]))
+    resumed = seed_primitives(obj, 4, workers=1, config=config,
+                              resume=[*record[:5], moved, *record[6:]], elapsed_s=3.0)
+    assert resumed.replayed == 5
+    assert [t.outcome["success"] for t in resumed.tried] == [
+        t.outcome["success"] for t in whole.tried
+    ]
+    np.testing.assert_array_equal(resumed.primitives.grasps, whole.primitives.grasps)
+    assert resumed.wall_seconds >= 3.0  # the earlier attempt's time counts against the budget

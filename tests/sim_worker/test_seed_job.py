@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sqlite3
 import time
+from collections import Counter
 from collections.abc import Iterator
 from typing import Any
 
@@ -17,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from db.engine import make_engine, session_factory
 from db.lease import JobHeartbeat
-from db.models import Candidate, Job, JobKind, Primitive
+from db.models import Candidate, Job, JobKind, Outcome, Primitive
 from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
 from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
@@ -118,6 +119,44 @@ def test_a_stopping_worker_gives_the_job_back(sqlite_database_url: str, sessions
         job = _job(session, job_id)
         assert job.status == "pending" and job.attempts == 0  # the attempt given back
         assert session.scalar(sa.select(sa.func.count()).select_from(Primitive)) == 0
+
+
+def test_a_job_given_back_goes_on_from_its_trials_to_the_uninterrupted_result(
+    sqlite_database_url: str, sessions: Any
+) -> None:
+    """A stopped seeding job used to run every trial again at its next attempt; it now
+    replays the trials its checkpoint holds and ends where an uninterrupted run ends."""
+    payload = {"count": 6, "seed": 0}
+    interrupted = _queue(sessions, payload)
+    stopping = SimWorker(settings(sqlite_database_url), 0, StopFlag())
+    stopping.stop.set()  # takes effect after the first batch of trials
+    assert stopping.seed_jobs.step() is True
+    with sessions() as session:
+        job = _job(session, interrupted)
+        assert job.status == "pending" and job.checkpoint is not None
+        assert len(job.checkpoint["trials"]) == SMALL_SEEDING["batch_size"]
+    assert SimWorker(settings(sqlite_database_url), 1, StopFlag()).seed_jobs.step() is True
+    whole = _queue(sessions, payload)  # the same seeding, never stopped
+    assert SimWorker(settings(sqlite_database_url), 2, StopFlag()).seed_jobs.step() is True
+    with sessions() as session:
+        resumed, reference = _job(session, interrupted), _job(session, whole)
+        assert resumed.status == reference.status == "done", resumed.last_error
+        assert resumed.checkpoint is None and reference.checkpoint is None  # cleared at the end
+        first, second = dict(resumed.result or {}), dict(reference.result or {})
+        assert first.pop("replayed") == SMALL_SEEDING["batch_size"] and second.pop("replayed") == 0
+        for key in ("trials", "successes", "primitives", "clusters", "per_pose", "stopped"):
+            assert first[key] == second[key], key
+        # Both runs stored the same trials and the same primitives: each one twice.
+        trials = Counter(
+            (round(c.x, 9), round(c.y, 9), round(c.z, 9), round(c.theta, 9), o.success)
+            for c, o in session.execute(sa.select(Candidate, Outcome).join(Outcome))
+        )
+        assert sum(trials.values()) == 2 * first["trials"] and set(trials.values()) == {2}
+        prims = Counter(
+            (round(p.x, 9), round(p.y, 9), round(p.z, 9), p.stable_pose)
+            for p in session.scalars(sa.select(Primitive))
+        )
+        assert set(prims.values()) == {2}
 
 
 def test_a_stop_the_database_does_not_take_is_reported_as_unsettled(
