@@ -87,9 +87,9 @@ MAX_CLUSTERS = 12
 MIN_CLUSTERS = 2
 
 ProgressCallback = Callable[[int, int, int], None]
-CheckpointCallback = Callable[[Sequence["TriedGrasp"], float], None]
-"""Called after every batch of trials with every trial so far and the seconds spent."""
 """`(trials run, trial budget, successes)`, called after each batch (a job's heartbeat)."""
+CheckpointCallback = Callable[[Sequence["TriedGrasp"], float], None]
+"""`(every trial so far, seconds spent)`, called after each batch that ran trials."""
 
 
 @dataclass(frozen=True)
@@ -541,7 +541,9 @@ def seed_primitives(
             if trials_done >= cfg.max_trials:
                 stopped = "trial budget"
                 break
-            if time.perf_counter() - started > cfg.time_budget_s:
+            # A batch the checkpoint holds was started within the budget by the run before.
+            replaying = replayed < len(recorded)
+            if not replaying and time.perf_counter() - started > cfg.time_budget_s:
                 stopped = "time budget"
                 break
             room = min(cfg.batch_size, cfg.max_trials - trials_done)

@@ -247,3 +247,7 @@ def test_a_resumed_seeding_replays_what_matches_its_checkpoint_and_tries_the_res
     ]
     np.testing.assert_array_equal(resumed.primitives.grasps, whole.primitives.grasps)
     assert resumed.wall_seconds >= 3.0  # the earlier attempt's time counts against the budget
+    # A run that had spent its time budget when it stopped: its batches are replayed all the
+    # same (each started within the budget), and then it stops, as it would have.
+    late = seed_primitives(obj, 4, workers=1, config=config, resume=record, elapsed_s=500.0)
+    assert (late.replayed, late.trials, late.stopped) == (8, 8, "time budget")
