@@ -199,12 +199,19 @@ def serve(host: str | None, port: int | None) -> int:
 
 
 def token_command(args: argparse.Namespace) -> int:
-    from db.engine import make_engine, session_factory
+    from db.engine import make_engine, redact, session_factory, sqlite_file
     from db.migrate import upgrade
     from db.tokens import create_token, list_tokens, revoke_token
 
     settings = _settings()
     _configure_logging(logging.WARNING)
+    file = sqlite_file(settings.database_url)
+    new_file = file is not None and not file.is_file()
+    if new_file and args.action != "create":
+        raise UsageError(
+            f"no database at {file} (HGG_DATABASE_URL={redact(settings.database_url)}): "
+            "no tokens there"
+        )
     upgrade(settings.database_url)
     engine = make_engine(settings.database_url)
     try:
@@ -218,6 +225,13 @@ def token_command(args: argparse.Namespace) -> int:
                     "send it as 'Authorization: Bearer <token>'",
                     file=sys.stderr,
                 )
+                if new_file:  # a mistyped URL: the running service would answer 401
+                    print(
+                        f"note: there was no database at {file}; this made a new one. A "
+                        "service on another database does not know this token "
+                        "(HGG_DATABASE_URL)",
+                        file=sys.stderr,
+                    )
             elif args.action == "list":
                 for token in list_tokens(session):
                     used = token.last_used_at.isoformat() if token.last_used_at else "never"

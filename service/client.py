@@ -6,23 +6,31 @@
         queued = client.validate("pulley", stable_pose=0, n=4)
         records = client.wait([g.id for g in queued.grasps if g.id], timeout_s=120)
 
-Every call has a timeout, by default longer than the service may take before it answers a
-clean 503 itself (`DEFAULT_TIMEOUT_S`). Connection failures (refused, reset before the
-request was sent, connect timeouts) are retried with exponential backoff; requests that change
-nothing are also retried on read timeouts, dropped connections and 502, 503 and 504 (after
-the answer's `Retry-After`, capped at `MAX_RETRY_AFTER_S`). `wait` and `wait_job` ride out a
-restart or an outage (those failures, however long) until their own deadline, keeping what
-they collected. An error response raises `ProblemError` carrying the problem+json document;
-giving up on the connection, or losing it during a request that changes something (which is
-then not retried: it may or may not have been applied), raises `ServiceUnreachable`; a
-success whose body is not the API's document raises `BadResponse`. Ids are escaped into the
-paths (an object id `../healthz` is an unknown object, not another route).
+Every attempt has a timeout, by default longer than the service may take before it answers
+a clean 503 itself (`DEFAULT_TIMEOUT_S`); a call retried makes several attempts, so the
+longest a call can take is about `retries + 1` timeouts and the pauses between them.
+Connection failures (refused, reset before the request was sent, connect timeouts) are
+retried with exponential backoff; a refused connection (the service restarting) is tried
+again for `reconnect_s` (10 s) in all, however many `retries` that takes. Requests that
+change nothing, and uploads of primitives (the service stores a primitive it has once), are
+also retried on read timeouts, dropped connections and 502, 503 and 504 (after the answer's
+`Retry-After`, capped at `MAX_RETRY_AFTER_S`). A body with a NaN or an infinity is a
+`ValueError` naming the field before anything is sent (JSON cannot carry them). `wait` and
+`wait_job` ride out a restart or an outage (those failures, however long) until their own
+deadline, keeping what they collected. An error response raises `ProblemError` carrying the
+problem+json document; giving up on the connection, or losing it during a request that
+changes something (which is then not retried: it may or may not have been applied), raises
+`ServiceUnreachable`; a success whose body is not the API's document raises `BadResponse`.
+Ids are escaped into the paths (an object id `../healthz` is an unknown object, not another
+route). A token is stripped of surrounding white space (a token file's newline); one a
+header cannot carry is a `ValueError` that does not repeat it.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import time
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -76,6 +84,11 @@ MAX_RETRY_AFTER_S = 10.0
 """A `Retry-After` longer than this is waited this long (then asked again)."""
 MIN_ATTEMPT_TIMEOUT_S = 0.1
 """The shortest timeout of a request made close to a deadline (`wait`)."""
+DEFAULT_RECONNECT_S = 10.0
+"""How long a refused connection is tried again: a restart of the service (a few seconds
+here, SIGTERM to answering) ended sample and validate calls after their 1.4 s of retries."""
+MAX_RECONNECT_PAUSE_S = 1.0
+"""The longest pause between two tries of a refused connection."""
 
 
 class ProblemError(Exception):
@@ -141,6 +154,7 @@ class GraspClient:
         timeout_s: float = DEFAULT_TIMEOUT_S,
         retries: int = 3,
         backoff_s: float = 0.2,
+        reconnect_s: float = DEFAULT_RECONNECT_S,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         parts = urlsplit(base_url)
@@ -149,7 +163,13 @@ class GraspClient:
                 f"base URL {base_url!r} is not http(s)://HOST[:PORT] (e.g. {DEFAULT_URL})"
             )
         headers = {"Accept": "application/json"}
+        token = token.strip() if token else token  # read from a file, it ends in a newline
         if token:
+            if not _HEADER_SAFE.fullmatch(token):
+                raise ValueError(  # the token itself stays out of the message (and logs)
+                    f"token ({len(token)} characters) holds a space, a control character or "
+                    "a non-ASCII one, which a header cannot carry: was something pasted with it?"
+                )
             headers["Authorization"] = f"Bearer {token}"
         self._http = httpx.Client(
             base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s, transport=transport
@@ -157,6 +177,7 @@ class GraspClient:
         self.timeout_s = timeout_s
         self.retries = retries
         self.backoff_s = backoff_s
+        self.reconnect_s = reconnect_s
 
     def close(self) -> None:
         self._http.close()
@@ -181,16 +202,23 @@ class GraspClient:
         *,
         idempotent: bool,
         deadline: float | None = None,
+        reconnect: bool = True,
         **kwargs: Any,
     ) -> httpx.Response:
         """Send, retrying what is safe to retry; with `deadline` (`time.monotonic()`), no
         attempt waits past it (each one's timeout is cut to the time left) and no retry
-        starts after it. An answer of `RETRY_STATUSES` left after the retries is returned."""
+        starts after it. An answer of `RETRY_STATUSES` left after the retries is returned.
+        With `reconnect`, a refused connection is tried again for `reconnect_s` in all."""
+        if "json" in kwargs and (where := _not_finite(kwargs["json"])) is not None:
+            raise ValueError(
+                f"{method} {path}: {where[0]} is {where[1]}: JSON has no NaN or infinity"
+            )
         retryable: tuple[type[Exception], ...] = (httpx.ConnectError, httpx.ConnectTimeout)
         if idempotent:
             retryable += (httpx.ReadTimeout, httpx.RemoteProtocolError, httpx.ReadError)
         timeout = kwargs.pop("timeout", self.timeout_s)
         attempt = 0
+        first_try = time.monotonic()
         while True:
             if deadline is not None:
                 left = deadline - time.monotonic()
@@ -212,8 +240,13 @@ class GraspClient:
             if response is not None:
                 pause = max(pause, retry_after_s(response) or 0.0)
             pause = min(pause, MAX_RETRY_AFTER_S)
+            # Refused: nothing was sent, and a restarting service refuses for a few seconds.
+            refused = reconnect and response is None and type(failure) is httpx.ConnectError
+            if refused:
+                pause = min(pause, MAX_RECONNECT_PAUSE_S)
+            reconnecting = refused and time.monotonic() + pause - first_try < self.reconnect_s
             out_of_time = deadline is not None and time.monotonic() + pause >= deadline
-            if attempt == self.retries or out_of_time:
+            if (attempt >= self.retries and not reconnecting) or out_of_time:
                 if response is not None:
                     return response  # the caller raises its ProblemError
                 raise ServiceUnreachable(
@@ -317,8 +350,9 @@ class GraspClient:
         out: dict[str, GraspRecord] = {}
         deadline = time.monotonic() + timeout_s
         polled = False
+        last_error: Exception | None = None
         while True:
-            pause, last_error = poll_s, None
+            pause = poll_s
             for grasp_id in list(pending):
                 if polled and time.monotonic() >= deadline:
                     break  # a long list polled past the deadline would overrun it
@@ -330,6 +364,7 @@ class GraspClient:
                         raise
                     pause, last_error = self.outage_pause(exc, poll_s), exc
                     break
+                last_error = None  # the service answered
                 if record.status in TERMINAL_STATES:
                     out[grasp_id] = record
                     pending.remove(grasp_id)
@@ -426,7 +461,9 @@ class GraspClient:
     def upload_primitives(
         self, object_id: str, primitives: Sequence[PrimitiveIn | Mapping[str, Any]]
     ) -> PrimitivesAccepted:
-        """`POST /objects/{id}/primitives`; returns the count and the training job id."""
+        """`POST /objects/{id}/primitives`; returns the count and the training job id.
+        Retried like a read: the service leaves out a primitive the object has, so a retry
+        after a lost answer stores nothing twice (it reports them as `duplicates`)."""
         items = [
             p.model_dump(exclude_none=True) if isinstance(p, PrimitiveIn) else dict(p)
             for p in primitives
@@ -436,7 +473,6 @@ class GraspClient:
             "POST",
             f"/objects/{_segment(object_id)}/primitives",
             json={"primitives": items},
-            idempotent=False,
         )
 
     def primitives(
@@ -521,10 +557,31 @@ class GraspClient:
 
     def healthy(self) -> bool:
         try:
-            response = self._request("GET", "/healthz", idempotent=True)
+            # A probe: the usual retries, not the wait for a restarting service.
+            response = self._request("GET", "/healthz", idempotent=True, reconnect=False)
         except ServiceUnreachable:
             return False
         return response.status_code == 200
+
+
+_HEADER_SAFE = re.compile(r"[!-~]+")
+"""Printable ASCII without spaces: what a bearer token may hold in a header."""
+
+
+def _not_finite(value: Any, where: str = "body") -> tuple[str, float] | None:
+    """The field (as the service names fields: `primitives[0].position[0]`) and value of the
+    first NaN or infinity in a JSON body, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else (where, value)
+    items: Iterable[tuple[str, Any]] = ()
+    if isinstance(value, Mapping):
+        items = ((str(k) if where == "body" else f"{where}.{k}", v) for k, v in value.items())
+    elif isinstance(value, list | tuple):
+        items = ((f"{where}[{i}]", v) for i, v in enumerate(value))
+    for inner, item in items:
+        if (found := _not_finite(item, inner)) is not None:
+            return found
+    return None
 
 
 def is_transient(exc: Exception) -> bool:

@@ -28,6 +28,7 @@ from db.models import Candidate
 from db.queue import claim_candidates, complete_candidate
 from service.client import (
     DEFAULT_TIMEOUT_S,
+    DEFAULT_URL,
     GraspClient,
     ProblemError,
     ServiceUnreachable,
@@ -332,3 +333,58 @@ def test_a_validation_waiting_for_a_locked_database_is_answered(
         assert stored == 4
     finally:
         engine.dispose()
+
+
+def test_a_call_during_a_restart_is_answered_once_the_service_is_back(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    """A restart refuses connections for a few seconds; the client's 3 retries (1.4 s) ended
+    sample and validate calls in it. A refused connection, never sent, is tried again for
+    `reconnect_s` (10 s)."""
+    database_url, _ids = queued
+    service = Outage(database_url, free_port(), tmp_path / "service.log")
+    service.start()
+    service.stop()
+    restarter = threading.Timer(1.5, service.start)
+    try:
+        with GraspClient(service.url) as client:  # the defaults
+            restarter.start()
+            started = time.monotonic()
+            listed = client.objects()
+            elapsed = time.monotonic() - started
+    finally:
+        restarter.join()
+        service.close()
+    assert [o.id for o in listed.objects] == [OBJECT_ID] and elapsed > 1.5
+    with GraspClient(service.url, reconnect_s=0.5, backoff_s=0.05) as client:
+        started = time.monotonic()
+        with pytest.raises(ServiceUnreachable, match="ConnectError"):
+            client.objects()  # nothing listens: refused for good after reconnect_s
+        assert time.monotonic() - started < 3.0
+
+
+def test_a_wait_that_never_reached_the_service_says_why() -> None:
+    """`WaitTimeout.last_error` was reset at every round of polls, so a wait on a port where
+    nothing listens timed out "not finished" with no cause."""
+    port = free_port()
+    with GraspClient(f"http://127.0.0.1:{port}", backoff_s=0.05, reconnect_s=0.2) as client:
+        with pytest.raises(WaitTimeout) as timed_out:
+            client.wait(["g-1"], timeout_s=1.5, poll_s=0.1)  # polls failing again and again
+    assert isinstance(timed_out.value.last_error, ServiceUnreachable)
+    assert "last poll: GET" in str(timed_out.value)
+
+
+def test_a_body_with_nan_is_refused_before_sending_naming_the_field() -> None:
+    with GraspClient(f"http://127.0.0.1:{free_port()}") as client:
+        row = {"position": [0.0, float("nan"), 0.0], "quaternion": [0, 0, 0, 1], "spread": 0.5,
+               "table_plane": [0, 0, 1, 0]}
+        with pytest.raises(ValueError, match=r"primitives\[1\]\.position\[1\] is nan"):
+            client.upload_primitives("pulley", [{**row, "position": [0, 0, 0]}, row])
+
+
+def test_a_token_read_from_a_file_works_and_a_broken_one_is_not_repeated() -> None:
+    with GraspClient(DEFAULT_URL, token="tok-123\n") as client:
+        assert client._http.headers["Authorization"] == "Bearer tok-123"
+    with pytest.raises(ValueError, match="holds a space") as broken:
+        GraspClient(DEFAULT_URL, token="secret-part other-part")
+    assert "secret" not in str(broken.value)

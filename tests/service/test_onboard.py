@@ -217,7 +217,9 @@ def test_a_poll_rides_out_a_service_restart(sqlite_database_url: str, tmp_path: 
     api = Command("service", [], tmp_path / "service.log", env)
     later = threading.Timer(3.0, api.__enter__)  # the service comes up 3 s from now
     config = default_onboard_config()
-    with GraspClient(f"http://127.0.0.1:{port}", retries=1, backoff_s=0.2) as client:
+    # No reconnecting in the client: the polls' own patience is what this shows.
+    client = GraspClient(f"http://127.0.0.1:{port}", retries=1, backoff_s=0.2, reconnect_s=0.0)
+    with client:
         onboarding = Onboarding(client, MeshUpload(tmp_path / "x.stl", "x"), config, False)
         later.start()
         try:

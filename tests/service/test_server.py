@@ -277,7 +277,8 @@ def test_the_first_token_closes_open_mode(server: Server) -> None:
 
 def test_an_unreachable_service_is_reported_after_retries() -> None:
     port = free_port()  # nothing listens there now
-    with GraspClient(f"http://127.0.0.1:{port}", retries=2, backoff_s=0.01) as client:
+    url = f"http://127.0.0.1:{port}"
+    with GraspClient(url, retries=2, backoff_s=0.01, reconnect_s=0.0) as client:
         assert client.healthy() is False
         started = time.monotonic()
         with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
@@ -329,7 +330,7 @@ def test_the_client_reports_lost_connections_and_foreign_answers_by_its_own_erro
             primitive = {"position": [0.0, 0.0, 0.1], "quaternion": [0.0, 0.0, 0.0, 1.0],
                          "spread": 0.5, "stable_pose": 0}  # fmt: skip
             with pytest.raises(ServiceUnreachable, match="may or may not have applied"):
-                client.upload_primitives("pulley", [primitive])  # changes data: not retried
+                client.seed("pulley", count=30)  # changes data: not retried
             assert dropping.requests == 1
             with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
                 client.sample("pulley", stable_pose=0, n=2)  # changes nothing: retried
@@ -337,6 +338,9 @@ def test_the_client_reports_lost_connections_and_foreign_answers_by_its_own_erro
             with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
                 client.validate("pulley", stable_pose=0, n=2)  # its Idempotency-Key: retried
             assert dropping.requests == 7
+            with pytest.raises(ServiceUnreachable, match="after 3 attempts"):
+                client.upload_primitives("pulley", [primitive])  # stored once: retried
+            assert dropping.requests == 10
     finally:
         dropping.close()
     page = b"<html>proxy says hello</html>"
@@ -456,3 +460,24 @@ def test_head_is_served_wherever_get_is(server: Server) -> None:
             assert head.headers["content-type"] == got.headers["content-type"], path
         for path in ("/healthz", "/readyz", "/metrics", "/docs", "/"):
             assert http.head(path).status_code == 200, path
+
+
+def test_tokens_on_a_database_that_is_not_there(tmp_path: Path) -> None:
+    """`token create` on a mistyped URL made a new database without a word, and the token it
+    printed was a 401 at the running service; `token list` made one too, to list nothing."""
+
+    def token(*args: str, db: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "service", "token", *args], cwd=ROOT, capture_output=True,
+            text=True, timeout=120,
+            env={**os.environ, "HGG_DATABASE_URL": f"sqlite:///{tmp_path / db}"},
+        )
+
+    listed = token("list", db="other.db")
+    assert listed.returncode == 2 and "no database at" in listed.stderr
+    assert not (tmp_path / "other.db").exists()
+    made = token("create", "--role", "cell", db="typo.db")
+    assert made.returncode == 0 and len(made.stdout.strip()) > 20
+    assert "there was no database at" in made.stderr
+    again = token("create", "--role", "cell", db="typo.db")
+    assert again.returncode == 0 and "no database" not in again.stderr
