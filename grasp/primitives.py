@@ -334,14 +334,32 @@ def check_object(
     its plane is that pose's table (`grasp.plane.planes_close`). `PrimitivesError` names the
     rows (`line_numbers[i]` when given, else 0-based row indices; `read_primitives(path,
     obj=...)` checks with the CSV's line numbers)."""
+    check_rows_against_object(
+        primitives.stable_poses, primitives.planes, obj, primitives.source, line_numbers
+    )
+
+
+def check_rows_against_object(
+    stable_poses: ArrayLike,
+    planes: ArrayLike,
+    obj: ObjectModel,
+    source: str,
+    line_numbers: Sequence[int] | None = None,
+    *,
+    unrecorded_pose: int | None = None,
+) -> None:
+    """`check_object` for any rows of stable poses and table planes (trial files too); rows
+    whose pose is `unrecorded_pose` (a trial on a free plane) are not checked."""
+    poses = np.asarray(stable_poses).reshape(-1).tolist()
+    plane_rows = np.asarray(planes, dtype=np.float64).reshape(-1, 4)
     where = "line" if line_numbers is not None else "row"
-    label = list(line_numbers) if line_numbers is not None else list(range(len(primitives)))
+    label = list(line_numbers) if line_numbers is not None else list(range(len(poses)))
     known = {p.index: p.plane_array() for p in obj.stable_poses}
     names = ", ".join(str(k) for k in sorted(known))
     problems: list[tuple[int, str]] = []
-    for i, (pose, plane) in enumerate(
-        zip(primitives.stable_poses.tolist(), primitives.planes, strict=True)
-    ):
+    for i, (pose, plane) in enumerate(zip(poses, plane_rows, strict=True)):
+        if unrecorded_pose is not None and pose == unrecorded_pose:
+            continue
         if pose not in known:
             problems.append(
                 (label[i], f"stable_pose {pose}: {obj.name} has stable poses {names}")
@@ -352,7 +370,7 @@ def check_object(
                 (label[i], f"plane is not stable pose {pose}'s table [{expected}]")
             )
     if problems:
-        raise _describe(problems, where, primitives.source)
+        raise _describe(problems, where, source)
 
 
 def write_primitives(path: str | Path, primitives: PrimitiveSet) -> None:

@@ -4,7 +4,8 @@ primitives-report --object NAME [--csv CSV] [--out PNG] [--rerun | --sample K]`.
 - A table per stable pose and grasp type: the rows, the spreads they use (in degrees) and,
   when the trials are re-run (all rows with `--rerun`, or `--sample K` rows spread over the
   groups), the share that succeeds and the failure reasons.
-- A PNG contact sheet (default `assets/images/primitives_<name>.png`): one row per grasp type,
+- A PNG contact sheet (default `assets/images/primitives_<name>.png`, or with `--csv` the
+  CSV's name with `.png`, beside it): one row per grasp type,
   labelled with its name and row count, a few of its variants side by side (spread over its
   stable poses and over the variants by farthest-point sampling), each rendered at the end of
   closing with its pose, spread and trial outcome.
@@ -282,7 +283,8 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--out", type=Path, metavar="PNG",
-        help="contact sheet (default assets/images/primitives_NAME.png)",
+        help="contact sheet (default assets/images/primitives_NAME.png, the committed one; "
+        "with --csv, CSV's name with .png beside it)",
     )
     runs = parser.add_mutually_exclusive_group()
     runs.add_argument("--rerun", action="store_true", help="re-run every row's trial")
@@ -345,7 +347,9 @@ def run_report_command(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     obj = load_object(args.object)
-    out = _png_out(args.out or IMAGES_DIR / f"primitives_{obj.name}.png")
+    # Another file's sheet beside that file: it used to replace the committed image.
+    committed = IMAGES_DIR / f"primitives_{obj.name}.png"
+    out = _png_out(args.out or (args.csv.with_suffix(".png") if args.csv else committed))
     primitives = report_primitives(obj, args.csv)
     indices: list[int] = []
     if args.rerun:

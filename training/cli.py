@@ -152,12 +152,50 @@ def _read_training_data(url: str, object_id: str) -> Any:
             raise CommandError(f"HGG_DATABASE_URL: {exc}") from None
 
 
+def output_file(path: Path, suffix: str, flag: str = "--out") -> Path:
+    """A file the user named for a command to write, checked before any work: its suffix,
+    not a directory, and a directory that takes a new file, made if it is missing (a
+    training of minutes lost at its end to an unwritable path is what this is for)."""
+    if path.is_dir():
+        raise CommandError(f"{flag} {path} is a directory; give the file's name")
+    if path.suffix.lower() != suffix:
+        raise CommandError(f"{flag} {path}: the file must end in {suffix}")
+    parent = path.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise CommandError(f"{flag} {path}: cannot write in {parent} ({exc.strerror})") from None
+    return path
+
+
+def input_file(path: Path, what: str) -> Path:
+    """A file the user named for a command to read: there, and not a directory."""
+    if path.is_dir():
+        raise CommandError(f"{what} {path} is a directory, not a file")
+    if not path.is_file():
+        raise CommandError(f"{what} {path} does not exist")
+    return path
+
+
+def object_or_none(object_id: str) -> ObjectModel | None:
+    """The object `--object` names (bundled, or in HGG_DATABASE_URL), or None when neither
+    holds it: training needs only primitives, and checks them against the object when it
+    can."""
+    from grasp.objects import UnknownObjectError
+
+    try:
+        return load_object(object_id)
+    except UnknownObjectError:
+        return None
+
+
 def primitives_path(args: argparse.Namespace) -> Path:
     """`--primitives`, else the committed `assets/primitives/NAME.csv`, else (with
     `HGG_DATABASE_URL`) the object's stored primitives, written to a temporary CSV."""
     if args.primitives is not None:
-        if not args.primitives.is_file():
-            raise CommandError(f"primitives file {args.primitives} does not exist")
+        input_file(args.primitives, "primitives file")
         return Path(args.primitives)
     default = PRIMITIVES_DIR / f"{args.object}.csv"
     if default.is_file():
@@ -330,15 +368,35 @@ def _configure_train(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _labelled_files(paths: Sequence[Path], object_id: str) -> LabelledSet:
-    """The labelled trials of `paths`, combined; `CommandError` names a bad file."""
+def _labelled_files(
+    paths: Sequence[Path], object_id: str, obj: ObjectModel | None, flag: str
+) -> LabelledSet:
+    """The labelled trials of `paths`, combined; `CommandError` names a bad file, or one
+    whose rows are another object's (a stable pose or a table plane `obj` has not)."""
     from training.outcomes import LabelledSetError, combine, load_labelled_csv
 
     try:
         parts = [load_labelled_csv(path) for path in paths]
     except LabelledSetError as exc:
         raise CommandError(str(exc)) from exc
+    if obj is not None:
+        for part in parts:
+            check_trials_object(part, obj, flag)
     return combine(parts, source=object_id) if len(parts) > 1 else parts[0]
+
+
+def check_trials_object(trials: LabelledSet, obj: ObjectModel, flag: str) -> None:
+    """`CommandError` when a trials file's rows are not `obj`'s (stable poses, planes)."""
+    from grasp.primitives import PrimitivesError, check_rows_against_object
+    from training.outcomes import UNKNOWN_STABLE_POSE
+
+    try:
+        check_rows_against_object(
+            trials.stable_poses, trials.planes, obj, trials.source,
+            unrecorded_pose=UNKNOWN_STABLE_POSE,
+        )
+    except PrimitivesError as exc:
+        raise CommandError(f"{flag}: {exc} (trials of another object?)") from None
 
 
 def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
@@ -353,7 +411,7 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
         raise CommandError(
             f"--critic-trials: refinement needs the geometry of {args.object!r} ({exc})"
         ) from None
-    trials = _labelled_files(args.critic_trials, args.object)
+    trials = _labelled_files(args.critic_trials, args.object, obj, "--critic-trials")
     try:
         check_trainable(trials, default_evaluator_config())
     except EvaluatorError as exc:
@@ -362,7 +420,7 @@ def _critic_trials(args: argparse.Namespace) -> tuple[ObjectModel, LabelledSet]:
 
 
 def _verified(
-    args: argparse.Namespace, primitives: PrimitiveSet, seed: int
+    args: argparse.Namespace, primitives: PrimitiveSet, seed: int, obj: ObjectModel | None
 ) -> VerifiedGrasps | None:
     """The verified grasps of `--verified-trials`, None without that option."""
     from training.verified import VerifiedConfig, verified_grasps
@@ -371,9 +429,11 @@ def _verified(
     if args.verified_trials is None:
         given = [name for name, value in options.items() if value is not None]
         if given:
-            raise CommandError(f"{', '.join(given)} need --verified-trials")
+            raise CommandError(
+                f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --verified-trials"
+            )
         return None
-    trials = _labelled_files(args.verified_trials, args.object)
+    trials = _labelled_files(args.verified_trials, args.object, obj, "--verified-trials")
     config = replace(
         VerifiedConfig(seed=seed),
         **{
@@ -465,10 +525,17 @@ def _run_train(args: argparse.Namespace) -> int:
     from training.train import TrainingError, default_train_config, save_checkpoint, train
 
     source = primitives_path(args)
-    out = args.out if args.out is not None else MODELS_DIR / f"{args.object}.onnx"
-    if out.suffix != ".onnx":
-        raise CommandError(f"--out {out}: the decoder file must end in .onnx")
-    primitives = load_primitives(source)
+    if args.out is not None:
+        out = output_file(args.out, ".onnx")
+    else:
+        out = MODELS_DIR / f"{args.object}.onnx"
+        if out.is_file():  # said in the README; a line here says it where it happens
+            logging.getLogger(__name__).warning(
+                "no --out: replacing %s (`git checkout models_onnx/` brings back the "
+                "committed one; --out FILE.onnx writes elsewhere)", out,
+            )
+    obj = object_or_none(args.object)
+    primitives = load_primitives(source, obj)
     overrides = {
         "latent_size": args.latent,
         "beta": args.beta,
@@ -494,14 +561,18 @@ def _run_train(args: argparse.Namespace) -> int:
     }
     given = [name for name, value in refine_options.items() if value is not None]
     if args.critic_trials is None and given:
-        raise CommandError(f"{', '.join(given)} need --critic-trials")
+        raise CommandError(
+            f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --critic-trials"
+        )
     if args.critic_rounds is None and (
         args.round_samples is not None or args.save_mined is not None
     ):
         raise CommandError("--round-samples and --save-mined need --critic-rounds")
+    if args.save_mined is not None:
+        output_file(args.save_mined, ".csv", "--save-mined")
     progress = not args.quiet and sys.stderr.isatty()
     critic_trials = _critic_trials(args) if args.critic_trials else None
-    verified = _verified(args, primitives, config.seed)
+    verified = _verified(args, primitives, config.seed, obj)
     try:
         result = train(
             primitives,
@@ -572,10 +643,10 @@ def _run_kpca(args: argparse.Namespace) -> int:
         raise CommandError(f"--variance must be in (0, 1], got {args.variance}")
     if args.gamma is not None and args.gamma <= 0.0:
         raise CommandError("--gamma must be > 0")
-    if args.out is not None and args.out.is_dir():
-        raise CommandError(f"--out {args.out} is a directory; give the result file's name")
+    if args.out is not None:
+        output_file(args.out, ".json")
     source = primitives_path(args)
-    primitives = load_primitives(source)
+    primitives = load_primitives(source, object_or_none(args.object))
     result = primitives_dimension(primitives, args.variance, args.gamma)
     paper = PAPER_GRASP_SPACE_DIMENSION.get(args.object)
     out = args.out if args.out is not None else ANALYSES_DIR / f"{args.object}.json"
@@ -689,7 +760,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         if getattr(args, name, default) != default
     ]
     if given:
-        raise CommandError(f"{', '.join(given)} only apply with --served")
+        verb = "applies" if len(given) == 1 else "apply"
+        raise CommandError(f"{', '.join(given)} {verb} only with --served")
     from training.dataset import load_primitives
     from training.evaluate import (
         EvaluationError,
@@ -706,7 +778,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     if args.update_card and not card.is_file():
         raise CommandError(f"--update-card: no model card {card} beside the decoder")
     obj = load_object(args.object)
-    primitives = load_primitives(source)
+    primitives = load_primitives(source, obj)
     try:
         decoder = OnnxDecoder.load(onnx_path)
         trained_for = decoder.metadata.get("object_id")
@@ -831,6 +903,17 @@ def _configure_fit_evaluator(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+def _decoder_object(path: Path) -> str | None:
+    """The object a decoder file says it is for (None when it does not say); `CommandError`
+    for a file onnxruntime cannot read."""
+    from training.export import read_metadata
+
+    try:
+        return read_metadata(path).get("object_id")
+    except Exception as exc:  # onnxruntime raises its own types for a broken file
+        raise CommandError(f"decoder {path} is not a readable ONNX model ({exc})") from None
+
+
 def _run_fit_evaluator(args: argparse.Namespace) -> int:
     import time
 
@@ -850,9 +933,10 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
         write_labelled_csv,
     )
 
-    out = args.out if args.out is not None else MODELS_DIR / f"{args.object}.evaluator.onnx"
-    if out.suffix != ".onnx":
-        raise CommandError(f"--out {out}: the evaluator file must end in .onnx")
+    if args.out is not None:
+        out = output_file(args.out, ".onnx")
+    else:
+        out = MODELS_DIR / f"{args.object}.evaluator.onnx"
     if args.register and not args.database_url:
         raise CommandError("--register needs --database-url (or HGG_DATABASE_URL)")
     from_database = bool(args.database_url)
@@ -860,8 +944,8 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     if samples is None:
         samples = 0 if from_database else DEFAULT_EVALUATOR_TRIALS
     decoder: Path | None = args.model
-    if decoder is not None and not decoder.is_file():
-        raise CommandError(f"decoder file {decoder} does not exist")
+    if decoder is not None:
+        input_file(decoder, "decoder file")
     if decoder is None and samples > 0:
         default = MODELS_DIR / f"{args.object}.onnx"
         decoder = default if default.is_file() else None
@@ -874,6 +958,16 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     except LabelledSetError as exc:
         raise CommandError(str(exc)) from exc
 
+    if parts:  # before any trial runs: a file of another object is refused in seconds
+        named = load_object(args.object)
+        for part in parts:
+            check_trials_object(part, named, "--trials")
+    if args.save_trials is not None:
+        output_file(args.save_trials, ".csv", "--save-trials")
+    if decoder is not None:
+        trained_for = _decoder_object(decoder)
+        if trained_for not in (None, args.object):
+            raise CommandError(f"{decoder} is a decoder for {trained_for!r}, not {args.object!r}")
     outcome_total: int | None = None
     if from_database:
         obj, stored, outcome_total = _database_outcomes(args.database_url, args.object)
@@ -894,7 +988,7 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     if samples > 0:
         from training.dataset import load_primitives
 
-        primitives = load_primitives(primitives_path(args))
+        primitives = load_primitives(primitives_path(args), obj)
         if decoder is None:
             logging.getLogger(__name__).warning(
                 "no decoder for %s: labelling primitives and near-misses only", args.object
@@ -1066,9 +1160,11 @@ def _run_sweep(args: argparse.Namespace) -> int:
     from training.sweep import default_sweep_config, format_table, quick_sweep_config, run_sweep
 
     source = primitives_path(args)
-    out = args.out if args.out is not None else SWEEP_DIR / f"{args.object}.json"
+    out = output_file(args.out, ".json") if args.out is not None else (
+        SWEEP_DIR / f"{args.object}.json"
+    )
     obj = load_object(args.object)
-    primitives = load_primitives(source)
+    primitives = load_primitives(source, obj)
     base = quick_sweep_config() if args.quick else default_sweep_config()
     overrides = {
         "n_configs": args.configs,
@@ -1145,8 +1241,10 @@ def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
 
     log = logging.getLogger("training.latent_grid")
     candidate = args.model if args.model is not None else MODELS_DIR / f"{args.object}.onnx"
-    if args.model is not None and not args.model.is_file():
-        raise CommandError(f"decoder {args.model} does not exist")
+    if args.model is not None:
+        input_file(args.model, "decoder")
+    if args.save_model is not None:
+        output_file(args.save_model, ".onnx", "--save-model")
     if candidate.is_file():
         try:
             decoder = OnnxDecoder.load(candidate)
@@ -1156,12 +1254,21 @@ def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
         if trained_for and trained_for != args.object:
             raise CommandError(f"{candidate} is a decoder for {trained_for!r}, not {args.object!r}")
         if decoder.latent_size == 2:
+            unused = [flag for flag, value in (
+                ("--primitives", args.primitives), ("--epochs", args.epochs),
+                ("--save-model", args.save_model),
+            ) if value is not None]  # fmt: skip
+            if unused:
+                raise CommandError(
+                    f"{', '.join(unused)}: only for a decoder trained now, and {candidate} "
+                    "has 2 latents already (it is drawn as it is)"
+                )
             return decoder
         if args.model is not None:  # asked for by name: drawing another would mislead
             raise CommandError(
                 f"--model {args.model} has {decoder.latent_size} latents; the latent grid is "
-                "of a 2-latent decoder (train one with `train --latent 2`, or leave out --model "
-                "to have one trained now)"
+                "of a 2-latent decoder (train one with `train --latent 2 --out FILE.onnx` and "
+                "give it as --model)"
             )
         log.info("%s has %d latents: training a 2-latent decoder", candidate, decoder.latent_size)
     else:
@@ -1171,15 +1278,13 @@ def _two_latent_decoder(args: argparse.Namespace) -> OnnxDecoder:
     from training.export import decoder_metadata, decoder_onnx_bytes, export_decoder
     from training.train import default_train_config, train
 
-    primitives = load_primitives(primitives_path(args))
+    primitives = load_primitives(primitives_path(args), object_or_none(args.object))
     config = replace(default_train_config(), latent_size=2)
     if args.epochs is not None:
         config = replace(config, max_epochs=args.epochs)
     progress = not args.quiet and sys.stderr.isatty()
     result = train(primitives, config, progress=progress)
-    if args.save_model is not None:
-        if args.save_model.suffix != ".onnx":
-            raise CommandError(f"--save-model {args.save_model}: must end in .onnx")
+    if args.save_model is not None:  # checked by output_file before the training
         exported = export_decoder(result, args.save_model, args.object)
         return OnnxDecoder.load(exported.path)
     from datetime import UTC, datetime
@@ -1196,10 +1301,7 @@ def _run_latent_grid(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is first imported
     from grasp.objects import UnknownStablePoseError
 
-    if args.out.suffix.lower() != ".png":
-        raise CommandError(f"--out {args.out}: the image must end in .png")
-    if not args.out.parent.is_dir():
-        raise CommandError(f"--out {args.out}: directory {args.out.parent} does not exist")
+    output_file(args.out, ".png")
     obj = load_object(args.object)
     try:
         obj.stable_pose(args.stable_pose)

@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from grasp import primitives as _primitives
 from grasp import quaternion as quat
 from grasp.gripper import SPREAD_RANGE_RAD
+from grasp.objects import ObjectModel
 from grasp.primitives import (
     MAX_LISTED_PROBLEMS,
     PRIMITIVE_COLUMNS,
@@ -70,10 +71,11 @@ Objects have 2-3 stable poses, so a component can be constant over the data set;
 keeps a new, slightly different table plane from being blown up at inference."""
 
 
-def load_primitives(path: str | Path) -> PrimitiveSet:
-    """Read and validate a primitives CSV with at least `MIN_PRIMITIVES` rows; `DatasetError`
-    names the bad lines."""
-    return _primitives.read_primitives(path, min_rows=MIN_PRIMITIVES)
+def load_primitives(path: str | Path, obj: ObjectModel | None = None) -> PrimitiveSet:
+    """Read and validate a primitives CSV with at least `MIN_PRIMITIVES` rows; with `obj`,
+    every row's stable pose and table plane must be one of `obj`'s (another object's file
+    is refused). `DatasetError` names the bad lines."""
+    return _primitives.read_primitives(path, min_rows=MIN_PRIMITIVES, obj=obj)
 
 
 def primitives_from_arrays(

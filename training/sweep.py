@@ -28,7 +28,6 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from multiprocessing import get_context
 from typing import TYPE_CHECKING, Any
@@ -213,10 +212,22 @@ def run_point(
     }
 
 
+def _worker_start() -> None:
+    """A sweep worker's tqdm takes a thread lock, not its default multiprocessing one: a
+    worker ended by the pool's `terminate` (Ctrl-C) never released that semaphore, and
+    the resource tracker warned of it below the command's last line."""
+    import threading
+
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
+
+
 def _run_point_task(
-    args: tuple[SweepPoint, ObjectModel, PrimitiveSet, SweepConfig],
-) -> dict[str, Any]:
-    return run_point(*args)
+    task: tuple[int, tuple[SweepPoint, ObjectModel, PrimitiveSet, SweepConfig]],
+) -> tuple[int, dict[str, Any]]:
+    index, args = task
+    return index, run_point(*args)
 
 
 def spearman_table(
@@ -299,15 +310,17 @@ def run_sweep(
             for i, point in enumerate(points):
                 done(i, run_point(point, obj, primitives, config))
         else:
-            with ProcessPoolExecutor(
-                max_workers=config.workers, mp_context=get_context("spawn")
-            ) as pool:
-                futures = {
-                    pool.submit(_run_point_task, (point, obj, primitives, config)): i
-                    for i, point in enumerate(points)
-                }
-                for future in as_completed(futures):
-                    done(futures[future], future.result())
+            # A `multiprocessing` pool, not a `ProcessPoolExecutor`: leaving its block on
+            # Ctrl-C or a failed configuration terminates the workers at once, where the
+            # executor waited for every configuration queued (minutes, after a Ctrl-C).
+            tasks = [(i, (point, obj, primitives, config)) for i, point in enumerate(points)]
+            pool = get_context("spawn").Pool(config.workers, initializer=_worker_start)
+            try:
+                for i, row in pool.imap_unordered(_run_point_task, tasks):
+                    done(i, row)
+            finally:
+                pool.terminate()  # every configuration is done, or none is wanted any more
+                pool.join()  # its queues' semaphores released (else a warning at exit)
     finally:
         bar.close()
     table = spearman_table(rows)

@@ -41,10 +41,12 @@ def test_report_prints_the_table_and_writes_the_contact_sheet(tmp_path: Path) ->
     require_asset("pulley")
     csv = PRIMITIVES_DIR / "pulley.csv"
     prims = read_primitives(csv, obj=load_asset("pulley"))
-    out = tmp_path / "sheet.png"
+    mine = tmp_path / "mine.csv"
+    mine.write_bytes(csv.read_bytes())
+    out = tmp_path / "mine.png"  # beside the CSV: it replaced the committed sheet
     done = cli(
-        "primitives-report", "--object", "pulley", "--sample", "4", "--columns", "1",
-        "--out", str(out),
+        "primitives-report", "--object", "pulley", "--csv", str(mine), "--sample", "4",
+        "--columns", "1",
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()

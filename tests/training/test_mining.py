@@ -117,7 +117,7 @@ def test_round_options_need_rounds_and_trials(
     out = str(tmp_path / "x.onnx")
     base = ["train", "--object", "pulley", "--primitives", csv, "--out", out]
     assert main([*base, "--critic-rounds", "2"]) == 2
-    assert "--critic-rounds need --critic-trials" in capsys.readouterr().err
+    assert "--critic-rounds needs --critic-trials" in capsys.readouterr().err
     trials = str(pulley_trials_csv(tmp_path / "trials.csv"))
     assert main([*base, "--critic-trials", trials, "--round-samples", "10"]) == 2
     assert "need --critic-rounds" in capsys.readouterr().err

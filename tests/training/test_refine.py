@@ -223,12 +223,12 @@ def test_refinement_options_without_trials_or_geometry_are_refused(
     code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
                  "--critic-weight", "0.01"])  # fmt: skip
     assert code == 2
-    assert "need --critic-trials" in capsys.readouterr().err
+    assert "--critic-weight needs --critic-trials" in capsys.readouterr().err
     for option, value in (("--critic-ensemble", "mean"), ("--coverage-weight", "0.001")):
         code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
                      option, value])  # fmt: skip
         assert code == 2
-        assert f"{option} need --critic-trials" in capsys.readouterr().err
+        assert f"{option} needs --critic-trials" in capsys.readouterr().err
     trials = str(pulley_trials_csv(tmp_path / "trials.csv"))
     code = main(["train", "--object", "widget", "--primitives", csv, "--out", out,
                  "--critic-trials", trials])  # fmt: skip

@@ -78,3 +78,38 @@ def test_latin_hypercube_covers_each_latent_size_stratum() -> None:
     points = sweep_points(SweepConfig(n_configs=10, seed=3))
     assert sorted(p.latent_size for p in points) == [2, 2, 3, 3, 4, 4, 5, 5, 6, 6]
     assert len({p.beta for p in points}) == 10 and len({p.target_params for p in points}) == 10
+
+
+def test_ctrl_c_ends_a_sweep_on_two_workers_at_once(tmp_path: Path) -> None:
+    """With the default 2 workers a Ctrl-C waited for every queued configuration to train
+    and measure (203 s in an audit) and then threw their work away."""
+    import os
+    import signal
+    import time
+
+    csv = pulley_primitives_csv(tmp_path / "pulley.csv")
+    log = tmp_path / "sweep.log"
+    with log.open("w") as err:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "training", "sweep", "--object", "pulley", "--primitives",
+             str(csv), "--quick", "--configs", "24", "--workers", "2", "--out",
+             str(tmp_path / "s.json")],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err, start_new_session=True,
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 60
+        while "config 0:" not in log.read_text() and "config 1:" not in log.read_text():
+            assert time.monotonic() < deadline and process.poll() is None, log.read_text()
+            time.sleep(0.1)  # until one configuration is done: the workers are in their tasks
+        os.killpg(process.pid, signal.SIGINT)  # what a terminal does on Ctrl-C
+        started = time.monotonic()
+        code = process.wait(timeout=60)
+        stopped_s = time.monotonic() - started
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait(10)
+    assert code == 130 and stopped_s < 3.0, (code, stopped_s, log.read_text()[-2000:])
+    assert log.read_text().strip().splitlines()[-1] == "python -m training sweep: interrupted"
+    assert not (tmp_path / "s.json").exists()

@@ -97,10 +97,27 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
          "make 8; an evaluator needs at least 60"),
         (["kpca", "--object", "pulley", "--out", "/tmp"], "is a directory"),
         (["evaluate", "--object", "pulley", "--samples", "8", "--min-score", "2"],
-         "--min-score only apply with --served"),
+         "--min-score applies only with --served"),
         (["latent-grid", "--object", "pulley", "--out", "/tmp/grid.png",
           "--model", str(ROOT / "models_onnx" / "bent_pipe.onnx")],
          "is a decoder for 'bent_pipe', not 'pulley'"),
+        # Another object's data, before any training (it trained into the pulley's decoder):
+        (["train", "--object", "pulley", "--out", "/tmp/x.onnx",
+          "--primitives", str(ROOT / "assets" / "primitives" / "cinder_block.csv")],
+         "cinder_block.csv: 135 bad rows: line 2: plane is not stable pose 0"),
+        (["train", "--object", "pulley", "--out", "/tmp/x.onnx",
+          "--verified-trials", str(ROOT / "assets" / "trials" / "cinder_block.csv")],
+         "--verified-trials: cinder_block.csv: "),
+        (["fit-evaluator", "--object", "pulley", "--out", "/tmp/x.onnx",
+          "--model", str(ROOT / "models_onnx" / "cinder_block.onnx")],
+         "is a decoder for 'cinder_block', not 'pulley'"),
+        # Outputs that cannot be written, before the work (it trained, then failed):
+        (["train", "--object", "pulley", "--out", "/proc/x.onnx"], "cannot write in /proc"),
+        (["train", "--object", "pulley", "--out", "/proc/nowhere/x.onnx"],
+         "cannot write in /proc/nowhere"),
+        (["train", "--object", "pulley", "--primitives", "/tmp"], "is a directory, not a file"),
+        (["latent-grid", "--object", "pulley", "--out", "/tmp/grid.png", "--epochs", "5"],
+         "--epochs: only for a decoder trained now"),
     ],
 )
 def test_usage_errors_exit_2_with_one_line(
@@ -121,11 +138,12 @@ def test_help_for_every_command(capsys: pytest.CaptureFixture[str]) -> None:
         assert "usage:" in capsys.readouterr().out
 
 
-def test_kpca_prints_and_writes_json(
-    tmp_path: Path, primitives_csv: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def test_kpca_prints_and_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from tests.training.factories import pulley_primitives_csv
+
     out = tmp_path / "k.json"
-    argv = ["kpca", "--object", "pulley", "--primitives", str(primitives_csv), "--out", str(out)]
+    csv = pulley_primitives_csv(tmp_path / "p.csv")  # the pulley's own: others are refused
+    argv = ["kpca", "--object", "pulley", "--primitives", str(csv), "--out", str(out)]
     assert main([*argv, "--json"]) == 0
     line = json.loads(capsys.readouterr().out)
     assert line["paper_dimension"] == 3 and 1 <= line["dimension"] <= 8

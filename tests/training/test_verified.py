@@ -147,7 +147,7 @@ def test_verified_options_without_usable_trials_are_refused(
     code = main(["train", "--object", "pulley", "--primitives", csv, "--out", out,
                  "--primitive-repeat", "3"])  # fmt: skip
     assert code == 2
-    assert "--primitive-repeat need --verified-trials" in capsys.readouterr().err
+    assert "--primitive-repeat needs --verified-trials" in capsys.readouterr().err
     prims = pulley_primitives()  # trials that only repeat the primitives: nothing new
     copies = tmp_path / "copies.csv"
     write_labelled_csv(
