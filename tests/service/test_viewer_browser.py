@@ -22,11 +22,14 @@ from typing import Any
 
 import httpx
 import pytest
+from selenium.webdriver.common.action_chains import ActionChains
 from selenium.webdriver.common.by import By
 from selenium.webdriver.common.keys import Keys
 from selenium.webdriver.support.ui import Select
 
 from db.engine import make_engine, session_factory
+from db.model_versions import add_model_version
+from db.models import ModelKind
 from db.tokens import create_token
 from grasp import gripper
 from service.routes.viewer import WEB_DIST
@@ -56,6 +59,7 @@ SIM_TIMEOUT_S = 120.0
 SERVICE_ENV = {"HGG_BOOTSTRAP_DEMO": "false", "HGG_LOG_LEVEL": "warning"}
 PULLEY_THICKNESS_M = 0.03
 """The pulley asset's extent along its axis (assets/build.py)."""
+EVALUATOR_ONNX = REPO_ROOT / "models_onnx" / "pulley.evaluator.onnx"
 
 
 @dataclass(frozen=True)
@@ -137,6 +141,14 @@ def _job_status(driver: Any) -> str | None:
         "return document.querySelector('#job-status dl')?.dataset.status ?? null"
     )
     return None if value is None else str(value)
+
+
+def _job_note(driver: Any) -> str:
+    """The line above the shown job (read in one script, as `_job_status`)."""
+    note = driver.execute_script(
+        "return document.querySelector('#job-status p')?.textContent ?? ''"
+    )
+    return str(note)
 
 
 def _wait_for_frame_after(driver: Any, before: int) -> None:
@@ -324,6 +336,29 @@ def test_grasps_of_a_request_overtaken_by_a_pose_change_are_not_drawn(
     assert page_errors(page) == []
 
 
+def test_a_successful_action_clears_the_errors_shown_before_it(
+    page: Any, service: LiveService
+) -> None:
+    """A bad seed's error stayed on through a good sample and a change of object."""
+    open_viewer(page, service.base_url, "pulley", 0, PAGE_TIMEOUT_S)
+    seed = page.find_element(By.ID, "sample-seed")
+    button = page.find_element(By.ID, "sample-button")
+    for action in ("sample", "object"):
+        seed.send_keys("99999999999999999999")
+        button.click()
+        wait_until(page, lambda d: page_errors(d), PAGE_TIMEOUT_S, "the seed's error")
+        assert "seed must be a whole number" in page_errors(page)[0]
+        seed.clear()
+        if action == "sample":
+            assert sample_grasps(page, 4, PAGE_TIMEOUT_S) == 4
+        else:
+            page.execute_script(
+                "document.getElementById('object-select').dispatchEvent(new Event('change'))"
+            )
+            wait_until(page, lambda d: body_data(d, "mesh") == "ready", PAGE_TIMEOUT_S, "pulley")
+        assert page_errors(page) == [], action
+
+
 def test_an_unknown_object_in_the_address_is_said_not_silently_replaced(
     page: Any, service: LiveService
 ) -> None:
@@ -331,6 +366,13 @@ def test_an_unknown_object_in_the_address_is_said_not_silently_replaced(
     wait_until(page, lambda d: body_data(d, "mesh") == "ready", PAGE_TIMEOUT_S, "an object")
     shown = page_errors(page)
     assert len(shown) == 1 and 'no object "nope"' in shown[0], shown
+    # ... nor a stable pose the object lacks (it was pose 0 without a word).
+    page.get(f"{service.base_url}/viewer/gripper.json")  # a new page, not a hash change
+    page.get(f"{service.base_url}/#object=pulley&pose=-1")
+    wait_until(page, lambda d: body_data(d, "mesh") == "ready", PAGE_TIMEOUT_S, "the pulley")
+    shown = page_errors(page)
+    assert shown == ['Error no stable pose "-1" (from the address) for pulley; showing pose 0']
+    assert page.execute_script("return location.hash").endswith("pose=0")
 
 
 def test_an_address_changed_on_a_loaded_page_changes_the_view(
@@ -346,16 +388,14 @@ def test_an_address_changed_on_a_loaded_page_changes_the_view(
     page.execute_script("location.hash = '#object=pulley&pose=1'")
     wait_until(page, lambda d: pose_shown(d) == "1", PAGE_TIMEOUT_S, "pose 1 from the address")
     assert body_data(page, "grasps") == "0"  # pose 0's grasps are gone with it
-    # A pose or an object the address cannot have: said or undone, the view unchanged.
+    # A pose or an object the address cannot have: said and undone, the view unchanged.
     page.execute_script("location.hash = '#object=pulley&pose=9'")
-    wait_until(
-        page,
-        lambda d: d.execute_script("return location.hash").endswith("pose=1"),
-        PAGE_TIMEOUT_S,
-        "the address to name the shown pose again",
-    )
+    wait_until(page, lambda d: len(page_errors(d)) == 1, PAGE_TIMEOUT_S, "the pose's error")
+    shown = page_errors(page)[0]
+    assert 'no stable pose "9" (from the address) for pulley; showing pose 1' in shown
+    assert page.execute_script("return location.hash").endswith("pose=1")
     page.execute_script("location.hash = '#object=nope&pose=0'")
-    wait_until(page, lambda d: len(page_errors(d)) == 1, PAGE_TIMEOUT_S, "the error")
+    wait_until(page, lambda d: len(page_errors(d)) == 2, PAGE_TIMEOUT_S, "the object's error")
     assert 'no object "nope"' in page_errors(page)[0]
     assert pose_shown(page) == "1"
     assert "object=pulley" in page.execute_script("return location.hash")
@@ -503,10 +543,15 @@ def test_a_token_typed_into_the_page_is_sent_as_bearer(
     decoders: tuple[bytes, bytes],
     tmp_path: Path,
 ) -> None:
+    """Also: the shipped pulley evaluator is active here, so the grasps come ranked."""
     url = _pulley_database(migrated_templates.sqlite_template(), tmp_path / "hgg.db", decoders[0])
     engine = make_engine(url)
     with session_factory(engine).begin() as session:
         token = create_token(session, "cell", "viewer-test")
+        add_model_version(
+            session, "pulley", EVALUATOR_ONNX.read_bytes(), kind=ModelKind.EVALUATOR,
+            metrics={"auc": 0.9}, activate_it=True,
+        )
     engine.dispose()
     with service_process(url, env=SERVICE_ENV, log_path=tmp_path / "service.log") as base_url:
         browser.get(f"{base_url}/viewer/gripper.json")
@@ -518,7 +563,37 @@ def test_a_token_typed_into_the_page_is_sent_as_bearer(
         assert any("401" in e and "bearer token" in e for e in shown), shown
         assert "tokens required" in browser.find_element(By.ID, "service-status").text
 
+        # A token pasted, then Sample clicked at once, held as a person does: the press blurs
+        # the field, whose `change` applied the token, which moved the panel (the 401 went,
+        # the facts came) under the pressed button, and the click was lost.
+        browser.execute_script("document.getElementById('sample-n').value = '3'")
         field = browser.find_element(By.ID, "token")
+        field.send_keys(token)
+        button = browser.find_element(By.ID, "sample-button")
+        ActionChains(browser).click_and_hold(button).pause(0.5).release().perform()
+        wait_until(
+            browser,
+            lambda d: body_data(d, "sampling") is None and body_data(d, "grasps") == "3",
+            PAGE_TIMEOUT_S,
+            "3 grasps on the first click",
+        )
+        assert page_errors(browser) == []
+        # Ranked but not validated: the outcome column says so (it repeated the score).
+        assert "ranked" in browser.find_element(By.ID, "sample-summary").text
+        assert _row_labels(browser) == ["not validated"] * 3
+
+        # A wrong token: its 401, and nothing the right one fetched is left on screen.
+        field.send_keys(Keys.CONTROL, "a")
+        field.send_keys("not-a-token", Keys.ENTER)
+        wait_until(browser, lambda d: page_errors(d), PAGE_TIMEOUT_S, "the wrong token's 401")
+        assert "401" in page_errors(browser)[0], page_errors(browser)
+        assert body_data(browser, "grasps") == "0" and body_data(browser, "object") is None
+        assert browser.find_elements(By.CSS_SELECTOR, "#grasp-list tr") == []
+        assert browser.find_element(By.ID, "object-facts").text == ""
+        options = Select(browser.find_element(By.ID, "object-select")).options
+        assert [o.get_attribute("value") for o in options] == [""]
+
+        field.send_keys(Keys.CONTROL, "a")
         field.send_keys(token, Keys.TAB)
         wait_until(
             browser,
@@ -614,3 +689,11 @@ def test_primitives_from_a_csv_queue_training_and_the_job_is_followed(
         "the page to see the job done",
     )
     assert "100 %" in page.find_element(By.ID, "job-status").text
+    # The same file once more: nothing new, and nothing queued (the done job covers them).
+    page.execute_script("document.getElementById('job-status').replaceChildren()")
+    upload.send_keys(str(good))
+    button.click()
+    wait_until(page, lambda d: _job_note(d), PAGE_TIMEOUT_S, "the upload's note")
+    note = _job_note(page)
+    assert f"({len(rows)} it had already, left out); nothing queued" in note, note
+    assert _job_status(page) == "done"

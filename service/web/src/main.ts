@@ -159,8 +159,20 @@ function showError(err: unknown): void {
   while (ui.errors.children.length > MAX_ERRORS_SHOWN) ui.errors.lastElementChild?.remove();
 }
 
-function clearErrors(): void {
-  ui.errors.replaceChildren();
+/** Work waiting while a pointer button is held (`afterPointer`); null when none is. */
+let held: (() => void)[] | null = null;
+
+/** Run `work` now, or after the held button's release and the click it makes: work that
+ *  moves the panel (a banner removed, the object's facts shown) under a pressed button lost
+ *  that click (Sample pressed right after a token was pasted: the field's blur applied it). */
+function afterPointer(work: () => void): void {
+  if (held === null) work();
+  else held.push(work);
+}
+
+/** Remove these banners (once no button is held). */
+function dropErrors(boxes: Element[]): void {
+  afterPointer(() => boxes.forEach((box) => box.remove()));
 }
 
 // ----------------------------------------------------------------------------- formats
@@ -191,7 +203,8 @@ function hexRgb(hex: string): number[] {
   return [1, 3, 5].map((i) => parseInt(hex.slice(i, i + 2), 16));
 }
 
-/** The grasp's colour and a short label: validation outcome when asked for, else score. */
+/** The grasp's colour and a short label: validation outcome when asked for (the score is in
+ *  its own column: a grasp not validated has no outcome), else whether it is scored. */
 function look(view: GraspView): { color: string; label: string } {
   const record = view.record;
   if (view.grasp.id) {
@@ -206,7 +219,7 @@ function look(view: GraspView): { color: string; label: string } {
   if (view.grasp.score === null) {
     return { color: UNSCORED_PALETTE[view.index % UNSCORED_PALETTE.length], label: "unscored" };
   }
-  return { color: scoreColor(view.grasp.score), label: view.grasp.score.toFixed(3) };
+  return { color: scoreColor(view.grasp.score), label: "not validated" };
 }
 
 // ------------------------------------------------------------------------------ status
@@ -228,10 +241,14 @@ async function refreshStatus(): Promise<void> {
 
 // ----------------------------------------------------------------------------- objects
 
-function readHash(): { object: string | null; pose: number | null } {
+/** What the address names; the pose as written (`pose=abc` is not pose 0). */
+function readHash(): { object: string | null; pose: string | null } {
   const params = new URLSearchParams(location.hash.slice(1));
-  const pose = params.get("pose");
-  return { object: params.get("object"), pose: pose === null ? null : Number(pose) };
+  return { object: params.get("object"), pose: params.get("pose") };
+}
+
+function unknownPose(object: ObjectInfo, pose: string): Error {
+  return new Error(`no stable pose "${pose}" (from the address) for ${object.id}; showing pose ${state.pose}`);
 }
 
 function writeHash(): void {
@@ -274,13 +291,29 @@ async function followHash(): Promise<void> {
     await selectObject(wanted.object, wanted.pose);
     return;
   }
-  const known = state.object.stable_poses.some((p) => p.index === wanted.pose);
-  if (known && wanted.pose !== state.pose && wanted.pose !== null) {
-    state.pose = wanted.pose;
+  const known = state.object.stable_poses.find((p) => String(p.index) === wanted.pose);
+  if (known !== undefined && known.index !== state.pose) {
+    state.pose = known.index;
     ui.poseSelect.value = String(state.pose);
     clearGrasps();
   }
   applyPose(); // an unknown pose: the address goes back to the shown one
+  if (known === undefined && wanted.pose !== null) throw unknownPose(state.object, wanted.pose);
+}
+
+/** Show no object: what is on screen was fetched with another token. */
+function clearObjects(): void {
+  clearGrasps();
+  state.objects = [];
+  state.object = null;
+  state.jobWatch += 1;
+  ui.objectSelect.replaceChildren(el("option", { value: "" }, "none loaded"));
+  ui.poseSelect.replaceChildren();
+  ui.facts.replaceChildren();
+  ui.jobStatus.replaceChildren();
+  scene?.clearMesh();
+  delete document.body.dataset.object;
+  delete document.body.dataset.mesh;
 }
 
 function renderFacts(object: ObjectInfo): void {
@@ -293,7 +326,8 @@ function renderFacts(object: ObjectInfo): void {
   ui.facts.replaceChildren(...rows.flatMap(([k, v]) => [el("dt", {}, k), el("dd", {}, v)]));
 }
 
-async function selectObject(id: string, pose: number | null): Promise<void> {
+/** Show object `id` in stable pose `pose` (as the address writes it; null: its first one). */
+async function selectObject(id: string, pose: string | null): Promise<void> {
   document.body.dataset.mesh = "loading";
   clearGrasps();
   let object: ObjectInfo;
@@ -314,13 +348,14 @@ async function selectObject(id: string, pose: number | null): Promise<void> {
       el("option", { value: String(p.index) }, `${p.index}: p = ${p.probability.toFixed(2)}, plane ${vec(p.plane, 2)}`),
     ),
   );
-  const known = object.stable_poses.some((p) => p.index === pose);
-  state.pose = known && pose !== null ? pose : (object.stable_poses[0]?.index ?? 0);
+  const known = object.stable_poses.find((p) => String(p.index) === pose);
+  state.pose = known?.index ?? object.stable_poses[0]?.index ?? 0;
   ui.poseSelect.value = String(state.pose);
   const glb = await api.mesh(id);
   if (state.object?.id !== id || scene === null) return; // another object was picked meanwhile
   await scene.setMesh(glb);
   applyPose();
+  if (known === undefined && pose !== null) showError(unknownPose(object, pose));
   document.body.dataset.object = id;
   document.body.dataset.mesh = "ready";
 }
@@ -362,7 +397,7 @@ function sampleRequest(): SampleRequest {
 }
 
 async function sample(): Promise<void> {
-  if (state.object === null || scene === null) return;
+  if (state.object === null || scene === null) throw new Error("no object is shown to sample");
   const objectId = state.object.id;
   const body = sampleRequest();
   const asked = state.generation; // a pose or object picked meanwhile bumps it
@@ -541,7 +576,7 @@ async function pollGrasps(generation: number): Promise<void> {
 // -------------------------------------------------------------------------- primitives
 
 async function uploadPrimitives(): Promise<void> {
-  if (state.object === null) return;
+  if (state.object === null) throw new Error("no object is shown to add primitives to");
   const file = ui.primitivesFile.files?.[0];
   if (file === undefined) throw new CsvError("choose a CSV file first");
   const { primitives, lines } = parsePrimitivesCsv(await file.text());
@@ -560,7 +595,13 @@ async function uploadPrimitives(): Promise<void> {
     throw err;
   }
   const again = accepted.duplicates > 0 ? ` (${accepted.duplicates} it had already, left out)` : "";
-  const stored = `${accepted.stored} primitives stored for ${objectId}${again}; training queued`;
+  let queued = "training queued";
+  if (accepted.stored === 0) {
+    // Nothing new: the answer names the job that covers them, a new one only after a failed one.
+    const { status } = await api.job(accepted.training_job);
+    if (status !== "pending") queued = `nothing queued: the training job below (${status}) covers them`;
+  }
+  const stored = `${accepted.stored} primitives stored for ${objectId}${again}; ${queued}`;
   ui.jobStatus.replaceChildren(el("p", { class: "summary" }, stored));
   state.jobWatch += 1; // an earlier upload's watch stops (it is often the same job)
   await watchJob(accepted.training_job, objectId, stored, state.jobWatch);
@@ -608,9 +649,45 @@ async function watchJob(jobId: string, objectId: string, note: string, watch: nu
 
 // ------------------------------------------------------------------------------- wiring
 
+/** The token application under way (`applyToken`), its failure already shown; else null. */
+let tokenApplying: Promise<void> | null = null;
+
+/** Use the token in the field if it is not the one in use yet; what to wait for (null:
+ *  nothing). Its `change` comes on blur only: a click on Sample right after a paste came
+ *  first, or raced the objects' reload. */
+function applyToken(): Promise<void> | null {
+  if (ui.token.value.trim() === storedToken()) return tokenApplying;
+  storeToken(ui.token.value);
+  const earlier = [...ui.errors.children]; // the other token's
+  const work = (async () => {
+    await refreshStatus();
+    try {
+      await loadObjects();
+    } catch (err) {
+      clearObjects();
+      throw err;
+    } finally {
+      dropErrors(earlier);
+    }
+  })();
+  const applying: Promise<void> = work
+    .catch(() => undefined) // shown once, by the caller that started it
+    .then(() => {
+      if (tokenApplying === applying) tokenApplying = null;
+    });
+  tokenApplying = applying;
+  return work;
+}
+
+/** An action of the page: run with the token in the field; its failure shown, its success
+ *  clears the errors shown before it (not those it shows itself). */
 function guarded(work: () => Promise<void>): () => void {
   return () => {
-    work().catch(showError);
+    const earlier = [...ui.errors.children];
+    const applying = applyToken(); // else the action starts now, with the page as it is
+    (applying === null ? work() : applying.then(work))
+      .then(() => dropErrors(earlier))
+      .catch(showError);
   };
 }
 
@@ -618,15 +695,20 @@ async function boot(): Promise<void> {
   ui.token.value = storedToken();
   renderLegend();
   renderDetails();
-  ui.token.addEventListener(
-    "change",
-    guarded(async () => {
-      storeToken(ui.token.value);
-      clearErrors();
-      await refreshStatus();
-      await loadObjects();
-    }),
-  );
+  // On blur or Enter; a blur by a pressed button waits: an action applies the token first.
+  ui.token.addEventListener("change", () => afterPointer(() => void applyToken()?.catch(showError)));
+  window.addEventListener("pointerdown", () => (held ??= []), true);
+  for (const type of ["pointerup", "pointercancel"]) {
+    window.addEventListener(
+      type,
+      () => {
+        const waiting = held ?? [];
+        held = null;
+        setTimeout(() => waiting.forEach((work) => work())); // after this release's click
+      },
+      true,
+    );
+  }
   ui.objectSelect.addEventListener("change", guarded(() => selectObject(ui.objectSelect.value, null)));
   ui.detailsClose.addEventListener("click", () => select(null));
   window.addEventListener("hashchange", guarded(followHash));

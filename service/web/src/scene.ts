@@ -174,6 +174,16 @@ export class GraspScene {
     this.frame();
   }
 
+  /** Show no object (nor its grasps). */
+  clearMesh(): void {
+    this.clearGrasps();
+    if (this.mesh !== null) {
+      this.objectFrame.remove(this.mesh);
+      disposeTree(this.mesh);
+      this.mesh = null;
+    }
+  }
+
   /** Rest the object frame on its table `plane` ([a, b, c, d] in F_obj). */
   setPlane(plane: Vec4): void {
     const pose = poseFromPlane(plane);
