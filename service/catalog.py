@@ -422,14 +422,41 @@ def validate_primitives(
 class StoredPrimitives:
     stored: int
     duplicates: int
-    """Rows left out: the same grasp and stable pose as a stored one or an earlier row."""
+    """Rows left out: the same grasp (`SAME_PRIMITIVE_TOLERANCE`) and stable pose as a stored
+    one or an earlier row."""
     training_job: str | None
 
 
-def _grasp_key(values: Sequence[float], stable_pose: int | None) -> tuple[Any, ...]:
-    """Identity of a primitive: its grasp to 1e-9 (a float's round trip through JSON or a
-    database) and its stable pose (which fixes the plane)."""
-    return (*(round(float(v), 9) for v in values[:8]), stable_pose)
+SAME_PRIMITIVE_TOLERANCE = 1e-6
+"""Two grasps of one stable pose whose every value (m, quaternion component, rad) is within
+this of the other's are one primitive: a set printed with six decimals and sent again is
+nothing new (it was stored again and queued a retrain). A micrometre and a microradian are
+far below anything a hand or a trial tells apart."""
+
+
+class _KnownGrasps:
+    """The grasps an object has, by stable pose, for `SAME_PRIMITIVE_TOLERANCE` lookups."""
+
+    def __init__(self) -> None:
+        self._rows: dict[int | None, NDArray[np.float64]] = {}  # grown by doubling
+        self._count: dict[int | None, int] = {}
+
+    def add(self, grasp: Sequence[float], stable_pose: int | None) -> None:
+        rows = self._rows.get(stable_pose, np.empty((0, 8)))
+        count = self._count.get(stable_pose, 0)
+        if count == len(rows):
+            rows = np.concatenate([rows, np.empty((max(16, count), 8))])
+            self._rows[stable_pose] = rows
+        rows[count] = np.asarray(grasp[:8], dtype=np.float64)
+        self._count[stable_pose] = count + 1
+
+    def __contains__(self, item: tuple[Sequence[float], int | None]) -> bool:
+        grasp, stable_pose = item
+        count = self._count.get(stable_pose, 0)
+        if not count:
+            return False
+        near = np.abs(self._rows[stable_pose][:count] - np.asarray(grasp[:8], dtype=np.float64))
+        return bool((near <= SAME_PRIMITIVE_TOLERANCE).all(axis=1).any())
 
 
 def add_primitives(
@@ -450,21 +477,19 @@ def add_primitives(
     again is how training is asked for again."""
     lock_object(session, object_id)  # the stored set is read, then added to: one at a time
     columns = [getattr(Primitive, c) for c in GRASP_COLUMNS]
-    known = {
-        _grasp_key(row[:8], row[8])
-        for row in session.execute(
-            sa.select(*columns, Primitive.stable_pose).where(Primitive.object_id == object_id)
-        )
-    }
+    known = _KnownGrasps()
+    for stored in session.execute(
+        sa.select(*columns, Primitive.stable_pose).where(Primitive.object_id == object_id)
+    ):
+        known.add(stored[:8], stored[8])
     now = utcnow()
     values: list[dict[str, Any]] = []
     for row, pose, kind in zip(
         primitives.rows, primitives.stable_poses, primitives.grasp_types, strict=True
     ):
-        key = _grasp_key(row, pose)
-        if key in known:
+        if (row, pose) in known:
             continue
-        known.add(key)
+        known.add(row, pose)
         values.append(
             {
                 **dict(zip(GRASP_WITH_PLANE_COLUMNS, map(float, row), strict=True)),

@@ -88,6 +88,16 @@ def test_primitives_are_stored_with_one_pending_training_job(
     np.testing.assert_allclose(np.linalg.norm(by_plane["table_plane"][:3]), 1.0)
     assert by_plane["stable_pose"] is not None
     np.testing.assert_allclose(np.linalg.norm(first["quaternion"]), 1.0)
+    # The same set printed with six decimals is the same set (it was stored again, and
+    # queued a retrain); a grasp 0.1 mm away is another one.
+    rounded = [
+        {k: [round(v, 6) for v in val] if isinstance(val, list) else (
+            round(val, 6) if isinstance(val, float) else val) for k, val in item.items()}
+        for item in items[:3]
+    ]  # fmt: skip
+    moved = {**items[3], "position": [items[3]["position"][0] + 1e-4, *items[3]["position"][1:]]}
+    answer = api.post("/objects/pulley/primitives", json={"primitives": [*rounded, moved]}).json()
+    assert (answer["stored"], answer["duplicates"]) == (1, 3)
 
 
 def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
