@@ -62,6 +62,7 @@ from grasp.vector import (
     validate_grasp_array,
 )
 from service.errors import (
+    MAX_LISTED_ERRORS,
     BadGrasp,
     BadMesh,
     BadPlane,
@@ -335,6 +336,33 @@ def part_bounds(row: ObjectRecord) -> FloatArray:
     return np.stack([points.min(axis=0), points.max(axis=0)])
 
 
+def _bad_grasps(grasps: FloatArray) -> BadGrasp:
+    """Every bad grasp of `grasps` in one problem: the first in its `detail` and `field`,
+    up to `MAX_LISTED_ERRORS` in `errors` (only the first was named, so a set with three
+    bad rows took three uploads to mend)."""
+    listed: list[dict[str, str]] = []
+    first = ""
+    total = 0
+    for i, grasp in enumerate(grasps):
+        try:
+            validate_grasp_array(grasp[None, :])
+        except GraspError as exc:
+            total += 1
+            if len(listed) < MAX_LISTED_ERRORS:
+                match = _GRASP_ERROR_ROW.match(str(exc))
+                part = _GRASP_FIELDS.get(match.group(2), "position") if match else "position"
+                message = str(exc).removeprefix("row 0: ")
+                first = first or f"primitive {i}: {message}"
+                listed.append({"field": f"primitives[{i}].{part}", "in": "body",
+                               "message": message, "type": "bad-grasp"})  # fmt: skip
+    if not listed:  # the batch failed while each row alone passes: its shape
+        return BadGrasp("primitives: the grasps are malformed", field="primitives")
+    more = f" (and {total - 1} more)" if total > 1 else ""
+    return BadGrasp(
+        first + more, field=listed[0]["field"], errors=listed, errors_total=total
+    )
+
+
 def validate_primitives(
     object_id: str,
     planes: Mapping[int, FloatArray],
@@ -370,12 +398,8 @@ def validate_primitives(
     )
     try:
         canonical = validate_grasp_array(grasps)
-    except GraspError as exc:
-        match = _GRASP_ERROR_ROW.match(str(exc))
-        field = "primitives"
-        if match:
-            field = f"primitives[{match.group(1)}].{_GRASP_FIELDS.get(match.group(2), 'position')}"
-        raise BadGrasp(str(exc).replace("row ", "primitive ", 1), field=field) from None
+    except GraspError:
+        raise _bad_grasps(grasps) from None
     if bounds is not None:
         low, high = np.asarray(bounds)[0], np.asarray(bounds)[1]
         gap = np.linalg.norm(

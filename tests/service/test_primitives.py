@@ -414,3 +414,18 @@ def test_a_json_body_in_another_charset_is_a_415(api: TestClient, pulley_db: Eng
         sampled = api.post("/objects/pulley/grasps", content=b'{"stable_pose": 0, "n": 1}',
                            headers={"Content-Type": f"application/json; charset={charset}"})
         assert sampled.status_code == 200, sampled.text
+
+
+def test_every_bad_grasp_of_an_upload_is_named(api: TestClient) -> None:
+    """Only the first bad grasp was named: a set with three took three uploads to mend."""
+    items = [dict(p) for p in primitive_items(4)]
+    items[0]["quaternion"] = [0.0, 0.0, 0.0, 2.0]
+    items[2]["spread"] = 5.0
+    items[3]["position"] = [0.0, 1e9, 0.0]
+    response = api.post("/objects/pulley/primitives", json={"primitives": items})
+    body = assert_problem(response, 422, "primitives[0].quaternion")
+    assert body["detail"].startswith("primitive 0: quaternion is not unit (norm 2.000000")
+    assert body["detail"].endswith("(and 2 more)") and body["errors_total"] == 3
+    assert [e["field"] for e in body["errors"]] == [
+        "primitives[0].quaternion", "primitives[2].spread", "primitives[3].position"
+    ]
