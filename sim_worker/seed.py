@@ -56,7 +56,7 @@ from grasp.clearance import (
 )
 from grasp.gripper import OPEN_HAND_REACH_M, PRE_GRASP_DISTANCE_M, SPREAD_PRIMITIVE_VALUES_RAD
 from grasp.objects import ObjectModel
-from grasp.primitives import PrimitiveSet, primitives_from_arrays
+from grasp.primitives import MIN_TRAINING_PRIMITIVES, PrimitiveSet, primitives_from_arrays
 from grasp.vector import Grasp
 
 log = logging.getLogger(__name__)
@@ -658,6 +658,9 @@ def seed_primitives(
 
 # ------------------------------------------------------------------------------------ CLI
 
+EXIT_TOO_FEW = 1
+"""`seed`'s exit code when it found fewer primitives than training needs."""
+
 DEFAULT_MESH_DENSITY_KG_M3 = 1150.0
 """Density of a `--mesh` part when none is given: a common engineering plastic (ABS
 1040-1060, PA6 1130-1150, PLA 1240 kg/m^3 in manufacturers' datasheets); the same default
@@ -819,10 +822,18 @@ def run_seed_command(args: argparse.Namespace) -> int:
     write_primitives(out, replace(result.primitives, source=out.name))
     summary = {**result.summary(), "object": obj.name, "requested": args.count, "out": str(out)}
     print(json.dumps(summary), flush=True)
-    if len(result.primitives) < args.count:
+    found = len(result.primitives)
+    if found < args.count:
+        # Too few to train an HGG on is a failure a script must see (it exited 0); the file
+        # is written all the same: the trials that found them are not lost.
+        short = found < min(args.count, MIN_TRAINING_PRIMITIVES)
         print(
-            f"python -m sim_worker seed: only {len(result.primitives)} of {args.count} "
-            f"primitives found ({result.stopped}); raise --max-trials or --time-budget",
+            f"python -m sim_worker seed: only {found} of {args.count} primitives found "
+            f"({result.stopped})"
+            + (f", fewer than the {MIN_TRAINING_PRIMITIVES} training needs" if short else "")
+            + "; raise --max-trials or --time-budget",
             file=sys.stderr,
         )
+        if short:
+            return EXIT_TOO_FEW
     return 0

@@ -251,3 +251,15 @@ def test_a_resumed_seeding_replays_what_matches_its_checkpoint_and_tries_the_res
     # same (each started within the budget), and then it stops, as it would have.
     late = seed_primitives(obj, 4, workers=1, config=config, resume=record, elapsed_s=500.0)
     assert (late.replayed, late.trials, late.stopped) == (8, 8, "time budget")
+
+
+def test_a_seeding_too_short_to_train_on_exits_1_and_keeps_its_file(tmp_path: Path) -> None:
+    """It exited 0 with a one-row file that no training takes: a script could not tell."""
+    stl = tmp_path / "handled_box.stl"
+    box_with_handle().export(stl)
+    out = tmp_path / "short.csv"
+    done = cli("seed", "--mesh", str(stl), "--count", "200", "--out", str(out),
+               "--max-trials", "16", "--workers", "2", "--seed", "3")  # fmt: skip
+    assert done.returncode == 1, done.stderr
+    assert "fewer than the 20 training needs; raise --max-trials" in done.stderr
+    assert out.is_file() and json.loads(done.stdout.strip().splitlines()[-1])["primitives"] < 20
