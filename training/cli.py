@@ -90,6 +90,16 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0.0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
+    return value
+
+
 def _object_id(text: str) -> str:
     if not OBJECT_ID_PATTERN.match(text):
         raise argparse.ArgumentTypeError(
@@ -623,8 +633,8 @@ def _configure_kpca(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--gamma",
-        type=_non_negative_float,
-        help="RBF kernel gamma (default 1/8, scikit-learn's 1/n_features)",
+        type=_positive_float,
+        help="RBF kernel gamma, > 0 (default 1/8, scikit-learn's 1/n_features)",
     )
     parser.add_argument(
         "--variance",
@@ -641,8 +651,6 @@ def _run_kpca(args: argparse.Namespace) -> int:
 
     if not 0.0 < args.variance <= 1.0:
         raise CommandError(f"--variance must be in (0, 1], got {args.variance}")
-    if args.gamma is not None and args.gamma <= 0.0:
-        raise CommandError("--gamma must be > 0")
     if args.out is not None:
         output_file(args.out, ".json")
     source = primitives_path(args)

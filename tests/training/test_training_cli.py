@@ -118,6 +118,7 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
         (["train", "--object", "pulley", "--primitives", "/tmp"], "is a directory, not a file"),
         (["latent-grid", "--object", "pulley", "--out", "/tmp/grid.png", "--epochs", "5"],
          "--epochs: only for a decoder trained now"),
+        (["kpca", "--object", "pulley", "--gamma", "-1"], "--gamma: must be a finite number > 0"),
     ],
 )
 def test_usage_errors_exit_2_with_one_line(
