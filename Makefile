@@ -27,14 +27,16 @@ system-deps:
 
 # The whole system on SQLite (HGG_DATABASE_URL, default sqlite:///data/hgg.db): the API at
 # http://$(HGG_HOST):$(HGG_PORT) (bootstraps the demo objects, primitives and decoders on an
-# empty database), the sim worker pool and the trainer. Ctrl-C stops all three cleanly.
+# empty database), the sim worker pool (its status in data/sim-pool.json, for `python -m
+# sim_worker health --status-file data/sim-pool.json`) and the trainer. Ctrl-C stops all
+# three cleanly.
 HGG_SIM_WORKERS ?= 2
 export HGG_SIM_WORKERS
 run: install
 	@mkdir -p data
 	$(PY) -m db.migrate upgrade
 	@trap 'kill -TERM $$api $$pool $$trainer 2>/dev/null; wait' INT TERM; \
-	$(PY) -m sim_worker pool & pool=$$!; \
+	HGG_SIM_STATUS_FILE=$${HGG_SIM_STATUS_FILE:-data/sim-pool.json} $(PY) -m sim_worker pool & pool=$$!; \
 	$(PY) -m training worker & trainer=$$!; \
 	$(PY) -m service & api=$$!; \
 	wait $$api; kill -TERM $$pool $$trainer 2>/dev/null; wait
