@@ -146,6 +146,15 @@ def test_an_upload_keeps_the_poses_it_names(service_url: str, tmp_path: Path) ->
     assert done.stderr.strip().count("\n") == 0
 
 
+def _ctrl_c_as_a_terminal_gives_it() -> None:
+    """The child's SIGINT as a terminal's foreground job has it: a suite run in the
+    background (`make test &`) ignores SIGINT, its children inherit that, and the onboarding
+    never saw the Ctrl-C this test sends."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_is_not_a_success_and_says_what_stays(service_url: str, tmp_path: Path) -> None:
     """Ctrl-C exited 0 with nothing said: a script took it for a success, and the operator
     did not learn the object id of what was registered."""
@@ -158,12 +167,16 @@ def test_ctrl_c_is_not_a_success_and_says_what_stays(service_url: str, tmp_path:
             [sys.executable, "-m", "service", "onboard", "--mesh", str(mesh), "--url",
              service_url, "--count", "40", "--timeout-min", "5"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+            preexec_fn=_ctrl_c_as_a_terminal_gives_it,
         )  # fmt: skip
         try:  # no pool runs here: it waits for its seeding job
             wait_until(lambda: "stage seed ..." in log.read_text(), 60.0, 0.2,
                        "the seed stage")  # fmt: skip
             run.send_signal(signal.SIGINT)
-            out, _ = run.communicate(timeout=30)
+            try:
+                out, _ = run.communicate(timeout=30)
+            except subprocess.TimeoutExpired:
+                raise AssertionError(f"running 30 s after SIGINT: {log.read_text()}") from None
         finally:
             run.kill()
     assert run.returncode == 130
@@ -186,6 +199,7 @@ def test_ctrl_c_is_not_a_success_and_says_what_stays(service_url: str, tmp_path:
             [sys.executable, "-m", "service", "onboard", "--resume", obj.id, "--url",
              service_url, "--timeout-min", "5"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=err, text=True,
+            preexec_fn=_ctrl_c_as_a_terminal_gives_it,
         )  # fmt: skip
         try:
             wait_until(lambda: f"seeding job {job.id} is pending: following it"
