@@ -3,6 +3,7 @@ healthy, a supervisor gone or hung stale; the status file goes when the pool sto
 
 from __future__ import annotations
 
+import re
 import signal
 import subprocess
 import sys
@@ -84,10 +85,15 @@ def test_health_sees_a_pool_whose_workers_cannot_start_and_one_that_runs(
     broken = pool(url, tmp_path / "broken.log", "--workers", "2", "--status-file",
                   str(status_file), env={"MUJOCO_GL": "nonsense"})
     with broken:
-        line = wait_until(lambda: answer(status_file, 1, "crash-looping"), 90, interval_s=0.5,
-                          what="health to see the crash loop")
-        assert "worker 0 (3 exits in a row, the last with code 1)" in line, line
-        assert "worker 1" in line and broken.alive()
+        def both_looping() -> str:  # which worker gets there first is the machine's
+            line = answer(status_file, 1, "crash-looping")
+            return line if "worker 0 (" in line and "worker 1 (" in line else ""
+
+        line = wait_until(both_looping, 90, interval_s=0.5, what="both workers to crash-loop")
+        for index in (0, 1):
+            assert re.search(rf"worker {index} \((\d+) exits in a row, the last with code 1\)",
+                             line), line
+        assert line.startswith("unhealthy: crash-looping: ") and broken.alive()
         assert "invalid value for environment variable MUJOCO_GL" in broken.log()
         broken.signal(signal.SIGTERM)
         assert broken.wait(30) == 0
