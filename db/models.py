@@ -504,7 +504,8 @@ class Job(QueueColumns, Base):
     )
     """Work a running job has done so far, for the next attempt to go on from
     (`db.queue.save_checkpoint`; a seeding job's trials, `sim_worker.seed_job`); cleared when
-    the job ends. Deferred: it can hold a megabyte, and listings never need it."""
+    the job is done (`db.queue.complete_job`). Deferred: it can hold a megabyte, and
+    listings never need it."""
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 

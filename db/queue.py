@@ -607,7 +607,8 @@ def complete_job(
     *,
     now: datetime | None = None,
 ) -> bool:
-    """Mark a job `done` with its `result`; idempotent (False if it was done already).
+    """Mark a job `done` with its `result` (its checkpoint cleared); idempotent (False if
+    it was done already).
 
     Like outcomes, a result is accepted from a worker whose lease expired: the work is done.
     """
@@ -621,6 +622,7 @@ def complete_job(
             result=_jsonable(dict(result or {})),
             progress=1.0,
             error=None,
+            checkpoint=None,  # the work it held is in the result now
             lease_until=None,
             claimed_by=worker_id,
             finished_at=now,

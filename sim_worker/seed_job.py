@@ -351,7 +351,6 @@ class SeedJobs:
                 "train_config": dict(SEEDED_TRAIN_CONFIG),
             },
         )
-        queue.save_checkpoint(session, job_id, self.worker_id, None)
         queue.complete_job(
             session,
             job_id,
