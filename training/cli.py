@@ -966,10 +966,6 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     except LabelledSetError as exc:
         raise CommandError(str(exc)) from exc
 
-    if parts:  # before any trial runs: a file of another object is refused in seconds
-        named = load_object(args.object)
-        for part in parts:
-            check_trials_object(part, named, "--trials")
     if args.save_trials is not None:
         output_file(args.save_trials, ".csv", "--save-trials")
     if decoder is not None:
@@ -979,9 +975,12 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
     outcome_total: int | None = None
     if from_database:
         obj, stored, outcome_total = _database_outcomes(args.database_url, args.object)
-        parts.append(stored)
     else:
         obj = load_object(args.object)
+    for part in parts:  # before any trial runs: a file of another object is refused in seconds
+        check_trials_object(part, obj, "--trials")
+    if from_database:
+        parts.append(stored)
 
     needed = default_evaluator_config().min_trials
     given = sum(len(part) for part in parts)
