@@ -415,6 +415,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--url: {exc}") from None
     try:
         with client:
+            client.reach()  # a wrong --url is said at once; later calls ride out a restart
             report = onboard(client, upload, config, progress=not args.quiet)
     except OnboardInputError as exc:
         raise UsageError(str(exc)) from None

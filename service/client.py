@@ -557,10 +557,15 @@ class GraspClient:
 
     def healthy(self) -> bool:
         try:
-            # A probe: the usual retries, not the wait for a restarting service.
-            response = self._request("GET", "/healthz", idempotent=True, reconnect=False)
+            return self.reach()
         except ServiceUnreachable:
             return False
+
+    def reach(self) -> bool:
+        """Whether `/healthz` answers 200, trying with the usual retries but not waiting out
+        a restart (`reconnect_s`): `ServiceUnreachable` with the cause when nothing answers.
+        A command's first call, so that a wrong URL is said at once, not after 10 s."""
+        response = self._request("GET", "/healthz", idempotent=True, reconnect=False)
         return response.status_code == 200
 
 

@@ -363,6 +363,15 @@ def test_a_call_during_a_restart_is_answered_once_the_service_is_back(
         assert time.monotonic() - started < 3.0
 
 
+def test_reach_says_at_once_that_nothing_answers() -> None:
+    """A program's first call (`reach`): the usual retries, not the wait for a restart, so a
+    wrong URL is said in 1.4 s; `healthy` is the same check as a bool."""
+    with GraspClient(f"http://127.0.0.1:{free_port()}", backoff_s=0.01) as client:
+        with pytest.raises(ServiceUnreachable, match=r"GET .*/healthz.*\(after 4 attempts\)"):
+            client.reach()
+        assert client.healthy() is False
+
+
 def test_a_wait_that_never_reached_the_service_says_why() -> None:
     """`WaitTimeout.last_error` was reset at every round of polls, so a wait on a port where
     nothing listens timed out "not finished" with no cause."""

@@ -95,6 +95,9 @@ def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
                         "--quiet")
     assert done.returncode == 1
     assert "cannot reach the service" in done.stderr and "Traceback" not in done.stderr
+    # At once, with the client's usual retries: not after waiting 10 s for a restart.
+    assert "GET" in done.stderr and "/healthz" in done.stderr, done.stderr
+    assert "(after 4 attempts)" in done.stderr, done.stderr
     assert done.stdout == ""
 
 
