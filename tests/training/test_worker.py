@@ -311,10 +311,16 @@ def test_mining_rounds_are_run_and_followed_by_the_next_retrain(
 
 
 def test_a_bundled_object_refines_on_its_bundled_trials(
-    sqlite_database_url: str, tmp_path: Path
+    sqlite_database_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A demo object in a database that holds no outcome yet (a fresh `make run`) still
     refines a retrain: its critic learns from the trials bundled with it."""
+    # What is tested is which trials the critic gets; 20 epochs of its members on the
+    # pulley's 3,000-odd bundled trials instead of up to 600 (25 s of the test's 27).
+    import training.evaluator
+
+    short_critic = replace(training.evaluator.default_evaluator_config(), max_epochs=20)
+    monkeypatch.setattr(training.evaluator, "default_evaluator_config", lambda: short_critic)
     pulley = load_asset("pulley")
     expected = bundled_trials(pulley)
     assert expected is not None and len(expected) > 3000  # assets/trials/pulley*.csv
