@@ -133,15 +133,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)
-    for module in (objects, primitives, seed, grasps, models, jobs, tokens, health, viewer, docs):
-        app.include_router(module.router)
+    routers = [m.router for m in (objects, primitives, seed, grasps, models, jobs, tokens,
+                                  health, viewer, docs)]
+    for router in routers:
+        app.include_router(router)  # no prefix: the gate matches the routers' own paths
     # Outermost last: metrics see every response, 413s of the body limit and the gate's
     # 401s included, and HEAD requests as HEAD (they become GETs innermost). The gate
     # answers from the headers, so it comes before anything that reads the body.
     app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(EmptyQueryValuesMiddleware)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
-    app.add_middleware(GateMiddleware, state=app.state)
+    app.add_middleware(
+        GateMiddleware, state=app.state, routes=[r for router in routers for r in router.routes]
+    )
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(DefaultHeadersMiddleware)
 

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Coroutine
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from email.message import Message
@@ -114,20 +113,22 @@ async def authorize(request: Request, role: str) -> Principal:
     return require(principal, role, f"{request.method} {request.url.path}")
 
 
-def _role(role: str) -> Callable[[Request], Coroutine[Any, Any, Principal]]:
+class RoleCheck:
     """A dependency that authenticates the caller and requires `role`. One node, reading the
     header itself: each dependency FastAPI resolves costs tens of microseconds. (`app.openapi`
-    documents the bearer scheme on every route that can answer 401.)"""
+    documents the bearer scheme on every route that can answer 401; `service.gate` reads
+    `role` off the routes to refuse a token without it before the body.)"""
 
-    async def check(request: Request) -> Principal:
-        return await authorize(request, role)
+    def __init__(self, role: str) -> None:
+        self.role = role
 
-    return check
+    async def __call__(self, request: Request) -> Principal:
+        return await authorize(request, self.role)
 
 
-CellRole = Annotated[Principal, Depends(_role(Role.CELL.value))]
-OperatorRole = Annotated[Principal, Depends(_role(Role.OPERATOR.value))]
-AdminRole = Annotated[Principal, Depends(_role(Role.ADMIN.value))]
+CellRole = Annotated[Principal, Depends(RoleCheck(Role.CELL.value))]
+OperatorRole = Annotated[Principal, Depends(RoleCheck(Role.OPERATOR.value))]
+AdminRole = Annotated[Principal, Depends(RoleCheck(Role.ADMIN.value))]
 
 
 PLAIN_JSON = frozenset({"application/json", "application/json; charset=utf-8"})

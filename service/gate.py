@@ -9,7 +9,10 @@
   (up to `HGG_MAX_UPLOAD_BYTES`) on the event loop before a route's role dependency runs, so
   anyone could hold the server up with large posts and no token. The caller found here is
   handed on in the scope (`auth.PRINCIPAL_SCOPE_KEY`); the routes keep their own role checks
-  (`deps.authorize`), which use it instead of looking the token up again.
+  (`deps.authorize`), which use it instead of looking the token up again. A valid token
+  without the role its route needs (a `cell` token posting primitives) gets its 403 here
+  too, from the role the route's `deps.RoleCheck` names (`role_rules`): FastAPI would read
+  and parse the body first.
 - Open mode (no token was ever created, loopback only): every request is allowed, so what
   stands between a web page the developer visits and the API is the browser's same-origin
   rule. Two holes in it are closed here: a request whose `Host` is not a loopback name is a
@@ -24,15 +27,23 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi.concurrency import run_in_threadpool
+from fastapi.dependencies.models import Dependant
+from fastapi.routing import APIRoute
 from starlette.datastructures import State
+from starlette.routing import BaseRoute
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.auth import OPEN_PRINCIPAL, PRINCIPAL_SCOPE_KEY, AuthState
+from service.auth import OPEN_PRINCIPAL, PRINCIPAL_SCOPE_KEY, ROLE_RANK, AuthState, Principal
+from service.deps import RoleCheck
 from service.errors import (
     CrossSiteRequest,
+    Forbidden,
     MisdirectedRequest,
     ServiceError,
     problem_response,
@@ -153,13 +164,60 @@ def open_mode_refusal(
     )
 
 
+@dataclass(frozen=True)
+class RoleRule:
+    """Requests of `methods` to a path `pattern` matches need `role`."""
+
+    methods: frozenset[str]
+    pattern: re.Pattern[str]
+    role: str
+
+
+def _required_role(dependant: Dependant) -> str | None:
+    """The highest role a `RoleCheck` among a route's dependencies asks for."""
+    roles = [d.call.role for d in dependant.dependencies if isinstance(d.call, RoleCheck)]
+    roles += [r for d in dependant.dependencies if (r := _required_role(d)) is not None]
+    return max(roles, key=ROLE_RANK.__getitem__, default=None)
+
+
+def role_rules(routes: Iterable[BaseRoute]) -> tuple[RoleRule, ...]:
+    """The routes that need more than the least role (`cell`, which every valid token has),
+    with that role. (The sampling route checks its role in its body: `cell`.)"""
+    least = min(ROLE_RANK, key=ROLE_RANK.__getitem__)
+    rules = []
+    for route in routes:
+        if isinstance(route, APIRoute):
+            role = _required_role(route.dependant)
+            if role is not None and role != least:
+                rules.append(RoleRule(frozenset(route.methods or ()), route.path_regex, role))
+    return tuple(rules)
+
+
+def role_refusal(
+    rules: tuple[RoleRule, ...], principal: Principal, method: str, path: str
+) -> Forbidden | None:
+    """The 403 for a request whose route needs a role `principal` lacks, or None. (A HEAD
+    is the GET it becomes further in, `service.head`.)"""
+    method = "GET" if method == "HEAD" else method
+    for rule in rules:
+        if method in rule.methods and not principal.allows(rule.role):
+            if rule.pattern.match(path):
+                return Forbidden(
+                    f"{method} {path} needs the {rule.role} role; token {principal.name!r} "
+                    f"has {principal.role}",
+                    field="Authorization",
+                )
+    return None
+
+
 class GateMiddleware:
     """Authenticates before the body (tokens required) or guards open mode's origin; see
     the module's docstring. `state` is the app's, where the lifespan puts `auth`."""
 
-    def __init__(self, app: ASGIApp, state: State) -> None:
+    def __init__(self, app: ASGIApp, state: State, routes: Iterable[BaseRoute] = ()) -> None:
         self.app = app
         self.state = state
+        self.rules = role_rules(routes)  # the stack is built at the first request: all routes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         auth: AuthState | None = getattr(self.state, "auth", None)
@@ -192,6 +250,10 @@ class GateMiddleware:
                 principal = None
         if principal is not None:
             scope[PRINCIPAL_SCOPE_KEY] = principal
+            refused = role_refusal(self.rules, principal, scope["method"], path)
+            if refused is not None:
+                await _answer(refused, scope, receive, send)
+                return
         await self.app(scope, receive, send)
 
 

@@ -241,6 +241,52 @@ def test_without_a_valid_token_the_answer_comes_before_the_body(
         assert api.get("/viewer/gripper.json").status_code == 200
 
 
+def test_a_token_without_the_routes_role_is_refused_before_the_body(
+    database_url: str, pulley_db: Engine
+) -> None:
+    """A valid token short of the route's role gets its 403 before the body is read: a
+    `cell` token's 20,000 primitives (or its malformed token request) were read and parsed
+    first, and the malformed one answered 400."""
+    raw = tokens(pulley_db)
+    app = BodyReads(create_app(Settings(database_url=database_url)))
+    big = {"primitives": [{"position": [0.0, 0.0, 0.1]}] * 20_000}
+    json_type = {"Content-Type": "application/json"}
+    cell, operator = bearer(raw["cell"]), bearer(raw["operator"])
+    refused: list[tuple[dict[str, str], str, str, dict[str, Any], str]] = [
+        (cell, "POST", "/objects/pulley/primitives", {"json": big}, "operator"),
+        (cell, "POST", "/objects/pulley/seed", {"json": {"count": 5}}, "operator"),
+        (cell, "POST", "/objects", {"files": {"mesh": ("box.stl", b"solid x\n" * 1000)}},
+         "operator"),
+        (cell, "POST", "/objects/pulley/models/1/activate", {}, "operator"),
+        (cell, "POST", "/tokens", {"content": b"{bad", "headers": json_type}, "admin"),
+        (operator, "POST", "/tokens", {"json": {"role": "cell", "name": "x"}}, "admin"),
+        (operator, "GET", "/tokens", {}, "admin"),
+        (operator, "HEAD", "/tokens", {}, "admin"),
+        (operator, "DELETE", "/tokens/1", {}, "admin"),
+    ]
+    with TestClient(app, raise_server_exceptions=False) as api:
+        before = row_counts(pulley_db)
+        for auth, method, path, kwargs, role in refused:
+            headers = {**kwargs.get("headers", {}), **auth}
+            answer = api.request(method, path, **{**kwargs, "headers": headers})
+            assert answer.status_code == 403, (method, path, answer.text)
+            if method != "HEAD":
+                problem = assert_problem(answer, 403, "Authorization")
+                assert f"needs the {role} role" in problem["detail"], problem
+                assert raw["cell"] not in problem["detail"]
+            assert app.reads == 0, (method, path)
+        assert row_counts(pulley_db) == before
+        # What the role allows goes on to the route, which reads the body.
+        sampled = api.post("/objects/pulley/grasps", json={"stable_pose": 0, "n": 2},
+                           headers=cell)
+        assert sampled.status_code == 200, sampled.text
+        assert app.reads > 0
+        bad = api.post("/objects/pulley/primitives", content=b"{bad",
+                       headers={**operator, **json_type})
+        assert_problem(bad, 400)
+        assert api.get("/objects/pulley/seed", headers=cell).status_code == 405
+
+
 def test_requests_the_gate_refuses_are_counted_under_their_route(
     pulley_db: Engine, make_client: Callable[..., TestClient]
 ) -> None:
