@@ -192,11 +192,15 @@ def input_file(path: Path, what: str) -> Path:
 def object_or_none(object_id: str) -> ObjectModel | None:
     """The object `--object` names (bundled, or in HGG_DATABASE_URL), or None when neither
     holds it: training needs only primitives, and checks them against the object when it
-    can."""
+    can. A database of `HGG_DATABASE_URL` that cannot be read is the command's usage error,
+    as for every other command (`db.lookup.ObjectDatabaseError`): set, it was meant."""
+    from db.lookup import ObjectDatabaseError
     from grasp.objects import UnknownObjectError
 
     try:
         return load_object(object_id)
+    except ObjectDatabaseError:
+        raise
     except UnknownObjectError:
         return None
 

@@ -107,7 +107,15 @@ def test_a_database_that_cannot_be_read_is_one_line_and_exit_2(tmp_path: Path) -
     )
     # Each command on one kind of failure (all three read through `db.lookup.reading`):
     # the whole matrix, nine commands importing torch or MuJoCo, took 21 s of the suite.
-    for (url, says), (module, args) in zip(cases, commands, strict=True):
+    # `train` and `kpca`, which need no object, took an unreadable database for none there
+    # and went on with the bundled files (a typo in the URL trained the wrong data).
+    commands_needing_no_object = (
+        ("training", ["train", "--object", "pulley", "--out", str(tmp_path / "m.onnx")]),
+        ("training", ["kpca", "--object", "pulley", "--out", str(tmp_path / "k.json")]),
+    )
+    runs = [*zip(cases, commands, strict=True),
+            *zip(cases[:2], commands_needing_no_object, strict=True)]
+    for (url, says), (module, args) in runs:
         done = run(module, *args, url=url)
         assert done.returncode == 2, (module, args, done.stderr)
         lines = done.stderr.strip().splitlines()
