@@ -253,22 +253,31 @@ def test_workers_waiting_for_an_unmigrated_postgres_database_say_so_in_one_line(
     logged an 'unexpected error' and 80 lines of UndefinedTable traceback, not the SQLite
     case's one line saying to migrate."""
     commands = (["sim_worker", "pool", "--workers", "1"], ["training", "worker"])
+    logs = [tmp_path / f"{command[0]}.log" for command in commands]
     with empty_postgres_database(migrated_templates) as url:
-        for command in commands:
-            log_path = tmp_path / f"{command[0]}.log"
-            with log_path.open("wb") as log:
-                process = subprocess.Popen(
-                    [sys.executable, "-m", *command, "--database-url", url], cwd=REPO,
-                    stdout=log, stderr=subprocess.STDOUT,
-                )  # fmt: skip
-                try:
-                    time.sleep(6.0)  # the start check, then a few retries
-                finally:
-                    process.terminate()
-                    process.wait(30)
-            text = log_path.read_text()
-            assert "Traceback" not in text and "unexpected error" not in text, text[-3000:]
-            assert "db.migrate upgrade" in text, text[-3000:]
+        processes = []
+        try:
+            for command, log_path in zip(commands, logs, strict=True):
+                with log_path.open("wb") as log:
+                    processes.append(subprocess.Popen(
+                        [sys.executable, "-m", *command, "--database-url", url], cwd=REPO,
+                        stdout=log, stderr=subprocess.STDOUT,
+                    ))  # fmt: skip
+
+            def retried() -> bool:  # the start check, then a claim that met no table
+                return all("does not exist" in log.read_text() for log in logs)
+
+            wait_until(retried, 60.0, 0.2, "both workers to retry their claim")
+            time.sleep(1.0)  # and what a next retry would log
+        finally:
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.wait(30)
+    for log_path in logs:
+        text = log_path.read_text()
+        assert "Traceback" not in text and "unexpected error" not in text, text[-3000:]
+        assert "db.migrate upgrade" in text, text[-3000:]
 
 
 def test_url_normalisation() -> None:
