@@ -185,7 +185,10 @@ def test_workers_waiting_for_a_missing_sqlite_file_do_not_create_it(tmp_path: Pa
     trainer = Command("training", ["worker", "--database-url", url], tmp_path / "trainer.log",
                       {"HGG_TRAINER_DB_RETRY_MAX_S": "1"})  # fmt: skip
     with pool, trainer:
-        time.sleep(5.0)  # the start check, then the workers' first connections
+        def tried() -> bool:  # the start check, then the workers' first connections
+            return all("unable to open database file" in c.log() for c in (pool, trainer))
+
+        wait_until(tried, 60.0, 0.2, "both workers to try the database")
         assert pool.alive() and trainer.alive(), pool.log() + trainer.log()
         assert not missing.parent.exists(), sorted(p.name for p in missing.parent.iterdir())
         assert "no database file there" in pool.log() + trainer.log()
