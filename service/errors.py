@@ -172,6 +172,14 @@ class ValidationQueueFull(ServiceError):
     )
 
 
+class RateLimited(ServiceError):
+    status, slug, title = 429, "rate-limited", "Rate limited"
+    description = (
+        "The token has made more requests than this service takes from one token "
+        "(HGG_RATE_LIMIT_PER_S, HGG_RATE_LIMIT_BURST): ask again after Retry-After."
+    )
+
+
 class NoActiveModel(ServiceError):
     status, slug, title = 409, "no-active-model", "No active model"
     description = (
@@ -416,8 +424,8 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(Exception, on_unexpected)
 
 
-AUTH_PROBLEMS = (401, 403)
-"""Statuses every authenticated route can answer."""
+AUTH_PROBLEMS = (401, 403, 429)
+"""Statuses every authenticated route can answer (429: `HGG_RATE_LIMIT_PER_S`)."""
 JSON_BODY_PROBLEMS = (400, 413, 415, 422)
 """Statuses every route with a JSON body can answer."""
 

@@ -12,7 +12,8 @@
   (`deps.authorize`), which use it instead of looking the token up again. A valid token
   without the role its route needs (a `cell` token posting primitives) gets its 403 here
   too, from the role the route's `deps.RoleCheck` names (`role_rules`): FastAPI would read
-  and parse the body first.
+  and parse the body first. With `HGG_RATE_LIMIT_PER_S`, a token over its rate gets a 429
+  `rate-limited` here (`TokenBuckets`), before anything of its request is done.
 - Open mode (no token was ever created, loopback only): every request is allowed, so what
   stands between a web page the developer visits and the API is the browser's same-origin
   rule. Two holes in it are closed here: a request whose `Host` is not a loopback name is a
@@ -27,8 +28,10 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import re
-from collections.abc import Iterable
+import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -45,6 +48,7 @@ from service.errors import (
     CrossSiteRequest,
     Forbidden,
     MisdirectedRequest,
+    RateLimited,
     ServiceError,
     problem_response,
 )
@@ -210,6 +214,47 @@ def role_refusal(
     return None
 
 
+class TokenBuckets:
+    """A token bucket per API token: `burst` requests at once, then `rate` a second in the
+    long run. On the event loop only (the gate), so without a lock; one bucket a token id
+    (the tokens a database holds bound it)."""
+
+    def __init__(self, rate: float, burst: int, clock: Callable[[], float] = time.monotonic):
+        self.rate = rate
+        self.burst = float(burst)
+        self.clock = clock
+        self._buckets: dict[int, tuple[float, float]] = {}  # token id -> (level, when)
+
+    def take(self, token_id: int) -> float:
+        """Take one request from the token's bucket: 0.0 when it is allowed, else the seconds
+        until it would be."""
+        now = self.clock()
+        level, when = self._buckets.get(token_id, (self.burst, now))
+        level = min(self.burst, level + (now - when) * self.rate)
+        if level >= 1.0:
+            self._buckets[token_id] = (level - 1.0, now)
+            return 0.0
+        self._buckets[token_id] = (level, now)
+        return (1.0 - level) / self.rate
+
+
+def rate_limit_refusal(buckets: TokenBuckets, principal: Principal) -> RateLimited | None:
+    """The 429 for a token over its rate, or None (open mode's caller has no token)."""
+    if principal.token_id is None:
+        return None
+    wait_s = buckets.take(principal.token_id)
+    if wait_s <= 0.0:
+        return None
+    return RateLimited(
+        f"token {principal.name!r} has made more than its {buckets.rate:g} requests a second "
+        f"(a burst of {buckets.burst:g}; HGG_RATE_LIMIT_PER_S, HGG_RATE_LIMIT_BURST): ask "
+        f"again in {wait_s:.2f} s",
+        field="Authorization",
+        headers={"Retry-After": str(max(1, math.ceil(wait_s)))},
+        retry_after_s=round(wait_s, 3),
+    )
+
+
 class GateMiddleware:
     """Authenticates before the body (tokens required) or guards open mode's origin; see
     the module's docstring. `state` is the app's, where the lifespan puts `auth`."""
@@ -218,6 +263,12 @@ class GateMiddleware:
         self.app = app
         self.state = state
         self.rules = role_rules(routes)  # the stack is built at the first request: all routes
+        self.buckets: TokenBuckets | None = None
+        settings = getattr(state, "settings", None)
+        if settings is not None and settings.rate_limit_per_s > 0:
+            rate = settings.rate_limit_per_s
+            burst = settings.rate_limit_burst or max(1, math.ceil(rate))
+            self.buckets = TokenBuckets(rate, burst)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         auth: AuthState | None = getattr(self.state, "auth", None)
@@ -251,6 +302,8 @@ class GateMiddleware:
         if principal is not None:
             scope[PRINCIPAL_SCOPE_KEY] = principal
             refused = role_refusal(self.rules, principal, scope["method"], path)
+            if refused is None and self.buckets is not None:
+                refused = rate_limit_refusal(self.buckets, principal)
             if refused is not None:
                 await _answer(refused, scope, receive, send)
                 return

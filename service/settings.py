@@ -65,6 +65,21 @@ class Settings(BaseSettings):
         "request that would queue more is a 429 (about 2-3 minutes of a 2-process pool's "
         "trials at 26-52 a second: one cell cannot bury every other's validations)",
     )
+    rate_limit_per_s: float = Field(
+        default=0.0,
+        ge=0.0,
+        le=1_000_000.0,
+        description="requests a second one token may make to this API process, in the long "
+        "run (a token bucket; 0: no limit); over it a 429 rate-limited with Retry-After. "
+        "Open mode has no tokens and no limit. Each API process counts its own",
+    )
+    rate_limit_burst: int | None = Field(
+        default=None,
+        ge=1,
+        le=1_000_000,
+        description="requests one token may make at once before rate_limit_per_s applies; "
+        "unset: one second's worth (at least 1)",
+    )
     oversample: float = Field(
         default=1.5,
         ge=1.0,

@@ -21,7 +21,7 @@ from db.migrate import upgrade
 from db.tokens import create_token, list_tokens, revoke_token
 from service.app import create_app
 from service.auth import StartupRefused
-from service.gate import is_public
+from service.gate import TokenBuckets, is_public
 from service.settings import Settings
 from tests.faults.processes import Command, free_port, wait_until
 from tests.service.factories import (
@@ -488,3 +488,55 @@ def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
         finally:
             for client in clients:
                 client.close()
+
+
+def test_token_buckets_allow_a_burst_then_the_rate() -> None:
+    now = [100.0]
+    buckets = TokenBuckets(rate=2.0, burst=3, clock=lambda: now[0])
+    assert [buckets.take(1) for _ in range(3)] == [0.0, 0.0, 0.0]
+    assert buckets.take(1) == pytest.approx(0.5)  # empty: one request every 0.5 s
+    assert buckets.take(2) == 0.0  # another token has its own bucket
+    now[0] += 0.5
+    assert buckets.take(1) == 0.0
+    assert buckets.take(1) == pytest.approx(0.5)
+    now[0] += 60.0  # refilled to the burst, not beyond it
+    assert [buckets.take(1) for _ in range(4)][-1] == pytest.approx(0.5)
+
+
+def test_a_token_over_its_rate_is_answered_429_and_others_go_on(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    """With HGG_RATE_LIMIT_PER_S one token's flood does not take the service from the
+    others: past its burst it gets 429 `rate-limited` with Retry-After, before its request is
+    looked at; the public routes are not counted."""
+    raw = tokens(pulley_db)
+    api = make_client(rate_limit_per_s=0.01, rate_limit_burst=2)  # refills in 100 s
+    cell, operator = bearer(raw["cell"]), bearer(raw["operator"])
+    sample = {"stable_pose": 0, "n": 2}
+    for _ in range(2):
+        assert api.post("/objects/pulley/grasps", json=sample, headers=cell).status_code == 200
+    refused = api.post("/objects/pulley/grasps", json=sample, headers=cell)
+    problem = assert_problem(refused, 429, "Authorization")
+    assert problem["type"] == "/problems/rate-limited"
+    assert "test-cell" in problem["detail"] and raw["cell"] not in problem["detail"]
+    assert 99 <= int(refused.headers["retry-after"]) <= 100
+    assert 98.0 < problem["retry_after_s"] <= 100.0
+    assert_problem(api.get("/objects", headers=cell), 429)  # every route of the token
+    assert api.get("/objects", headers=operator).status_code == 200
+    assert api.get("/healthz").status_code == 200
+    assert api.get("/problems/rate-limited").status_code == 200
+    text = api.get("/metrics").text
+    route = "/objects/{object_id}/grasps"
+    assert metric(text, "hgg_http_requests_total", method="POST", route=route, status="429") == 1
+
+
+def test_without_a_rate_limit_and_in_open_mode_nothing_is_counted(
+    pulley_db: Engine, make_client: Callable[..., TestClient]
+) -> None:
+    api = make_client(rate_limit_per_s=0.01, rate_limit_burst=1)  # open mode: no token
+    for _ in range(3):
+        assert api.get("/objects").status_code == 200
+    raw = tokens(pulley_db)
+    plain = make_client()  # the default: no limit
+    for _ in range(5):
+        assert plain.get("/objects", headers=bearer(raw["cell"])).status_code == 200
