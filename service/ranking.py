@@ -21,7 +21,7 @@ anchor in that order, the best candidate of each anchor that scores at least
 few grasp types to every request (the pulley's 200 served grasps came near 0.55 of its
 primitives, its candidates near 0.96); visiting the types in a random order keeps every
 pick above the floor and spreads the answers of successive requests over the object. The
-answer is still ordered by score, best first.
+answer is still ordered by score, best first (the distinct picks, then any fill).
 
 Without scores (no evaluator) `select` keeps the first n in the sampler's order: unranked.
 """
@@ -79,10 +79,12 @@ class Selection:
         if self.indices.size < self.requested and self.ranked:
             out.append(f"{self.indices.size} of {self.requested} grasps passed")
         if self.near_copies:
-            out.append(
-                f"{self.near_copies} grasps are near-copies of better ones (not enough distinct "
-                "candidates)"
+            copies = (
+                "grasp is a near-copy of a better one"
+                if self.near_copies == 1
+                else "grasps are near-copies of better ones"
             )
+            out.append(f"{self.near_copies} {copies} (not enough distinct candidates)")
         return out
 
 

@@ -81,7 +81,9 @@ def test_near_copies_fill_up_to_n_only_after_every_distinct_grasp() -> None:
     chosen = select(grasps, scores, 5)
     assert chosen.indices.tolist() == [0, 3, 6, 1, 2]  # distinct first, then the next best
     assert chosen.near_copies == 2
-    assert any("near-copies" in note for note in chosen.notes(None))
+    assert "2 grasps are near-copies of better ones" in " ".join(chosen.notes(None))
+    one = select(grasps, scores, 4)
+    assert "1 grasp is a near-copy of a better one" in " ".join(one.notes(None))
     strict = select(grasps, scores, 5, fill=False)
     assert strict.indices.tolist() == [0, 3, 6] and strict.near_copies == 0
 
