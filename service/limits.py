@@ -79,7 +79,7 @@ class BodyLimitMiddleware:
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > self.max_bytes:
-                    exceeded = self._error(f"over {received} bytes")
+                    exceeded = self._error(f"at least {received} bytes")
                     raise exceeded
             return message
 

@@ -3,6 +3,7 @@ whether the body declares its length or streams in chunks."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Iterator
 
 import pytest
@@ -51,6 +52,8 @@ def test_an_oversized_chunked_body_is_a_413_on_every_route(
     assert problem["type"] == "/problems/payload-too-large"
     assert problem["max_bytes"] == LIMIT_BYTES
     assert "HGG_MAX_UPLOAD_BYTES" in problem["detail"]
+    # Of a body without a length it knows how much came in so far, not its size.
+    assert re.search(r"the request body is at least \d+ bytes, more than", problem["detail"])
     assert row_counts(pulley_db) == before
 
     # A declared length over the limit, and a chunked body under it, as before.
