@@ -661,6 +661,9 @@ class Trainer:
         # `PROGRESS_LOCK_WAIT_S` at most, and an outage is logged once, not every second.
         self._progress_wait_s = min(PROGRESS_LOCK_WAIT_S, settings.sqlite_busy_timeout_s)
         self._progress_outage = OutageLog(log, "progress report")
+        # A database that is down or not migrated yet: one line when it starts, a reminder
+        # every 30 s and one when it works again (it was a line every retry, 7 in 25 s).
+        self._database_outage = OutageLog(log, f"{self.worker_id}: database access")
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
         self.interruptible = False
         self._runners: dict[str, tuple[str, TrialRunner]] = {}
@@ -703,7 +706,7 @@ class Trainer:
                     log.exception("%s: unexpected error; retrying", self.worker_id)
                     self.stop.wait(self.backoff.next_delay())
                     continue
-                self.backoff.reset()
+                self._database_up()
                 if once:
                     failed = ("failed", "retry") if self.stop.is_set() else (
                         "failed", "retry", "unsettled"
@@ -751,14 +754,15 @@ class Trainer:
 
     def _database_down(self, doing: str, exc: BaseException) -> None:
         delay = self.backoff.next_delay()
-        log.warning(
-            "%s: database unavailable (%s: %s); retrying in %.1f s",
-            self.worker_id,
-            doing,
-            describe_error(exc),
-            delay,
+        self._database_outage.failed(
+            f"database unavailable ({doing}: {describe_error(exc)}); retrying, next in "
+            f"{delay:.1f} s"
         )
         self.stop.wait(delay)
+
+    def _database_up(self) -> None:
+        self.backoff.reset()
+        self._database_outage.succeeded()
 
     def _with_database(self, doing: str, fn: Callable[[Session], T], *, read: bool = False) -> T:
         """`fn(session)` in a transaction, retried while the database is unavailable; raises
@@ -768,7 +772,7 @@ class Trainer:
             try:
                 with sessions.begin() as session:
                     result = fn(session)
-                self.backoff.reset()
+                self._database_up()
                 return result
             except DATABASE_ERRORS as exc:
                 if self.stop.is_set():

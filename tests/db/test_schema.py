@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -207,6 +208,11 @@ def test_workers_waiting_for_a_missing_sqlite_file_do_not_create_it(tmp_path: Pa
             wait_until(failed, 60.0, 0.25, "the trainer to take the job")
         finally:
             engine.dispose()
+    # The wait is a line when it starts and one when it ends, not one every retry (the
+    # trainer's retries, at most 1 s apart here, were a line each).
+    log = trainer.log()
+    assert log.count("database unavailable") == 1, log
+    assert re.search(r"trainer: database access works again after \d+ s", log), log
 
 
 def test_migrate_check_holds_the_recorded_revision_to_this_code_s(tmp_path: Path) -> None:
