@@ -58,6 +58,7 @@ from db import queue
 from db.engine import describe_error
 from db.lease import JobHeartbeat
 from db.models import Job, JobKind, ObjectRecord, Primitive, PrimitiveSource, QueueStatus
+from db.outage import OutageLog
 from grasp.objects import ObjectModel
 from grasp.vector import GRASP_WITH_PLANE_COLUMNS
 from sim_worker.pool import DATABASE_ERRORS, Backoff, PoolSettings, StopFlag
@@ -191,6 +192,9 @@ class SeedJobs:
         self.sessions = sessions
         self.stop = stop
         self.backoff = Backoff(cap_s=settings.db_retry_max_s)
+        # An outage is a line when it starts, one every 30 s and one when it ends.
+        self._database_outage = OutageLog(log, f"{worker_id}: seeding job's database access")
+        self._progress_outage = OutageLog(log, f"{worker_id}: seed progress")
 
     def step(self) -> bool:
         """Claim one seed job and run it to its end; False when none was waiting."""
@@ -389,7 +393,9 @@ class SeedJobs:
                     session, job_id, self.worker_id, value, lease_s=self.settings.lease_s
                 )
         except DATABASE_ERRORS as exc:  # advisory; the heartbeat keeps the lease
-            log.warning("%s: seed progress not recorded: %s", self.worker_id, describe_error(exc))
+            self._progress_outage.failed(f"not recorded: {describe_error(exc)}")
+        else:
+            self._progress_outage.succeeded()
 
     def _database(self, doing: str, fn: Callable[[Session], T]) -> T:
         """`fn(session)` in a transaction, retried while the database is unavailable; raises
@@ -399,14 +405,15 @@ class SeedJobs:
                 with self.sessions.begin() as session:
                     result = fn(session)
                 self.backoff.reset()
+                self._database_outage.succeeded()
                 return result
             except DATABASE_ERRORS as exc:
                 if self.stop.is_set():
                     raise _Stop() from exc
                 delay = self.backoff.next_delay()
-                log.warning(
-                    "%s: database unavailable (%s: %s); retrying in %.1f s",
-                    self.worker_id, doing, describe_error(exc), delay,
+                self._database_outage.failed(
+                    f"database unavailable ({doing}: {describe_error(exc)}); retrying, next "
+                    f"in {delay:.1f} s"
                 )
                 self.stop.wait(delay)
 

@@ -21,7 +21,7 @@ from db.lease import JobHeartbeat
 from db.models import Candidate, Job, JobKind, Outcome, Primitive
 from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
-from sim_worker.seed_job import SEEDED_TRAIN_CONFIG
+from sim_worker.seed_job import SEEDED_TRAIN_CONFIG, SeedJobs
 from tests.faults.factories import OBJECT_ID, add_demo_object
 from training.outcomes import labelled_from_database
 
@@ -213,3 +213,25 @@ def test_a_heartbeat_after_the_job_ended_is_not_a_take_over(
 def test_unknown_seed_overrides_are_refused_at_start() -> None:
     with pytest.raises(ValueError, match="unknown seed config field 'budget'"):
         settings("sqlite://", seed_overrides={"budget": 3})
+
+
+def test_a_database_outage_during_a_seeding_job_is_logged_once_and_its_end(
+    sqlite_database_url: str, sessions: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A seeding job's writes retried through an outage: one line when it starts and one
+    when it ends (it was a line at every retry)."""
+    jobs = SeedJobs(settings(sqlite_database_url, db_retry_max_s=0.01), "w-1", sessions,
+                    StopFlag())  # fmt: skip
+    failures = iter([True] * 6 + [False])
+
+    def write(session: Session) -> int:
+        if next(failures):
+            raise sa.exc.OperationalError("INSERT", {}, sqlite3.OperationalError("locked"))
+        return 7
+
+    with caplog.at_level("WARNING", logger="sim_worker.seed_job"):
+        assert jobs._database("store primitives", write) == 7
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2, lines
+    assert "database unavailable (store primitives: " in lines[0]
+    assert "works again after 0 s (6 failed attempts)" in lines[1]
