@@ -277,7 +277,7 @@ class Onboarding:
 
     def _run(self) -> OnboardReport:
         resume = self.upload if isinstance(self.upload, Resume) else None
-        with self._stage("upload"):
+        with self._stage("upload", "" if resume is None else f" (resumed: {resume.object_id})"):
             obj = self._upload() if resume is None else self._registered(resume.object_id)
         with self._stage("seed"):
             training_job = self._seed(obj.id) if resume is None else self._seeded(obj.id)
@@ -302,10 +302,10 @@ class Onboarding:
         return self.report
 
     @contextmanager
-    def _stage(self, name: str) -> Iterator[None]:
+    def _stage(self, name: str, note: str = "") -> Iterator[None]:
         started = time.monotonic()
         self.stage = name
-        log.info("stage %s ...", name)
+        log.info("stage %s%s ...", name, note)
         try:
             yield
         finally:
