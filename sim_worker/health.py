@@ -117,9 +117,17 @@ def assess(status: PoolStatus, *, now: float, max_age_s: float) -> tuple[bool, s
             "the pool's log says why"
         )
     alive = sum(1 for w in status.workers if w.alive)
+    down = [w for w in status.workers if not w.alive]
+    restarting = "" if not down else (  # fewer quick exits than a crash loop, so far
+        "; being restarted: " + ", ".join(
+            f"worker {w.index} ({w.quick_exits} quick exit{'' if w.quick_exits == 1 else 's'} "
+            f"in a row, the last with code {w.last_exit_code})"
+            for w in down
+        )
+    )
     return True, (
         f"{alive} of {len(status.workers)} workers running (supervisor pid {status.pid}, "
-        f"status {max(age_s, 0.0):.0f} s old)"
+        f"status {max(age_s, 0.0):.0f} s old){restarting}"
     )
 
 

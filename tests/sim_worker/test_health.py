@@ -53,7 +53,9 @@ def test_a_worker_that_keeps_exiting_at_start_is_crash_looping_until_it_runs_lon
     assert not healthy and "worker 1 (3 exits in a row, the last with code 1)" in why
     # Fewer quick exits: a worker that died once or twice is being restarted, not looping.
     almost = worker(1, alive=False, up_s=0.0, quick_exits=CRASH_LOOP_EXITS - 1, code=1)
-    assert assess(status(worker(0), almost), now=1001.0, max_age_s=30.0)[0]
+    healthy, why = assess(status(worker(0), almost), now=1001.0, max_age_s=30.0)
+    assert healthy and why.startswith("1 of 2 workers running"), why
+    assert "being restarted: worker 1 (2 quick exits in a row, the last with code 1)" in why
     # Recovered: running longer than a crash since its last quick exit.
     recovered = worker(1, alive=True, up_s=61.0, quick_exits=CRASH_LOOP_EXITS, code=1)
     healthy, why = assess(status(worker(0), recovered), now=1001.0, max_age_s=30.0)
