@@ -58,6 +58,8 @@ services:
       HGG_HOST: 0.0.0.0
       HGG_PORT: "8000"
       HGG_BOOTSTRAP_DEMO: ${HGG_BOOTSTRAP_DEMO:-true}
+      # Requests a second per token and API replica (0: no limit); README, "The API".
+      HGG_RATE_LIMIT_PER_S: ${HGG_RATE_LIMIT_PER_S:-0}
     ports:
       # A range, so that `--scale api=N` replicas each get a host port.
       - "${HGG_API_PORTS:-8000-8003}:8000"
