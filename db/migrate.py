@@ -12,7 +12,10 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -22,6 +25,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
+from alembic.util.exc import CommandError as AlembicCommandError
 from sqlalchemy.engine import URL, Connection
 
 from db.engine import DatabaseURLError, make_engine, normalize_url, redact, sqlite_file
@@ -62,6 +66,9 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
             if conn.dialect.name == "postgresql":
                 lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
                 conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
+            current = MigrationContext.configure(conn).get_current_revision()
+            if current is not None and not known_revision(current):
+                raise UnknownRevision(too_new(redact(engine.url), current))
             command.upgrade(alembic_config(conn), revision)
             conn.commit()
     finally:
@@ -88,6 +95,45 @@ class SchemaNotReady(RuntimeError):
     """The database is there but is not this code's schema (`require_schema`)."""
 
 
+class SchemaTooNew(SchemaNotReady):
+    """The database records a revision this code does not know: a newer release migrated
+    it. Waiting would never end, and this code would write into a schema it does not know."""
+
+
+class UnknownRevision(RuntimeError):
+    """`upgrade` of a database at a revision this code does not know."""
+
+
+SCHEMA_POLL_S = 2.0
+"""How often a waiting worker looks at the schema again (`wait_for_schema`)."""
+SCHEMA_REMIND_S = 30.0
+
+
+def known_revision(revision: str) -> bool:
+    """Whether `revision` is one of this code's migrations."""
+    try:
+        return ScriptDirectory.from_config(alembic_config()).get_revision(revision) is not None
+    except AlembicCommandError:
+        return False
+
+
+def too_new(shown: str, revision: str) -> str:
+    return (
+        f"{shown}: at revision {revision}, which this code does not know (its newest is "
+        f"{head_revision()}): a newer release has migrated it; run that release, or fix "
+        "HGG_DATABASE_URL"
+    )
+
+
+def _no_such_database(exc: sa.exc.OperationalError, name: str | None) -> bool:
+    """Postgres answered that the URL's database does not exist (SQLSTATE 3D000; at
+    connection time psycopg has only the server's message): no outage that passes, a
+    mistyped name or a database not created yet."""
+    if getattr(exc.orig, "sqlstate", None) == "3D000":
+        return True
+    return name is not None and f'database "{name}" does not exist' in str(exc.orig)
+
+
 def require_schema(url: str | URL | None = None) -> None:
     """For processes that do not migrate (the pool, the trainer): `SchemaNotReady` when the
     database is not at this code's revision, or is a SQLite file that does not exist (a
@@ -105,10 +151,17 @@ def require_schema(url: str | URL | None = None) -> None:
     quiet.setLevel(logging.WARNING)
     try:
         current = current_revision(target)
-    except sa.exc.OperationalError:
+    except sa.exc.OperationalError as exc:
+        if _no_such_database(exc, target.database):
+            raise SchemaNotReady(
+                f"{shown}: the server has no database {target.database!r}; create it "
+                "(`createdb`) and start the API (it migrates it), or fix HGG_DATABASE_URL"
+            ) from None
         return
     finally:
         quiet.setLevel(level)
+    if current is not None and current != head_revision() and not known_revision(current):
+        raise SchemaTooNew(too_new(shown, current))
     if current != head_revision():
         raise SchemaNotReady(
             f"{shown}: at revision {current or 'none (not migrated)'}, this code needs "
@@ -116,16 +169,56 @@ def require_schema(url: str | URL | None = None) -> None:
         )
 
 
-def check_schema_at_start(url: str | URL | None, *, batch: bool, who: str) -> None:
-    """`require_schema` for a worker starting: a batch run (one job, or until the queue is
-    empty) raises `SchemaNotReady`, as waiting would never end; a service logs why it waits
-    (the API may migrate the database meanwhile) and carries on."""
+def check_schema_at_start(url: str | URL | None, *, batch: bool, who: str) -> bool:
+    """`require_schema` for a worker starting. A batch run (one job, or until the queue is
+    empty) raises `SchemaNotReady`, as waiting would never end; so does a database of a
+    newer release (`SchemaTooNew`). A service says why it waits and waits, looking again
+    every `SCHEMA_POLL_S`, until the schema is this code's (the API migrates it at start):
+    True then, False when SIGTERM or SIGINT ended the wait. (It used to carry on at once and
+    work on whatever schema was there.) A database that cannot be reached is the worker's
+    outage handling's, as before."""
     try:
         require_schema(url)
+        return True
+    except SchemaTooNew:
+        raise
     except SchemaNotReady as exc:
         if batch:
             raise
-        logging.getLogger(__name__).warning("%s: %s; waiting for it", who, exc)
+        return wait_for_schema(url, who, str(exc))
+
+
+def wait_for_schema(url: str | URL | None, who: str, why: str) -> bool:
+    log = logging.getLogger(__name__)
+    log.warning("%s: %s; waiting for it", who, why)
+    stopped = threading.Event()
+
+    def stop(signum: int, _frame: Any) -> None:
+        log.info("%s: %s while waiting for the schema; stopping", who,
+                 signal.Signals(signum).name)  # fmt: skip
+        stopped.set()
+
+    handlers = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    started = last_said = time.monotonic()
+    try:
+        while not stopped.wait(SCHEMA_POLL_S):
+            try:
+                require_schema(url)
+            except SchemaTooNew:
+                raise
+            except SchemaNotReady as exc:
+                if time.monotonic() - last_said >= SCHEMA_REMIND_S:
+                    last_said = time.monotonic()
+                    log.warning("%s: still waiting after %.0f s: %s", who,
+                                last_said - started, exc)  # fmt: skip
+                continue
+            log.warning("%s: the schema is this code's after %.0f s; starting", who,
+                        time.monotonic() - started)  # fmt: skip
+            return True
+        return False
+    finally:
+        for number, handler in handlers.items():
+            signal.signal(number, handler)
 
 
 def schema_differences(connection: Connection) -> list[Any]:
@@ -224,6 +317,9 @@ def main(argv: list[str] | None = None) -> int:
     except DatabaseURLError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 2
+    except UnknownRevision as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 1
     except sa.exc.SQLAlchemyError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"{parser.prog}: error: database: {first}", file=sys.stderr)

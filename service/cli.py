@@ -200,7 +200,7 @@ def serve(host: str | None, port: int | None) -> int:
 
 def token_command(args: argparse.Namespace) -> int:
     from db.engine import make_engine, redact, session_factory, sqlite_file
-    from db.migrate import upgrade
+    from db.migrate import SchemaNotReady, current_revision, require_schema, upgrade
     from db.tokens import create_token, list_tokens, revoke_token
 
     settings = _settings()
@@ -212,6 +212,12 @@ def token_command(args: argparse.Namespace) -> int:
             f"no database at {file} (HGG_DATABASE_URL={redact(settings.database_url)}): "
             "no tokens there"
         )
+    if args.action != "create":  # reading and revoking change no schema (another app's?)
+        try:
+            require_schema(settings.database_url)
+        except SchemaNotReady as exc:
+            raise UsageError(f"{exc}; no tokens there") from None
+    unmigrated = not new_file and current_revision(settings.database_url) is None
     upgrade(settings.database_url)
     engine = make_engine(settings.database_url)
     try:
@@ -225,11 +231,16 @@ def token_command(args: argparse.Namespace) -> int:
                     "send it as 'Authorization: Bearer <token>'",
                     file=sys.stderr,
                 )
-                if new_file:  # a mistyped URL: the running service would answer 401
+                if new_file or unmigrated:  # a mistyped URL: the service would answer 401
+                    made = (
+                        f"there was no database at {file}; this made a new one"
+                        if new_file
+                        else f"{redact(settings.database_url)} held no tables of this "
+                        "service; this migrated it"
+                    )
                     print(
-                        f"note: there was no database at {file}; this made a new one. A "
-                        "service on another database does not know this token "
-                        "(HGG_DATABASE_URL)",
+                        f"note: {made}. A service on another database does not know this "
+                        "token (HGG_DATABASE_URL)",
                         file=sys.stderr,
                     )
             elif args.action == "list":
@@ -448,6 +459,8 @@ def _onboard(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from db.migrate import UnknownRevision
+
     args = build_parser().parse_args(argv)
     try:
         if args.command == "token":
@@ -455,7 +468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "onboard":
             return _onboard(args)
         return serve(getattr(args, "host", None), getattr(args, "port", None))
-    except UsageError as exc:
+    except (UsageError, UnknownRevision) as exc:
         print(f"python -m service: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except sa.exc.SQLAlchemyError as exc:

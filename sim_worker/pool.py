@@ -1122,7 +1122,9 @@ def run_pool_command(args: argparse.Namespace) -> int:
         )
     configure_logging(settings.log_level)
     try:
-        check_schema_at_start(settings.database_url, batch=settings.exit_when_idle, who="pool")
+        ready = check_schema_at_start(
+            settings.database_url, batch=settings.exit_when_idle, who="pool"
+        )
     except SchemaNotReady as exc:
         raise CliError(str(exc)) from None
-    return run_pool(settings)
+    return run_pool(settings) if ready else 0  # else stopped while waiting for the schema

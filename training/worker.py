@@ -1459,9 +1459,11 @@ def run_worker_command(args: argparse.Namespace) -> int:
         raise CommandError(str(exc)) from None
     configure_logging(settings.log_level)
     try:
-        check_schema_at_start(settings.database_url, batch=args.once, who="trainer")
+        ready = check_schema_at_start(settings.database_url, batch=args.once, who="trainer")
     except SchemaNotReady as exc:
         raise CommandError(str(exc)) from None
+    if not ready:  # stopped while waiting for the schema
+        return 0
     trainer = Trainer(settings)
     trainer.install_signal_handlers()
     return trainer.run(once=args.once)

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import os
 import re
+import sqlite3
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager, nullcontext
 from datetime import UTC, datetime, timedelta, timezone
 from pathlib import Path
@@ -30,6 +31,7 @@ from db.engine import (
     session_factory,
 )
 from db.migrate import (
+    SCHEMA_POLL_S,
     SchemaNotReady,
     current_revision,
     head_revision,
@@ -186,10 +188,11 @@ def test_workers_waiting_for_a_missing_sqlite_file_do_not_create_it(tmp_path: Pa
     trainer = Command("training", ["worker", "--database-url", url], tmp_path / "trainer.log",
                       {"HGG_TRAINER_DB_RETRY_MAX_S": "1"})  # fmt: skip
     with pool, trainer:
-        def tried() -> bool:  # the start check, then the workers' first connections
-            return all("unable to open database file" in c.log() for c in (pool, trainer))
+        def waiting() -> bool:  # the start check, then a look again
+            return all(c.log().count("no database file there") >= 1 for c in (pool, trainer))
 
-        wait_until(tried, 60.0, 0.2, "both workers to try the database")
+        wait_until(waiting, 60.0, 0.2, "both workers to wait for the database")
+        time.sleep(SCHEMA_POLL_S + 0.5)
         assert pool.alive() and trainer.alive(), pool.log() + trainer.log()
         assert not missing.parent.exists(), sorted(p.name for p in missing.parent.iterdir())
         assert "no database file there" in pool.log() + trainer.log()
@@ -208,11 +211,12 @@ def test_workers_waiting_for_a_missing_sqlite_file_do_not_create_it(tmp_path: Pa
             wait_until(failed, 60.0, 0.25, "the trainer to take the job")
         finally:
             engine.dispose()
-    # The wait is a line when it starts and one when it ends, not one every retry (the
-    # trainer's retries, at most 1 s apart here, were a line each).
-    log = trainer.log()
-    assert log.count("database unavailable") == 1, log
-    assert re.search(r"trainer: database access works again after \d+ s", log), log
+    # The wait is a line when it starts and one when it ends, not one every look.
+    for command in (pool, trainer):
+        log = command.log()
+        assert log.count("no database file there") == 1, log
+        assert re.search(r": the schema is this code's after \d+ s; starting", log), log
+        assert "database unavailable" not in log, log
 
 
 def test_migrate_check_holds_the_recorded_revision_to_this_code_s(tmp_path: Path) -> None:
@@ -255,12 +259,13 @@ def empty_postgres_database(templates: Any) -> Iterator[str]:
 
 
 @pytest.mark.postgres
-def test_workers_waiting_for_an_unmigrated_postgres_database_say_so_in_one_line(
+def test_workers_wait_for_an_unmigrated_postgres_database_and_start_once_it_is(
     migrated_templates: Any, tmp_path: Path
 ) -> None:
-    """As services (not batch runs) they wait for the migration; on Postgres each retry
-    logged an 'unexpected error' and 80 lines of UndefinedTable traceback, not the SQLite
-    case's one line saying to migrate."""
+    """As services (not batch runs) they wait for the migration, saying so in one line (on
+    Postgres each retry logged an 'unexpected error' and 80 lines of UndefinedTable
+    traceback), and start once the schema is there: they went on at once, and on a database
+    with tables of an older revision would have worked on it."""
     commands = (["sim_worker", "pool", "--workers", "1"], ["training", "worker"])
     logs = [tmp_path / f"{command[0]}.log" for command in commands]
     with empty_postgres_database(migrated_templates) as url:
@@ -273,20 +278,67 @@ def test_workers_waiting_for_an_unmigrated_postgres_database_say_so_in_one_line(
                         stdout=log, stderr=subprocess.STDOUT,
                     ))  # fmt: skip
 
-            def retried() -> bool:  # the start check, then a claim that met no table
-                return all("does not exist" in log.read_text() for log in logs)
+            def said(what: str) -> Callable[[], bool]:
+                return lambda: all(what in log.read_text() for log in logs)
 
-            wait_until(retried, 60.0, 0.2, "both workers to retry their claim")
-            time.sleep(1.0)  # and what a next retry would log
+            wait_until(said("waiting for it"), 60.0, 0.2, "both workers to wait")
+            time.sleep(SCHEMA_POLL_S + 0.5)  # they look again, and go on waiting
+            assert all(p.poll() is None for p in processes)
+            upgrade(url)
+            wait_until(said("the schema is this code's after"), 60.0, 0.2, "both to start")
         finally:
             for process in processes:
                 process.terminate()
-            for process in processes:
-                process.wait(30)
+            codes = [process.wait(30) for process in processes]
+    assert codes == [0, 0]
     for log_path in logs:
         text = log_path.read_text()
         assert "Traceback" not in text and "unexpected error" not in text, text[-3000:]
         assert "db.migrate upgrade" in text, text[-3000:]
+        assert "database unavailable" not in text, text[-3000:]  # no claim before it
+
+
+def test_a_worker_waiting_for_the_schema_stops_at_sigterm(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'later.db'}"
+    pool = Command("sim_worker", ["pool", "--workers", "1", "--database-url", url],
+                   tmp_path / "pool.log")  # fmt: skip
+    with pool:
+        wait_until(lambda: "waiting for it" in pool.log(), 60.0, 0.2, "the pool to wait")
+        assert pool.stop() == 0
+    assert "SIGTERM while waiting for the schema; stopping" in pool.log()
+    assert not (tmp_path / "later.db").exists()
+
+
+def test_a_database_of_a_newer_release_is_refused_in_one_line(tmp_path: Path) -> None:
+    """A database a newer release migrated (a revision this code does not know): the pool
+    and the trainer said they were waiting and worked on it; `db.migrate upgrade`, the API
+    and `token list` printed Alembic's traceback."""
+    path = tmp_path / "newer.db"
+    url = f"sqlite:///{path}"
+    upgrade(url)
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE alembic_version SET version_num = '0099_future'")
+    env = {**os.environ, "HGG_DATABASE_URL": url, "HGG_LOG_LEVEL": "warning"}
+    commands = (
+        (["sim_worker", "pool", "--workers", "1"], 2),
+        (["training", "worker"], 2),
+        (["db.migrate", "upgrade"], 1),
+        (["service"], 2),
+        (["service", "token", "list"], 2),
+    )
+    for command, code in commands:
+        done = subprocess.run([sys.executable, "-m", *command], cwd=REPO, env=env,
+                              capture_output=True, text=True, timeout=120)  # fmt: skip
+        out = (done.stdout + done.stderr).strip()
+        assert done.returncode == code, (command, out)
+        assert "Traceback" not in out, (command, out[-2000:])
+        errors = [line for line in out.splitlines() if "error" in line.lower()]
+        assert len(errors) == 1 and "0099_future" in errors[0], (command, out)
+        assert "which this code does not know" in errors[0], (command, out)
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT version_num FROM alembic_version").fetchall() == [
+            ("0099_future",)
+        ]
 
 
 def test_url_normalisation() -> None:
@@ -631,3 +683,20 @@ def test_a_new_sqlite_database_is_readable_by_its_owner_only(tmp_path: Path) -> 
     shared.chmod(0o640)
     upgrade(f"sqlite:///{shared}")
     assert shared.stat().st_mode & 0o777 == 0o640
+
+
+@pytest.mark.postgres
+def test_a_postgres_database_that_does_not_exist_is_refused_like_a_missing_file() -> None:
+    """A mistyped database name: the batch runs retried it as an outage for ever, and a
+    service's wait never said why."""
+    if not postgres_reachable():
+        pytest.skip("PostgreSQL is not reachable at 127.0.0.1:5432")
+    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{TEST_DB_PREFIX}no_such_database"
+    with pytest.raises(SchemaNotReady, match="the server has no database"):
+        require_schema(url)
+    done = subprocess.run(
+        [sys.executable, "-m", "training", "worker", "--once", "--database-url", url],
+        cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().count("\n") == 0 and "has no database" in done.stderr

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import sqlite3
 import subprocess
 import sys
 import threading
@@ -481,3 +482,15 @@ def test_tokens_on_a_database_that_is_not_there(tmp_path: Path) -> None:
     assert "there was no database at" in made.stderr
     again = token("create", "--role", "cell", db="typo.db")
     assert again.returncode == 0 and "no database" not in again.stderr
+    # A database without this service's tables (another app's, say): `list` and `revoke`
+    # refuse it as it is (they migrated it), `create` says it migrated it.
+    (tmp_path / "empty.db").touch()
+    for args in (["list"], ["revoke", "1"]):
+        refused = token(*args, db="empty.db")
+        assert refused.returncode == 2 and "not migrated" in refused.stderr, refused.stderr
+        with sqlite3.connect(tmp_path / "empty.db") as conn:
+            assert conn.execute("SELECT name FROM sqlite_master").fetchall() == []
+    made = token("create", "--role", "cell", db="empty.db")
+    assert made.returncode == 0 and "held no tables of this service; this migrated it" in (
+        made.stderr
+    ), made.stderr

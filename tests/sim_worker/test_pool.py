@@ -204,7 +204,7 @@ def test_pool_started_before_the_database_exists_waits_and_recovers(tmp_path: Pa
     url = f"sqlite:///{tmp_path / 'late.db'}"
     command = pool(url, tmp_path / "pool.log", "--workers", "1", "--trial-profile", "fast")
     with command:
-        wait_until(lambda: "database unavailable" in command.log(), 60, what="a retry log line")
+        wait_until(lambda: "waiting for it" in command.log(), 60, what="the pool to wait")
         assert command.alive()
         upgrade(url)  # the operator migrates later: the pool picks the work up by itself
         engine = make_engine(url)
@@ -220,10 +220,11 @@ def test_pool_started_before_the_database_exists_waits_and_recovers(tmp_path: Pa
         assert command.stop() == 0
     assert {r.id for r in outcomes(url)} == set(ids)
     engine.dispose()
-    # The wait is one line when it starts and one when it ends, not one every retry.
+    # The wait is one line when it starts and one when it ends, not one every look; no
+    # worker tried the database before its schema was there.
     log = command.log()
-    assert log.count("database unavailable") <= 2, log
-    assert re.search(r"sim-0: database access works again after \d+ s", log), log
+    assert log.count("waiting for it") == 1 and "database unavailable" not in log, log
+    assert re.search(r"pool: the schema is this code's after \d+ s; starting", log), log
 
 
 @pytest.mark.parametrize(

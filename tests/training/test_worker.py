@@ -856,3 +856,27 @@ def test_progress_reports_neither_stall_training_nor_flood_the_log(
     assert "progress report failed" in lines[0] and "database is locked" in lines[0]
     assert "progress report works again after" in lines[1] and "(5 failed attempts)" in lines[1]
     db.engine.dispose()
+
+
+def test_a_database_outage_is_logged_when_it_starts_and_when_it_ends(
+    sqlite_database_url: str, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The trainer's reads and writes retried through an outage: one line when it starts
+    and one when it ends (it was a line every retry: 7 in 25 s)."""
+    trainer = Trainer(TrainerSettings(database_url=sqlite_database_url, db_retry_max_s=0.01))
+    failures = iter([True] * 6 + [False])
+
+    def read(session: Session) -> int:
+        if next(failures):
+            raise sa.exc.OperationalError("SELECT", {}, sqlite3.OperationalError("locked"))
+        return 7
+
+    try:
+        with caplog.at_level("WARNING", logger="training.worker"):
+            assert trainer._with_database("load outcomes", read) == 7
+    finally:
+        trainer.close()
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 2, lines
+    assert "trainer: database access failed: database unavailable (load outcomes: " in lines[0]
+    assert "works again after 0 s (6 failed attempts)" in lines[1]
