@@ -63,6 +63,12 @@ def normalize_url(url: str | URL | None) -> URL:
         parsed = text
     backend = parsed.get_backend_name()
     if backend == "postgresql":
+        if parsed.host is not None and "@" in parsed.host:
+            # The host is what follows the password's own '@': part of it would be shown.
+            raise DatabaseURLError(
+                "the database URL's host holds an '@': a password with '@' (or '/', '?',"
+                " '#') must be percent-encoded in the URL ('@' as %40)"
+            )
         return parsed.set(drivername="postgresql+psycopg")
     if backend == "sqlite":
         if parsed.get_driver_name() not in ("pysqlite", ""):

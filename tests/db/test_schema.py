@@ -351,6 +351,12 @@ def test_url_normalisation() -> None:
         normalize_url("mysql://h/d")
     with pytest.raises(DatabaseURLError):
         normalize_url("not a url")
+    # A password with an unencoded '@': psycopg was asked for host 'ss@127.0.0.1', and its
+    # error showed that much of the password.
+    with pytest.raises(DatabaseURLError, match="percent-encoded") as refused:
+        normalize_url("postgresql://hgg:p@ss@127.0.0.1:5432/hgg")
+    assert "ss@" not in str(refused.value) and "127.0.0.1" not in str(refused.value)
+    assert normalize_url("postgresql://hgg:p%40ss@127.0.0.1:5432/hgg").password == "p@ss"
 
 
 def test_sqlite_engine_settings(sqlite_database_url: str, tmp_path: Path) -> None:
