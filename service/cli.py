@@ -128,13 +128,16 @@ def prepare_database(settings: Settings) -> bool:
     starting together on one empty database both try the demo bootstrap; it is one
     transaction, so the loser finds the winner's whole set."""
     from db.engine import make_engine, redact
-    from db.migrate import upgrade
+    from db.migrate import UnknownRevision, upgrade
     from service.auth import StartupRefused, check_startup
     from service.bootstrap import bootstrap_demo, database_is_empty
     from service.errors import ObjectExists
 
     log.info("database %s", redact(settings.database_url))
-    upgrade(settings.database_url)
+    try:
+        upgrade(settings.database_url)
+    except UnknownRevision as exc:
+        raise UsageError(str(exc)) from None
     engine = make_engine(settings.database_url)
     try:
         open_mode = check_startup(engine, settings.host, settings.loopback, announce=False)
@@ -200,7 +203,13 @@ def serve(host: str | None, port: int | None) -> int:
 
 def token_command(args: argparse.Namespace) -> int:
     from db.engine import make_engine, redact, session_factory, sqlite_file
-    from db.migrate import SchemaNotReady, current_revision, require_schema, upgrade
+    from db.migrate import (
+        SchemaNotReady,
+        UnknownRevision,
+        current_revision,
+        require_schema,
+        upgrade,
+    )
     from db.tokens import create_token, list_tokens, revoke_token
 
     settings = _settings()
@@ -212,13 +221,18 @@ def token_command(args: argparse.Namespace) -> int:
             f"no database at {file} (HGG_DATABASE_URL={redact(settings.database_url)}): "
             "no tokens there"
         )
+    unmigrated = False
     if args.action != "create":  # reading and revoking change no schema (another app's?)
         try:
             require_schema(settings.database_url)
         except SchemaNotReady as exc:
             raise UsageError(f"{exc}; no tokens there") from None
-    unmigrated = not new_file and current_revision(settings.database_url) is None
-    upgrade(settings.database_url)
+    else:
+        unmigrated = not new_file and current_revision(settings.database_url) is None
+        try:
+            upgrade(settings.database_url)
+        except UnknownRevision as exc:
+            raise UsageError(str(exc)) from None
     engine = make_engine(settings.database_url)
     try:
         with session_factory(engine).begin() as session:
@@ -459,8 +473,6 @@ def _onboard(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from db.migrate import UnknownRevision
-
     args = build_parser().parse_args(argv)
     try:
         if args.command == "token":
@@ -468,7 +480,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "onboard":
             return _onboard(args)
         return serve(getattr(args, "host", None), getattr(args, "port", None))
-    except (UsageError, UnknownRevision) as exc:
+    except UsageError as exc:
         print(f"python -m service: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except sa.exc.SQLAlchemyError as exc:
