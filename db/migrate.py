@@ -160,13 +160,15 @@ def require_schema(url: str | URL | None = None) -> None:
         return
     finally:
         quiet.setLevel(level)
-    if current is not None and current != head_revision() and not known_revision(current):
+    head = head_revision()
+    if current == head:
+        return
+    if current is not None and not known_revision(current):
         raise SchemaTooNew(too_new(shown, current))
-    if current != head_revision():
-        raise SchemaNotReady(
-            f"{shown}: at revision {current or 'none (not migrated)'}, this code needs "
-            f"{head_revision()}: run `python -m db.migrate upgrade` (the API does at start)"
-        )
+    raise SchemaNotReady(
+        f"{shown}: at revision {current or 'none (not migrated)'}, this code needs "
+        f"{head}: run `python -m db.migrate upgrade` (the API does at start)"
+    )
 
 
 def check_schema_at_start(url: str | URL | None, *, batch: bool, who: str) -> bool:
@@ -189,6 +191,8 @@ def check_schema_at_start(url: str | URL | None, *, batch: bool, who: str) -> bo
 
 
 def wait_for_schema(url: str | URL | None, who: str, why: str) -> bool:
+    """`check_schema_at_start`'s wait: True once `require_schema` passes, False when SIGTERM
+    or SIGINT came first; `SchemaTooNew` if a newer release migrates it meanwhile."""
     log = logging.getLogger(__name__)
     log.warning("%s: %s; waiting for it", who, why)
     stopped = threading.Event()
