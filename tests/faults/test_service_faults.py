@@ -34,7 +34,7 @@ from tests.service.factories import tiny_decoder_onnx
 
 PG_VERSION = "15"
 PG_CLUSTER = "main"
-OUTAGE_S = 4.0
+OUTAGE_S = 3.0
 
 
 @pytest.fixture(scope="session")
@@ -236,7 +236,7 @@ def test_database_outage_workers_and_api_recover_and_lose_no_outcome(
         before = sample_validated(api, 64, seed=1)
         # Real grasps from the decoder, plus enough candidates that the pool is still busy
         # when the outage starts (2 fast workers finish ~20 a second on a quiet machine).
-        ids = before + queue_db.add_candidates(200, seed=2)  # 400 took 21-25 s of the suite
+        ids = before + queue_db.add_candidates(100, seed=2)  # 400 took 21-25 s, 200 14-18 s
         wait_until(lambda: len(queue_db.outcome_counts()) >= 10, 60, what="first outcomes")
         assert len(queue_db.outcome_counts()) < len(ids) - 40  # work left for the outage
         readiness_during: list[int] = []

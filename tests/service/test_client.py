@@ -291,15 +291,17 @@ def test_the_default_timeout_outlasts_the_services_lock_wait() -> None:
 def test_a_validation_waiting_for_a_locked_database_is_answered(
     sqlite_database_url: str, decoders: tuple[bytes, bytes], tmp_path: Path
 ) -> None:
-    """Another writer holds the SQLite lock 12 s (longer than the client's old 10 s
-    timeout, shorter than the service's 30 s busy timeout): `validate` gets its answer, and
-    the batch is written once."""
+    """Another writer holds the SQLite lock (shorter than the service's 30 s busy timeout):
+    `validate` waits for it and gets its answer, and the batch is written once. That the
+    client's default timeout outlasts the busy timeout (the old 10 s did not: a 12 s lock
+    ended the call) is `test_the_default_timeout_outlasts_the_services_lock_wait`; a 12 s
+    hold here took 14 s of the suite."""
     engine = make_engine(sqlite_database_url)
     add_object(engine)
     add_decoder(engine, decoders[0], activate=True)
     path = make_url(sqlite_database_url).database
     assert path
-    hold_s = 12.0
+    hold_s = 3.0
     locked = threading.Event()
 
     def hold_the_lock() -> None:

@@ -266,8 +266,11 @@ def test_onboarding_imports_neither_torch_nor_mujoco() -> None:
 SEED_OVERRIDES = {"batch_size": 120, "max_trials": 1200, "time_budget_s": 240.0}
 """Small seeding batches (progress shows), capped so a slow machine still ends in minutes."""
 
-TRAIN_OVERRIDES = {"max_epochs": 1500}
-"""A short training (about 10 s here)."""
+TRAIN_OVERRIDES = {"max_epochs": 800}
+"""A short training (about 5 s here)."""
+
+CALIBRATE = 60
+"""Validated samples of the one calibration round (the evaluator refits every 60 outcomes here)."""
 
 
 @pytest.mark.slow
@@ -291,9 +294,9 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             wait_until(lambda: probe.healthy(), 90.0, 0.25, "the service to answer")
         started = time.monotonic()
         done = _onboard_cli(
-            "--mesh", str(mesh), "--url", url, "--count", "40", "--per-pose", "10",
+            "--mesh", str(mesh), "--url", url, "--count", "24", "--per-pose", "6",
             "--request-n", "5", "--density-kg-m3", "2300", "--friction", "0.5",
-            "--calibrate", "90", "--calibrate-rounds", "1", "--evaluator-wait-s", "60",
+            "--calibrate", str(CALIBRATE), "--calibrate-rounds", "1", "--evaluator-wait-s", "60",
             "--timeout-min", "7", timeout_s=460.0,
         )
         elapsed = time.monotonic() - started
@@ -304,12 +307,12 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         report = json.loads(lines[0])
         assert tuple(report) == REPORT_KEYS
         [calibration] = report["calibration"]  # --calibrate-rounds 1
-        assert calibration["round"] == 1 and calibration["served"] == 90
-        assert 0 <= calibration["succeeded"] <= 90 and calibration["seconds"] > 0.0
+        assert calibration["round"] == 1 and calibration["served"] == CALIBRATE
+        assert 0 <= calibration["succeeded"] <= CALIBRATE and calibration["seconds"] > 0.0
         # Progress was shown: the stages and the bars went to stderr.
         for stage in STAGES:
             assert f"stage {stage} done" in done.stderr
-        assert re.search(r"calibrate round 1: 90 sampled grasps \((un)?ranked\) queued",
+        assert re.search(rf"calibrate round 1: {CALIBRATE} sampled grasps \((un)?ranked\) queued",
                          done.stderr)
         assert "validate:" in done.stderr and "seed:" in done.stderr
 
@@ -343,8 +346,8 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             assert {p.source for p in prims} == {"seeded"}
             assert {p.stable_pose for p in prims} == {p.index for p in obj.stable_poses}
             # Validated outcomes exist for every served grasp, and the reported share is
-            # theirs: 10 per stable pose, each with its full-profile trial record.
-            # The seeding's trials (origin `seed`), the calibration's 90 validated samples,
+            # theirs: 6 per stable pose, each with its full-profile trial record.
+            # The seeding's trials (origin `seed`), the calibration's validated samples,
             # then the measured ones, oldest first.
             records, cursor = [], None
             while True:
@@ -356,9 +359,9 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
             seeded = [r for r in records if r.origin == "seed"]
             assert seeded and all(r.status == "done" for r in seeded)
             records = [r for r in records if r.origin != "seed"]
-            assert len(records) == 90 + report["served_trials"]
+            assert len(records) == CALIBRATE + report["served_trials"]
             records = records[-report["served_trials"]:]
-            assert report["served_trials"] == 10 * len(obj.stable_poses)
+            assert report["served_trials"] == 6 * len(obj.stable_poses)
             assert all(r.status == "done" and r.outcome is not None for r in records)
             successes = sum(1 for r in records if r.outcome and r.outcome.success)
             assert report["served_success_share"] == round(successes / len(records), 4)

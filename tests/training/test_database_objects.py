@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -115,8 +116,10 @@ def test_a_database_that_cannot_be_read_is_one_line_and_exit_2(tmp_path: Path) -
     )
     runs = [*zip(cases, commands, strict=True),
             *zip(cases[:2], commands_needing_no_object, strict=True)]
-    for (url, says), (module, args) in runs:
-        done = run(module, *args, url=url)
+    # Side by side: one after another they took 15 s of the suite.
+    with ThreadPoolExecutor(len(runs)) as pool:
+        finished = list(pool.map(lambda r: run(r[1][0], *r[1][1], url=r[0][0]), runs))
+    for ((_url, says), (module, args)), done in zip(runs, finished, strict=True):
         assert done.returncode == 2, (module, args, done.stderr)
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and says in lines[0] and "HGG_DATABASE_URL" in lines[0], (
