@@ -329,6 +329,11 @@ def add_onboard_parser(commands: Any) -> None:
                          default=defaults.calibrate_rounds, metavar="R",
                          help="calibration rounds, each --calibrate validated samples and an "
                          f"evaluator refit (default {defaults.calibrate_rounds})")
+    onboard.add_argument("--calibrate-target", type=float,
+                         default=defaults.calibrate_target, metavar="SHARE",
+                         help="no calibration round starts once one has succeeded at least "
+                         f"this share of its grasps (default {defaults.calibrate_target:g}; "
+                         "1: only a round without a failure stops them)")
     onboard.add_argument("--calibrate-budget-min", type=_positive_float,
                          default=defaults.calibrate_budget_s / 60.0, metavar="M",
                          help="start no calibration round after this many minutes of "
@@ -409,6 +414,8 @@ def onboard_command(args: argparse.Namespace) -> int:
         raise UsageError(f"--seed must be >= 0, got {args.seed}")
     if args.calibrate_trials < 0:
         raise UsageError(f"--calibrate must be >= 0, got {args.calibrate_trials}")
+    if not (math.isfinite(args.calibrate_target) and 0.0 < args.calibrate_target <= 1.0):
+        raise UsageError(f"--calibrate-target must be in (0, 1], got {args.calibrate_target}")
     if args.min_score is not None and not 0.0 <= args.min_score <= 1.0:
         raise UsageError(f"--min-score must be in [0, 1], got {args.min_score}")
     _configure_logging(logging.WARNING if args.quiet else logging.INFO)
@@ -421,6 +428,7 @@ def onboard_command(args: argparse.Namespace) -> int:
         min_score=args.min_score,
         calibrate_trials=args.calibrate_trials,
         calibrate_rounds=args.calibrate_rounds,
+        calibrate_target=args.calibrate_target,
         calibrate_budget_s=60.0 * args.calibrate_budget_min,
         evaluator_wait_s=args.evaluator_wait_s,
         timeout_s=60.0 * args.timeout_min,

@@ -22,7 +22,8 @@ service. The stages, each timed:
    trials) ranks, or sampling stays unranked (the report's `ranked` and
    `evaluator_version` say which). That is one round; there are up to `calibrate_rounds`,
    each ranked by the evaluator the round before made, until `calibrate_budget_s` is spent
-   (the report's `calibration` lists them). With `calibrate_trials` 0 the stage is skipped.
+   or a round's grasps succeed at least `calibrate_target` of the time (the report's
+   `calibration` lists them). With `calibrate_trials` 0 the stage is skipped.
 5. `sample`: `POST /objects/{id}/grasps` with `validate: true`, `per_pose` grasps for every
    stable pose, `request_n` per request (seeded `seed`, `seed + 1`, ... or unseeded), with
    `min_score` as configured: exactly what a cell would receive, queued for the sim workers.
@@ -140,6 +141,10 @@ class OnboardConfig:
     calibrate_budget_s: float = 720.0
     """No calibration round starts when the stage has run this long, or when the round
     before took longer than what is left of it: onboarding stays well within 20 minutes."""
+    calibrate_target: float = 0.98
+    """No calibration round starts once one has succeeded at least this share of its grasps
+    (after that round's refit): an easy part does not spend the budget on rounds that can
+    only add a point (the gear's ranked rounds of session 4 served 0.99)."""
     calibrate_seed: int = 1_000_000
     """Seed of the first calibration request (+1 for each next one): apart from `seed`, so
     the measured grasps are not the calibration grasps again."""
@@ -540,6 +545,13 @@ class Onboarding:
                 evaluator.version, evaluator.metrics.get("auc"), evaluator.metrics.get("brier"),
                 evaluator.metrics.get("outcome_count"),
             )
+            if records and wins >= cfg.calibrate_target * len(records):
+                if round_ + 1 < cfg.calibrate_rounds:
+                    log.info(
+                        "calibrate: round %d succeeded %.3f, at least the %g target: no more "
+                        "rounds", round_ + 1, wins / len(records), cfg.calibrate_target,
+                    )
+                break
 
     def _wait_evaluator(self, object_id: str, outcomes: int) -> ModelOut | None:
         """The newest evaluator fit on at least `outcomes` outcomes, once served, waiting up

@@ -88,6 +88,14 @@ def test_a_count_too_small_to_train_is_a_one_line_usage_error(tmp_path: Path) ->
     assert "--count is 10; the new object's training needs at least 20" in done.stderr
 
 
+def test_a_calibration_target_outside_0_to_1_is_a_one_line_usage_error(tmp_path: Path) -> None:
+    mesh = _write_unseen(tmp_path, "mug")
+    for target in ("0", "1.5", "nan"):
+        done = _onboard_cli("--mesh", str(mesh), "--calibrate-target", target)
+        assert done.returncode == 2 and done.stderr.count("\n") == 1, done.stderr
+        assert f"--calibrate-target must be in (0, 1], got {float(target)}" in done.stderr
+
+
 def test_unreachable_service_fails_in_one_line(tmp_path: Path) -> None:
     mesh = tmp_path / "part.stl"
     mesh.write_bytes(b"solid x\nendsolid x\n")
@@ -296,7 +304,8 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         done = _onboard_cli(
             "--mesh", str(mesh), "--url", url, "--count", "24", "--per-pose", "6",
             "--request-n", "5", "--density-kg-m3", "2300", "--friction", "0.5",
-            "--calibrate", str(CALIBRATE), "--calibrate-rounds", "1", "--evaluator-wait-s", "60",
+            "--calibrate", str(CALIBRATE), "--calibrate-rounds", "2", "--calibrate-target",
+            "0.01", "--evaluator-wait-s", "60",
             "--timeout-min", "7", timeout_s=460.0,
         )
         elapsed = time.monotonic() - started
@@ -306,7 +315,8 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         assert len(lines) == 1, done.stdout
         report = json.loads(lines[0])
         assert tuple(report) == REPORT_KEYS
-        [calibration] = report["calibration"]  # --calibrate-rounds 1
+        # One round of the two: the mug's unranked grasps succeed far above a 0.01 target.
+        [calibration] = report["calibration"]
         assert calibration["round"] == 1 and calibration["served"] == CALIBRATE
         assert 0 <= calibration["succeeded"] <= CALIBRATE and calibration["seconds"] > 0.0
         # Progress was shown: the stages and the bars went to stderr.
@@ -315,6 +325,7 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
         assert re.search(rf"calibrate round 1: {CALIBRATE} sampled grasps \((un)?ranked\) queued",
                          done.stderr)
         assert "validate:" in done.stderr and "seed:" in done.stderr
+        assert "at least the 0.01 target: no more rounds" in done.stderr
 
         with GraspClient(url) as client:
             obj = client.get_object(report["object_id"])
