@@ -19,9 +19,13 @@ says why). Target: the retrain under 60 s here.
 `--demo` measures the retrain of a demo object as `make run` has it instead: the database
 starts with the demo objects and their committed models (the decoders are refined, and the
 bent pipe's and the cinder block's trained on verified grasps, so their retrains do the same,
-`training.recipe`), and only the retrain round runs.
+`training.recipe`), and only the retrain round runs. Its new primitives are copies of the
+last RETRAIN_SHARE of the bundled ones moved DEMO_MOVE_M back along their approach axis, as
+an operator's corrections would be: the bundled ones are stored already, and the service
+stores no primitive twice (posting them again names the bootstrap's job, which trained none).
 
-Prints one JSON line: {"object", "primitives", "primitives_source", "demo",
+Prints one JSON line: {"object", "primitives", "new_primitives" (the retrain's),
+"primitives_source", "demo",
 "first_version_s" (null with --demo), "retrain_s", "retrain_train_s", "refined",
 "verified_grasps" (null when it trained on its primitives alone), "pos_err_m", "ori_err_deg",
 "activated", "reasons"}.
@@ -49,7 +53,7 @@ from cli_args import Parser, database_url, positive  # bench/, beside this scrip
 
 from grasp import quaternion as quat
 from grasp.objects import PRIMITIVES_DIR
-from grasp.vector import Grasp
+from grasp.vector import Grasp, approach_vectors
 from sim_worker.cli import DEMO_GRASPS
 
 RETRAIN_SHARE = 0.1
@@ -62,6 +66,8 @@ VARIANTS = 48
 VARIANT_OFFSET_M = 0.003
 VARIANT_YAW_RAD = math.radians(2.0)
 POLL_S = 0.2
+DEMO_MOVE_M = 0.002
+"""How far `--demo` moves its new primitives back along their approach axis."""
 
 
 def free_port() -> int:
@@ -88,7 +94,7 @@ def primitives(object_name: str) -> tuple[list[dict[str, Any]], str]:
                     }
                 )
         return out, str(path.relative_to(ROOT))
-    demo = DEMO_GRASPS[object_name]
+    demo = DEMO_GRASPS[object_name]  # an object without a bundled CSV: variants of its grasp
     base = Grasp.parse(demo.grasp).as_vector()
     rng = np.random.default_rng(0)
     out = []
@@ -107,6 +113,16 @@ def primitives(object_name: str) -> tuple[list[dict[str, Any]], str]:
             }
         )
     return out, "demo grasp variants"
+
+
+def moved_back(items: list[dict[str, Any]], distance_m: float) -> list[dict[str, Any]]:
+    """Copies of the API primitives `items`, each moved `distance_m` back along its approach
+    axis (away from the part)."""
+    axes = approach_vectors(np.array([item["quaternion"] for item in items]))
+    return [
+        {**item, "position": (np.asarray(item["position"]) - distance_m * axis).tolist()}
+        for item, axis in zip(items, axes, strict=True)
+    ]
 
 
 def start(argv: list[str], env: dict[str, str], log_path: Path) -> subprocess.Popen[bytes]:
@@ -158,6 +174,12 @@ def round_trip(
             (model,) = [m for m in new if m["serving"]]
             return {"seconds": seconds, "activated": True, "reasons": [], "model": model}
         job = client.get(f"/jobs/{job_id}").json()
+        trained = (job.get("result") or {}).get("model_version")
+        if job["status"] == "done" and trained in before:
+            raise RuntimeError(
+                f"nothing new to train: the posted primitives were stored already, and the job "
+                f"named ({job_id}) made version {trained} before this round"
+            )
         if job["status"] in ("done", "failed") and not (job.get("result") or {}).get("activated"):
             reasons = (job.get("result") or {}).get("reasons") or [job.get("error")]
             return {
@@ -225,8 +247,9 @@ def main() -> int:
             first = round_trip(client, object_id, {"primitives": items[:-held]}, args.timeout)
             log.info("first version: %.1f s (activated %s)", first["seconds"], first["activated"])
             body = {"primitives": items[-held:]}
-        # With --demo, the demo's own primitives (stored at start, never trained on there):
-        # nothing new is stored, and the training they ask for is the retrain timed.
+        if args.demo:
+            held = max(1, round(RETRAIN_SHARE * len(items)))
+            body = {"primitives": moved_back(items[-held:], DEMO_MOVE_M)}
         second = round_trip(client, object_id, body, args.timeout)
         log.info("retrain: %.1f s (activated %s)", second["seconds"], second["activated"])
         if trainer.poll() is not None:
@@ -237,6 +260,7 @@ def main() -> int:
             {
                 "object": args.object,
                 "primitives": len(items),
+                "new_primitives": len(body["primitives"]),
                 "primitives_source": source,
                 "demo": args.demo,
                 "first_version_s": None if first is None else round(first["seconds"], 2),
