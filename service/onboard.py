@@ -144,7 +144,7 @@ class OnboardConfig:
     calibrate_target: float = 0.98
     """No calibration round starts once one has succeeded at least this share of its grasps
     (after that round's refit): an easy part does not spend the budget on rounds that can
-    only add a point (the gear's ranked rounds of session 4 served 0.99)."""
+    only add a point (the gear's measured grasps of session 4 succeeded 0.99)."""
     calibrate_seed: int = 1_000_000
     """Seed of the first calibration request (+1 for each next one): apart from `seed`, so
     the measured grasps are not the calibration grasps again."""
