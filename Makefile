@@ -45,8 +45,13 @@ lint: install
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/mypy grasp db training sim_worker service bench tests
 
+# The suite runs on TEST_WORKERS processes (pytest-xdist; each test file on one of them, so
+# a file's module fixtures are made once), then the tests marked `exclusive` alone.
+TEST_WORKERS ?= 2
+
 test: install lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not exclusive"
+	$(PY) -m pytest -q -m exclusive
 
 bench: install
 	$(PY) bench/trial_throughput.py

@@ -223,6 +223,11 @@ def sample_validated(api: Service, n: int, seed: int) -> list[str]:
     return [g["id"] for g in r.json()["grasps"]]
 
 
+@pytest.mark.parametrize(
+    "queue_db",
+    ["sqlite", pytest.param("postgres", marks=[pytest.mark.postgres, pytest.mark.exclusive])],
+    indirect=True,
+)  # the Postgres case stops the cluster that every other Postgres test is using
 def test_database_outage_workers_and_api_recover_and_lose_no_outcome(
     queue_db: QueueDatabase, first_decoder: bytes, tmp_path: Path
 ) -> None:
