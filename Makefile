@@ -46,12 +46,11 @@ lint: install
 	$(VENV)/bin/mypy grasp db training sim_worker service bench tests
 
 # The suite runs on TEST_WORKERS processes (pytest-xdist; each test file on one of them, so
-# a file's module fixtures are made once), then the tests marked `exclusive` alone.
+# a file's module fixtures are made once). Every test has databases of its own.
 TEST_WORKERS ?= 2
 
 test: install lint
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not exclusive"
-	$(PY) -m pytest -q -m exclusive
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: install
 	$(PY) bench/trial_throughput.py

@@ -1,19 +1,20 @@
 """The API with the workers, as real processes (uvicorn, the pool, the trainer) on SQLite and
 Postgres: sampling while a retrained model is activated, and a database that goes away.
 
-The database outage is real: on Postgres the cluster is stopped and started again
-(`pg_ctlcluster`, restored in a `finally`); on SQLite another connection holds an EXCLUSIVE
-lock on the file, past the workers' busy timeout (1 s here). Nothing in the processes under
-test is told about it.
+The database outage is real: on Postgres the test's database refuses new connections and
+every session on it is ended by the server (`ALTER DATABASE ... ALLOW_CONNECTIONS false`,
+`pg_terminate_backend`: what a fast shutdown does to its clients; restored in a `finally`),
+while the cluster, which other tests running beside this one use, stays up (the test stopped
+the cluster until session 21, when the suite began to run on two processes); on SQLite
+another connection holds an EXCLUSIVE lock on the file, past the workers' busy timeout (1 s
+here). Nothing in the processes under test is told about it.
 """
 
 from __future__ import annotations
 
 import json
 import re
-import shutil
 import sqlite3
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
@@ -23,17 +24,18 @@ from pathlib import Path
 
 import httpx
 import pytest
+import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 
+from db.engine import make_engine
 from db.model_versions import active_version, add_model_version
 from db.models import Job
+from tests.conftest import POSTGRES_ADMIN_URL
 from tests.faults.conftest import QueueDatabase
 from tests.faults.factories import OBJECT_ID, UPSIDE_DOWN_POSE, demo_variants
 from tests.faults.processes import Command, free_port, pool, wait_until
 from tests.service.factories import tiny_decoder_onnx
 
-PG_VERSION = "15"
-PG_CLUSTER = "main"
 OUTAGE_S = 3.0
 
 
@@ -202,15 +204,21 @@ def outage(db: QueueDatabase) -> Iterator[None]:
             holder.execute("ROLLBACK")
             holder.close()
         return
-    ctl = shutil.which("pg_ctlcluster")
-    if ctl is None:
-        pytest.skip("pg_ctlcluster is not installed: cannot stop the Postgres cluster")
-    args = [ctl, "--skip-systemctl-redirect", PG_VERSION, PG_CLUSTER]
-    subprocess.run([*args, "stop", "-m", "fast"], check=True, timeout=60)
+    name = make_url(db.url).database
+    admin = make_engine(POSTGRES_ADMIN_URL, isolation_level="AUTOCOMMIT")  # another database
     try:
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS false')
+            conn.execute(
+                sa.text("SELECT pg_terminate_backend(pid) FROM pg_stat_activity "
+                        "WHERE datname = :name"),
+                {"name": name},
+            )
         yield
     finally:
-        subprocess.run([*args, "start"], check=True, timeout=120)
+        with admin.connect() as conn:
+            conn.exec_driver_sql(f'ALTER DATABASE "{name}" WITH ALLOW_CONNECTIONS true')
+        admin.dispose()
 
 
 def sample_validated(api: Service, n: int, seed: int) -> list[str]:
@@ -223,11 +231,6 @@ def sample_validated(api: Service, n: int, seed: int) -> list[str]:
     return [g["id"] for g in r.json()["grasps"]]
 
 
-@pytest.mark.parametrize(
-    "queue_db",
-    ["sqlite", pytest.param("postgres", marks=[pytest.mark.postgres, pytest.mark.exclusive])],
-    indirect=True,
-)  # the Postgres case stops the cluster that every other Postgres test is using
 def test_database_outage_workers_and_api_recover_and_lose_no_outcome(
     queue_db: QueueDatabase, first_decoder: bytes, tmp_path: Path
 ) -> None:
