@@ -72,7 +72,8 @@ import numpy as np
 import sqlalchemy as sa
 from pydantic import AliasChoices, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
 
 from db import queue
 from db.engine import (
@@ -430,19 +431,29 @@ class BatchState:
             return candidate_id in self.lost
 
 
+HEARTBEAT_LOCK_WAIT_S = 2.0
+"""How long a batch's heartbeat waits for the write lock; a beat that does not get it is tried
+again at the next one. A beat waiting the 30 s busy timeout (another process holding the
+SQLite file) held a stopping worker past its grace, since the batch's end waits for the beat
+in flight, and the supervisor killed it."""
+
+
 class Heartbeat(threading.Thread):
-    """Extends the leases of a batch every `period_s` until stopped; records lost ids."""
+    """Extends the leases of a batch every `period_s` until stopped; records lost ids. Each
+    beat waits at most `lock_wait_s` for a lock."""
 
     def __init__(
         self,
-        sessions: sessionmaker[Session],
+        engine: Engine,
         worker_id: str,
         state: BatchState,
         lease_s: float,
         period_s: float,
+        lock_wait_s: float = HEARTBEAT_LOCK_WAIT_S,
     ) -> None:
         super().__init__(name=f"heartbeat-{worker_id}", daemon=True)
-        self.sessions = sessions
+        self.engine = engine
+        self.lock_wait_s = lock_wait_s
         self.worker_id = worker_id
         self.state = state
         self.lease_s = lease_s
@@ -457,7 +468,7 @@ class Heartbeat(threading.Thread):
             if not ids:
                 continue
             try:
-                with self.sessions.begin() as session:
+                with brief_lock_wait(self.engine, self.lock_wait_s) as session:
                     held = queue.heartbeat(
                         session, Candidate, ids, self.worker_id, lease_s=self.lease_s
                     )
@@ -476,7 +487,7 @@ class Heartbeat(threading.Thread):
 
     def stop(self) -> None:
         self.done.set()
-        self.join(timeout=max(self.period_s, 1.0) + 35.0)
+        self.join(timeout=self.lock_wait_s + 5.0)  # a beat in flight ends by then
 
 
 # ------------------------------------------------------------------------------ worker
@@ -600,7 +611,7 @@ class SimWorker:
         report = BatchReport(size=len(claimed))
         state = BatchState.of(c.id for c in claimed)
         beat = Heartbeat(
-            self.sessions, self.worker_id, state, self.settings.lease_s, self.settings.heartbeat_s
+            self.engine, self.worker_id, state, self.settings.lease_s, self.settings.heartbeat_s
         )
         beat.start()
         pending: list[PendingWrite] = []

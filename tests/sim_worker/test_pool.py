@@ -18,12 +18,13 @@ import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import selectinload
 
-from db.engine import make_engine, session_factory
+from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
 from db.migrate import upgrade
 from db.models import Candidate, ObjectRecord, Outcome
 from db.queue import add_candidates, claim_candidates
 from grasp.objects import UnknownStablePoseError
 from sim_worker.pool import (
+    HEARTBEAT_LOCK_WAIT_S,
     BatchState,
     Heartbeat,
     PoolSettings,
@@ -311,14 +312,15 @@ def test_heartbeats_failing_through_an_outage_log_its_start_and_end(
 ) -> None:
     """Each failed beat logged a warning (every few seconds through an outage), and nothing
     said when they worked again."""
-    engine = make_engine(sqlite_database_url, sqlite_busy_timeout_s=0.05)
+    engine = make_engine(sqlite_database_url)
     sessions = session_factory(engine)
     obj = demo_object()
     with sessions.begin() as session:
         add_demo_object(session, obj)
         add_candidate_rows(session, obj, 3)
         ids = [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
-    beat = Heartbeat(sessions, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05)
+    beat = Heartbeat(engine, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05,
+                     lock_wait_s=0.05)
     holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
     caplog.set_level("WARNING")
     try:
@@ -336,3 +338,34 @@ def test_heartbeats_failing_through_an_outage_log_its_start_and_end(
     assert lines[0].startswith("w-1: heartbeat failed: ")
     assert lines[1].startswith("w-1: heartbeat works again after ")
 
+
+
+def test_a_beat_waiting_for_a_locked_file_does_not_hold_the_batchs_end(
+    sqlite_database_url: str,
+) -> None:
+    """Another process held the SQLite write lock while a beat was in flight: the beat waited
+    the 30 s busy timeout and the batch's end (`stop`, which waits for it) with it, so a
+    stopping worker overran its grace and the supervisor killed it (seen on a loaded
+    machine). A beat waits `HEARTBEAT_LOCK_WAIT_S` at most."""
+    engine = make_engine(sqlite_database_url)  # the 30 s busy timeout
+    sessions = session_factory(engine)
+    obj = demo_object()
+    with sessions.begin() as session:
+        add_demo_object(session, obj)
+        add_candidate_rows(session, obj, 3)
+        ids = [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
+    beat = Heartbeat(engine, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05)
+    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
+    try:
+        holder.execute("BEGIN EXCLUSIVE")
+        beat.start()
+        time.sleep(0.3)  # the first beat is waiting for the lock
+        started = time.monotonic()
+        beat.stop()
+        stopped_s = time.monotonic() - started
+        assert not beat.is_alive()
+        assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+        engine.dispose()
