@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import sqlalchemy as sa
-from sqlalchemy.engine import make_url
+from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import selectinload
 
 from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
@@ -307,18 +307,23 @@ def test_workers_stop_and_release_when_the_supervisor_is_killed(
     engine.dispose()
 
 
+def _claimed_by_w1(engine: Engine) -> list[str]:
+    """Three candidates of the demo object, claimed by worker "w-1" for 60 s."""
+    sessions = session_factory(engine)
+    obj = demo_object()
+    with sessions.begin() as session:
+        add_demo_object(session, obj)
+        add_candidate_rows(session, obj, 3)
+        return [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
+
+
 def test_heartbeats_failing_through_an_outage_log_its_start_and_end(
     sqlite_database_url: str, caplog: pytest.LogCaptureFixture
 ) -> None:
     """Each failed beat logged a warning (every few seconds through an outage), and nothing
     said when they worked again."""
     engine = make_engine(sqlite_database_url)
-    sessions = session_factory(engine)
-    obj = demo_object()
-    with sessions.begin() as session:
-        add_demo_object(session, obj)
-        add_candidate_rows(session, obj, 3)
-        ids = [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
+    ids = _claimed_by_w1(engine)
     beat = Heartbeat(engine, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05,
                      lock_wait_s=0.05)
     holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
@@ -348,12 +353,7 @@ def test_a_beat_waiting_for_a_locked_file_does_not_hold_the_batchs_end(
     stopping worker overran its grace and the supervisor killed it (seen on a loaded
     machine). A beat waits `HEARTBEAT_LOCK_WAIT_S` at most."""
     engine = make_engine(sqlite_database_url)  # the 30 s busy timeout
-    sessions = session_factory(engine)
-    obj = demo_object()
-    with sessions.begin() as session:
-        add_demo_object(session, obj)
-        add_candidate_rows(session, obj, 3)
-        ids = [c.id for c in claim_candidates(session, "w-1", limit=3, lease_s=60)]
+    ids = _claimed_by_w1(engine)
     beat = Heartbeat(engine, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05)
     holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
     try:
