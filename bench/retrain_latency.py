@@ -53,7 +53,7 @@ from cli_args import Parser, database_url, positive  # bench/, beside this scrip
 
 from grasp import quaternion as quat
 from grasp.objects import PRIMITIVES_DIR
-from grasp.vector import Grasp, approach_vectors
+from grasp.vector import Grasp, pre_grasp_positions
 from sim_worker.cli import DEMO_GRASPS
 
 RETRAIN_SHARE = 0.1
@@ -118,10 +118,11 @@ def primitives(object_name: str) -> tuple[list[dict[str, Any]], str]:
 def moved_back(items: list[dict[str, Any]], distance_m: float) -> list[dict[str, Any]]:
     """Copies of the API primitives `items`, each moved `distance_m` back along its approach
     axis (away from the part)."""
-    axes = approach_vectors(np.array([item["quaternion"] for item in items]))
+    grasps = [[*item["position"], *item["quaternion"], item["spread"]] for item in items]
+    moved = pre_grasp_positions(grasps, distance_m)
     return [
-        {**item, "position": (np.asarray(item["position"]) - distance_m * axis).tolist()}
-        for item, axis in zip(items, axes, strict=True)
+        {**item, "position": position.tolist()}
+        for item, position in zip(items, moved, strict=True)
     ]
 
 
