@@ -33,6 +33,7 @@ import os
 import signal
 import threading
 import time
+import weakref
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -652,13 +653,54 @@ def _exit_when_orphaned(parent: int) -> None:
 
 def _end_now(pool: ProcessPoolExecutor) -> None:
     """Stop `pool`'s processes without finishing their work (they ignore SIGINT and SIGTERM:
-    `_init_worker`). Python 3.14 has `terminate_workers()`; 3.11 only the private map."""
+    `_init_worker`). Python 3.14 has `terminate_workers()`; 3.11 only the private map.
+
+    The executor's own threads then see processes that died under them: its manager may
+    mark futures failed that the interrupted `map` has cancelled already and die of
+    `InvalidStateError` (seen in 3 of 100 interrupts on a loaded machine), and one still
+    tearing down while the interpreter exits races its exit hook over a pipe it is closing
+    (`OSError: [Errno 9]`). Both are tracebacks after the command's own last line, about a
+    pool that is being thrown away: they are logged at debug level, and the manager is
+    waited for (briefly) so that nothing of the pool runs on into the exit."""
+    manager = getattr(pool, "_executor_manager_thread", None)
+    call_queue = getattr(pool, "_call_queue", None)
+    feeder = getattr(call_queue, "_thread", None)
+    for thread in (manager, feeder):
+        if isinstance(thread, threading.Thread):
+            _ENDED_POOL_THREADS.add(thread)
+    _quiet_ended_pool_threads()
     workers = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
     for process in workers:
         process.kill()
     for process in workers:
-        process.join(timeout=5.0)
+        process.join(timeout=END_JOIN_S)
+    if isinstance(manager, threading.Thread):
+        manager.join(timeout=END_JOIN_S)
+
+
+END_JOIN_S = 5.0
+"""How long `_end_now` waits for each killed trial process, then for the executor's manager."""
+
+_ENDED_POOL_THREADS: weakref.WeakSet[threading.Thread] = weakref.WeakSet()
+"""The threads of executors `_end_now` ended: what they raise is about a pool thrown away."""
+
+
+def _quiet_ended_pool_threads() -> None:
+    """Route the uncaught exceptions of `_ENDED_POOL_THREADS` to the debug log; every other
+    thread's go to the hook that was there before (installed once)."""
+    previous = threading.excepthook
+    if getattr(previous, "_hgg_ended_pools", False):
+        return
+
+    def hook(args: threading.ExceptHookArgs) -> None:
+        if args.thread is not None and args.thread in _ENDED_POOL_THREADS:
+            log.debug("a thread of an ended trial pool raised %r", args.exc_value)
+            return
+        previous(args)
+
+    hook._hgg_ended_pools = True  # type: ignore[attr-defined]
+    threading.excepthook = hook
 
 
 def _worker_trial(item: tuple[int, Grasp]) -> TrialOutcome:

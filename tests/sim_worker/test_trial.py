@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
+import time
 from collections import Counter
+from collections.abc import Generator
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -15,6 +21,7 @@ from grasp.objects import ObjectModel, load_asset
 from grasp.vector import Grasp
 from sim_worker.cli import DEMO_GRASPS
 from sim_worker.trial import (
+    _ENDED_POOL_THREADS,
     FRICTION_SCALE_RANGE,
     MASS_SCALE_RANGE,
     POSITION_OFFSET_M,
@@ -23,6 +30,8 @@ from sim_worker.trial import (
     Perturbation,
     TrialOutcome,
     TrialRunner,
+    _end_now,
+    _quiet_ended_pool_threads,
     run_trial,
     run_trials,
 )
@@ -185,3 +194,41 @@ def test_parallel_trials_match_serial_ones_in_order() -> None:
     parallel = run_trials(obj, items, processes=2)
     assert [without_wall_time(o) for o in parallel] == [without_wall_time(o) for o in serial]
     assert [o.reason for o in serial] == ["success", "dropped", "collision_pregrasp"]
+
+
+def test_an_interrupted_pool_is_ended_with_its_manager_thread() -> None:
+    """An interrupted `run_trials` kills its processes and waits for the executor's
+    manager: nothing of the pool runs on into the command's exit (where its teardown raced
+    the interpreter's exit hook: `OSError: [Errno 9]` after the command's last line)."""
+    pool = ProcessPoolExecutor(max_workers=2, mp_context=get_context("spawn"))
+    results = cast("Generator[None, None, None]", pool.map(time.sleep, [0.5] * 40))
+    next(results)  # both processes up and working
+    results.close()  # as a Ctrl-C in `list(results)` does: the futures left are cancelled
+    manager: threading.Thread | None = vars(pool)["_executor_manager_thread"]
+    workers = list(pool._processes.values())
+    _end_now(pool)
+    assert manager is not None and not manager.is_alive()
+    assert not any(process.is_alive() for process in workers)
+
+
+def test_what_an_ended_pools_threads_raise_is_kept_from_stderr(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The threads of a pool `_end_now` ended raise about processes killed under them
+    (`InvalidStateError` for the futures the interrupt cancelled: 4 of 175 interrupts on a
+    loaded machine before this): a debug line, not a traceback. Any other thread's still
+    reach the hook that was there before."""
+    reached: list[str] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: reached.append(args.thread.name))
+    _quiet_ended_pool_threads()
+    ended = threading.Thread(target=_fail, name="ended")
+    _ENDED_POOL_THREADS.add(ended)
+    other = threading.Thread(target=_fail, name="other")
+    for thread in (ended, other):
+        thread.start()
+        thread.join()
+    assert reached == ["other"]
+
+
+def _fail() -> None:
+    raise RuntimeError("a thread's uncaught error")
