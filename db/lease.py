@@ -5,7 +5,8 @@ training jobs, the sim pool's seeding jobs; design.md section 10).
 finds the job no longer held by its worker, it tells a job another worker took over (its
 lease expired meanwhile: `lost` is set, and the worker should stop and write nothing) from
 one the worker itself just ended, a beat late (`db.queue.job_finished`: no warning then).
-A failed beat is logged and the next one tries again.
+A failed beat is logged and the next one tries again; a beat waits at most
+`HEARTBEAT_LOCK_WAIT_S` for a lock (the sim pool's batch heartbeat too).
 """
 
 from __future__ import annotations
@@ -13,16 +14,23 @@ from __future__ import annotations
 import logging
 import threading
 
+from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queue
-from db.engine import describe_error
+from db.engine import brief_lock_wait, describe_error
 from db.models import Job
 
 log = logging.getLogger(__name__)
 
-STOP_JOIN_S = 40.0
-"""How long `stop` waits for a beat in flight (it may wait on the database's lock)."""
+HEARTBEAT_LOCK_WAIT_S = 2.0
+"""How long a heartbeat's write waits for a lock; a beat that does not get it is tried again
+at the next one. A beat waiting SQLite's 30 s busy timeout (another process holding the file)
+held the end of the work it rides on with it, since stopping waits for the beat in flight: a
+stopping sim worker overran its grace and its supervisor killed it."""
+
+STOP_GRACE_S = 5.0
+"""How much longer than a beat's lock wait `stop` waits for a beat in flight to end."""
 
 
 class JobHeartbeat(threading.Thread):
@@ -40,6 +48,7 @@ class JobHeartbeat(threading.Thread):
         read_sessions: sessionmaker[Session] | None = None,
         what: str = "job",
         holder: str = "worker",
+        lock_wait_s: float = HEARTBEAT_LOCK_WAIT_S,
     ) -> None:
         super().__init__(name=f"heartbeat-{job_id}", daemon=True)
         self.sessions = sessions
@@ -49,13 +58,14 @@ class JobHeartbeat(threading.Thread):
         self.lease_s = lease_s
         self.what = what
         self.holder = holder
+        self.lock_wait_s = lock_wait_s
         self.done = threading.Event()
         self.lost = threading.Event()
 
     def run(self) -> None:
         while not self.done.wait(self.lease_s / 4.0):
             try:
-                with self.sessions.begin() as session:
+                with brief_lock_wait(self._engine(), self.lock_wait_s) as session:
                     held = queue.heartbeat(
                         session, Job, [self.job_id], self.worker_id, lease_s=self.lease_s
                     )
@@ -76,6 +86,11 @@ class JobHeartbeat(threading.Thread):
                     self.lost.set()
                 return
 
+    def _engine(self) -> Engine:
+        engine = self.sessions.kw["bind"]
+        assert isinstance(engine, Engine), "a heartbeat's sessions are bound to an engine"
+        return engine
+
     def _finished(self) -> bool:
         try:
             with self.read_sessions() as session:
@@ -85,4 +100,4 @@ class JobHeartbeat(threading.Thread):
 
     def stop(self) -> None:
         self.done.set()
-        self.join(timeout=STOP_JOIN_S)
+        self.join(timeout=self.lock_wait_s + STOP_GRACE_S)

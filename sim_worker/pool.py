@@ -87,6 +87,7 @@ from db.engine import (
     redact,
     session_factory,
 )
+from db.lease import HEARTBEAT_LOCK_WAIT_S, STOP_GRACE_S
 from db.models import Candidate, ObjectRecord, QueueStatus
 from db.outage import OutageLog
 from grasp.objects import ObjectModel, UnknownObjectError
@@ -431,13 +432,6 @@ class BatchState:
             return candidate_id in self.lost
 
 
-HEARTBEAT_LOCK_WAIT_S = 2.0
-"""How long a batch's heartbeat waits for the write lock; a beat that does not get it is tried
-again at the next one. A beat waiting the 30 s busy timeout (another process holding the
-SQLite file) held a stopping worker past its grace, since the batch's end waits for the beat
-in flight, and the supervisor killed it."""
-
-
 class Heartbeat(threading.Thread):
     """Extends the leases of a batch every `period_s` until stopped; records lost ids. Each
     beat waits at most `lock_wait_s` for a lock."""
@@ -487,7 +481,7 @@ class Heartbeat(threading.Thread):
 
     def stop(self) -> None:
         self.done.set()
-        self.join(timeout=self.lock_wait_s + 5.0)  # a beat in flight ends by then
+        self.join(timeout=self.lock_wait_s + STOP_GRACE_S)  # a beat in flight ends by then
 
 
 # ------------------------------------------------------------------------------ worker

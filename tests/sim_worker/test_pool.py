@@ -19,12 +19,12 @@ from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import selectinload
 
 from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
+from db.lease import HEARTBEAT_LOCK_WAIT_S
 from db.migrate import upgrade
 from db.models import Candidate, ObjectRecord, Outcome
 from db.queue import add_candidates, claim_candidates
 from grasp.objects import UnknownStablePoseError
 from sim_worker.pool import (
-    HEARTBEAT_LOCK_WAIT_S,
     BatchState,
     Heartbeat,
     PoolSettings,

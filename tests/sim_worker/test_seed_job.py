@@ -16,8 +16,8 @@ import sqlalchemy as sa
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session
 
-from db.engine import make_engine, session_factory
-from db.lease import JobHeartbeat
+from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
+from db.lease import HEARTBEAT_LOCK_WAIT_S, JobHeartbeat
 from db.models import Candidate, Job, JobKind, Outcome, Primitive
 from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
@@ -209,6 +209,33 @@ def test_a_heartbeat_after_the_job_ended_is_not_a_take_over(
     held_elsewhere.stop()
     assert f"w-2: seed job {other.id} was taken over by another worker" in caplog.text
 
+
+
+def test_a_job_beat_waiting_for_a_locked_file_does_not_hold_the_jobs_end(
+    sqlite_database_url: str, sessions: Any, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A job's beat in flight while another process holds the SQLite write lock waits
+    `HEARTBEAT_LOCK_WAIT_S`, not the 30 s busy timeout: the job's end waits for it (as the
+    sim pool's batch heartbeat did, whose stopping worker overran its grace)."""
+    job_id = _queue(sessions, {"count": 6})
+    with sessions.begin() as session:
+        claim_jobs(session, "w-1", kinds=[JobKind.SEED], lease_s=60)
+    beat = JobHeartbeat(sessions, "w-1", job_id, lease_s=0.2, what="seed job")
+    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
+    try:
+        holder.execute("BEGIN EXCLUSIVE")
+        beat.start()
+        time.sleep(0.3)  # a beat is waiting for the lock
+        started = time.monotonic()
+        beat.stop()
+        stopped_s = time.monotonic() - started
+        assert not beat.is_alive()
+        assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert "w-1: seed job heartbeat failed: " in caplog.text  # and the next beat tries again
+    assert not beat.lost.is_set()
 
 def test_unknown_seed_overrides_are_refused_at_start() -> None:
     with pytest.raises(ValueError, match="unknown seed config field 'budget'"):
