@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import json
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from email.message import Message
@@ -137,10 +138,15 @@ PLAIN_JSON = frozenset({"application/json", "application/json; charset=utf-8"})
 async def require_json(request: Request) -> None:
     """415 unless the body is declared JSON (`application/json` or `application/*+json`);
     then 400 when it is empty, as on the routes that parse their body themselves (FastAPI
-    would answer an empty declared body with a 422 'Field required')."""
+    would answer an empty declared body with a 422 'Field required'), or when an object of
+    it has a key twice (`refuse_duplicate_keys`)."""
+    _require_json_type(request)
+    await _check_json_body(request)
+
+
+def _require_json_type(request: Request) -> None:
     content_type = request.headers.get("content-type")
     if content_type in PLAIN_JSON:  # the hot path: no header parsing for the usual two
-        await _require_some_body(request)
         return
     if content_type is None:
         raise UnsupportedMediaType(
@@ -165,12 +171,45 @@ async def require_json(request: Request) -> None:
             "with 'Content-Type: application/json'",
             field="Content-Type",
         )
-    await _require_some_body(request)
 
 
-async def _require_some_body(request: Request) -> None:
-    if not (await request.body()).strip():
+async def _check_json_body(request: Request) -> None:
+    raw = await request.body()
+    if not raw.strip():
         raise MalformedJSON("the request body is empty: send a JSON object", field="body")
+    refuse_duplicate_keys(raw)
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in obj:
+            raise _DuplicateKey(key)
+        obj[key] = value
+    return obj
+
+
+def refuse_duplicate_keys(raw: bytes) -> None:
+    """400 when an object of the JSON document `raw` has a key twice. RFC 8259 leaves what
+    that means to each reader; the service's readers take the last one silently, so
+    `{"n": 8, "n": 64}` was 64 grasps where a proxy or a log reading the first saw 8. A
+    document that does not parse is left to the body's own parser to report."""
+    if raw.startswith(UTF8_BOM):
+        raw = raw[len(UTF8_BOM) :]
+    try:
+        json.loads(raw, object_pairs_hook=_unique_pairs)
+    except _DuplicateKey as dup:
+        key = str(dup.args[0])
+        raise MalformedJSON(
+            f"the request body has the key {key!r} twice in one object: send each key once",
+            field=key,
+        ) from None
+    except ValueError:  # not JSON (or not UTF-8): the model's parser says so, as before
+        return
 
 
 JsonBody = Depends(require_json)
@@ -194,7 +233,7 @@ async def json_body(request: Request, model: type[Body], max_bytes: int | None =
     """The request's JSON body as `model`, checked as FastAPI checks a declared body (after
     the 415 of `require_json`); for routes that parse it themselves. A body over `max_bytes`
     is a 413 before it is parsed (validating a megabyte of extra keys costs about 0.5 s)."""
-    await require_json(request)
+    _require_json_type(request)
     raw = await request.body()
     if max_bytes is not None and len(raw) > max_bytes:
         raise PayloadTooLarge(
@@ -202,6 +241,7 @@ async def json_body(request: Request, model: type[Body], max_bytes: int | None =
             field="body",
             max_bytes=max_bytes,
         )
+    await _check_json_body(request)
     if raw.startswith(UTF8_BOM):  # as FastAPI's own reader takes it (`json.loads` of bytes)
         raw = raw[len(UTF8_BOM) :]
     try:

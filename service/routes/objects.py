@@ -25,6 +25,7 @@ from service.deps import (
     ObjectIdPath,
     OperatorRole,
     invalid_body,
+    refuse_duplicate_keys,
     service_of,
 )
 from service.errors import (
@@ -111,8 +112,10 @@ async def create_object(request: Request, _: OperatorRole, db: DatabaseDep) -> O
     message["content-type"] = request.headers.get("content-type", "")
     media = message.get_content_type() if request.headers.get("content-type") else ""
     if media == "application/json" or media.endswith("+json"):
+        raw = await request.body()
+        refuse_duplicate_keys(raw)
         try:
-            asset = AssetRequest.model_validate_json(await request.body())
+            asset = AssetRequest.model_validate_json(raw)
         except ValidationError as exc:
             raise invalid_body(exc) from None
         model = await run_in_threadpool(catalog.asset_model, asset.asset)

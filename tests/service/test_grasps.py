@@ -178,8 +178,9 @@ def test_bad_sample_requests_are_problems_that_name_the_field(
         headers = {"Content-Type": "application/json"}
         response = api.post(PULLEY, content=payload, headers=headers)
         assert_problem(response, status, field)
-        validating = payload.replace("{", '{"validate": true, ', 1)
-        assert_problem(api.post(PULLEY, content=validating, headers=headers), status)
+        if '"validate"' not in payload:  # (twice, it is a 400 of its own)
+            validating = payload.replace("{", '{"validate": true, ', 1)
+            assert_problem(api.post(PULLEY, content=validating, headers=headers), status)
     assert row_counts(pulley_db) == before
 
 

@@ -3,6 +3,7 @@ on SQLite and PostgreSQL."""
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -354,6 +355,30 @@ def test_a_byte_order_mark_is_taken_on_every_json_route(api: TestClient) -> None
     seeded = api.post("/objects/pulley/seed", content=bom + b'{"count": 40}', headers=headers)
     assert seeded.status_code == 202, seeded.text
 
+
+def test_a_key_twice_in_one_object_is_a_400_naming_it_on_every_json_route(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """`{"n": 8, "n": 64}` sampled 64 grasps (the last key won, silently), where a proxy or a
+    log reading the first saw 8. Each JSON route now refuses it, nested keys too, and
+    stores nothing."""
+    before = row_counts(pulley_db)
+    headers = {"Content-Type": "application/json"}
+    item = json.dumps(primitive_items(1)[0])[1:-1]
+    bodies = {
+        "/objects/pulley/grasps": ('{"stable_pose": 0, "n": 8, "n": 64}', "n"),
+        "/objects/pulley/seed": ('{"count": 40, "count": 41}', "count"),
+        "/objects/pulley/primitives": ('{"primitives": [{' + item + ', "spread": 0.1}]}', "spread"),
+        "/objects": ('{"asset": "pulley", "asset": "bent_pipe"}', "asset"),
+    }
+    for path, (body, key) in bodies.items():
+        problem = assert_problem(api.post(path, content=body.encode(), headers=headers), 400, key)
+        assert problem["type"].endswith("/malformed-json"), (path, problem)
+        assert f"the key '{key}' twice in one object" in problem["detail"], (path, problem)
+    assert row_counts(pulley_db) == before
+    once = api.post("/objects/pulley/grasps", content=b'{"stable_pose": 0, "n": 3}',
+                    headers=headers)  # fmt: skip
+    assert once.status_code == 200 and len(once.json()["grasps"]) == 3, once.text
 
 
 def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
