@@ -4,6 +4,9 @@ vertices and their inertia the closed-form one, so a test does not depend on bun
 from __future__ import annotations
 
 import os
+import sqlite3
+import time
+from typing import Protocol
 
 # MuJoCo picks its GL backend when first imported; the render tests need EGL (headless).
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -11,6 +14,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import trimesh  # noqa: E402
+from sqlalchemy.engine import make_url  # noqa: E402
 
 from grasp.objects import ObjectModel, StablePose, asset_names  # noqa: E402
 from grasp.plane import pose_from_plane  # noqa: E402
@@ -112,3 +116,28 @@ DEMO_OBJECTS = ("pulley", "cinder_block", "bent_pipe")
 def require_asset(name: str) -> None:
     if name not in asset_names():
         pytest.skip(f"bundled asset {name!r} is not built (run assets/build.py)")
+
+
+class _Beat(Protocol):
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def is_alive(self) -> bool: ...
+
+
+def seconds_to_stop_while_locked(database_url: str, beat: _Beat) -> float:
+    """Start `beat` (a heartbeat thread) while another connection holds the SQLite file's
+    write lock, and stop it once a beat is waiting for that lock: how long `stop` took
+    (the thread has ended)."""
+    holder = sqlite3.connect(make_url(database_url).database or "", isolation_level=None)
+    try:
+        holder.execute("BEGIN EXCLUSIVE")
+        beat.start()
+        time.sleep(0.3)  # a beat is waiting for the lock
+        started = time.monotonic()
+        beat.stop()
+        stopped_s = time.monotonic() - started
+        assert not beat.is_alive()
+        return stopped_s
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()

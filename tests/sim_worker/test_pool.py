@@ -44,6 +44,7 @@ from tests.faults.factories import (
     demo_variants,
 )
 from tests.faults.processes import child_pids, pool, wait_until
+from tests.sim_worker.conftest import seconds_to_stop_while_locked
 
 
 def settings(url: str, **overrides: object) -> PoolSettings:
@@ -355,17 +356,8 @@ def test_a_beat_waiting_for_a_locked_file_does_not_hold_the_batchs_end(
     engine = make_engine(sqlite_database_url)  # the 30 s busy timeout
     ids = _claimed_by_w1(engine)
     beat = Heartbeat(engine, "w-1", BatchState.of(ids), lease_s=60, period_s=0.05)
-    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
     try:
-        holder.execute("BEGIN EXCLUSIVE")
-        beat.start()
-        time.sleep(0.3)  # the first beat is waiting for the lock
-        started = time.monotonic()
-        beat.stop()
-        stopped_s = time.monotonic() - started
-        assert not beat.is_alive()
-        assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
+        stopped_s = seconds_to_stop_while_locked(sqlite_database_url, beat)
     finally:
-        holder.execute("ROLLBACK")
-        holder.close()
         engine.dispose()
+    assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s

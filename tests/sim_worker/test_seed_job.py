@@ -23,6 +23,7 @@ from db.queue import claim_jobs, complete_job, enqueue_job
 from sim_worker.pool import PoolSettings, SimWorker, StopFlag
 from sim_worker.seed_job import SEEDED_TRAIN_CONFIG, SeedJobs
 from tests.faults.factories import OBJECT_ID, add_demo_object
+from tests.sim_worker.conftest import seconds_to_stop_while_locked
 from training.outcomes import labelled_from_database
 
 SMALL_SEEDING = {"batch_size": 16, "max_trials": 32, "time_budget_s": 120.0}
@@ -221,21 +222,11 @@ def test_a_job_beat_waiting_for_a_locked_file_does_not_hold_the_jobs_end(
     with sessions.begin() as session:
         claim_jobs(session, "w-1", kinds=[JobKind.SEED], lease_s=60)
     beat = JobHeartbeat(sessions, "w-1", job_id, lease_s=0.2, what="seed job")
-    holder = sqlite3.connect(make_url(sqlite_database_url).database or "", isolation_level=None)
-    try:
-        holder.execute("BEGIN EXCLUSIVE")
-        beat.start()
-        time.sleep(0.3)  # a beat is waiting for the lock
-        started = time.monotonic()
-        beat.stop()
-        stopped_s = time.monotonic() - started
-        assert not beat.is_alive()
-        assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
-    finally:
-        holder.execute("ROLLBACK")
-        holder.close()
+    stopped_s = seconds_to_stop_while_locked(sqlite_database_url, beat)
+    assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
     assert "w-1: seed job heartbeat failed: " in caplog.text  # and the next beat tries again
     assert not beat.lost.is_set()
+
 
 def test_unknown_seed_overrides_are_refused_at_start() -> None:
     with pytest.raises(ValueError, match="unknown seed config field 'budget'"):
