@@ -49,7 +49,11 @@ lint: install
 # a file's module fixtures are made once). Every test has databases of its own.
 TEST_WORKERS ?= 2
 
+# The project's modules are compiled first: the suite starts over 200 Python processes (the
+# service, pools, trial workers, commands), and where PYTHONDONTWRITEBYTECODE is set (as in
+# this machine's shells) each compiled them again from source, about 0.25 s of CPU each.
 test: install lint
+	$(PY) -m compileall -q -j 0 grasp db training sim_worker service bench tests >/dev/null
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: install
