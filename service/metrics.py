@@ -14,7 +14,13 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Histogram,
+    disable_created_metrics,
+    generate_latest,
+)
 from prometheus_client.core import GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 from starlette.routing import compile_path
@@ -40,6 +46,10 @@ class _Callback(Collector):
 
 class Metrics:
     def __init__(self) -> None:
+        # No `..._created` series: in Prometheus's text format each counter and histogram
+        # series came with a gauge of its creation time, doubling what a scrape stores for
+        # nothing a dashboard reads. (prometheus_client's switch is for the whole process.)
+        disable_created_metrics()
         self.registry = CollectorRegistry(auto_describe=True)
         self.requests = Counter(
             "hgg_http_requests",

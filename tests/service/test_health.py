@@ -94,6 +94,7 @@ def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -
     assert metric(text, "hgg_model_version_serving", object_id="pulley", kind="decoder") == 1
     assert metric(text, "hgg_queue_items", table="candidates", status="pending") == 2
     assert metric(text, "hgg_database_up") == 1
+    assert "_created" not in text  # no creation-time gauge beside every series
 
 
 def test_metrics_show_a_queue_no_worker_takes(api: TestClient, pulley_db: Engine) -> None:
