@@ -657,7 +657,7 @@ def _end_now(pool: ProcessPoolExecutor) -> None:
 
     The executor's own threads then see processes that died under them: its manager may
     mark futures failed that the interrupted `map` has cancelled already and die of
-    `InvalidStateError` (seen in 3 of 100 interrupts on a loaded machine), and one still
+    `InvalidStateError` (7 of 275 interrupts on a loaded machine before this), and one still
     tearing down while the interpreter exits races its exit hook over a pipe it is closing
     (`OSError: [Errno 9]`). Both are tracebacks after the command's own last line, about a
     pool that is being thrown away: they are logged at debug level, and the manager is

@@ -215,7 +215,7 @@ def test_what_an_ended_pools_threads_raise_is_kept_from_stderr(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The threads of a pool `_end_now` ended raise about processes killed under them
-    (`InvalidStateError` for the futures the interrupt cancelled: 4 of 175 interrupts on a
+    (`InvalidStateError` for the futures the interrupt cancelled: 7 of 275 interrupts on a
     loaded machine before this): a debug line, not a traceback. Any other thread's still
     reach the hook that was there before."""
     reached: list[str] = []
