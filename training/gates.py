@@ -9,8 +9,10 @@ and the reasons are recorded in the job result and the version's notes):
 - quick-sim success share >= the active version's share on the same latent samples and
   stable poses, minus `sim_tolerance`: a retrain must not make the served grasps worse. With
   about 48 trials one grasp is about 0.02 of share; the default tolerance lets the new model
-  lose 4 of 48 to trial noise before it is refused. Without an active version (the first
-  model of an object) only the reconstruction gates apply.
+  lose 4 of 48 to trial noise before it is refused; a new model that would be refused on
+  them is judged on 96 more trials of both, pooled (the trainer's second look: one decoder's
+  48-trial share varies by about 0.06 from one latent seed to another). Without an active
+  version (the first model of an object) only the reconstruction gates apply.
 
 A decoder whose every latent carries under 0.1 nats (`used_latents` 0) ignores z, so every
 sample is the same grasp: near-identical primitives train one, and it passes the gates by

@@ -18,7 +18,8 @@ It claims `train` jobs from the database queue (`db.queue.claim_jobs`), and for 
    a QUICK sim check: `quick_sim_grasps` grasps decoded from z ~ N(0, I) (a fixed seed),
    spread evenly over the object's stable poses, each run once through the trial
    (`quick_sim_success_share`); the active version is run on the very same latents and poses,
-   so the comparison is paired;
+   so the comparison is paired; when that alone would refuse the new version, both are run
+   on `quick_sim_second_look` (96) other latents and judged on the trials pooled;
 4. stores the new `model_versions` row (ONNX bytes, sha256, metrics, notes) and marks the
    job done, in one transaction that also checks the trainer still holds the job; the
    version is activated in that transaction only if it passes `training.gates`, judged
@@ -152,6 +153,8 @@ UNSPECIFIED_GRASP_TYPE = "unspecified"
 """Grasp type of primitives stored without one (training stratifies by type)."""
 
 QUICK_SIM_SEED = 0
+SECOND_LOOK_SEED = 1
+"""Latent seed of the quick check's second look (other latents than the first's)."""
 REFINE_ATTEMPTS = 2
 """A refinement whose reconstruction fails the activation gates is run once more at half
 the critic weight (the refinement trades reconstruction for share, and a refined pulley
@@ -183,6 +186,13 @@ class TrainerSettings(BaseSettings):
     poll_s: float = Field(2.0, gt=0.0, le=300.0, description="sleep when no job is waiting")
     db_retry_max_s: float = Field(10.0, gt=0.0, le=300.0)
     quick_sim_grasps: int = Field(48, ge=4, le=1024, description="trials of the quick check")
+    quick_sim_second_look: int = Field(
+        96,
+        ge=0,
+        le=4096,
+        description="more trials of both versions, on other latents, when the quick check "
+        "alone would refuse the new one (0: none)",
+    )
     trial_profile: TrialProfile = Field("full", description="trial of the quick check")
     evaluator_refit_outcomes: int = Field(
         DEFAULT_REFIT_NEW_OUTCOMES,
@@ -410,6 +420,17 @@ class QuickSim:
     reasons: dict[str, int]
     seconds: float
 
+    def pooled(self, more: QuickSim) -> QuickSim:
+        """This check and `more` (of the same decoder, on other latents) as one."""
+        successes, trials = self.successes + more.successes, self.trials + more.trials
+        return QuickSim(
+            share=successes / trials,
+            successes=successes,
+            trials=trials,
+            reasons=dict(Counter(self.reasons) + Counter(more.reasons)),
+            seconds=self.seconds + more.seconds,
+        )
+
 
 @dataclass(frozen=True)
 class _Labelled:
@@ -479,6 +500,15 @@ def quick_sim(
         reasons=dict(reasons),
         seconds=time.perf_counter() - started,
     )
+
+
+def _sim_metrics(sim: QuickSim) -> dict[str, Any]:
+    """A version's quick check in its metrics (a second look's trials included)."""
+    return {
+        QUICK_SIM_METRIC: sim.share,
+        "quick_sim_trials": sim.trials,
+        "quick_sim_reasons": sim.reasons,
+    }
 
 
 def stored_quick_sim(
@@ -1167,10 +1197,10 @@ class Trainer:
         self.interruptible = True
         runner = self._runner(data.obj)
         n = self.settings.quick_sim_grasps
-        new_sim = quick_sim(runner, onnx, n, should_stop=lambda: self._check(beat))
+        first_sim = quick_sim(runner, onnx, n, should_stop=lambda: self._check(beat))
         self._progress(job, 0.8)
         active = _Compared(data.active_version, data.active_onnx, data.active_metrics)
-        active_sim = self._active_quick_sim(job, runner, active, beat)
+        new_sim, active_sim = self._judged_sims(job, runner, onnx, first_sim, active, beat)
         self.interruptible = False
         self._check(beat)
         self._progress(job, 0.95)
@@ -1178,9 +1208,7 @@ class Trainer:
         metrics = dict(result.metrics)
         metrics.update(
             {
-                QUICK_SIM_METRIC: new_sim.share,
-                "quick_sim_trials": new_sim.trials,
-                "quick_sim_reasons": new_sim.reasons,
+                **_sim_metrics(new_sim),
                 "quick_sim_profile": self.settings.trial_profile,
                 "quick_sim_seed": QUICK_SIM_SEED,
                 "quick_sim_sim_version": sim_version(),
@@ -1230,14 +1258,72 @@ class Trainer:
                     "read active version", lambda s: _Compared.read(s, job.object_id), read=True
                 )
                 self.interruptible = True
-                active_sim = self._active_quick_sim(job, runner, active, beat)
+                new_sim, active_sim = self._judged_sims(job, runner, onnx, first_sim, active, beat)
                 self.interruptible = False
                 self._check(beat)
+                metrics.update(_sim_metrics(new_sim))
                 continue
             report.version, report.activated = stored, decision.passed
             report.reasons = decision.reasons
             return
         raise RuntimeError("model versions kept changing; giving up this attempt")
+
+    def _judged_sims(
+        self,
+        job: ClaimedJob,
+        runner: TrialRunner,
+        onnx: bytes,
+        first: QuickSim,
+        active: _Compared,
+        beat: JobHeartbeat,
+    ) -> tuple[QuickSim, QuickSim | None]:
+        """The quick checks the gate compares: the new version's `first` against the active
+        version's on the same latents, and when that alone would refuse the new one, both
+        again on `quick_sim_second_look` other latents, pooled. With 48 trials one decoder's
+        share varies by a standard deviation of about 0.06 from one latent seed to another
+        (the README's trainer section), so a retrain as good as the active version fell
+        under the 0.08 margin now and then; a worse one is still refused on the pooled
+        trials."""
+        active_sim = self._active_quick_sim(job, runner, active, beat)
+        more = self.settings.quick_sim_second_look
+        if (
+            active_sim is None
+            or active.onnx is None
+            or more == 0
+            or first.share >= active_sim.share - self.settings.sim_tolerance
+        ):
+            return first, active_sim
+        log.info(
+            "%s: quick sim %.3f against the active version %s's %.3f on %d trials: a second "
+            "look at %d more of each",
+            self.worker_id,
+            first.share,
+            active.version,
+            active_sim.share,
+            first.trials,
+            more,
+        )
+
+        def stop() -> None:
+            self._check(beat)
+
+        new_more = quick_sim(runner, onnx, more, seed=SECOND_LOOK_SEED, should_stop=stop)
+        try:
+            active_more = quick_sim(
+                runner, active.onnx, more, seed=SECOND_LOOK_SEED, should_stop=stop
+            )
+        except (Shutdown, JobLost):
+            raise
+        except Exception as exc:  # as `_active_quick_sim`: judged on the first look then
+            log.warning(
+                "%s: active version %s of %s cannot be checked again: %s",
+                self.worker_id,
+                active.version,
+                job.object_id,
+                describe_error(exc),
+            )
+            return first, active_sim
+        return first.pooled(new_more), active_sim.pooled(active_more)
 
     def _active_quick_sim(
         self, job: ClaimedJob, runner: TrialRunner, active: _Compared, beat: JobHeartbeat

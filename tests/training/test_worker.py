@@ -35,6 +35,8 @@ from db.models import (
 )
 from db.queue import add_candidates, claim_jobs, complete_candidate, enqueue_job
 from grasp.objects import PRIMITIVES_DIR, load_asset
+from sim_worker.pool import trial_config
+from sim_worker.trial import TrialRunner
 from tests.db.factories import trial_record
 from tests.faults.factories import (
     DEMO_GRASP,
@@ -50,7 +52,15 @@ from training.dataset import load_primitives
 from training.export import read_metadata
 from training.gates import QUICK_SIM_METRIC, GateConfig, decide
 from training.outcomes import bundled_trials, labelled_from_database
-from training.worker import ClaimedJob, JobReport, Trainer, TrainerSettings
+from training.worker import (
+    SECOND_LOOK_SEED,
+    ClaimedJob,
+    JobReport,
+    QuickSim,
+    Trainer,
+    TrainerSettings,
+    quick_sim,
+)
 
 SHORT_TRAINING = {"max_epochs": 150, "target_params": 6000, "eval_interval": 5}
 LENIENT = {"max_pos_err_m": 0.05, "max_ori_err_deg": 45.0}
@@ -419,6 +429,17 @@ def test_a_stored_quick_sim_is_reused_only_when_run_the_same_way() -> None:
     assert stored_quick_sim({}, 8, "full", sim_version()) is None
 
 
+
+def test_a_second_look_pools_the_trials_of_both_looks() -> None:
+    first = QuickSim(share=0.5, successes=4, trials=8, reasons={"success": 4, "dropped": 4},
+                     seconds=1.0)  # fmt: skip
+    more = QuickSim(share=0.75, successes=12, trials=16, reasons={"success": 12, "slipped": 4},
+                    seconds=2.0)  # fmt: skip
+    both = first.pooled(more)
+    assert (both.successes, both.trials, both.seconds) == (16, 24, 3.0)
+    assert both.share == pytest.approx(16 / 24)
+    assert both.reasons == {"success": 16, "dropped": 4, "slipped": 4}
+
 def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> None:
     db = make_db(sqlite_database_url)
     db.enqueue()
@@ -442,7 +463,15 @@ def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> No
     assert (newest.version, newest.active) == (2, False)
     assert oldest.active  # version 1 keeps serving
     assert newest.notes.startswith("not activated") and "quick_sim_success_share" in newest.notes
-    assert newest.metrics["active_quick_sim_success_share"] == first.metrics[QUICK_SIM_METRIC]
+    # Refused on the quick sim, both versions were run again on 96 other latents, and the
+    # gate judged the 104 trials of each, pooled.
+    assert newest.metrics["quick_sim_trials"] == 8 + 96
+    assert sum(newest.metrics["quick_sim_reasons"].values()) == 8 + 96
+    active_again = quick_sim(
+        TrialRunner(demo_object(), trial_config("fast")), first.onnx, 96, seed=SECOND_LOOK_SEED
+    )
+    pooled = (round(first.metrics[QUICK_SIM_METRIC] * 8) + active_again.successes) / 104
+    assert newest.metrics["active_quick_sim_success_share"] == pytest.approx(pooled)
     assert job.result["next_step"] == (
         f"version 1 keeps serving. To serve version 2 anyway: POST /objects/{OBJECT_ID}/models/2/"
         "activate (operator). To train again: add primitives (the same set trains the same "
