@@ -59,13 +59,16 @@ class JobHeartbeat(threading.Thread):
         self.what = what
         self.holder = holder
         self.lock_wait_s = lock_wait_s
+        engine = sessions.kw["bind"]
+        assert isinstance(engine, Engine), "a heartbeat's sessions are bound to an engine"
+        self.engine = engine
         self.done = threading.Event()
         self.lost = threading.Event()
 
     def run(self) -> None:
         while not self.done.wait(self.lease_s / 4.0):
             try:
-                with brief_lock_wait(self._engine(), self.lock_wait_s) as session:
+                with brief_lock_wait(self.engine, self.lock_wait_s) as session:
                     held = queue.heartbeat(
                         session, Job, [self.job_id], self.worker_id, lease_s=self.lease_s
                     )
@@ -85,11 +88,6 @@ class JobHeartbeat(threading.Thread):
                     )
                     self.lost.set()
                 return
-
-    def _engine(self) -> Engine:
-        engine = self.sessions.kw["bind"]
-        assert isinstance(engine, Engine), "a heartbeat's sessions are bound to an engine"
-        return engine
 
     def _finished(self) -> bool:
         try:

@@ -141,7 +141,7 @@ async def require_json(request: Request) -> None:
     would answer an empty declared body with a 422 'Field required'), or when an object of
     it has a key twice (`refuse_duplicate_keys`)."""
     _require_json_type(request)
-    await _check_json_body(request)
+    _check_json_body(await request.body())
 
 
 def _require_json_type(request: Request) -> None:
@@ -173,8 +173,7 @@ def _require_json_type(request: Request) -> None:
         )
 
 
-async def _check_json_body(request: Request) -> None:
-    raw = await request.body()
+def _check_json_body(raw: bytes) -> None:
     if not raw.strip():
         raise MalformedJSON("the request body is empty: send a JSON object", field="body")
     refuse_duplicate_keys(raw)
@@ -241,7 +240,7 @@ async def json_body(request: Request, model: type[Body], max_bytes: int | None =
             field="body",
             max_bytes=max_bytes,
         )
-    await _check_json_body(request)
+    _check_json_body(raw)
     if raw.startswith(UTF8_BOM):  # as FastAPI's own reader takes it (`json.loads` of bytes)
         raw = raw[len(UTF8_BOM) :]
     try:

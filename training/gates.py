@@ -103,6 +103,12 @@ def reconstruction_checks(
     )
 
 
+def sim_share_passes(share: float, active_sim_share: float, config: GateConfig) -> bool:
+    """Whether a quick-sim `share` is no worse than the active version's minus the tolerance
+    (the trainer asks it too, before it takes a second look)."""
+    return share >= active_sim_share - config.sim_tolerance - 1e-12
+
+
 def decide(
     metrics: Mapping[str, Any],
     active_sim_share: float | None,
@@ -140,7 +146,7 @@ def decide(
         )
     else:
         floor = active_sim_share - config.sim_tolerance
-        passed = share >= floor - 1e-12
+        passed = sim_share_passes(share, active_sim_share, config)
         sign = ">=" if passed else "<"
         checks.append(
             GateCheck(

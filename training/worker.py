@@ -123,6 +123,7 @@ from training.gates import (
     GateDecision,
     decide,
     reconstruction_checks,
+    sim_share_passes,
 )
 from training.outcomes import FULL_PROFILE, SAMPLE
 from training.recipe import (
@@ -1290,7 +1291,7 @@ class Trainer:
             active_sim is None
             or active.onnx is None
             or more == 0
-            or first.share >= active_sim.share - self.settings.sim_tolerance
+            or sim_share_passes(first.share, active_sim.share, self.settings.gates)
         ):
             return first, active_sim
         log.info(
