@@ -207,6 +207,11 @@ def refuse_duplicate_keys(raw: bytes) -> None:
             f"the request body has the key {key!r} twice in one object: send each key once",
             field=key,
         ) from None
+    except RecursionError:  # json's reader recurses once per level of nesting
+        raise MalformedJSON(
+            "the request body is nested too deeply to read: send a flat JSON object",
+            field="body",
+        ) from None
     except ValueError:  # not JSON (or not UTF-8): the model's parser says so, as before
         return
 

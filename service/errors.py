@@ -86,6 +86,14 @@ class MalformedJSON(ServiceError):
     description = "The request body is not valid JSON."
 
 
+class MalformedBody(ServiceError):
+    status, slug, title = 400, "malformed-body", "Malformed body"
+    description = (
+        "The request body cannot be read as the Content-Type it declares (a multipart form "
+        "without its boundary, more files or fields than a form may have)."
+    )
+
+
 class NotAuthenticated(ServiceError):
     status, slug, title = 401, "not-authenticated", "Not authenticated"
     description = "No bearer token was sent, or it is unknown or revoked."
@@ -309,6 +317,24 @@ def _validation_problem(exc: RequestValidationError) -> ServiceError:
     )
 
 
+def _unreadable_body(request: Request, exc: Exception, detail: str) -> ServiceError:
+    """A 400 of the framework's (the service's own are `ServiceError`s): a body its readers
+    could not parse. FastAPI's JSON reader says only "There was an error parsing the body"
+    (JSON nested past the interpreter's recursion limit, say); Starlette's form reader names
+    what is wrong with a multipart body."""
+    cause = exc.__cause__ or exc.__context__
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type.startswith("application/") and content_type.endswith("json"):
+        if isinstance(cause, RecursionError):
+            return MalformedJSON(
+                "the request body is nested too deeply to read: send a flat JSON object",
+                field="body",
+            )
+        reason = f": {cause}" if cause is not None and str(cause) else ""
+        return MalformedJSON(f"request body is not valid JSON{reason}", field="body")
+    return MalformedBody(f"the request body cannot be read: {detail}", field="body")
+
+
 def _allowed_methods(request: Request, given: str | None) -> list[str]:
     """Every method of every operation whose path template matches the request's path, from
     the app's OpenAPI document, with Starlette's own `Allow` (`given`, which names only the
@@ -354,6 +380,9 @@ def install(app: FastAPI) -> None:
         detail = exc.detail if isinstance(exc.detail, str) else json.dumps(exc.detail)
         if exc.status_code == 404 and detail == phrase:
             detail = f"no route {request.method} {request.url.path} (see /docs)"
+        if exc.status_code == 400:
+            body_error = _unreadable_body(request, exc, detail)
+            return problem_response(body_error.problem(request.url.path))
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             allowed = _allowed_methods(request, headers.get("allow") or headers.get("Allow"))

@@ -32,6 +32,7 @@ from service.errors import (
     AUTH_PROBLEMS,
     JSON_BODY_PROBLEMS,
     InvalidInput,
+    MalformedBody,
     UnsupportedMediaType,
     problem_responses,
 )
@@ -137,6 +138,13 @@ async def create_object(request: Request, _: OperatorRole, db: DatabaseDep) -> O
 
 async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
     async with request.form(max_files=1, max_fields=16) as form:  # closes spooled files
+        names = [name for name, _ in form.multi_items()]
+        twice = sorted({name for name in names if names.count(name) > 1})
+        if twice:  # the form reader keeps the last silently, as JSON readers do a key
+            raise MalformedBody(
+                f"the form has the field {twice[0]!r} twice: send each field once",
+                field=twice[0],
+            )
         mesh = form.get("mesh")
         if not isinstance(mesh, UploadFile):
             raise InvalidInput("the multipart field 'mesh' (a file) is missing", field="mesh")

@@ -334,3 +334,33 @@ def test_an_oversized_body_without_content_length_is_cut_off(
     )
     assert_problem(response, 413)
     assert row_counts(engine) == before
+
+
+def test_a_form_that_cannot_be_read_or_has_a_field_twice_is_a_400_naming_it(
+    make_client: Callable[..., TestClient], engine: Engine
+) -> None:
+    """`-F name=x -F name=y` made an object named y (the last field won, silently), and the
+    form reader's own refusals (no boundary, two files) were `about:blank` problems."""
+    api = make_client()
+    before = row_counts(engine)
+    twice = api.post(
+        "/objects", files=[("mesh", ("a.stl", box_stl())), ("name", (None, "x")),
+                           ("name", (None, "y"))],
+    )  # fmt: skip
+    problem = assert_problem(twice, 400, "name")
+    assert problem["type"].endswith("/malformed-body")
+    assert "the field 'name' twice" in problem["detail"]
+    two_files = api.post(
+        "/objects",
+        files=[("mesh", ("a.stl", box_stl())), ("mesh", ("b.stl", box_stl()))],
+        data={"name": "x"},
+    )
+    problem = assert_problem(two_files, 400, "body")
+    assert problem["type"].endswith("/malformed-body") and "Too many files" in problem["detail"]
+    no_boundary = api.post(
+        "/objects", content=b"--x\r\n", headers={"Content-Type": "multipart/form-data"}
+    )
+    problem = assert_problem(no_boundary, 400, "body")
+    assert problem["type"].endswith("/malformed-body"), problem
+    assert "boundary" in problem["detail"].lower()
+    assert row_counts(engine) == before

@@ -381,6 +381,29 @@ def test_a_key_twice_in_one_object_is_a_400_naming_it_on_every_json_route(
     assert once.status_code == 200 and len(once.json()["grasps"]) == 3, once.text
 
 
+def test_json_nested_past_the_readers_limit_is_a_400_on_every_json_route(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """8,000 nested arrays made Python's JSON reader raise RecursionError: a 500 with its
+    traceback on the sampling and object routes (any cell token could send it), an
+    `about:blank` 400 saying "There was an error parsing the body" on the others."""
+    before = row_counts(pulley_db)
+    deep = "[" * 8000 + "]" * 8000
+    for path, key in [
+        ("/objects/pulley/grasps", "n"),
+        ("/objects/pulley/seed", "count"),
+        ("/objects/pulley/primitives", "primitives"),
+        ("/objects", "asset"),
+        ("/tokens", "name"),
+    ]:
+        body = ('{"' + key + '": ' + deep + "}").encode()
+        answer = api.post(path, content=body, headers={"Content-Type": "application/json"})
+        problem = assert_problem(answer, 400, "body")
+        assert problem["type"].endswith("/malformed-json"), (path, problem)
+        assert "nested too deeply" in problem["detail"], (path, problem)
+    assert row_counts(pulley_db) == before
+
+
 def test_an_object_s_jobs_are_listed_newest_first_with_who_holds_them(
     api: TestClient, pulley_db: Engine
 ) -> None:
