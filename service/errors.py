@@ -27,7 +27,7 @@ from typing import Any, ClassVar
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import InternalError, OperationalError
+from sqlalchemy.exc import DataError, InternalError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
@@ -353,6 +353,9 @@ def _allowed_methods(request: Request, given: str | None) -> list[str]:
 _HTTP_METHODS = {"GET", "POST", "PUT", "PATCH", "DELETE", "HEAD", "OPTIONS"}
 
 
+BUSY_DATABASE = ("database is locked", "lock timeout")
+"""Words of a database error that only a lock held elsewhere caused (SQLite's busy timeout,
+Postgres's `lock_timeout`)."""
 UNWRITABLE_DATABASE = ("disk is full", "readonly database", "read-only", "disk i/o error")
 """Words of a database error that a retry will not cure (SQLite's and Postgres's)."""
 
@@ -411,6 +414,11 @@ def install(app: FastAPI) -> None:
                 "make it writable",
                 headers={"Retry-After": "60"},
             )
+        elif any(words in first.lower() for words in BUSY_DATABASE):
+            error = NotReady(
+                "the database is busy (another writer holds its lock); retry shortly",
+                headers={"Retry-After": "1"},
+            )
         elif isinstance(exc, PoolTimeout):
             error = NotReady(
                 "the service is waiting on the database for every connection it has; retry "
@@ -448,6 +456,16 @@ def install(app: FastAPI) -> None:
             return await on_database_down(request, exc)
         return await on_unexpected(request, exc)
 
+    async def on_bad_value(request: Request, exc: Exception) -> JSONResponse:
+        # A value the database refused for its type (a number out of an integer column's
+        # range, say) that the request's checks let through: the request's fault, not a 500.
+        said = str(getattr(exc, "orig", None) or exc).strip()  # the driver's own words
+        first = said.splitlines()[0] if said else type(exc).__name__
+        log.warning("database refused a value: %s", first, extra={"path": request.url.path})
+        error = InvalidInput(f"a value of the request cannot be stored: {first}")
+        return problem_response(error.problem(request.url.path))
+
+    app.add_exception_handler(DataError, on_bad_value)
     app.add_exception_handler(InternalError, on_database_internal)
     app.add_exception_handler(ClientDisconnect, on_client_gone)
     app.add_exception_handler(Exception, on_unexpected)

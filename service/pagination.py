@@ -15,9 +15,10 @@ from typing import Any
 
 from service.errors import InvalidInput
 
-INT64 = (-(1 << 63), (1 << 63) - 1)
-"""Integer keys are row ids, which both databases hold in 64 bits: a larger one in a cursor
-is no cursor of ours (SQLite's driver would raise OverflowError on it)."""
+ROW_ID_RANGE = (-(1 << 31), (1 << 31) - 1)
+"""Integer keys are row ids of `Integer` columns, 32 bits on Postgres (64 on SQLite): a
+larger one in a cursor is no cursor of ours (Postgres refused it with a 500, "integer out of
+range"; SQLite's driver raised OverflowError beyond 64 bits)."""
 
 
 def encode_cursor(listing: str, *key: Any) -> str:
@@ -32,7 +33,7 @@ def _is_key(value: Any, kind: type) -> bool:
         return False
     if isinstance(value, str):  # JSON can spell a lone surrogate ("\ud800"); no id holds one
         return _is_text(value)
-    return not isinstance(value, int) or INT64[0] <= value <= INT64[1]
+    return not isinstance(value, int) or ROW_ID_RANGE[0] <= value <= ROW_ID_RANGE[1]
 
 
 def _is_text(value: str) -> bool:
@@ -40,7 +41,7 @@ def _is_text(value: str) -> bool:
         value.encode("utf-8")
     except UnicodeEncodeError:
         return False
-    return True
+    return "\x00" not in value  # no key holds U+0000 (Postgres text cannot)
 
 
 def decode_cursor(cursor: str, listing: str, types: tuple[type, ...]) -> tuple[Any, ...]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 OBJECT_ID_REGEX = r"^[a-z0-9][a-z0-9_-]{0,63}$"
 MAX_GRASPS_PER_REQUEST = 1024
@@ -20,6 +20,22 @@ MAX_PAGE_SIZE = 500
 MAX_SAMPLE_REQUEST_BYTES = 16 * 1024
 """A sampling request body is a few hundred bytes; a larger one is refused (413) unparsed."""
 DEFAULT_PAGE_SIZE = 100
+
+CONTROL_CHARACTERS = frozenset(chr(c) for c in [*range(0x20), 0x7F])
+
+
+def no_control_characters(text: str) -> str:
+    """Names and labels are text a person reads: no control characters. Postgres cannot store
+    U+0000 in text at all (a 500 there, stored on SQLite), and the others turn up in logs and
+    listings as line breaks or terminal escapes."""
+    if not CONTROL_CHARACTERS.isdisjoint(text):
+        bad = next(c for c in text if c in CONTROL_CHARACTERS)
+        raise ValueError(f"must not contain control characters (it has U+{ord(bad):04X})")
+    return text
+
+
+Label = Annotated[str, AfterValidator(no_control_characters)]
+"""A name or label of the API's: text without control characters."""
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
@@ -164,7 +180,7 @@ class PrimitiveIn(RequestBody):
     spread: float = Field(description="theta in [0, pi/2] rad")
     stable_pose: int | None = Field(None, ge=0)
     table_plane: Vec4 | None = None
-    grasp_type: str | None = Field(None, max_length=64)
+    grasp_type: Label | None = Field(None, max_length=64)
 
 
 class PrimitivesRequest(RequestBody):
@@ -433,7 +449,7 @@ class TokenCreate(RequestBody):
     )
 
     role: Literal["cell", "operator", "admin"]
-    name: str = Field(min_length=1, max_length=200)
+    name: Label = Field(min_length=1, max_length=200)
 
 
 class TokenOut(BaseModel):

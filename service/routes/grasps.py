@@ -41,6 +41,7 @@ from service.schemas import (
     MAX_SAMPLE_REQUEST_BYTES,
     GraspRecord,
     GraspRecordList,
+    Label,
     QueueState,
     SampleRequest,
     SampleResponse,
@@ -258,7 +259,7 @@ def _answer(
     return Response(orjson.dumps(document), media_type="application/json")
 
 
-GraspIdPath = Annotated[str, Path(min_length=1, max_length=64, description="grasp id")]
+GraspIdPath = Annotated[Label, Path(min_length=1, max_length=64, description="grasp id")]
 
 
 @router.get(

@@ -12,11 +12,11 @@ from service import catalog
 from service.deps import DEFAULT_LIMIT, CellRole, Cursor, DatabaseDep, Limit, ObjectIdPath
 from service.errors import AUTH_PROBLEMS, UnknownJob, problem_responses
 from service.pagination import decode_time_cursor, encode_cursor
-from service.schemas import JobKindName, JobList, JobOut, QueueState
+from service.schemas import JobKindName, JobList, JobOut, Label, QueueState
 
 router = APIRouter(tags=["jobs"])
 
-JobIdPath = Annotated[str, Path(min_length=1, max_length=64, description="job id")]
+JobIdPath = Annotated[Label, Path(min_length=1, max_length=64, description="job id")]
 
 
 @router.get(

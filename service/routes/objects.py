@@ -36,7 +36,7 @@ from service.errors import (
     UnsupportedMediaType,
     problem_responses,
 )
-from service.schemas import OBJECT_ID_REGEX, AssetRequest, ObjectList, ObjectOut
+from service.schemas import OBJECT_ID_REGEX, AssetRequest, Label, ObjectList, ObjectOut
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["objects"])
@@ -54,14 +54,14 @@ class UploadForm(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    name: str = Field(min_length=1, max_length=200, pattern=r"\S")
+    name: Label = Field(min_length=1, max_length=200, pattern=r"\S")
     """Not blank: it is what operators and the viewer list the object by."""
     id: str | None = Field(None, pattern=OBJECT_ID_REGEX)
     density_kg_m3: float | None = Field(None, ge=MIN_DENSITY_KG_M3, le=25_000.0)
     """`grasp.meshes.MIN_DENSITY_KG_M3` and up: below it a value is in the wrong units."""
     friction: float | None = Field(None, ge=MIN_FRICTION, le=5.0)
     """`grasp.meshes.MIN_FRICTION` and up: below it nothing is that slippery."""
-    material: str | None = Field(None, max_length=200)
+    material: Label | None = Field(None, max_length=200)
     units: Literal["m", "cm", "mm"] | None = None
     """`grasp.meshes.UNIT_SCALES_M`; metres when absent."""
     format: Literal["stl", "obj", "ply"] | None = None

@@ -317,12 +317,18 @@ def test_grasp_lookups_that_fail(api: TestClient) -> None:
         encode_cursor("grasps:bent_pipe", "2026-01-01T00:00:00+00:00", "x"),  # another object's
         # A lone surrogate (JSON may spell one) could not be bound: a 500 from the driver.
         encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", "\ud800"),
+        # U+0000: Postgres text cannot hold it ("cannot contain NUL"), a 500 there.
+        encode_cursor("grasps:pulley", "2026-01-01T00:00:00+00:00", "a\x00b"),
     ):
         problem = assert_problem(
             api.get("/objects/pulley/grasps", params={"cursor": forged}), 422, "cursor"
         )
         assert "next_cursor" in problem["detail"]
     assert_problem(api.get("/objects/nothing/grasps"), 404, "object_id")
+    for nul_id in ("%00", "ab%00cd"):  # a 500 on Postgres (its text cannot hold U+0000)
+        problem = assert_problem(api.get(f"/grasps/{nul_id}"), 422, "grasp_id")
+        assert "control characters (it has U+0000)" in problem["detail"], problem
+        assert_problem(api.get(f"/jobs/{nul_id}"), 422, "job_id")
 
 
 def test_the_validation_queue_of_an_object_is_capped(

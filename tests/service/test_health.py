@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import sqlite3
 from collections.abc import Callable, Iterator
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 import pytest
+import sqlalchemy as sa
+from fastapi import Request
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
@@ -248,3 +251,62 @@ def test_a_database_that_cannot_be_written_says_so_and_not_retry_in_a_second(
         assert response.headers["retry-after"] == "60"
     finally:
         read_only.dispose()
+
+
+def test_a_write_that_waited_out_a_lock_says_the_database_is_busy(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A validation that waited out another writer's lock was told "the database is
+    unavailable", as if it were down; it is only busy, and a retry in a second is the cure."""
+    from sqlalchemy import event
+
+    sqlite = pulley_db.dialect.name == "sqlite"
+    impatient = make_engine(pulley_db.url, sqlite_busy_timeout_s=0.2)
+    if not sqlite:
+
+        @event.listens_for(impatient, "connect")
+        def _lock_timeout(dbapi_connection: Any, _record: Any) -> None:
+            cursor = dbapi_connection.cursor()
+            cursor.execute("SET lock_timeout = '200ms'")
+            cursor.close()
+            dbapi_connection.commit()
+
+    _swap_database(api, impatient)
+    holder: Any
+    if sqlite:
+        holder = sqlite3.connect(str(pulley_db.url.database), isolation_level=None)
+        holder.execute("BEGIN EXCLUSIVE")
+    else:
+        holder = make_engine(pulley_db.url).connect()
+        holder.exec_driver_sql("LOCK TABLE candidates IN ACCESS EXCLUSIVE MODE")
+    try:
+        response = api.post(
+            "/objects/pulley/grasps", json={"stable_pose": 0, "n": 2, "validate": True}
+        )
+        problem = assert_problem(response, 503)
+        assert "the database is busy" in problem["detail"], problem
+        assert response.headers["retry-after"] == "1"
+    finally:
+        holder.rollback()
+        holder.close()
+        impatient.dispose()
+
+
+def test_a_value_the_database_refuses_is_a_422_not_a_500(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """The backstop behind the routes' own checks: a value that passed them and that the
+    database still refuses for its type (Postgres's `DataError`, an integer out of range
+    here, as a forged cursor's row id was) is the request's fault. A route of this test's
+    own sends it; SQLite has no such refusal."""
+    if pulley_db.dialect.name == "sqlite":
+        pytest.skip("SQLite converts instead of refusing (no DataError)")
+    async def overflow(request: Request) -> dict[str, int]:
+        with request.app.state.database.read() as session:
+            return {"v": session.execute(sa.text("SELECT CAST(:v AS integer)"),
+                                         {"v": 2**40}).scalar_one()}  # fmt: skip
+
+    api.app.add_api_route("/overflow", overflow)  # type: ignore[attr-defined]
+    problem = assert_problem(api.get("/overflow"), 422)
+    assert problem["type"].endswith("/invalid-input")
+    assert problem["detail"] == "a value of the request cannot be stored: integer out of range"

@@ -11,6 +11,7 @@ from datetime import timedelta
 from typing import Any
 
 import numpy as np
+import trimesh
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
 
@@ -79,8 +80,12 @@ def test_primitives_are_stored_with_one_pending_training_job(
         assert_problem(
             api.get("/objects/pulley/primitives", params={"cursor": forged}), 422, "cursor"
         )
-    huge = encode_cursor("primitives:pulley", 10**30)  # a SQLite OverflowError, was a 500
-    assert_problem(api.get("/objects/pulley/primitives", params={"cursor": huge}), 422, "cursor")
+    # A SQLite OverflowError, and past 32 bits Postgres's "integer out of range": both 500s.
+    for huge in (encode_cursor("primitives:pulley", 10**30),
+                 encode_cursor("primitives:pulley", 2**31)):  # fmt: skip
+        assert_problem(
+            api.get("/objects/pulley/primitives", params={"cursor": huge}), 422, "cursor"
+        )
     first = stored[0]
     np.testing.assert_allclose(first["position"], items[0]["position"])
     assert first["source"] == "api" and first["grasp_type"] == items[0]["grasp_type"]
@@ -379,6 +384,32 @@ def test_a_key_twice_in_one_object_is_a_400_naming_it_on_every_json_route(
     once = api.post("/objects/pulley/grasps", content=b'{"stable_pose": 0, "n": 3}',
                     headers=headers)  # fmt: skip
     assert once.status_code == 200 and len(once.json()["grasps"]) == 3, once.text
+
+
+def test_names_and_labels_with_control_characters_are_refused_by_name(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A grasp type, token name or object name holding U+0000 was a 500 on Postgres (its text
+    cannot hold it; SQLite stored it), and a line break or terminal escape in one turned up
+    in logs and listings as such."""
+    before = row_counts(pulley_db)
+    item = {**primitive_items(1)[0], "grasp_type": "rim\x00pinch"}
+    problem = assert_problem(
+        api.post("/objects/pulley/primitives", json={"primitives": [item]}), 422,
+        "primitives[0].grasp_type",
+    )  # fmt: skip
+    assert "control characters (it has U+0000)" in problem["detail"]
+    assert_problem(api.post("/tokens", json={"role": "cell", "name": "a\x00b"}), 422, "name")
+    assert_problem(api.post("/tokens", json={"role": "cell", "name": "a\x1b[31m"}), 422, "name")
+    stl = trimesh.creation.box(extents=(0.08, 0.05, 0.03)).export(file_type="stl")
+    for field, value in [("name", "box\x00"), ("name", "box\nfake log line"),
+                         ("material", "steel\x00")]:  # fmt: skip
+        data = {"name": "box", field: value}
+        answer = api.post("/objects", files={"mesh": ("box.stl", stl)}, data=data)
+        assert_problem(answer, 422, field)
+    assert row_counts(pulley_db) == before
+    tab = {**primitive_items(1)[0], "grasp_type": "rim pinch, wide"}
+    assert api.post("/objects/pulley/primitives", json={"primitives": [tab]}).status_code == 202
 
 
 def test_json_nested_past_the_readers_limit_is_a_400_on_every_json_route(
