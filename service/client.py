@@ -6,24 +6,26 @@
         queued = client.validate("pulley", stable_pose=0, n=4)
         records = client.wait([g.id for g in queued.grasps if g.id], timeout_s=120)
 
-Every attempt has a timeout, by default longer than the service may take before it answers
-a clean 503 itself (`DEFAULT_TIMEOUT_S`); a call retried makes several attempts, so the
+Every attempt has a timeout, by default longer than the service may take before it answers a
+clean 503 itself (`DEFAULT_TIMEOUT_S`); a call retried makes several attempts, so the
 longest a call can take is about `retries + 1` timeouts and the pauses between them.
 Connection failures (refused, reset before the request was sent, connect timeouts) are
 retried with exponential backoff; a refused connection (the service restarting) is tried
 again for `reconnect_s` (10 s) in all, however many `retries` that takes. Requests that
 change nothing, and uploads of primitives (the service stores a primitive it has once), are
 also retried on read timeouts, dropped connections and 502, 503 and 504 (after the answer's
-`Retry-After`, capped at `MAX_RETRY_AFTER_S`). A body with a NaN or an infinity is a
-`ValueError` naming the field before anything is sent (JSON cannot carry them). `wait` and
-`wait_job` ride out a restart or an outage (those failures, however long) until their own
-deadline, keeping what they collected. An error response raises `ProblemError` carrying the
-problem+json document; giving up on the connection, or losing it during a request that
-changes something (which is then not retried: it may or may not have been applied), raises
-`ServiceUnreachable`; a success whose body is not the API's document raises `BadResponse`.
-Ids are escaped into the paths (an object id `../healthz` is an unknown object, not another
-route). A token is stripped of surrounding white space (a token file's newline); one a
-header cannot carry is a `ValueError` that does not repeat it.
+`Retry-After`, capped at `MAX_RETRY_AFTER_S`). Every request is retried on a 429 (the rate
+limit, a full validation queue: refused before anything was done) after its `Retry-After`. A
+body with a NaN or an infinity is a `ValueError` naming the field before anything is sent
+(JSON cannot carry them). `wait` and `wait_job` ride out a restart, an outage or the rate
+limit (those failures, however long) until their own deadline, keeping what they collected.
+An error response raises `ProblemError` carrying the problem+json document; giving up on the
+connection, or losing it during a request that changes something (which is then not retried:
+it may or may not have been applied), raises `ServiceUnreachable`; a success whose body is
+not the API's document raises `BadResponse`. Ids are escaped into the paths (an object id
+`../healthz` is an unknown object, not another route). A token is stripped of surrounding
+white space (a token file's newline); one a header cannot carry is a `ValueError` that does
+not repeat it.
 """
 
 from __future__ import annotations
@@ -80,6 +82,9 @@ TERMINAL_STATES = ("done", "failed")
 RETRY_STATUSES = frozenset({502, 503, 504})
 """Answers of a proxy or a service that is restarting or cannot reach its database: a request
 that changes nothing is sent again."""
+REFUSED_STATUSES = frozenset({429})
+"""Answers that refused the request before doing anything of it (`rate-limited`,
+`validation-queue-full`): any request is sent again after the answer's `Retry-After`."""
 MAX_RETRY_AFTER_S = 10.0
 """A `Retry-After` longer than this is waited this long (then asked again)."""
 MIN_ATTEMPT_TIMEOUT_S = 0.1
@@ -207,8 +212,9 @@ class GraspClient:
     ) -> httpx.Response:
         """Send, retrying what is safe to retry; with `deadline` (`time.monotonic()`), no
         attempt waits past it (each one's timeout is cut to the time left) and no retry
-        starts after it. An answer of `RETRY_STATUSES` left after the retries is returned.
-        With `reconnect`, a refused connection is tried again for `reconnect_s` in all."""
+        starts after it. An answer of `RETRY_STATUSES` or `REFUSED_STATUSES` left after the
+        retries is returned. With `reconnect`, a refused connection is tried again for
+        `reconnect_s` in all."""
         if "json" in kwargs and (where := _not_finite(kwargs["json"])) is not None:
             raise ValueError(
                 f"{method} {path}: {where[0]} is {where[1]}: JSON has no NaN or infinity"
@@ -234,7 +240,8 @@ class GraspClient:
                     "(not retried: the service may or may not have applied it)"
                 ) from exc
             else:
-                if not (idempotent and response.status_code in RETRY_STATUSES):
+                status = response.status_code
+                if not (status in REFUSED_STATUSES or idempotent and status in RETRY_STATUSES):
                     return response
             pause = self.backoff_s * 2**attempt
             if response is not None:
@@ -498,15 +505,19 @@ class GraspClient:
     # ------------------------------------------------------------------- models, jobs
 
     def models(self, object_id: str, kind: str = "decoder") -> ModelList:
-        """The object's versions of `kind` (`decoder` or `evaluator`), oldest first."""
+        """The object's versions of `kind` (`decoder` or `evaluator`), newest first."""
         return self._call(
             ModelList, "GET", f"/objects/{_segment(object_id)}/models", params={"kind": kind}
         )
 
-    def activate(self, object_id: str, version: int) -> ModelOut:
+    def activate(self, object_id: str, version: int, kind: str = "decoder") -> ModelOut:
+        """Make `version` of the object's `kind` (`decoder` or `evaluator`) the one served."""
         # Activating the same version twice is harmless: safe to retry.
         return self._call(
-            ModelOut, "POST", f"/objects/{_segment(object_id)}/models/{_segment(version)}/activate"
+            ModelOut,
+            "POST",
+            f"/objects/{_segment(object_id)}/models/{_segment(version)}/activate",
+            params={"kind": kind},
         )
 
     def get_job(self, job_id: str) -> JobOut:
@@ -590,9 +601,9 @@ def _not_finite(value: Any, where: str = "body") -> tuple[str, float] | None:
 
 
 def is_transient(exc: Exception) -> bool:
-    """A failure that a later poll may not meet: no answer, or a 502, 503 or 504."""
+    """A failure that a later poll may not meet: no answer, a 502, 503 or 504, or a 429."""
     return isinstance(exc, ServiceUnreachable) or (
-        isinstance(exc, ProblemError) and exc.status in RETRY_STATUSES
+        isinstance(exc, ProblemError) and exc.status in RETRY_STATUSES | REFUSED_STATUSES
     )
 
 

@@ -26,6 +26,7 @@ from sqlalchemy.engine import make_url
 from db.engine import SQLITE_BUSY_TIMEOUT_S, make_engine, session_factory
 from db.models import Candidate
 from db.queue import claim_candidates, complete_candidate
+from db.tokens import create_token
 from service.client import (
     DEFAULT_TIMEOUT_S,
     DEFAULT_URL,
@@ -56,13 +57,16 @@ def healthy(url: str) -> bool:
 
 
 @contextmanager
-def running_service(database_url: str, port: int, log: Path) -> Iterator[Command]:
+def running_service(
+    database_url: str, port: int, log: Path, extra_env: dict[str, str] | None = None
+) -> Iterator[Command]:
     """`python -m service serve --port PORT` on `database_url` until the block ends."""
     env = {
         "HGG_DATABASE_URL": database_url,
         "HGG_BOOTSTRAP_DEMO": "false",
         "HGG_MODEL_REFRESH_S": "0.2",
         "HGG_LOG_LEVEL": "warning",
+        **(extra_env or {}),
     }
     url = f"http://127.0.0.1:{port}"
     with Command("service", ["serve", "--port", str(port)], log, env) as api:
@@ -261,6 +265,33 @@ def test_a_503_is_retried_after_its_retry_after(
         assert away.value.status == 503 and away.value.retry_after_s == 1.0
     finally:
         proxy.close()
+
+
+def test_calls_and_waits_ride_out_the_rate_limit(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    """A 429 `rate-limited` (refused before anything was done, with Retry-After) ended `wait`
+    at its second poll and every call over the token's burst: on a rate-limited deployment a
+    wait over more grasps than the burst could never finish. Now every request is sent again
+    after the answer's Retry-After, and `wait` polls on until its deadline."""
+    database_url, ids = queued
+    engine = make_engine(database_url)
+    with session_factory(engine).begin() as session:
+        token = create_token(session, "cell", "cell-limited")
+    engine.dispose()
+    finish(database_url, 3)
+    limited = {"HGG_RATE_LIMIT_PER_S": "4", "HGG_RATE_LIMIT_BURST": "1"}
+    port = free_port()
+    with running_service(database_url, port, tmp_path / "service.log", limited):
+        url = f"http://127.0.0.1:{port}"
+        over = [httpx.get(f"{url}/grasps/{ids[0]}", headers={"Authorization": f"Bearer {token}"})
+                for _ in range(3)]  # fmt: skip
+        assert 429 in [r.status_code for r in over]  # the limit holds
+        with GraspClient(url, token=token, retries=3, backoff_s=0.01) as client:
+            records = client.wait(ids, timeout_s=30, poll_s=0.01)
+            assert set(records) == set(ids) and all(r.status == "done" for r in records.values())
+            fetched = [client.grasp(ids[i % 3]).status for i in range(6)]
+            assert fetched == ["done"] * 6
 
 
 def test_wait_keeps_its_deadline_when_the_service_never_answers() -> None:
