@@ -134,7 +134,10 @@ def select(
     )
     near_copies = 0
     if fill and picks.size < n:
-        extra = passed_over[: n - picks.size]
+        extra = passed_over
+        if spread:  # `order` put each anchor's best first, out of rank: the best copies fill
+            extra = extra[np.argsort(-s[order[extra]], kind="stable")]
+        extra = extra[: n - picks.size]
         picks = np.concatenate([picks, extra])
         near_copies = int(extra.size)
     indices = order[picks] if picks.size else np.empty(0, np.int64)

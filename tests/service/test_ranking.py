@@ -88,6 +88,19 @@ def test_near_copies_fill_up_to_n_only_after_every_distinct_grasp() -> None:
     assert strict.indices.tolist() == [0, 3, 6] and strict.near_copies == 0
 
 
+def test_with_spreading_the_near_copies_that_fill_are_the_best_ones_best_first() -> None:
+    """The anchors' bests go first when spreading, out of rank; the fill was taken in that
+    order, so it could start with a worse copy (0.88, then 0.9) and leave a better one out."""
+    grasps, scores = clusters()
+    groups = np.array([0, 0, 0, 1, 1, 1, 2, 2, 2, 4, 3])  # A's two extra copies: two anchors
+    chosen = select(grasps, scores, 5, groups=groups, group_order=[3, 4, 2, 1, 0],
+                    spread_min_score=0.2)  # fmt: skip
+    # Distinct: anchor 3's best (0.87; anchor 4's is a near-copy of it), B's and C's; then
+    # the best near-copies, 0.9 and 0.89.
+    assert chosen.indices.tolist() == [10, 3, 6, 0, 1]
+    assert chosen.near_copies == 2
+
+
 def test_min_score_drops_low_scores_and_says_so() -> None:
     grasps, scores = clusters()
     chosen = select(grasps, scores, 4, min_score=0.55)
