@@ -179,8 +179,13 @@ def serve(host: str | None, port: int | None) -> int:
     _configure_logging(settings.log_level_number)
     shown_host = f"[{settings.host}]" if ":" in settings.host else settings.host
     base = f"http://{shown_host}:{settings.port}"
-    open_mode = prepare_database(settings)
+    # The port first: a start that cannot listen has not migrated or filled a database.
     sock = _listening_socket(settings.host, settings.port, base)
+    try:
+        open_mode = prepare_database(settings)
+    except BaseException:
+        sock.close()
+        raise
     print(f"HGG grasp service on {base} (docs: {base}/docs)", flush=True)
     # Tokens required: the hint carries one (a cell token: `token create --role cell`).
     token = "" if open_mode else " -H \"Authorization: Bearer $HGG_TOKEN\""

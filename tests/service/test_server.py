@@ -424,6 +424,8 @@ def test_a_port_in_use_is_one_line_before_any_banner(tmp_path: Path) -> None:
     last = busy.stderr.strip().splitlines()[-1]
     assert last.startswith(f"python -m service: error: cannot listen on http://127.0.0.1:{port}")
     assert "Traceback" not in busy.stderr
+    # Nothing done before: it made, migrated and filled the database, then found the port.
+    assert not (tmp_path / "x.db").exists()
 
 
 def test_replicas_bootstrapping_one_empty_database_together_both_start(
