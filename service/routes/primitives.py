@@ -33,11 +33,12 @@ def add_primitives(
     object_id: ObjectIdPath, body: PrimitivesRequest, _: OperatorRole, db: DatabaseDep
 ) -> PrimitivesAccepted:
     """Store primitive grasps and queue the object's training (one pending job at most)."""
-    with db.write() as session:
+    with db.read() as session:  # checked before the write lock: 10,000 take seconds
         row = catalog.get_object(session, object_id)
         rows = catalog.validate_primitives(
             object_id, catalog.planes_of(row), body.primitives, catalog.part_bounds(row)
         )
+    with db.write() as session:
         added = catalog.add_primitives(session, object_id, rows, source=PrimitiveSource.API)
     assert added.training_job is not None
     return PrimitivesAccepted(

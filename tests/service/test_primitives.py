@@ -18,6 +18,7 @@ from sqlalchemy.engine import Engine
 from db.engine import session_factory
 from db.models import Job, utcnow
 from db.queue import claim_jobs, complete_job, fail_job
+from service.catalog import KNOWN_GRASP_CELL_M
 from service.errors import MAX_LISTED_ERRORS
 from service.pagination import decode_cursor, encode_cursor
 from tests.service.factories import (
@@ -104,6 +105,18 @@ def test_primitives_are_stored_with_one_pending_training_job(
     moved = {**items[3], "position": [items[3]["position"][0] + 1e-4, *items[3]["position"][1:]]}
     answer = api.post("/objects/pulley/primitives", json={"primitives": [*rounded, moved]}).json()
     assert (answer["stored"], answer["duplicates"]) == (1, 3)
+    # The stored grasps are looked up by position cells (`KNOWN_GRASP_CELL_M`): the same
+    # grasp either side of a cell's edge is still the same one, in y and z too.
+    cell = KNOWN_GRASP_CELL_M
+    base = items[4]["position"]
+    edge = [math.floor(v / cell) * cell for v in base]
+    below = {**items[4], "position": [e - 0.4e-6 for e in edge]}
+    above = {**items[4], "position": [e + 0.4e-6 for e in edge]}
+    answer = api.post("/objects/pulley/primitives", json={"primitives": [below, above]}).json()
+    assert (answer["stored"], answer["duplicates"]) == (1, 1)
+    beyond = {**items[4], "position": [e + 1.5e-6 for e in edge]}  # 1.9 um from `below`
+    answer = api.post("/objects/pulley/primitives", json={"primitives": [beyond]}).json()
+    assert (answer["stored"], answer["duplicates"]) == (1, 0)
 
 
 def test_a_plane_near_a_stable_pose_is_stored_as_that_pose_s_own_plane(
