@@ -470,8 +470,8 @@ class _KnownGrasps:
 
     def add(self, grasp: Sequence[float], stable_pose: int | None) -> None:
         values = tuple(float(v) for v in grasp[:8])
-        cell = [math.floor(v / KNOWN_GRASP_CELL_M) for v in values[:3]]
-        self._cells.setdefault((stable_pose, *cell), []).append(values)
+        x, y, z = (math.floor(v / KNOWN_GRASP_CELL_M) for v in values[:3])
+        self._cells.setdefault((stable_pose, x, y, z), []).append(values)
 
     def __contains__(self, item: tuple[Sequence[float], int | None]) -> bool:
         grasp, stable_pose = item
