@@ -33,7 +33,7 @@ from service.head import HeadAsGetMiddleware
 from service.headers import DefaultHeadersMiddleware
 from service.limits import BodyLimitMiddleware
 from service.metrics import Metrics, MetricsMiddleware
-from service.query import EmptyQueryValuesMiddleware
+from service.query import QueryMiddleware
 from service.registry import ModelRegistry
 from service.routes import (
     docs,
@@ -137,15 +137,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                   health, viewer, docs)]
     for router in routers:
         app.include_router(router)  # no prefix: the gate matches the routers' own paths
+    routes = [r for router in routers for r in router.routes]
     # Outermost last: metrics see every response, 413s of the body limit and the gate's
     # 401s included, and HEAD requests as HEAD (they become GETs innermost). The gate
     # answers from the headers, so it comes before anything that reads the body.
     app.add_middleware(HeadAsGetMiddleware)
-    app.add_middleware(EmptyQueryValuesMiddleware)
+    app.add_middleware(QueryMiddleware, routes=routes)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)
-    app.add_middleware(
-        GateMiddleware, state=app.state, routes=[r for router in routers for r in router.routes]
-    )
+    app.add_middleware(GateMiddleware, state=app.state, routes=routes)
     app.add_middleware(MetricsMiddleware, metrics=metrics)
     app.add_middleware(DefaultHeadersMiddleware)
 

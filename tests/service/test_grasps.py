@@ -481,3 +481,21 @@ def test_a_full_queue_refuses_before_drawing(
     assert problem["pending"] == 16 and draws == []
     assert api.post(PULLEY, json={"stable_pose": 0, "n": 4, "validate": True}).status_code == 200
     assert draws == [1]
+
+
+def test_a_query_parameter_the_operation_does_not_take_is_a_422_naming_it(
+    api: TestClient,
+) -> None:
+    """`?staus=done` (a typo) answered the whole listing unfiltered, as if it were right, and
+    `POST .../grasps?n=64` sampled the body's n silently."""
+    typo = assert_problem(api.get("/objects/pulley/grasps", params={"staus": "done"}), 422,
+                          "staus")  # fmt: skip
+    assert "it takes: cursor, limit, status" in typo["detail"], typo
+    assert typo["errors"][0]["in"] == "query"
+    assert_problem(api.get("/objects", params={"limit": 2, "sort": "name"}), 422, "sort")
+    assert_problem(api.post(PULLEY, params={"n": 64}, json={"stable_pose": 0, "n": 2}), 422, "n")
+    assert api.head("/objects", params={"sort": "name"}).status_code == 422
+    # What it takes still works, empty values are still absent, and the probes take anything.
+    assert api.get("/objects/pulley/grasps", params={"status": "", "limit": 5}).status_code == 200
+    assert api.get("/objects/pulley/mesh", params={"format": "stl"}).status_code == 200
+    assert api.get("/healthz", params={"verbose": "1"}).status_code == 200
