@@ -10,7 +10,7 @@ from contextlib import contextmanager
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
 
-from db.engine import make_engine, redact, session_factory
+from db.engine import DatabaseURLError, make_engine, redact, session_factory
 from db.migrate import SchemaNotReady, require_schema
 from db.models import ObjectRecord
 from grasp.objects import ObjectModel, UnknownObjectError, asset_names, load_asset
@@ -40,7 +40,7 @@ def reading(url: str) -> Iterator[Session]:
     created: it is a typo), a database of no or another revision, a server not there."""
     try:
         require_schema(url)
-    except SchemaNotReady as exc:
+    except (SchemaNotReady, DatabaseURLError) as exc:  # also a URL of no database we serve
         raise ObjectDatabaseError(f"HGG_DATABASE_URL: {exc}") from None
     engine = make_engine(url)
     try:

@@ -1088,26 +1088,21 @@ def _run_fit_evaluator(args: argparse.Namespace) -> int:
 
 def _database_outcomes(url: str, object_id: str) -> tuple[ObjectModel, LabelledSet, int]:
     """The object and its stored full-profile outcomes, from the database at `url`."""
-    from db.engine import DatabaseURLError, make_engine, session_factory
+    from db.lookup import reading
     from db.models import ObjectRecord
     from training.outcomes import labelled_from_database, outcome_count
 
-    try:
-        engine = make_engine(url)
-    except DatabaseURLError as exc:
-        raise CommandError(str(exc)) from exc
-    try:
-        with session_factory(engine, read_only=True)() as session:
-            row = session.get(ObjectRecord, object_id)
-            if row is None:
-                raise CommandError(f"object {object_id!r} is not in the database")
-            return (
-                row.to_model(),
-                labelled_from_database(session, object_id),
-                outcome_count(session, object_id),
-            )
-    finally:
-        engine.dispose()
+    # `reading`: a missing file is not created, a database of another revision or none is
+    # said in one line (it made the file, then failed on "no such table" with a traceback).
+    with reading(url) as session:
+        row = session.get(ObjectRecord, object_id)
+        if row is None:
+            raise CommandError(f"object {object_id!r} is not in the database")
+        return (
+            row.to_model(),
+            labelled_from_database(session, object_id),
+            outcome_count(session, object_id),
+        )
 
 
 def _register_evaluator(

@@ -116,6 +116,14 @@ def test_a_database_that_cannot_be_read_is_one_line_and_exit_2(tmp_path: Path) -
     )
     runs = [*zip(cases, commands, strict=True),
             *zip(cases[:2], commands_needing_no_object, strict=True)]
+    # fit-evaluator read the database itself: it made the missing file (and its directory),
+    # then printed "no such table" in a traceback; a URL of no database served was one too.
+    runs += [
+        (cases[0], ("training", ["fit-evaluator", "--object", "pulley",
+                                 "--out", str(tmp_path / "e.onnx")])),
+        (("mysql://u@h/x", "unsupported database 'mysql'"),
+         ("training", ["kpca", "--object", "pulley", "--out", str(tmp_path / "k2.json")])),
+    ]  # fmt: skip
     # Side by side: one after another they took 15 s of the suite.
     with ThreadPoolExecutor(len(runs)) as pool:
         finished = list(pool.map(lambda r: run(r[1][0], *r[1][1], url=r[0][0]), runs))
