@@ -539,6 +539,8 @@ def _run_train(args: argparse.Namespace) -> int:
     from training.train import TrainingError, default_train_config, save_checkpoint, train
 
     source = primitives_path(args)
+    if args.checkpoint is not None:
+        output_file(args.checkpoint, ".pt", "--checkpoint")
     if args.out is not None:
         out = output_file(args.out, ".onnx")
     else:

@@ -317,8 +317,13 @@ def recomputed_training_metrics(checkpoint_path: Path, primitives: PrimitiveSet)
 
     try:
         model, normalizer, checkpoint = load_checkpoint(checkpoint_path)
-    except (OSError, KeyError, RuntimeError) as exc:
-        raise EvaluationError(f"{checkpoint_path}: not a training checkpoint ({exc})") from None
+    except OSError as exc:
+        raise EvaluationError(f"{checkpoint_path}: cannot read it ({exc.strerror})") from None
+    except Exception:  # noqa: BLE001 - any other file: torch's unpickler raises anything
+        raise EvaluationError(
+            f"{checkpoint_path}: not a training checkpoint (torch cannot read it as one; "
+            "`train --checkpoint FILE.pt` writes one)"
+        ) from None
     if checkpoint.get("primitives_sha256") != primitives.sha256:
         raise EvaluationError(
             f"{checkpoint_path} was trained on other primitives than {primitives.source} "

@@ -231,37 +231,43 @@ def load_labelled_csv(path: str | Path) -> LabelledSet:
         handle = path.open(newline="", encoding="utf-8")
     except OSError as exc:
         raise LabelledSetError(f"{path}: cannot read trials ({exc.strerror})") from None
+    with handle:
+        try:
+            return _read_labelled_rows(path, csv.reader(handle))
+        except (UnicodeDecodeError, csv.Error) as exc:  # a binary file named as trials
+            raise LabelledSetError(f"{path.name}: not a trials CSV file ({exc})") from None
+
+
+def _read_labelled_rows(path: Path, reader: Any) -> LabelledSet:
     values: list[list[float]] = []
     poses: list[int] = []
     origins: list[str] = []
     labels: list[bool] = []
     reasons: list[str] = []
-    with handle:
-        reader = csv.reader(handle)
-        header = next(reader, None)
-        if header is None or tuple(h.strip() for h in header) != TRIALS_COLUMNS:
+    header = next(reader, None)
+    if header is None or tuple(h.strip() for h in header) != TRIALS_COLUMNS:
+        raise LabelledSetError(
+            f"{path.name}: line 1: header must be {','.join(TRIALS_COLUMNS)}"
+        )
+    for row in reader:
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        line = reader.line_num
+        if len(row) != len(TRIALS_COLUMNS):
             raise LabelledSetError(
-                f"{path.name}: line 1: header must be {','.join(TRIALS_COLUMNS)}"
+                f"{path.name}: line {line}: {len(row)} fields, expected {len(TRIALS_COLUMNS)}"
             )
-        for row in reader:
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            line = reader.line_num
-            if len(row) != len(TRIALS_COLUMNS):
-                raise LabelledSetError(
-                    f"{path.name}: line {line}: {len(row)} fields, expected {len(TRIALS_COLUMNS)}"
-                )
-            try:
-                values.append([float(cell) for cell in row[:12]])
-                poses.append(int(row[12]))
-                flag = row[14].strip().lower()
-                if flag not in ("0", "1", "true", "false"):
-                    raise ValueError(f"success must be 0 or 1, got {row[14]!r}")
-                labels.append(flag in ("1", "true"))
-            except ValueError as exc:
-                raise LabelledSetError(f"{path.name}: line {line}: {exc}") from None
-            origins.append(row[13].strip())
-            reasons.append(row[15].strip())
+        try:
+            values.append([float(cell) for cell in row[:12]])
+            poses.append(int(row[12]))
+            flag = row[14].strip().lower()
+            if flag not in ("0", "1", "true", "false"):
+                raise ValueError(f"success must be 0 or 1, got {row[14]!r}")
+            labels.append(flag in ("1", "true"))
+        except ValueError as exc:
+            raise LabelledSetError(f"{path.name}: line {line}: {exc}") from None
+        origins.append(row[13].strip())
+        reasons.append(row[15].strip())
     if not values:
         raise LabelledSetError(f"{path.name}: no trials")
     arr = np.asarray(values, dtype=np.float64)

@@ -48,6 +48,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
+from urllib.parse import urlsplit
 
 import numpy as np
 from numpy.typing import NDArray
@@ -535,6 +536,14 @@ def run_served_command(args: argparse.Namespace) -> int:
         raise CommandError("--validate pool needs --url (the pool of that service's database)")
     if not args.timeout_s > 0:
         raise CommandError(f"--timeout-s must be positive, got {args.timeout_s}")
+    if args.url is not None:
+        parts = urlsplit(args.url)
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise CommandError(f"--url {args.url!r} is not http(s)://HOST[:PORT]")
+    if args.save_trials is not None:  # before the trials, not after them
+        from training.cli import output_file
+
+        output_file(args.save_trials, ".csv", "--save-trials")
     config = ServedConfig(
         samples=args.samples,
         per_request=args.per_request,
