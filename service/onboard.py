@@ -271,7 +271,16 @@ class Onboarding:
 
     def _interrupted(self) -> str:
         stage = self.stage or "start"
-        if self.report.object_id is None:
+        if not self.report.object_id:
+            u = self.upload
+            if stage == "upload" and isinstance(u, MeshUpload):
+                # The upload was in flight: the service may have registered it all the same.
+                which = f"id {u.object_id!r}" if u.object_id else f"name {u.name!r}"
+                return (
+                    f"interrupted during upload: the service may have registered the object "
+                    f"all the same (look for the {which} in GET /objects); if it did, go on "
+                    "with `onboard --resume ID`, else upload again"
+                )
             return f"interrupted during {stage}: nothing was registered"
         return (
             f"interrupted during {stage}: object {self.report.object_id!r} stays registered "

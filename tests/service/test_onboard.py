@@ -26,6 +26,7 @@ from service.onboard import (
     OnboardError,
     Onboarding,
     OnboardInputError,
+    OnboardInterrupted,
     default_onboard_config,
     onboard,
 )
@@ -401,3 +402,23 @@ def test_a_new_mesh_end_to_end(sqlite_database_url: str, tmp_path: Path) -> None
     stages = report["stages"]
     assert set(stages) == {f"{s}_s" for s in STAGES}
     assert sum(stages.values()) <= 60.0 * report["minutes"] + 1.0 <= elapsed + 1.0
+
+
+def test_ctrl_c_during_the_upload_says_it_may_have_been_registered(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Ctrl-C while the upload was in flight said "object '' stays registered ... `onboard
+    --resume `": the id is not known until the answer, which may have been on its way."""
+
+    def upload_cut_short(*_args: object, **_kwargs: object) -> None:
+        raise KeyboardInterrupt
+
+    with GraspClient("http://127.0.0.1:9") as client:
+        monkeypatch.setattr(client, "upload_mesh", upload_cut_short)
+        with pytest.raises(OnboardInterrupted) as said:
+            Onboarding(client, MeshUpload(Path("tee.stl"), "tee"), progress=False).run()
+    assert str(said.value) == (
+        "interrupted during upload: the service may have registered the object all the same "
+        "(look for the name 'tee' in GET /objects); if it did, go on with `onboard --resume "
+        "ID`, else upload again"
+    )
