@@ -114,7 +114,7 @@ def drain(
 
 
 def main() -> int:
-    parser = Parser(prog="bench/pool_scaling.py", description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/pool_scaling.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--object", default="cinder_block", choices=sorted(DEMO_GRASPS))
     parser.add_argument(
         "--trials", type=at_least(int, 10), default=240, help="candidates (default 240)"

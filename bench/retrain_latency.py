@@ -194,7 +194,7 @@ def round_trip(
 
 
 def main() -> int:
-    parser = Parser(prog="bench/retrain_latency.py", description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/retrain_latency.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--object", default="cinder_block", choices=sorted(DEMO_GRASPS))
     parser.add_argument(
         "--database-url", type=database_url, help="default: a temporary SQLite file"

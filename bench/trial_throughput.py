@@ -107,7 +107,7 @@ def grasp_set(object_name: str, count: int) -> tuple[int, list[Grasp]]:
 
 
 def main() -> int:
-    parser = Parser(prog="bench/trial_throughput.py", description=__doc__.splitlines()[0])
+    parser = Parser(prog="bench/trial_throughput.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--object", default="pulley", choices=sorted(DEMO_GRASPS))
     parser.add_argument(
         "--grasps", type=at_least(int, 1), default=12, help="distinct grasps in the set"
