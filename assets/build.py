@@ -19,7 +19,6 @@ Frames (also written to `object.json` under `properties.frame`):
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -37,6 +36,7 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 
 from grasp.meshes import prepare_object  # noqa: E402
 from grasp.objects import OBJECTS_DIR, ObjectModel, load_asset, write_asset  # noqa: E402
+from sim_worker.cli import OneLineParser  # noqa: E402
 
 FloatArray = NDArray[np.float64]
 
@@ -467,7 +467,8 @@ def summary(obj: ObjectModel) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
+        prog="assets/build.py",
         description=(
             "Build the demo objects (bent_pipe, pulley, cinder_block) into "
             "assets/objects/<name>/{object.json, mesh.stl, hulls.npz}."

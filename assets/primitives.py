@@ -33,7 +33,6 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # mujoco picks its GL backend at import
 
-import argparse  # noqa: E402
 import itertools  # noqa: E402
 import logging  # noqa: E402
 import math  # noqa: E402
@@ -57,6 +56,7 @@ from grasp.gripper import SPREAD_PRIMITIVE_VALUES_RAD  # noqa: E402
 from grasp.objects import PRIMITIVES_DIR, ObjectModel  # noqa: E402
 from grasp.primitives import PrimitiveSet, primitives_from_arrays  # noqa: E402
 from grasp.vector import Grasp  # noqa: E402
+from sim_worker.cli import OneLineParser  # noqa: E402
 
 FloatArray = NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -693,7 +693,8 @@ def requirement_problems(obj: ObjectModel, primitives: PrimitiveSet) -> list[str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
+        prog="assets/primitives.py",
         description="Generate the expert primitive sets assets/primitives/<object>.csv: every "
         "variant of each object's named grasp types runs in the trial; successes are kept."
     )

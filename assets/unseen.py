@@ -26,7 +26,6 @@ printed: the path and the upload fields an operator would give (`density_kg_m3`,
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -36,6 +35,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # run as a script from anywhere
+    sys.path.insert(0, str(ROOT))
+
+from sim_worker.cli import OneLineParser  # noqa: E402  (no mujoco: the parser only)
 
 MM = 0.001
 """Metres per millimetre."""
@@ -220,7 +225,7 @@ def write_part(name: str, out_dir: Path) -> tuple[Path, UnseenPart]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="assets/unseen.py",
         description="Write real-world parts the project has never seen (a mug, two bottles, "
         "a PVC tee, a gear) as binary STL in metres, one JSON line each with the upload fields.",
@@ -231,7 +236,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     for name in args.shape or list(PARTS):
-        path, part = write_part(name, args.out_dir)
+        try:
+            path, part = write_part(name, args.out_dir)
+        except OSError as exc:
+            print(f"assets/unseen.py: error: cannot write in {args.out_dir} ({exc.strerror})",
+                  file=sys.stderr)  # fmt: skip
+            return 1
         mesh = to_trimesh(part)
         line = {
             "path": str(path),

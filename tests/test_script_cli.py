@@ -1,5 +1,6 @@
-"""Every benchmark script explains itself (`--help`, its whole first paragraph) and refuses a
-bad argument in one line with exit 2 (design.md section 11)."""
+"""The scripts beside the commands (`bench/`, the asset builders of `assets/`): each benchmark
+explains itself (`--help`, its whole first paragraph), and each refuses a bad argument in one
+line with exit 2 (design.md section 11)."""
 
 from __future__ import annotations
 
@@ -30,4 +31,16 @@ def test_every_benchmark_has_whole_help_and_one_line_usage_errors() -> None:
         assert refused.returncode == 2, (script.name, refused.stderr)
         assert refused.stderr.count("\n") == 1 and "--no-such-option" in refused.stderr, (
             script.name, refused.stderr,
+        )
+
+
+def test_the_asset_scripts_refuse_a_bad_argument_in_one_line() -> None:
+    """They printed argparse's usage block (three lines) before the error."""
+    scripts = [ROOT / "assets" / name for name in ("build.py", "primitives.py", "unseen.py")]
+    with ThreadPoolExecutor(3) as pool:
+        refused = list(pool.map(lambda s: _run(s, "--no-such-option", "x"), scripts))
+    for script, run in zip(scripts, refused, strict=True):
+        assert run.returncode == 2, (script.name, run.stderr)
+        assert run.stderr.count("\n") == 1 and "--no-such-option" in run.stderr, (
+            script.name, run.stderr,
         )
