@@ -309,10 +309,23 @@ def success_metrics(
 # ---- training metrics --------------------------------------------------------------------
 
 
-def recomputed_training_metrics(checkpoint_path: Path, primitives: PrimitiveSet) -> dict[str, Any]:
+CHECKPOINT_MATCH_TOLERANCE = 1e-3
+"""Largest difference (m, quaternion component, rad) between a checkpoint's decoder and the
+ONNX decoder evaluated beside it for them to count as one model (the export itself checks
+1e-4)."""
+
+
+def recomputed_training_metrics(
+    checkpoint_path: Path, primitives: PrimitiveSet, decoder: OnnxDecoder | None = None
+) -> dict[str, Any]:
     """`pos_err_m`, `ori_err_deg`, `used_latents`, `kl` of a checkpoint's model on its own
-    training split of `primitives` (same split as at training: seed and held-out fraction)."""
+    training split of `primitives` (same split as at training: seed and held-out fraction).
+    With `decoder`, the checkpoint must decode as it does (`EvaluationError` otherwise):
+    the metrics of another model were reported beside this one's trials."""
+    import torch
+
     from training.dataset import split_indices
+    from training.model import PhysicalDecoder
     from training.train import TrainConfig, load_checkpoint, reconstruction_metrics
 
     try:
@@ -329,6 +342,23 @@ def recomputed_training_metrics(checkpoint_path: Path, primitives: PrimitiveSet)
             f"{checkpoint_path} was trained on other primitives than {primitives.source} "
             "(data hash differs): its training errors cannot be recomputed on them"
         )
+    if decoder is not None:
+        rng = np.random.default_rng(0)
+        z = rng.standard_normal((16, decoder.latent_size)).astype(np.float32)
+        planes = np.asarray(primitives.planes[:16], dtype=np.float32)
+        planes = planes[np.arange(16) % len(planes)]
+        worst = float("inf")  # another latent size: another model
+        if decoder.latent_size == model.args.latent_size:
+            with torch.no_grad():
+                own = PhysicalDecoder(model, normalizer).eval()(
+                    torch.from_numpy(z), torch.from_numpy(planes)
+                ).numpy()
+            worst = float(np.max(np.abs(np.asarray(decoder.decode(z, planes)) - own)))
+        if not worst <= CHECKPOINT_MATCH_TOLERANCE:
+            raise EvaluationError(
+                f"{checkpoint_path} is not the checkpoint of {decoder.source} (they decode "
+                f"the same latents {worst:.3g} apart): give the checkpoint its training wrote"
+            )
     config = TrainConfig(**checkpoint["config"])
     train_idx, _ = split_indices(primitives, config.val_fraction, config.seed)
     return reconstruction_metrics(model, normalizer, primitives.subset(train_idx))
@@ -436,7 +466,7 @@ def evaluate_decoder(
             primitives.sha256[:12],
         )
     if checkpoint is not None:
-        training = recomputed_training_metrics(checkpoint, primitives)
+        training = recomputed_training_metrics(checkpoint, primitives, decoder)
         source = f"checkpoint:{checkpoint}"
     else:
         training = stored_training_metrics(decoder)

@@ -21,6 +21,8 @@ from tests.training.factories import (
     tiny_train_config,
 )
 from training.cli import main
+from training.dataset import load_primitives
+from training.evaluate import EvaluationError, OnnxDecoder, recomputed_training_metrics
 from training.evaluator import CalibratedEvaluator, Calibration, EvaluatorArgs, EvaluatorNet
 from training.export import read_metadata
 from training.refine import (
@@ -213,6 +215,14 @@ def test_train_with_critic_trials_refines_and_records_it(
     assert json.loads(read_metadata(out)["refinement"]) == record
     checkpoint = torch.load(tmp_path / "pulley.pt", weights_only=True)
     assert checkpoint["refinement"] == record
+    # `evaluate --checkpoint` recomputes the training metrics from it, for its own decoder
+    # only: beside another one's trials they were reported as that decoder's.
+    primitives = load_primitives(tmp_path / "p.csv")
+    metrics = recomputed_training_metrics(tmp_path / "pulley.pt", primitives, OnnxDecoder.load(out))
+    assert metrics["pos_err_m"] > 0
+    shipped = OnnxDecoder.load(Path(__file__).resolve().parents[2] / "models_onnx" / "pulley.onnx")
+    with pytest.raises(EvaluationError, match="pulley.pt is not the checkpoint of"):
+        recomputed_training_metrics(tmp_path / "pulley.pt", primitives, shipped)
 
 
 def test_refinement_options_without_trials_or_geometry_are_refused(
