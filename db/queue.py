@@ -316,6 +316,11 @@ def claim(
     """
     if limit < 1:
         return []
+    if now is None:
+        # The transaction first, then the clock: on SQLite its BEGIN IMMEDIATE may wait out
+        # another writer (the busy timeout, 30 s), and a lease stamped before that wait was
+        # that much shorter (with a busy timeout past the lease, expired when it was given).
+        session.connection()
     now = _now(now)
     lease_until = now + timedelta(seconds=lease_s)
     # Two index-ordered picks (ix_<table>_status_run_after), expired leases first, instead
@@ -488,6 +493,8 @@ def heartbeat(
     id_list = list(ids)
     if not id_list:
         return set()
+    if now is None:
+        session.connection()  # the lock first, then the clock (`claim`)
     now = _now(now)
     result = session.execute(
         sa.update(model)

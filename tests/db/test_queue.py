@@ -469,3 +469,37 @@ def test_a_train_job_reclaimed_after_a_newer_one_trained_is_superseded(session: 
     fit = enqueue_job(session, "fit_evaluator", "test-box", now=at(21))
     session.commit()
     assert [r.id for r in claim_jobs(session, "worker-c", now=at(22))] == [fit.id]
+
+
+def test_a_claim_that_waited_for_the_lock_gets_its_whole_lease(sqlite_database_url: str) -> None:
+    """The lease was stamped before the claim's BEGIN IMMEDIATE waited out another writer:
+    that much shorter, and with a wait past the lease, expired when it was handed out (the
+    next claim took the row over and the trial ran twice)."""
+    import sqlite3
+
+    engine = make_engine(sqlite_database_url)
+    with session_factory(engine).begin() as session:
+        add_box(session)
+        add_pending_candidates(session, "test-box", 1, now=datetime.now(UTC) - timedelta(hours=1))
+    holder = sqlite3.connect(str(engine.url.database), isolation_level=None,
+                             check_same_thread=False)  # fmt: skip
+    holder.execute("BEGIN IMMEDIATE")
+    released: list[datetime] = []
+
+    def release_later() -> None:
+        threading.Event().wait(1.5)
+        released.append(datetime.now(UTC))
+        holder.execute("ROLLBACK")
+
+    thread = threading.Thread(target=release_later)
+    thread.start()
+    try:
+        with session_factory(engine).begin() as session:
+            (row,) = claim_candidates(session, "worker-a", lease_s=2.0)
+            lease_until = row.lease_until
+    finally:
+        thread.join()
+        holder.close()
+        engine.dispose()
+    assert lease_until is not None
+    assert lease_until >= released[0] + timedelta(seconds=1.9), (lease_until, released)
