@@ -557,7 +557,6 @@ class SimWorker:
                     log.exception("%s: unexpected error; retrying", self.worker_id)
                     self.stop.wait(self.backoff.next_delay())
                     continue
-                self._database_back()
                 if worked:
                     continue
                 if self.settings.exit_when_idle and self._idle():
@@ -576,6 +575,9 @@ class SimWorker:
                 session, self.worker_id, limit=self.settings.batch, lease_s=self.settings.lease_s
             )
             claimed = [ClaimedCandidate.from_row(r) for r in rows]
+        # The claim reached the database. (Not said after the batch: one that gave up its
+        # writes at shutdown, the database still locked, said "works again" as it stopped.)
+        self._database_back()
         if not claimed:  # no trial waiting: a seeding job, if one is queued
             return self.seed_jobs.step()
         self.run_batch(claimed)

@@ -138,6 +138,10 @@ def test_a_stop_while_the_sqlite_file_is_locked_ends_within_the_grace(
     assert code == 0, log[-3000:]
     assert "did not stop in time" not in log, log[-3000:]
     assert stopped_s < 20.0, (stopped_s, log[-3000:])  # 3 s of grace, not 2 x 30 s of waits
+    # The lock was held to the end: it gave up, and did not say "works again" as it stopped.
+    gave_up = [i for i in (log.find("at shutdown"), log.find("could not release")) if i >= 0]
+    assert gave_up, log[-3000:]
+    assert "works again" not in log[min(gave_up):], log[-3000:]
 
 
 def held_rows(db: QueueDatabase, worker: str) -> dict[str, datetime]:
