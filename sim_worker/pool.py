@@ -159,6 +159,11 @@ def trial_config(profile: TrialProfile) -> TrialConfig:
     return default_trial_config()
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (a container's cpuset, `taskset`), not the host's."""
+    return len(os.sched_getaffinity(0)) or 1
+
+
 class PoolSettings(BaseSettings):
     """Every knob of the pool. Environment: `HGG_DATABASE_URL`, `HGG_LOG_LEVEL`,
     `HGG_SQLITE_BUSY_TIMEOUT_S` (shared with the other processes) and `HGG_SIM_<FIELD>`."""
@@ -183,7 +188,7 @@ class PoolSettings(BaseSettings):
         description="how long a SQLite write waits for the lock before it counts as an outage",
     )
     workers: int = Field(
-        default_factory=lambda: os.cpu_count() or 1, ge=1, le=256, description="processes"
+        default_factory=usable_cpus, ge=1, le=256, description="processes"
     )
     batch: int = Field(8, ge=1, le=1000, description="candidates claimed at once")
     lease_s: float = Field(
@@ -211,10 +216,11 @@ class PoolSettings(BaseSettings):
         description="at shutdown, how long to keep retrying writes to an unreachable database",
     )
     seed_processes: int = Field(
-        default_factory=lambda: os.cpu_count() or 1,
+        default_factory=usable_cpus,
         ge=1,
         le=256,
-        description="trial processes of a seeding job (sim_worker.seed_job; default: CPU count)",
+        description="trial processes of a seeding job (sim_worker.seed_job; default: the CPUs "
+        "this process may run on)",
     )
     status_file: Path | None = Field(
         None,

@@ -361,3 +361,19 @@ def test_a_beat_waiting_for_a_locked_file_does_not_hold_the_batchs_end(
     finally:
         engine.dispose()
     assert stopped_s < HEARTBEAT_LOCK_WAIT_S + 3.0 < SQLITE_BUSY_TIMEOUT_S, stopped_s
+
+
+def test_every_pool_and_trainer_setting_is_in_the_readme() -> None:
+    """Five were not (`HGG_SIM_SEED_PROCESSES` among them, which starts that many trial
+    processes per seeding worker)."""
+    from training.worker import TrainerSettings
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    shared = {"database_url", "log_level", "sqlite_busy_timeout_s"}  # HGG_DATABASE_URL & co.
+    missing = [
+        f"{prefix}{name.upper()}"
+        for settings, prefix in ((PoolSettings, "HGG_SIM_"), (TrainerSettings, "HGG_TRAINER_"))
+        for name in settings.model_fields
+        if name not in shared and f"{prefix}{name.upper()}" not in readme
+    ]
+    assert missing == []
