@@ -459,6 +459,15 @@ def measure(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def grasp_count(text: str) -> int:
+    """`--n`: what one request may ask for (design.md section 9), checked before the service
+    starts (it started, then every request was a 422)."""
+    n: int = positive(int)(text)
+    if n > 1024:
+        raise argparse.ArgumentTypeError(f"a request takes at most 1024 grasps, got {text}")
+    return n
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = Parser(
         prog="bench/sample_endpoint.py",
@@ -471,7 +480,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="alternating rounds per endpoint; medians are reported (default 3)")
     parser.add_argument("--connections", type=positive(int), default=16,
                         help="requests in flight (default 16)")
-    parser.add_argument("--n", type=positive(int), default=32, help="grasps per request")
+    parser.add_argument("--n", type=grasp_count, default=32, help="grasps per request (1-1024)")
     parser.add_argument("--python-load", action="store_true",
                         help="use the Python load generator even when wrk is installed")
     args = parser.parse_args(argv)

@@ -759,6 +759,8 @@ def model_path(args: argparse.Namespace) -> Path:
             out = _database_file(f"{args.object}.v{stored.active_version}.onnx")
             out.write_bytes(stored.active_onnx)
             return out
+    if Path(path).is_dir():
+        raise CommandError(f"decoder {path} is a directory, not a file")
     hint = "" if args.model is not None else " (train one, or give --model FILE.onnx)"
     raise CommandError(f"decoder {path} does not exist{hint}")
 
@@ -786,8 +788,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
 
     source = primitives_path(args)
     onnx_path = model_path(args)
-    if args.checkpoint is not None and not args.checkpoint.is_file():
-        raise CommandError(f"checkpoint {args.checkpoint} does not exist")
+    if args.checkpoint is not None:
+        input_file(args.checkpoint, "checkpoint")
     card = onnx_path.with_suffix(".json")
     if args.update_card and not card.is_file():
         raise CommandError(f"--update-card: no model card {card} beside the decoder")
@@ -1438,6 +1440,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     # PyOpenGL (under MuJoCo's renderer) says at INFO that an optional speed-up is missing.
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # `--served`: a line per request
     prog = f"python -m training {args.command}"
     try:
         code: int = args.run(args)

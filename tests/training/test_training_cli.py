@@ -116,6 +116,8 @@ def test_bad_csv_is_one_line_and_exit_2(tmp_path: Path, primitives_csv: Path) ->
         (["train", "--object", "pulley", "--out", "/proc/nowhere/x.onnx"],
          "cannot write in /proc/nowhere"),
         (["train", "--object", "pulley", "--primitives", "/tmp"], "is a directory, not a file"),
+        (["evaluate", "--object", "pulley", "--model", "/tmp"], "decoder /tmp is a directory"),
+        (["evaluate", "--object", "pulley", "--checkpoint", "/tmp"], "checkpoint /tmp is a dir"),
         (["train", "--object", "pulley", "--out", "/tmp/x.onnx", "--checkpoint", "/tmp"],
          "--checkpoint /tmp is a directory"),
         (["train", "--object", "pulley", "--out", "/tmp/x.onnx", "--checkpoint", "c.txt"],
