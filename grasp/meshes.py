@@ -350,8 +350,11 @@ def prepare_object(
     work = trimesh.Trimesh(_float32(vertices), faces, process=False)
     repairs = _make_watertight(work)
     work = _canonical(work)
-    if not work.is_watertight:  # the float32 round trip merged or split something
-        raise MeshError("mesh is not watertight after rounding to float32 (vertices too close)")
+    if not work.is_watertight:  # the float32 round trip (or the merge) joined something
+        raise MeshError(
+            f"mesh is not watertight once its vertices are merged: {_watertight_faults(work)}; "
+            "export one closed solid (parts that touch at an edge or a corner are not one)"
+        )
     if work.body_count != 1:
         raise MeshError(
             f"mesh has {work.body_count} separate shells; export one solid part "
@@ -514,6 +517,23 @@ def _open_edge_count(mesh: Any) -> int:
     return int(_open_edges(mesh).shape[0])
 
 
+def _watertight_faults(mesh: Any) -> str:
+    """What keeps `mesh` from being closed, for an error: its open edges (and where) and its
+    edges of more than two faces (two solids meeting at an edge, a fin, a doubled wall)."""
+    open_edges = _open_edge_count(mesh)
+    shared = _overshared_edge_count(mesh)
+    faults = [f"{open_edges} open edges{_open_edges_place(mesh)}"] if open_edges else []
+    if shared:
+        faults.append(f"{shared} edges shared by more than two faces")
+    return " and ".join(faults) or "an inconsistent surface"
+
+
+def _overshared_edge_count(mesh: Any) -> int:
+    """Edges that more than two faces share (a non-manifold surface)."""
+    _, counts = np.unique(np.asarray(mesh.edges_sorted), axis=0, return_counts=True)
+    return int((counts > 2).sum())
+
+
 def _open_edges_place(mesh: Any) -> str:
     """Where the open edges are, for an error: their span and centre (mesh units)."""
     corners = np.asarray(mesh.vertices, dtype=np.float64)[np.unique(_open_edges(mesh))]
@@ -552,10 +572,14 @@ def _make_watertight(mesh: Any) -> list[str]:
         if mesh.is_watertight:
             repairs.append(f"filled holes ({open_before} open edges)")
     if not mesh.is_watertight:
+        if len(mesh.faces) == 0:
+            raise MeshError(
+                "mesh has no triangle of any area (every one is degenerate): export the part "
+                "again"
+            )
         raise MeshError(
-            "mesh is not watertight (it has holes or edges shared by more than two faces) "
-            f"after repair: {_open_edge_count(mesh)} open edges{_open_edges_place(mesh)}; close "
-            "it in a CAD tool"
+            f"mesh is not watertight after repair: {_watertight_faults(mesh)}; close it in a "
+            "CAD tool (one closed solid, each edge between two faces)"
         )
     if not mesh.is_winding_consistent or mesh.volume <= 0.0:
         trimesh.repair.fix_normals(mesh)

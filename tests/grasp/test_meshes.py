@@ -316,11 +316,25 @@ def test_a_mesh_that_cannot_be_closed_names_its_open_edges() -> None:
     edge = mesh.edges_unique[0]
     fin = np.vstack([mesh.faces, [[edge[0], edge[1], len(fin_vertices) - 1]]])
     broken = trimesh.Trimesh(fin_vertices, fin, process=False)
-    with pytest.raises(MeshError, match=r"not watertight .* after repair: \d+ open edges") as e:
+    with pytest.raises(MeshError, match=r"not watertight after repair: \d+ open edges") as e:
         prepare(broken)
     # ... and where they are (the README promised it; the message gave a count only)
-    assert re.search(r"open edges, spanning [\d.e-]+ m around \[[-\d.e, ]+\] m; close it",
-                     str(e.value)), str(e.value)
+    assert re.search(r"open edges, spanning [\d.e-]+ m around \[[-\d.e, ]+\] m and 1 edges "
+                     r"shared by more than two faces; close it", str(e.value)), str(e.value)
+
+
+def test_a_mesh_with_edges_of_more_than_two_faces_says_so() -> None:
+    """Two boxes meeting along an edge, closed everywhere: it said "after repair: 0 open
+    edges", which is true and no help."""
+    first = box()
+    second = box()
+    second.apply_translation(BOX_M[:2] + (0.0,))
+    touching = trimesh.util.concatenate([first, second])
+    with pytest.raises(MeshError) as e:
+        prepare(touching)
+    said = str(e.value)
+    assert "edges shared by more than two faces" in said or "separate shells" in said, said
+    assert "0 open edges" not in said
 
 
 # ----------------------------------------------------------------------------- refusals
