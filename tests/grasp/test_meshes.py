@@ -330,6 +330,7 @@ def test_a_mesh_with_edges_of_more_than_two_faces_says_so() -> None:
     second = box()
     second.apply_translation(BOX_M[:2] + (0.0,))
     touching = trimesh.util.concatenate([first, second])
+    assert isinstance(touching, trimesh.Trimesh)
     with pytest.raises(MeshError) as e:
         prepare(touching)
     said = str(e.value)
