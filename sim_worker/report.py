@@ -29,11 +29,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from grasp.objects import ASSETS_DIR, PRIMITIVES_DIR, ObjectModel
+from grasp.objects import ASSETS_DIR, PRIMITIVES_DIR, ObjectModel, asset_names
 from grasp.primitives import PrimitivesError, PrimitiveSet, read_primitives
 from grasp.vector import Grasp
 
 IMAGES_DIR = ASSETS_DIR / "images"
+REPORTS_DIR = Path("data")
+"""Where the contact sheet of an object that is not a bundled asset goes by default."""
 
 TILE_SIZE_PX = (240, 180)
 """One rendered primitive (width, height)."""
@@ -347,9 +349,14 @@ def run_report_command(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise CliError(f"--workers must be at least 1, got {args.workers}")
     obj = load_object(args.object)
-    # Another file's sheet beside that file: it used to replace the committed image.
-    committed = IMAGES_DIR / f"primitives_{obj.name}.png"
-    out = _png_out(args.out or (args.csv.with_suffix(".png") if args.csv else committed))
+    # Another file's sheet beside that file: it used to replace the committed image. An
+    # object of the database (not a bundled asset) has no committed image: its sheet goes
+    # to data/, not into the work tree's assets.
+    name = f"primitives_{obj.name}.png"
+    default = IMAGES_DIR / name if obj.name in asset_names() else REPORTS_DIR / name
+    if args.out is None and args.csv is None:
+        default.parent.mkdir(parents=True, exist_ok=True)
+    out = _png_out(args.out or (args.csv.with_suffix(".png") if args.csv else default))
     primitives = report_primitives(obj, args.csv)
     indices: list[int] = []
     if args.rerun:

@@ -16,6 +16,7 @@ from grasp.primitives import read_primitives
 from sim_worker.cli import main
 from sim_worker.report import (
     CAPTION_HEIGHT_PX,
+    IMAGES_DIR,
     LABEL_WIDTH_PX,
     TILE_SIZE_PX,
     TITLE_HEIGHT_PX,
@@ -118,3 +119,16 @@ def test_a_database_object_is_reported_on_its_stored_primitives(
         row = next(line for line in lines if line.split()[:2] == [str(pose), kind])
         assert int(row.split()[2]) == len(members)
     assert f"contact sheet: {out}" in done.stdout and out.is_file()
+
+
+def test_a_database_objects_sheet_goes_to_data_not_into_the_assets(
+    database_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Without --out, the sheet of an object of the database went to
+    assets/images/primitives_<id>.png: into the work tree, beside the committed ones."""
+    name = database_objects.OBJECT_ID
+    monkeypatch.setenv("HGG_DATABASE_URL", database_url)
+    monkeypatch.chdir(tmp_path)  # `data/` is the working directory's, as `make run`'s is
+    assert main(["primitives-report", "--object", name, "--columns", "1"]) == 0
+    assert (tmp_path / "data" / f"primitives_{name}.png").is_file()
+    assert not (IMAGES_DIR / f"primitives_{name}.png").exists()
