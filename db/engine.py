@@ -230,6 +230,11 @@ def _sqlite_engine(
         if conn.get_execution_options().get(READ_ONLY_OPTION, False):
             conn.exec_driver_sql("BEGIN")
         else:
+            if file is not None and not file.expanduser().is_file():
+                # Deleted or moved under the process: its connections would go on writing
+                # to the unlinked file, and a restart would lose every write (a first admin
+                # token too: the service was open again). An outage to every writer.
+                raise file_gone_error(file)
             conn.exec_driver_sql("BEGIN IMMEDIATE")
 
     return engine
@@ -257,15 +262,24 @@ class DatabaseFileGone(RuntimeError):
     """The SQLite file an engine opened is no longer at its path (`ping`)."""
 
 
+FILE_GONE = "is gone (deleted or moved): writes would be lost"
+
+
+def file_gone_error(file: Path) -> sa.exc.OperationalError:
+    """What a write transaction on a SQLite engine raises once its file is gone: an
+    `OperationalError`, so that every writer takes it as the database being away (the API's
+    503, the workers' and trainer's retries), with `FILE_GONE` in its words."""
+    message = f"the SQLite file {file} {FILE_GONE}"
+    return sa.exc.OperationalError("BEGIN IMMEDIATE", None, sqlite3.OperationalError(message))
+
+
 def ping(engine: Engine) -> None:
     """Run `SELECT 1`; raises `sqlalchemy.exc.OperationalError` when the database is down,
     and `DatabaseFileGone` when a SQLite file was deleted or moved under the process (its
     open connections keep working on the unlinked file, whose writes a restart loses)."""
     file = sqlite_file(engine.url)
     if file is not None and not file.is_file():
-        raise DatabaseFileGone(
-            f"the SQLite file {file} is gone (deleted or moved): writes would be lost"
-        )
+        raise DatabaseFileGone(f"the SQLite file {file} {FILE_GONE}")
     with engine.connect().execution_options(**{READ_ONLY_OPTION: True}) as conn:
         conn.execute(sa.text("SELECT 1"))
 

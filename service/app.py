@@ -21,7 +21,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from prometheus_client.core import GaugeMetricFamily, Metric
 
-from db.engine import make_engine, session_factory
+from db.engine import DatabaseFileGone, make_engine, session_factory, sqlite_file
 from db.models import Candidate, Job
 from db.outage import OutageLog
 from db.queue import queue_counts, queue_health
@@ -208,7 +208,10 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
         labels=["table"],
     )
     tables: dict[str, type[Candidate] | type[Job]] = {"candidates": Candidate, "jobs": Job}
+    file = sqlite_file(database.engine.url)
     try:
+        if file is not None and not file.is_file():  # readable, but no write would last
+            raise DatabaseFileGone(str(file))
         with database.read() as session:
             counts = {name: queue_counts(session, model) for name, model in tables.items()}
             health = {name: queue_health(session, model) for name, model in tables.items()}

@@ -33,6 +33,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
 
+from db.engine import FILE_GONE
+
 log = logging.getLogger(__name__)
 
 PROBLEM_JSON = "application/problem+json"
@@ -407,7 +409,13 @@ def install(app: FastAPI) -> None:
     async def on_database_down(request: Request, exc: Exception) -> JSONResponse:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         log.error("database error: %s", first, extra={"path": request.url.path})
-        if any(words in first.lower() for words in UNWRITABLE_DATABASE):
+        if FILE_GONE in first:
+            error = NotReady(
+                f"the database cannot be written: {first.split(') ', 1)[-1]}; an operator must "
+                "put the file back at its path (this process still holds it open)",
+                headers={"Retry-After": "60"},
+            )
+        elif any(words in first.lower() for words in UNWRITABLE_DATABASE):
             # Not a moment's lock or a restart: retrying in a second will not help.
             error = NotReady(
                 f"the database cannot be written ({first}); an operator must free space or "

@@ -34,7 +34,11 @@ def readyz(request: Request, db: DatabaseDep, registry: RegistryDep) -> Readines
         ping(db.engine)
     except Exception as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise NotReady(f"the database does not answer: {first}", field="database") from None
+        raise NotReady(
+            f"the database does not answer: {first}",
+            field="database",
+            headers={"Retry-After": "1"},  # as every other route's 503 says
+        ) from None
     if not registry.ready:
         failures = registry.failures()
         why = (

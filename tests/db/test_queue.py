@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import threading
 from collections import Counter
 from datetime import UTC, datetime, timedelta
@@ -503,3 +504,31 @@ def test_a_claim_that_waited_for_the_lock_gets_its_whole_lease(sqlite_database_u
         engine.dispose()
     assert lease_until is not None
     assert lease_until >= released[0] + timedelta(seconds=1.9), (lease_until, released)
+
+
+def test_a_write_after_the_sqlite_file_is_gone_is_an_outage_not_a_lost_write(
+    sqlite_database_url: str,
+) -> None:
+    """Open connections go on with an unlinked file: a worker's outcomes and the API's
+    writes were committed into it and lost at the next start. A write transaction now fails
+    as the database being away (every writer retries those), a read still answers."""
+    from pathlib import Path
+
+    from db.engine import FILE_GONE, read_only_engine
+
+    engine = make_engine(sqlite_database_url)
+    try:
+        with session_factory(engine).begin() as session:
+            add_box(session)
+        path = Path(str(engine.url.database))
+        path.rename(path.with_name("moved.db"))
+        with pytest.raises(sa.exc.OperationalError, match=re.escape(FILE_GONE)):
+            with session_factory(engine).begin() as session:
+                add_pending_candidates(session, "test-box", 1)
+        with session_factory(read_only_engine(engine)).begin() as session:
+            assert session.execute(sa.select(sa.func.count()).select_from(Candidate)).scalar() == 0
+        path.with_name("moved.db").rename(path)
+        with session_factory(engine).begin() as session:
+            assert len(add_pending_candidates(session, "test-box", 1)) == 1
+    finally:
+        engine.dispose()

@@ -64,9 +64,20 @@ def test_readyz_says_when_the_sqlite_file_was_deleted_under_the_service(
     writes would be lost at the next start."""
     api = sqlite_app()
     assert api.get("/readyz").status_code == 200
+    assert metric(api.get("/metrics").text, "hgg_database_up") == 1
     (tmp_path / "own.db").rename(tmp_path / "elsewhere.db")
-    body = assert_problem(api.get("/readyz"), 503, "database")
-    assert "is gone" in body["detail"]
+    answer = api.get("/readyz")
+    body = assert_problem(answer, 503, "database")
+    assert "is gone" in body["detail"] and answer.headers["retry-after"] == "1"
+    # The writes themselves: a first admin token was a 201, written to the unlinked file and
+    # lost at the next start (the service then open again), an upload the same.
+    token = api.post("/tokens", json={"role": "admin", "name": "first"})
+    problem = assert_problem(token, 503)
+    assert "is gone (deleted or moved)" in problem["detail"], problem
+    assert_problem(api.post("/objects", json={"asset": "pulley"}), 503)
+    assert metric(api.get("/metrics").text, "hgg_database_up") == 0
+    (tmp_path / "elsewhere.db").rename(tmp_path / "own.db")  # put back: writes work again
+    assert api.post("/objects", json={"asset": "pulley"}).status_code == 201
 
 
 def test_the_api_takes_the_sqlite_busy_timeout_the_workers_take(
