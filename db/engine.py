@@ -258,6 +258,28 @@ def session_factory(engine: Engine, *, read_only: bool = False) -> sessionmaker[
     return sessionmaker(bind=bind, expire_on_commit=False)
 
 
+def foreign_keys_off_for_migration(conn: Connection) -> None:
+    """On SQLite, turn foreign keys off on `conn` before its transaction begins (a PRAGMA
+    inside one does nothing). Batch migrations copy a table and drop the old one, and with
+    foreign keys on, that drop ran the references' ON DELETE actions: downgrading 0003 (a
+    rebuild of `jobs`) set every model version's `training_job_id` to NULL, and a rebuild of
+    `objects` would have cascaded to everything. `check_foreign_keys` after them."""
+    if conn.dialect.name == "sqlite":
+        conn.connection.dbapi_connection.execute("PRAGMA foreign_keys = OFF")  # type: ignore[union-attr]
+
+
+def check_foreign_keys(conn: Connection) -> None:
+    """On SQLite, `RuntimeError` if a migration run with `foreign_keys_off_for_migration`
+    left a row pointing at nothing."""
+    if conn.dialect.name != "sqlite":
+        return
+    broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+    if broken:
+        raise RuntimeError(
+            f"the migration left {len(broken)} rows with broken references: {broken[:3]}"
+        )
+
+
 class DatabaseFileGone(RuntimeError):
     """The SQLite file an engine opened is no longer at its path (`ping`)."""
 

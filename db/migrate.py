@@ -28,7 +28,15 @@ from alembic.script import ScriptDirectory
 from alembic.util.exc import CommandError as AlembicCommandError
 from sqlalchemy.engine import URL, Connection
 
-from db.engine import DatabaseURLError, make_engine, normalize_url, redact, sqlite_file
+from db.engine import (
+    DatabaseURLError,
+    check_foreign_keys,
+    foreign_keys_off_for_migration,
+    make_engine,
+    normalize_url,
+    redact,
+    sqlite_file,
+)
 from db.models import Base
 
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
@@ -63,6 +71,7 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
     engine = make_engine(database_url(url))
     try:
         with engine.connect() as conn:
+            foreign_keys_off_for_migration(conn)
             if conn.dialect.name == "postgresql":
                 lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
                 conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
@@ -70,6 +79,7 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
             if current is not None and not known_revision(current):
                 raise UnknownRevision(too_new(redact(engine.url), current))
             command.upgrade(alembic_config(conn), revision)
+            check_foreign_keys(conn)
             conn.commit()
     finally:
         engine.dispose()

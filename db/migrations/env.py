@@ -12,7 +12,7 @@ import os
 from alembic import context
 from sqlalchemy.engine import Connection
 
-from db.engine import make_engine
+from db.engine import check_foreign_keys, foreign_keys_off_for_migration, make_engine
 from db.models import Base
 
 config = context.config
@@ -51,8 +51,11 @@ def run_online() -> None:
     url = config.get_main_option("sqlalchemy.url") or os.environ.get("HGG_DATABASE_URL")
     engine = make_engine(url)
     try:
-        with engine.connect() as conn:
+        with engine.connect() as conn:  # the `alembic` command (a downgrade, say)
+            foreign_keys_off_for_migration(conn)
             _configure_and_run(conn)
+            check_foreign_keys(conn)
+            conn.commit()
     finally:
         engine.dispose()
 

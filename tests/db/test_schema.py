@@ -706,3 +706,35 @@ def test_a_postgres_database_that_does_not_exist_is_refused_like_a_missing_file(
     )  # fmt: skip
     assert done.returncode == 2, done.stderr
     assert done.stderr.strip().count("\n") == 0 and "has no database" in done.stderr
+
+
+def test_a_sqlite_downgrade_keeps_the_rows_that_point_at_a_rebuilt_table(
+    sqlite_database_url: str,
+) -> None:
+    """Downgrading 0003 rebuilds `jobs` (SQLite's batch mode: copy, drop, rename), and with
+    foreign keys on, the drop ran `ON DELETE SET NULL`: every model version lost its training
+    job, which is what keeps a demo set sent again from queuing a retrain. Migrations now run
+    with foreign keys off and check them after."""
+    engine = make_engine(sqlite_database_url)
+    with session_factory(engine).begin() as session:
+        add_box(session)
+        job = enqueue_job(session, "train", "test-box", {})
+        session.flush()
+        session.add(ModelVersion(object_id="test-box", kind="decoder", version=1, onnx=b"x",
+                                 sha256="0" * 64, training_job_id=job.id))  # fmt: skip
+    env = {**os.environ, "HGG_DATABASE_URL": sqlite_database_url}
+    down = subprocess.run(
+        [sys.executable, "-m", "alembic", "-c", "db/alembic.ini", "downgrade", "-1"],
+        cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True,
+        timeout=120, check=False,
+    )  # fmt: skip
+    assert down.returncode == 0, down.stderr
+    with engine.connect() as conn:
+        linked = conn.execute(sa.text("SELECT training_job_id FROM model_versions")).scalar()
+    assert linked == job.id
+    upgrade(sqlite_database_url)  # and back: the link is still there
+    with engine.connect() as conn:
+        linked = conn.execute(sa.text("SELECT training_job_id FROM model_versions")).scalar()
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # on again for others
+    assert linked == job.id
+    engine.dispose()
