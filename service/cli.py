@@ -189,11 +189,14 @@ def serve(host: str | None, port: int | None) -> int:
     print(f"HGG grasp service on {base} (docs: {base}/docs)", flush=True)
     # Tokens required: the hint carries one (a cell token: `token create --role cell`).
     token = "" if open_mode else " -H \"Authorization: Bearer $HGG_TOKEN\""
-    print(
-        f"  try: curl -s -X POST {base}/objects/pulley/grasps -H 'Content-Type: "
-        f"application/json'{token} -d '{{\"stable_pose\": 0, \"n\": 4}}'",
-        flush=True,
-    )
+    if settings.bootstrap_demo:
+        hint = (
+            f"curl -s -X POST {base}/objects/pulley/grasps -H 'Content-Type: "
+            f"application/json'{token} -d '{{\"stable_pose\": 0, \"n\": 4}}'"
+        )
+    else:  # no demo pulley to sample here, perhaps no object at all
+        hint = f"curl -s {base}/objects{token}"
+    print(f"  try: {hint}", flush=True)
     config = uvicorn.Config(
         create_app(settings),
         host=settings.host,
@@ -230,8 +233,8 @@ def token_command(args: argparse.Namespace) -> int:
     if args.action != "create":  # reading and revoking change no schema (another app's?)
         try:
             require_schema(settings.database_url)
-        except SchemaNotReady as exc:
-            raise UsageError(f"{exc}; no tokens there") from None
+        except SchemaNotReady as exc:  # a newer revision's file may hold tokens: not read
+            raise UsageError(f"{exc}; its tokens are not read") from None
     else:
         unmigrated = not new_file and current_revision(settings.database_url) is None
         try:

@@ -117,6 +117,8 @@ def test_the_start_hint_carries_a_token_when_tokens_are_required(tmp_path: Path)
     assert lines[0].startswith("HGG grasp service on http://127.0.0.1:"), lines
     assert lines[1].startswith("  try: curl")
     assert '-H "Authorization: Bearer $HGG_TOKEN"' in lines[1]
+    # Without the demo objects there is no pulley to sample: the hint lists the objects.
+    assert "/objects/pulley/grasps" not in lines[1] and "/objects -H" in lines[1], lines
 
 
 def test_sample_over_http(server: Server, pulley_version: Callable[[int], int]) -> None:
