@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
 import sys
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,18 +95,29 @@ def load_object(name: str) -> ObjectModel:
     return resolve_object(name, database_url_from_env())
 
 
-def _render_path(text: str) -> Path:
-    path = Path(text)
-    if path.suffix.lower() != ".png":
-        raise CliError(f"--render path must end in .png: {text!r}")
+def output_path(path: Path, suffix: str, flag: str) -> Path:
+    """A file a command will write, checked before any work: its suffix, not a directory, in
+    a directory that takes a new file (tried: `os.access` said yes to /proc, and `seed --out
+    /proc/x.csv` ran its trials, then failed)."""
+    if path.suffix.lower() != suffix:
+        raise CliError(f"{flag} must end in {suffix}: {str(path)!r}")
     if path.is_dir():
-        raise CliError(f"--render path is a directory: {text!r}")
+        raise CliError(f"{flag} is a directory: {str(path)!r}")
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
-        raise CliError(f"--render directory does not exist: {str(parent)!r}")
-    if not os.access(parent, os.W_OK):
-        raise CliError(f"--render directory is not writable: {str(parent)!r}")
+        raise CliError(f"{flag} directory does not exist: {str(parent)!r}")
+    try:
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise CliError(
+            f"{flag} directory is not writable: {str(parent)!r} ({exc.strerror})"
+        ) from None
     return path
+
+
+def _render_path(text: str) -> Path:
+    return output_path(Path(text), ".png", "--render")
 
 
 def _add_trial_arguments(p: argparse.ArgumentParser) -> None:

@@ -303,16 +303,9 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _png_out(path: Path) -> Path:
-    from sim_worker.cli import CliError
+    from sim_worker.cli import output_path
 
-    if path.suffix.lower() != ".png":
-        raise CliError(f"--out must end in .png: {str(path)!r}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise CliError(f"--out directory does not exist: {str(parent)!r}")
-    if not os.access(parent, os.W_OK):
-        raise CliError(f"--out directory is not writable: {str(parent)!r}")
-    return path
+    return output_path(path, ".png", "--out")
 
 
 def report_primitives(obj: ObjectModel, csv_path: Path | None) -> PrimitiveSet:

@@ -34,7 +34,6 @@ import argparse
 import json
 import logging
 import math
-import os
 import re
 import sys
 import time
@@ -724,18 +723,9 @@ def _table_normal(text: str) -> tuple[float, float, float]:
 
 
 def _csv_out(path: Path) -> Path:
-    from sim_worker.cli import CliError
+    from sim_worker.cli import output_path
 
-    if path.suffix.lower() != ".csv":
-        raise CliError(f"--out must end in .csv: {str(path)!r}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise CliError(f"--out directory does not exist: {str(parent)!r}")
-    if not os.access(parent, os.W_OK):
-        raise CliError(f"--out directory is not writable: {str(parent)!r}")
-    if path.is_dir():
-        raise CliError(f"--out is a directory: {str(path)!r}")
-    return path
+    return output_path(path, ".csv", "--out")
 
 
 def mesh_object(

@@ -138,6 +138,8 @@ def test_bad_meshes_exit_2_with_the_reason(
         (["--object", "pulley", "--count", "0"], "--count must be at least 1"),
         (["--object", "pulley", "--out", "nowhere/x.csv"], "--out directory does not exist"),
         (["--object", "pulley", "--out", "x.json"], "--out must end in .csv"),
+        # os.access says yes to /proc: it ran the trials, then failed to write (exit 1).
+        (["--object", "pulley", "--out", "/proc/x.csv"], "--out directory is not writable"),
         (  # the part's own values would be used, silently
             ["--object", "pulley", "--density", "5", "--units", "mm"],
             "--density, --units: for --mesh only; --object pulley has its own",
