@@ -225,16 +225,18 @@ def _sqlite_engine(
         finally:
             cursor.close()
 
+    written = None if file is None else file.expanduser()
+
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Connection) -> None:
         if conn.get_execution_options().get(READ_ONLY_OPTION, False):
             conn.exec_driver_sql("BEGIN")
         else:
-            if file is not None and not file.expanduser().is_file():
+            if written is not None and not written.is_file():
                 # Deleted or moved under the process: its connections would go on writing
                 # to the unlinked file, and a restart would lose every write (a first admin
                 # token too: the service was open again). An outage to every writer.
-                raise file_gone_error(file)
+                raise file_gone_error(written)
             conn.exec_driver_sql("BEGIN IMMEDIATE")
 
     return engine

@@ -79,7 +79,8 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
             if current is not None and not known_revision(current):
                 raise UnknownRevision(too_new(redact(engine.url), current))
             command.upgrade(alembic_config(conn), revision)
-            check_foreign_keys(conn)
+            if MigrationContext.configure(conn).get_current_revision() != current:
+                check_foreign_keys(conn)  # a scan of every reference: only after a change
             conn.commit()
     finally:
         engine.dispose()

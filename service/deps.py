@@ -21,7 +21,12 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.models import Role
 from service.auth import PRINCIPAL_SCOPE_KEY, AuthState, Principal, require
-from service.errors import MalformedJSON, PayloadTooLarge, UnsupportedMediaType
+from service.errors import (
+    MalformedJSON,
+    PayloadTooLarge,
+    UnsupportedMediaType,
+    nested_too_deeply,
+)
 from service.metrics import Metrics
 from service.registry import ModelRegistry
 from service.sampler import SamplerConfig
@@ -207,11 +212,8 @@ def refuse_duplicate_keys(raw: bytes) -> None:
             f"the request body has the key {key!r} twice in one object: send each key once",
             field=key,
         ) from None
-    except RecursionError:  # json's reader recurses once per level of nesting
-        raise MalformedJSON(
-            "the request body is nested too deeply to read: send a flat JSON object",
-            field="body",
-        ) from None
+    except RecursionError:
+        raise nested_too_deeply() from None
     except ValueError:  # not JSON (or not UTF-8): the model's parser says so, as before
         return
 

@@ -96,6 +96,13 @@ class MalformedBody(ServiceError):
     )
 
 
+def nested_too_deeply() -> MalformedJSON:
+    """JSON nested past the reader's recursion limit (json's readers recurse once a level)."""
+    return MalformedJSON(
+        "the request body is nested too deeply to read: send a flat JSON object", field="body"
+    )
+
+
 class NotAuthenticated(ServiceError):
     status, slug, title = 401, "not-authenticated", "Not authenticated"
     description = "No bearer token was sent, or it is unknown or revoked."
@@ -328,10 +335,7 @@ def _unreadable_body(request: Request, exc: Exception, detail: str) -> ServiceEr
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type.startswith("application/") and content_type.endswith("json"):
         if isinstance(cause, RecursionError):
-            return MalformedJSON(
-                "the request body is nested too deeply to read: send a flat JSON object",
-                field="body",
-            )
+            return nested_too_deeply()
         reason = f": {cause}" if cause is not None and str(cause) else ""
         return MalformedJSON(f"request body is not valid JSON{reason}", field="body")
     return MalformedBody(f"the request body cannot be read: {detail}", field="body")

@@ -7,9 +7,9 @@
   is: `?staus=done` (a typo) answered the whole listing, unfiltered, as if it were right.
 
 Plain ASGI, from the request line alone; only routes of the API's schema are checked (the
-viewer's page reads its own query string in the browser), not the probes (`/healthz?x` from
-a probe's configuration is still up), and only requests that have a query string pay for it
-(the sampling route has none).
+viewer's page reads its own query string in the browser), not the public ones
+(`gate.is_public`: the probes; `/healthz?x` from a probe's configuration is still up), and
+only requests that have a query string pay for it (the sampling route has none).
 """
 
 from __future__ import annotations
@@ -25,8 +25,7 @@ from starlette.routing import BaseRoute
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.errors import InvalidInput, problem_response
-
-PROBES = frozenset({"/healthz", "/readyz", "/metrics"})
+from service.gate import is_public
 
 
 def _has_empty_value(query: bytes) -> bool:
@@ -53,7 +52,7 @@ def _query_names(dependant: Dependant) -> set[str]:
 def query_rules(routes: Iterable[BaseRoute]) -> tuple[QueryRule, ...]:
     rules = []
     for route in routes:
-        if isinstance(route, APIRoute) and route.include_in_schema and route.path not in PROBES:
+        if isinstance(route, APIRoute) and route.include_in_schema and not is_public(route.path):
             methods = set(route.methods or ())
             if "GET" in methods:
                 methods.add("HEAD")  # `service.head` serves HEAD wherever GET is

@@ -303,36 +303,25 @@ def test_a_write_that_waited_out_a_lock_says_the_database_is_busy(
         impatient.dispose()
 
 
-@pytest.fixture
-def make_client_on() -> Iterator[Callable[..., TestClient]]:
-    """`make_client_on(url)`: a started app on the database at `url`, closed at teardown."""
-    opened: list[Iterator[Callable[..., TestClient]]] = []
-
-    def make(url: str) -> TestClient:
-        clients = started_clients(url)
-        opened.append(clients)
-        return next(clients)()
-
-    yield make
-    for clients in opened:
-        next(clients, None)
-
-
 def test_a_value_the_database_refuses_is_a_422_not_a_500(
-    fresh_database_url: Callable[[str], str], make_client_on: Callable[..., TestClient]
+    fresh_database_url: Callable[[str], str],
 ) -> None:
     """The backstop behind the routes' own checks: a value that passed them and that the
     database still refuses for its type (Postgres's `DataError`, an integer out of range
     here, as a forged cursor's row id was) is the request's fault. A route of this test's
     own sends it; SQLite has no such refusal, so this runs on Postgres only."""
-    api = make_client_on(fresh_database_url("postgres"))
+    make = started_clients(fresh_database_url("postgres"))
+    api = next(make)()
+    try:
 
-    async def overflow(request: Request) -> dict[str, int]:
-        with request.app.state.database.read() as session:
-            return {"v": session.execute(sa.text("SELECT CAST(:v AS integer)"),
-                                         {"v": 2**40}).scalar_one()}  # fmt: skip
+        async def overflow(request: Request) -> dict[str, int]:
+            with request.app.state.database.read() as session:
+                return {"v": session.execute(sa.text("SELECT CAST(:v AS integer)"),
+                                             {"v": 2**40}).scalar_one()}  # fmt: skip
 
-    api.app.add_api_route("/overflow", overflow)  # type: ignore[attr-defined]
-    problem = assert_problem(api.get("/overflow"), 422)
-    assert problem["type"].endswith("/invalid-input")
-    assert problem["detail"] == "a value of the request cannot be stored: integer out of range"
+        api.app.add_api_route("/overflow", overflow)  # type: ignore[attr-defined]
+        problem = assert_problem(api.get("/overflow"), 422)
+        assert problem["type"].endswith("/invalid-input")
+        assert problem["detail"] == "a value of the request cannot be stored: integer out of range"
+    finally:
+        next(make, None)  # closes the client
