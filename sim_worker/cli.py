@@ -95,24 +95,22 @@ def load_object(name: str) -> ObjectModel:
     return resolve_object(name, database_url_from_env())
 
 
-def output_path(path: Path, suffix: str, flag: str) -> Path:
-    """A file a command will write, checked before any work: its suffix, not a directory, in
-    a directory that takes a new file (tried: `os.access` said yes to /proc, and `seed --out
-    /proc/x.csv` ran its trials, then failed)."""
-    if path.suffix.lower() != suffix:
-        raise CliError(f"{flag} must end in {suffix}: {str(path)!r}")
+def output_path(path: Path, suffix: str, flag: str = "--out") -> Path:
+    """A file the user named for a command to write, checked before any work: its suffix,
+    not a directory, and a directory that takes a new file, made if it is missing. The
+    directory is tried with a file (`os.access` said yes to /proc, and `seed --out
+    /proc/x.csv` ran its trials, then failed); the training commands use this too."""
     if path.is_dir():
-        raise CliError(f"{flag} is a directory: {str(path)!r}")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise CliError(f"{flag} directory does not exist: {str(parent)!r}")
+        raise CliError(f"{flag} {path} is a directory; give the file's name")
+    if path.suffix.lower() != suffix:
+        raise CliError(f"{flag} {path}: the file must end in {suffix}")
+    parent = path.parent
     try:
+        parent.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=parent):
             pass
     except OSError as exc:
-        raise CliError(
-            f"{flag} directory is not writable: {str(parent)!r} ({exc.strerror})"
-        ) from None
+        raise CliError(f"{flag} {path}: cannot write in {parent} ({exc.strerror})") from None
     return path
 
 

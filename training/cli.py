@@ -163,21 +163,15 @@ def _read_training_data(url: str, object_id: str) -> Any:
 
 
 def output_file(path: Path, suffix: str, flag: str = "--out") -> Path:
-    """A file the user named for a command to write, checked before any work: its suffix,
-    not a directory, and a directory that takes a new file, made if it is missing (a
-    training of minutes lost at its end to an unwritable path is what this is for)."""
-    if path.is_dir():
-        raise CommandError(f"{flag} {path} is a directory; give the file's name")
-    if path.suffix.lower() != suffix:
-        raise CommandError(f"{flag} {path}: the file must end in {suffix}")
-    parent = path.parent
+    """`sim_worker.cli.output_path` (suffix, not a directory, a directory that takes a new
+    file, made if missing), as this package's usage error: a training of minutes lost at its
+    end to an unwritable path is what it is for."""
+    from sim_worker.cli import CliError, output_path
+
     try:
-        parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=parent):
-            pass
-    except OSError as exc:
-        raise CommandError(f"{flag} {path}: cannot write in {parent} ({exc.strerror})") from None
-    return path
+        return output_path(path, suffix, flag)
+    except CliError as exc:
+        raise CommandError(str(exc)) from None
 
 
 def input_file(path: Path, what: str) -> Path:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-from sim_worker.cli import DEMO_GRASPS, OBJECT_HELP, main
+from sim_worker.cli import DEMO_GRASPS, OBJECT_HELP, CliError, main, output_path
 from sim_worker.render import FRAME_SIZE_PX
 from sim_worker.trial import PHASES
 from tests.sim_worker.conftest import require_asset
@@ -81,7 +81,7 @@ def test_bad_input_is_one_line_and_exit_2_end_to_end() -> None:
         (["--grasp", "0,0,0.1,0,0,0,1,2.5"], "theta 2.5 rad (143.2 deg) is outside [0, 90] deg"),
         (["--grasp", PULLEY_GRASP, "--stable-pose", "7"], "no stable pose 7"),
         (["--grasp", PULLEY_GRASP, "--object", "teapot"], "unknown object 'teapot'"),
-        (["--grasp", PULLEY_GRASP, "--render", "/no/such/dir/out.png"], "does not exist"),
+        (["--grasp", PULLEY_GRASP, "--render", "/proc/no/out.png"], "cannot write in /proc/no"),
         (["--grasp", PULLEY_GRASP, "--render", "out.jpg"], "must end in .png"),
         (["--grasp", PULLEY_GRASP, "--seed", "-1"], "--seed must be >= 0"),
         (["--demo", "--stable-pose", "1"], "is for stable pose 0"),
@@ -140,3 +140,13 @@ def test_help_says_the_object_may_come_from_the_database(
     text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
     assert "HGG_DATABASE_URL" in OBJECT_HELP
     assert f"--object NAME {OBJECT_HELP}" in text
+
+
+def test_an_output_file_s_missing_directory_is_made_before_any_work(tmp_path: Path) -> None:
+    out = tmp_path / "runs" / "today" / "trials.csv"
+    assert output_path(out, ".csv") == out
+    assert out.parent.is_dir() and not out.exists()
+    with pytest.raises(CliError, match="is a directory; give the file's name"):
+        output_path(out.parent, ".csv")
+    with pytest.raises(CliError, match=r"--render .*x\.PNG\.jpg: the file must end in \.png"):
+        output_path(tmp_path / "x.PNG.jpg", ".png", "--render")

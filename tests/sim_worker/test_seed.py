@@ -136,10 +136,11 @@ def test_bad_meshes_exit_2_with_the_reason(
         (["--mesh", "notes.txt"], "unsupported mesh file type"),
         (["--object", "teapot"], "unknown object 'teapot'"),
         (["--object", "pulley", "--count", "0"], "--count must be at least 1"),
-        (["--object", "pulley", "--out", "nowhere/x.csv"], "--out directory does not exist"),
-        (["--object", "pulley", "--out", "x.json"], "--out must end in .csv"),
+        (["--object", "pulley", "--out", "/proc/nowhere/x.csv"],
+         "--out /proc/nowhere/x.csv: cannot write in /proc/nowhere"),
+        (["--object", "pulley", "--out", "x.json"], "x.json: the file must end in .csv"),
         # os.access says yes to /proc: it ran the trials, then failed to write (exit 1).
-        (["--object", "pulley", "--out", "/proc/x.csv"], "--out directory is not writable"),
+        (["--object", "pulley", "--out", "/proc/x.csv"], "/proc/x.csv: cannot write in /proc"),
         (  # the part's own values would be used, silently
             ["--object", "pulley", "--density", "5", "--units", "mm"],
             "--density, --units: for --mesh only; --object pulley has its own",
