@@ -3,6 +3,7 @@
     python -m db.migrate upgrade [--url URL]     # to the newest revision (the default)
     python -m db.migrate current [--url URL]     # the revision a database is at
     python -m db.migrate check   [--url URL]     # exit 1 if the schema differs from the models
+    python -m db.migrate downgrade REVISION [--url URL]  # back to an older revision
 
 The URL defaults to `HGG_DATABASE_URL`, then to `db.engine.DEFAULT_DATABASE_URL`.
 """
@@ -86,6 +87,71 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
         engine.dispose()
 
 
+class DowngradeRefused(RuntimeError):
+    """`downgrade` to a revision that is not an older one of this code's."""
+
+
+def resolve_revision(revision: str) -> str | None:
+    """The full id of this code's revision `revision` names (`0002` or the whole id), or None."""
+    try:
+        found = ScriptDirectory.from_config(alembic_config()).get_revision(revision)
+    except AlembicCommandError:
+        return None
+    return found.revision if found is not None else None
+
+
+def downgrade(url: str | URL | None, revision: str) -> tuple[str, str]:
+    """Migrate the database at `url` back to `revision`, one of this code's older than the
+    database's; return the revision it was at. For going back to an earlier release: run
+    this with the newer release (the one that knows the way down), then start the older.
+
+    The same lock and foreign-key handling as `upgrade`. Not to `base` (every table
+    dropped: that is deleting the database) nor to a revision this code does not know, and
+    not on a SQLite file that is not there (it would create an empty one). Returns the
+    revision it went to and the one it was at."""
+    target = None if revision in ("base", "head") else resolve_revision(revision)
+    if target is None:
+        raise DowngradeRefused(
+            f"no revision {revision!r} to go back to: this code's are "
+            f"{', '.join(all_revisions())} (dropping every table is not a downgrade: delete "
+            "the database instead)"
+        )
+    if _missing_sqlite_file(url):
+        raise DowngradeRefused(f"{redact(normalize_url(url))}: no database file there")
+    engine = make_engine(database_url(url))
+    try:
+        with engine.connect() as conn:
+            foreign_keys_off_for_migration(conn)
+            if conn.dialect.name == "postgresql":
+                lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
+                conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
+            current = MigrationContext.configure(conn).get_current_revision()
+            if current is None:
+                raise DowngradeRefused(f"{redact(engine.url)}: not migrated; nothing to undo")
+            if not known_revision(current):
+                raise UnknownRevision(too_new(redact(engine.url), current))
+            older = all_revisions()
+            if target == current:
+                return target, current
+            if older.index(target) > older.index(current):
+                raise DowngradeRefused(
+                    f"{redact(engine.url)}: at revision {current}, and {target} is not "
+                    f"older (`upgrade` goes forward)"
+                )
+            command.downgrade(alembic_config(conn), target)
+            check_foreign_keys(conn)
+            conn.commit()
+            return target, current
+    finally:
+        engine.dispose()
+
+
+def all_revisions() -> list[str]:
+    """This code's revisions, oldest first."""
+    script = ScriptDirectory.from_config(alembic_config())
+    return [r.revision for r in reversed(list(script.walk_revisions()))]
+
+
 def head_revision() -> str:
     head = ScriptDirectory.from_config(alembic_config()).get_current_head()
     if head is None:
@@ -131,8 +197,9 @@ def known_revision(revision: str) -> bool:
 def too_new(shown: str, revision: str) -> str:
     return (
         f"{shown}: at revision {revision}, which this code does not know (its newest is "
-        f"{head_revision()}): a newer release has migrated it; run that release, or fix "
-        "HGG_DATABASE_URL"
+        f"{head_revision()}): a newer release has migrated it; run that release, or take "
+        f"the database back with its `python -m db.migrate downgrade {head_revision()}`, or "
+        "fix HGG_DATABASE_URL"
     )
 
 
@@ -280,19 +347,34 @@ def main(argv: list[str] | None = None) -> int:
         "action",
         nargs="?",
         default="upgrade",
-        choices=("upgrade", "current", "check"),
+        choices=("upgrade", "current", "check", "downgrade"),
         help="upgrade: migrate to the newest revision (default); current: print the "
         "database's revision; check: exit 1 when the schema differs from the models or "
-        "the recorded revision is not this code's",
+        "the recorded revision is not this code's; downgrade REVISION: back to an older "
+        "revision of this code's, before running an earlier release (what the newer "
+        "revisions added to the schema is dropped, with its data)",
     )
+    parser.add_argument(
+        "revision", nargs="?", metavar="REVISION",
+        help="downgrade only: the revision to go back to (e.g. 0002)",
+    )  # fmt: skip
     parser.add_argument(
         "--url", help="database URL (default: $HGG_DATABASE_URL, else sqlite:///data/hgg.db)"
     )
     args = parser.parse_args(argv)
+    if (args.action == "downgrade") != (args.revision is not None):
+        parser.error(
+            "downgrade needs the REVISION to go back to"
+            if args.action == "downgrade"
+            else f"{args.action} takes no revision (unrecognised: {args.revision!r})"
+        )
     url = database_url(args.url)
     try:
         shown = redact(url) if url is not None else redact("sqlite:///data/hgg.db")
-        if args.action == "upgrade":
+        if args.action == "downgrade":
+            now, was = downgrade(url, args.revision)
+            print(f"{shown}: at revision {now}" + (f" (was {was})" if was != now else ""))
+        elif args.action == "upgrade":
             upgrade(url)
             print(f"{shown}: at revision {head_revision()}")
         elif _missing_sqlite_file(url):  # reading must not create it
@@ -335,6 +417,9 @@ def main(argv: list[str] | None = None) -> int:
     except UnknownRevision as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return 1
+    except DowngradeRefused as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return 2
     except sa.exc.SQLAlchemyError as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         print(f"{parser.prog}: error: database: {first}", file=sys.stderr)

@@ -722,11 +722,9 @@ def test_a_sqlite_downgrade_keeps_the_rows_that_point_at_a_rebuilt_table(
         session.flush()
         session.add(ModelVersion(object_id="test-box", kind="decoder", version=1, onnx=b"x",
                                  sha256="0" * 64, training_job_id=job.id))  # fmt: skip
-    env = {**os.environ, "HGG_DATABASE_URL": sqlite_database_url}
     down = subprocess.run(
-        [sys.executable, "-m", "alembic", "-c", "db/alembic.ini", "downgrade", "-1"],
-        cwd=Path(__file__).resolve().parents[2], env=env, capture_output=True, text=True,
-        timeout=120, check=False,
+        [sys.executable, "-m", "db.migrate", "downgrade", "0002", "--url", sqlite_database_url],
+        cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
     )  # fmt: skip
     assert down.returncode == 0, down.stderr
     with engine.connect() as conn:
@@ -738,3 +736,45 @@ def test_a_sqlite_downgrade_keeps_the_rows_that_point_at_a_rebuilt_table(
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # on again for others
     assert linked == job.id
     engine.dispose()
+
+
+def test_downgrade_goes_back_to_an_older_revision_and_refuses_the_rest(database_url: str) -> None:
+    """`db.migrate downgrade REVISION`: how an operator goes back to an earlier release (the
+    older code refuses a database of a newer revision). Only back, only to a revision of this
+    code's, never to `base`; the schema is then that revision's, and `upgrade` brings it
+    forward again."""
+    head = head_revision()
+
+    def migrate(*argv: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "db.migrate", *argv, "--url", database_url],
+            cwd=REPO, capture_output=True, text=True, timeout=120, check=False,
+        )  # fmt: skip
+
+    for argv, says in (
+        (["downgrade"], "downgrade needs the REVISION"),
+        (["downgrade", "base"], "dropping every table is not a downgrade"),
+        (["downgrade", "0099"], "no revision '0099'"),
+        (["current", "0002"], "current takes no revision"),
+    ):
+        run = migrate(*argv)
+        assert run.returncode == 2, (argv, run)
+        lines = run.stderr.strip().splitlines()
+        assert len(lines) == 1 and says in lines[0], (argv, run.stderr)
+    assert current_revision(database_url) == head  # nothing touched
+    down = migrate("downgrade", "0002")
+    assert down.returncode == 0, down.stderr
+    assert down.stdout.strip().endswith(f"at revision 0002_one_active_seed_job (was {head})")
+    assert current_revision(database_url) == "0002_one_active_seed_job"
+    engine = make_engine(database_url)
+    try:
+        with engine.connect() as conn:
+            assert "checkpoint" not in {c["name"] for c in sa.inspect(conn).get_columns("jobs")}
+    finally:
+        engine.dispose()
+    again = migrate("downgrade", "0002_one_active_seed_job")  # already there: nothing to do
+    assert again.returncode == 0 and "(was" not in again.stdout, again
+    forward = migrate("downgrade", head)
+    assert forward.returncode == 2 and "is not older" in forward.stderr, forward
+    assert migrate("upgrade").returncode == 0
+    assert migrate("check").returncode == 0
