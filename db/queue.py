@@ -251,7 +251,7 @@ def enqueue_job(
         if inserted is not None:
             return _get(session, Job, inserted)
         existing = (
-            pending_train_job(session, object_id)
+            pending_train_job(session, object_id, lock=True)
             if kind == JobKind.TRAIN
             else active_seed_job(session, object_id)
         )
@@ -267,12 +267,20 @@ def job_finished(session: Session, job_id: str) -> bool:
     return status in (DONE, FAILED)
 
 
-def pending_train_job(session: Session, object_id: str) -> Job | None:
-    return session.scalars(
+def pending_train_job(session: Session, object_id: str, *, lock: bool = False) -> Job | None:
+    """The object's pending train job. With `lock`, on Postgres its row stays locked to the
+    end of the transaction: a caller about to add work to it (primitives joining it) keeps
+    the trainers' `SKIP LOCKED` claim off it until that work is committed. Unlocked, a
+    trainer claimed the job and read the primitives between this read and the commit, and
+    the new ones were answered with a job that never trained them. (A claim in flight makes
+    this wait, then find no pending job: the caller queues a new one.) SQLite's
+    `BEGIN IMMEDIATE` serialises the two already."""
+    query = (
         sa.select(Job)
         .where(Job.object_id == object_id, Job.kind == JobKind.TRAIN, Job.status == PENDING)
         .execution_options(populate_existing=True)
-    ).one_or_none()
+    )
+    return session.scalars(query.with_for_update() if lock else query).one_or_none()
 
 
 def active_seed_job(session: Session, object_id: str) -> Job | None:

@@ -554,30 +554,30 @@ def add_primitives(
         if last is not None and last.status != QueueStatus.FAILED.value:
             return StoredPrimitives(0, duplicates, last.id)
     reason = f"{len(values)} primitives added" if values else "primitives sent again"
-    job = enqueue_job(
-        session,
-        JobKind.TRAIN,
-        object_id,
-        {"reason": reason, "primitives_added": len(values)},
-        now=now,
-    )
+    payload = {"reason": reason, "primitives_added": len(values)}
+    job = enqueue_job(session, JobKind.TRAIN, object_id, payload, now=now)
     if values and job.created_at < now:  # they join the job waiting: it is a new try now
-        _join_pending_training(session, job, len(values), now)
+        if not _join_pending_training(session, job, len(values), now):
+            job = enqueue_job(session, JobKind.TRAIN, object_id, payload, now=now)
     return StoredPrimitives(len(values), duplicates, job.id)
 
 
-def _join_pending_training(session: Session, job: Job, added: int, now: datetime) -> None:
+def _join_pending_training(session: Session, job: Job, added: int, now: datetime) -> bool:
     """New primitives joining the object's pending train job: its payload counts them, and a
     job waiting to retry a failed attempt gets its attempts back and runs at once (the new
-    rows had otherwise only the attempts that were left, and none after its last)."""
+    rows had otherwise only the attempts that were left, and none after its last). False
+    when the job is no longer pending (`enqueue_job` holds its row locked on Postgres, so
+    only a database that does not lock rows gets here)."""
     total = int(job.payload.get("primitives_added") or 0) + added
     payload = {**job.payload, "primitives_added": total, "reason": f"{total} primitives added"}
-    session.execute(
+    joined = session.execute(
         sa.update(Job)
         .where(Job.id == job.id, Job.status == QueueStatus.PENDING.value)
-        .values(payload=payload, attempts=0, run_after=now, updated_at=now),
+        .values(payload=payload, attempts=0, run_after=now, updated_at=now)
+        .returning(Job.id),
         execution_options={"synchronize_session": False},
-    )
+    ).scalar_one_or_none()
+    return joined is not None
 
 
 def primitive_count(session: Session, object_id: str) -> int:

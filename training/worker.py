@@ -1131,14 +1131,18 @@ class Trainer:
         return runner
 
     def _run_job(self, job: ClaimedJob, beat: JobHeartbeat, report: JobReport) -> None:
+        # The primitives are read first, right after the claim: importing the simulator
+        # and the exporter took a first job 0.3 s (more on a loaded machine), and primitives
+        # posted meanwhile were both in this job's read and the reason for a new pending
+        # job, which trained the same set again.
+        data = self._with_database(
+            "load primitives", lambda s: load_training_data(s, job.object_id), read=True
+        )
+        self._progress(job, 0.02)
         from sim_worker.trial import sim_version
         from training.export import decoder_metadata, decoder_onnx_bytes
         from training.train import TrainingError, train
 
-        self._progress(job, 0.02)
-        data = self._with_database(
-            "load primitives", lambda s: load_training_data(s, job.object_id), read=True
-        )
         config = self._train_config(job, data.active_onnx)
         plan = self._refine_plan(job, data.active_onnx, config.seed)
         verified_config = self._verified_plan(job, data.active_onnx, config.seed)

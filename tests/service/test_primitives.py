@@ -6,11 +6,13 @@ from __future__ import annotations
 import json
 import math
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from typing import Any
 
 import numpy as np
+import sqlalchemy as sa
 import trimesh
 from fastapi.testclient import TestClient
 from sqlalchemy.engine import Engine
@@ -224,6 +226,48 @@ def test_once_the_trainer_has_the_job_new_primitives_queue_another(
     done = api.get(f"/jobs/{job.id}").json()
     assert done["status"] == "done" and done["result"] == {"version": 3}
     assert done["progress"] == 1.0 and done["finished_at"] is not None
+
+
+def test_primitives_posted_while_a_trainer_claims_their_job_get_a_job_that_trains_them(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A trainer claimed the pending job (and read the primitives) between a post's read of
+    that job and its commit: on Postgres the post was answered with the claimed job, which
+    never trained its rows, and nothing was left pending (sending them again found only
+    duplicates). The post now waits for a claim in flight, then queues a new job."""
+    items = primitive_items(4)
+    first = api.post("/objects/pulley/primitives", json={"primitives": items[:2]}).json()
+    answers: list[dict[str, Any]] = []
+    with session_factory(pulley_db)() as trainer:
+        # A claim's first half: it has locked the job's row (its `FOR UPDATE SKIP LOCKED`)
+        # and is about to mark it running, when the post comes.
+        trainer.execute(sa.select(Job).where(Job.id == first["training_job"]).with_for_update())
+        post = threading.Thread(target=lambda: answers.append(
+            api.post("/objects/pulley/primitives", json={"primitives": items[2:]}).json()
+        ))  # fmt: skip
+        post.start()
+        if pulley_db.dialect.name == "postgresql":  # the post waits on the job's row lock
+            deadline = time.monotonic() + 30
+            with pulley_db.connect() as conn:
+                waiting = sa.text(
+                    "SELECT count(*) FROM pg_stat_activity "
+                    "WHERE datname = current_database() AND wait_event_type = 'Lock'"
+                )
+                while not conn.execute(waiting).scalar() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    conn.rollback()
+        else:  # it waits for SQLite's write lock, which the claim holds
+            time.sleep(1.0)
+        (job,) = claim_jobs(trainer, "trainer-1", kinds=["train"])
+        assert job.id == first["training_job"]
+        trainer.commit()
+        post.join(60)
+    (second,) = answers
+    assert second["stored"] == 2 and second["training_job"] != job.id, second
+    with session_factory(pulley_db)() as session:
+        queued = session.get(Job, second["training_job"])
+        assert queued is not None and queued.status == "pending"
+        assert queued.payload["primitives_added"] == 2
 
 
 def bad_primitives() -> list[tuple[list[dict[str, Any]], int, str]]:
