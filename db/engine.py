@@ -104,6 +104,7 @@ def make_engine(
     echo: bool = False,
     sqlite_busy_timeout_s: float = SQLITE_BUSY_TIMEOUT_S,
     create_sqlite_file: bool = True,
+    postgres_lock_timeout_s: float | None = None,
     **kwargs: Any,
 ) -> Engine:
     """An engine for `url` set up as the module docstring describes.
@@ -112,7 +113,10 @@ def make_engine(
     connection; with `create_sqlite_file` False (the processes that do not migrate: the sim
     workers, the trainer) a missing file is not created, and connecting fails ("unable to
     open database file") until the API has made it: a mistyped path stays a typo instead of
-    becoming an empty database. Extra keyword arguments go to `sqlalchemy.create_engine`.
+    becoming an empty database. With `postgres_lock_timeout_s` every statement on Postgres
+    waits at most that long for a lock (`lock_timeout`; by default for ever), as SQLite's
+    busy timeout bounds a write's wait there. Extra keyword arguments go to
+    `sqlalchemy.create_engine`.
     """
     parsed = normalize_url(url)
     if parsed.get_backend_name() == "sqlite":
@@ -125,6 +129,9 @@ def make_engine(
         )
     kwargs.setdefault("pool_pre_ping", True)
     connect_args = {**POSTGRES_CONNECT_ARGS, **kwargs.pop("connect_args", {})}
+    if postgres_lock_timeout_s is not None:
+        wait_ms = max(1, round(postgres_lock_timeout_s * 1000))
+        connect_args["options"] = f"{connect_args.get('options', '')} -c lock_timeout={wait_ms}"
     return sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
 
 

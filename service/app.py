@@ -75,8 +75,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # A request's wait for a lock is bounded on both backends: a transaction holding an
+        # object's row (a hung trainer, a lost client) held every request about it on
+        # Postgres for ever, and clients retrying them took the API's whole pool.
         engine = make_engine(
-            settings.database_url, sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s
+            settings.database_url,
+            sqlite_busy_timeout_s=settings.sqlite_busy_timeout_s,
+            postgres_lock_timeout_s=settings.sqlite_busy_timeout_s,
         )
         try:
             open_mode = await asyncio.to_thread(

@@ -45,8 +45,9 @@ class Settings(BaseSettings):
         default=SQLITE_BUSY_TIMEOUT_S,
         gt=0.0,
         le=600.0,
-        description="how long a SQLite write waits for the lock before the request is a 503 "
-        "(the pool and the trainer read the same variable)",
+        description="how long a request's write waits for a lock before it is a 503: SQLite's "
+        "busy timeout, and on Postgres the API's lock_timeout (the pool and the trainer read "
+        "the same variable for their SQLite writes)",
     )
     max_mesh_faces: int = Field(
         default=MAX_MESH_FACES,

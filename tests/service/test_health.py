@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sqlite3
+import time
 from collections.abc import Callable, Iterator
 from datetime import timedelta
 from pathlib import Path
@@ -265,42 +266,37 @@ def test_a_database_that_cannot_be_written_says_so_and_not_retry_in_a_second(
 
 
 def test_a_write_that_waited_out_a_lock_says_the_database_is_busy(
-    api: TestClient, pulley_db: Engine
+    pulley_db: Engine, make_client: Callable[..., TestClient]
 ) -> None:
     """A validation that waited out another writer's lock was told "the database is
-    unavailable", as if it were down; it is only busy, and a retry in a second is the cure."""
-    from sqlalchemy import event
-
-    sqlite = pulley_db.dialect.name == "sqlite"
-    impatient = make_engine(pulley_db.url, sqlite_busy_timeout_s=0.2)
-    if not sqlite:
-
-        @event.listens_for(impatient, "connect")
-        def _lock_timeout(dbapi_connection: Any, _record: Any) -> None:
-            cursor = dbapi_connection.cursor()
-            cursor.execute("SET lock_timeout = '200ms'")
-            cursor.close()
-            dbapi_connection.commit()
-
-    _swap_database(api, impatient)
+    unavailable", as if it were down; it is only busy, and a retry in a second is the cure.
+    On Postgres it waited for ever: a transaction holding the object's row (a hung trainer,
+    a lost client) held every request about it, and clients retrying them took the API's
+    whole connection pool. `HGG_SQLITE_BUSY_TIMEOUT_S` bounds the wait on both."""
+    api = make_client(sqlite_busy_timeout_s=0.5)
     holder: Any
-    if sqlite:
+    if pulley_db.dialect.name == "sqlite":
         holder = sqlite3.connect(str(pulley_db.url.database), isolation_level=None)
         holder.execute("BEGIN EXCLUSIVE")
     else:
         holder = make_engine(pulley_db.url).connect()
-        holder.exec_driver_sql("LOCK TABLE candidates IN ACCESS EXCLUSIVE MODE")
+        holder.exec_driver_sql("SELECT 1 FROM objects WHERE id = 'pulley' FOR UPDATE")
     try:
+        started = time.monotonic()
         response = api.post(
             "/objects/pulley/grasps", json={"stable_pose": 0, "n": 2, "validate": True}
         )
+        waited = time.monotonic() - started
         problem = assert_problem(response, 503)
         assert "the database is busy" in problem["detail"], problem
         assert response.headers["retry-after"] == "1"
+        assert waited < 20, waited  # the lock's wait, not the client's timeout
     finally:
         holder.rollback()
         holder.close()
-        impatient.dispose()
+    assert api.post(
+        "/objects/pulley/grasps", json={"stable_pose": 0, "n": 2, "validate": True}
+    ).status_code == 200
 
 
 def test_a_value_the_database_refuses_is_a_422_not_a_500(
