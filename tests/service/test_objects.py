@@ -7,7 +7,7 @@ import os
 import shutil
 import struct
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -324,7 +324,7 @@ def test_an_oversized_body_without_content_length_is_cut_off(
 ) -> None:
     api = make_client(max_upload_bytes=4096)
 
-    def chunks() -> object:
+    def chunks() -> Iterator[bytes]:
         for _ in range(10):
             yield b"x" * 1024
 
