@@ -235,18 +235,38 @@ def invalid_body(exc: ValidationError) -> RequestValidationError:
 UTF8_BOM = b"\xef\xbb\xbf"
 
 
+async def _capped_body(request: Request, max_bytes: int) -> bytes:
+    """The body, refused with a 413 as soon as it is known to be over `max_bytes`: by its
+    `Content-Length` before any of it is read, else once that much has come. Read whole
+    first, a cell's sampling request (16 KiB) could make the service hold the 32 MiB that
+    every route takes, for as long as the client kept the last byte back."""
+
+    def too_large(size: str) -> PayloadTooLarge:
+        return PayloadTooLarge(
+            f"the request body is {size}; this operation takes at most {max_bytes}",
+            field="body",
+            max_bytes=max_bytes,
+        )
+
+    declared = request.headers.get("content-length", "")
+    if declared.isdigit() and int(declared) > max_bytes:
+        raise too_large(f"{int(declared)} bytes")
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > max_bytes:
+            raise too_large(f"at least {size} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 async def json_body(request: Request, model: type[Body], max_bytes: int | None = None) -> Body:
     """The request's JSON body as `model`, checked as FastAPI checks a declared body (after
     the 415 of `require_json`); for routes that parse it themselves. A body over `max_bytes`
     is a 413 before it is parsed (validating a megabyte of extra keys costs about 0.5 s)."""
     _require_json_type(request)
-    raw = await request.body()
-    if max_bytes is not None and len(raw) > max_bytes:
-        raise PayloadTooLarge(
-            f"the request body is {len(raw)} bytes; this operation takes at most {max_bytes}",
-            field="body",
-            max_bytes=max_bytes,
-        )
+    raw = await request.body() if max_bytes is None else await _capped_body(request, max_bytes)
     _check_json_body(raw)
     if raw.startswith(UTF8_BOM):  # as FastAPI's own reader takes it (`json.loads` of bytes)
         raw = raw[len(UTF8_BOM) :]

@@ -252,6 +252,28 @@ def test_a_client_hanging_up_mid_body_is_one_log_line(server: Server) -> None:
     assert "Traceback" not in added and "Exception in ASGI application" not in added, added
 
 
+def test_a_sampling_body_over_its_cap_is_refused_before_it_is_read(server: Server) -> None:
+    """The sampling route takes 16 KiB, but read every body whole, up to the service's 32 MiB,
+    before it compared: a cell token could make the service hold 32 MiB a connection for as
+    long as it kept the last byte back. A declared size over the cap is answered at once,
+    and a chunked body as soon as the cap is passed."""
+    port = int(server.url.rsplit(":", 1)[1])
+    head = (b"POST /objects/pulley/grasps HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+            b"Content-Type: application/json\r\n")  # fmt: skip
+
+    def status(sock: socket.socket) -> bytes:
+        return sock.recv(65536).split(b"\r\n", 1)[0]
+
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(head + f"Content-Length: {32 * 1024 * 1024 - 100}\r\n\r\n".encode())
+        assert status(sock) == b"HTTP/1.1 413 Request Entity Too Large"  # no body sent
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+        sock.sendall(head + b"Transfer-Encoding: chunked\r\n\r\n")
+        chunk = b"4000\r\n" + b" " * 0x4000 + b"\r\n"  # 16 KiB a chunk, never the last
+        sock.sendall(chunk + chunk)
+        assert status(sock) == b"HTTP/1.1 413 Request Entity Too Large"
+
+
 def test_the_first_token_closes_open_mode(server: Server) -> None:
     env = dict(os.environ, HGG_DATABASE_URL=server.database_url)
     made = subprocess.run(
