@@ -27,6 +27,7 @@
 from __future__ import annotations
 
 import functools
+import ipaddress
 import logging
 import math
 import re
@@ -126,11 +127,37 @@ def _headers(scope: Scope) -> tuple[str | None, str | None, str | None, str | No
     return authorization, host, origin, referer
 
 
+def _arrived_on(scope: Scope) -> str | None:
+    """The local IP address the request's connection was accepted on (ASGI's `server`),
+    IPv4-mapped IPv6 as IPv4; None when the server names no address (an in-process test
+    transport's `testserver`, a Unix socket)."""
+    server = scope.get("server")
+    if not server:
+        return None
+    try:
+        address = ipaddress.ip_address(str(server[0]).split("%", 1)[0])
+    except ValueError:
+        return None
+    mapped = getattr(address, "ipv4_mapped", None)
+    return str(mapped or address)
+
+
 def open_mode_refusal(
     scope: Scope, host: str | None, origin: str | None, referer: str | None
 ) -> ServiceError | None:
-    """Why open mode refuses this request (a foreign `Host`, or a state-changing request
-    from another origin), or None."""
+    """Why open mode refuses this request (one that came in on another interface than
+    loopback, a foreign `Host`, or a state-changing request from another origin), or None."""
+    arrived = _arrived_on(scope)
+    if arrived is not None and not is_loopback(arrived):
+        # Open mode is decided from HGG_HOST, which a server started another way (`uvicorn
+        # service.app:create_app --factory --host 0.0.0.0`) does not bind: a request from the
+        # network is refused by the address it arrived at, whatever it says its Host is.
+        return MisdirectedRequest(
+            f"this service runs open (no API token) and answers only on loopback; this "
+            f"request came in on {arrived}. Create a token (`python -m service token create "
+            "--role admin`) to serve other interfaces",
+            field="Host",
+        )
     if host is not None and not _loopback_host(host):
         # The address the server reports listening on is no rebinding name either: under
         # uvicorn it is the loopback socket's, in-process test transports name their own.

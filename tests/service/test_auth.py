@@ -428,6 +428,59 @@ def test_open_mode_refuses_other_hosts_and_cross_site_writes(
     assert api.post("/objects/pulley/models/2/activate", headers=foreign).status_code == 200
 
 
+def _network_address() -> str | None:
+    """This machine's IPv4 address on its default route, or None: a UDP socket "connected"
+    to an address of TEST-NET-1 (no packet is sent) takes the interface a packet would."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.connect(("192.0.2.123", 9))
+        except OSError:
+            return None
+        address = str(probe.getsockname()[0])
+    return None if address.startswith("127.") or address == "0.0.0.0" else address
+
+
+def test_open_mode_answers_nothing_that_came_in_on_another_interface(tmp_path: Path) -> None:
+    """Open mode is decided from HGG_HOST (127.0.0.1 by default); the app started another way
+    (`uvicorn service.app:create_app --factory --host 0.0.0.0`) ran open on every interface,
+    and a request from the network that named the server's own address as its Host got an
+    admin token from POST /tokens. It is refused by the address it arrived at."""
+    address = _network_address()
+    if address is None:
+        pytest.skip("this machine has no non-loopback IPv4 address")
+    database_url = f"sqlite:///{tmp_path / 'hgg.db'}"
+    upgrade(database_url)
+    port = free_port()
+    server = Command("uvicorn", [
+        "service.app:create_app", "--factory", "--host", "0.0.0.0", "--port", str(port),
+    ], tmp_path / "server.log", {"HGG_DATABASE_URL": database_url,
+                                 "HGG_BOOTSTRAP_DEMO": "false"})  # fmt: skip
+    with server:
+        def answers() -> bool:
+            assert server.alive(), f"the service did not start:\n{server.log()[-3000:]}"
+            try:
+                return httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).is_success
+            except httpx.HTTPError:
+                return False
+
+        wait_until(answers, 60, 0.2, "the service to answer")
+        outside = f"http://{address}:{port}"
+        for response in (
+            httpx.get(f"{outside}/objects", timeout=10),
+            httpx.post(f"{outside}/tokens", json={"role": "admin", "name": "x"}, timeout=10),
+        ):
+            problem = response.json()
+            assert response.status_code == 421, response.text
+            assert f"came in on {address}" in problem["detail"], problem
+        assert httpx.get(f"http://127.0.0.1:{port}/objects", timeout=10).status_code == 200
+    engine = make_engine(database_url)
+    try:
+        with session_factory(engine)() as session:
+            assert list_tokens(session) == []
+    finally:
+        engine.dispose()
+
+
 def test_over_http_an_unauthenticated_post_is_refused_before_its_body_arrives(
     tmp_path: Path,
 ) -> None:
