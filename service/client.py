@@ -119,7 +119,8 @@ class ServiceUnreachable(ConnectionError):
 
 class WaitTimeout(TimeoutError):
     """`wait` ran out of time; `records` holds the grasps that did finish, `pending` the
-    others' ids, `last_error` the failure of the last poll (None when the service answered)."""
+    others' ids, `last_error` the failure of the last poll (None when the service answered),
+    `unknown` the ids the service has no grasp of (as in `WaitRefused`)."""
 
     def __init__(
         self,
@@ -127,11 +128,41 @@ class WaitTimeout(TimeoutError):
         records: dict[str, GraspRecord],
         pending: list[str],
         last_error: Exception | None,
+        unknown: list[str] | None = None,
     ) -> None:
         super().__init__(message)
         self.records = records
         self.pending = pending
         self.last_error = last_error
+        self.unknown = unknown or []
+
+
+class WaitRefused(ProblemError):
+    """`wait` ended on an answer that waiting will not change: ids the service has no grasp of
+    (404, or 422 for what is no grasp id; they are in `unknown`, and raised once every other
+    grasp has finished), or a refusal of the token (401, 403: raised at once). Like
+    `WaitTimeout` it holds the `records` of the grasps that did finish and the `pending`
+    ids; the status and problem are the first refusal's."""
+
+    def __init__(
+        self,
+        cause: ProblemError,
+        records: dict[str, GraspRecord],
+        pending: list[str],
+        unknown: list[str],
+    ) -> None:
+        super().__init__(cause.status, cause.problem, cause.retry_after_s)
+        self.records = records
+        self.pending = pending
+        self.unknown = unknown
+        if unknown:
+            listed = ", ".join(unknown[:5]) + (" ..." if len(unknown) > 5 else "")
+            self.args = (f"{len(unknown)} of the ids are no grasp of the service's: {listed} "
+                         f"({self.args[0]}); {len(records)} finished",)  # fmt: skip
+
+
+UNKNOWN_GRASP_STATUSES = frozenset({404, 422})
+"""A poll of one id answered with these: that id is no grasp the service has."""
 
 
 class BadResponse(Exception):
@@ -148,6 +179,17 @@ def _segment(value: str | int) -> str:
     """One path segment: `/`, `..` and the rest escaped."""
     text = quote(str(value), safe="")
     return text.replace(".", "%2E") if text in (".", "..") else text
+
+
+CONNECT_TIMEOUT_S = 5.0
+"""The longest wait for a connection to be accepted: an address that drops the connection
+attempt (a firewall, a host that is gone) held each attempt for the whole `timeout_s`, and
+`reach()` gave up after 3 minutes instead of saying so in seconds."""
+
+
+def _phases(timeout_s: float) -> httpx.Timeout:
+    """`timeout_s` for reading and writing, at most `CONNECT_TIMEOUT_S` for connecting."""
+    return httpx.Timeout(timeout_s, connect=min(CONNECT_TIMEOUT_S, timeout_s))
 
 
 class GraspClient:
@@ -177,7 +219,10 @@ class GraspClient:
                 )
             headers["Authorization"] = f"Bearer {token}"
         self._http = httpx.Client(
-            base_url=base_url.rstrip("/"), headers=headers, timeout=timeout_s, transport=transport
+            base_url=base_url.rstrip("/"),
+            headers=headers,
+            timeout=_phases(timeout_s),
+            transport=transport,
         )
         self.timeout_s = timeout_s
         self.retries = retries
@@ -231,7 +276,9 @@ class GraspClient:
                 timeout = max(MIN_ATTEMPT_TIMEOUT_S, min(timeout, left))
             response: httpx.Response | None = None
             try:
-                response = self._http.request(method, path, timeout=timeout, **kwargs)
+                response = self._http.request(
+                    method, path, timeout=_phases(timeout), **kwargs
+                )
             except retryable as exc:
                 failure: Exception = exc
             except httpx.TransportError as exc:  # not retried: it may have been applied
@@ -352,9 +399,20 @@ class GraspClient:
     ) -> dict[str, GraspRecord]:
         """Poll until every grasp is `done` or `failed`. A service that is away (restarting,
         behind a proxy's 502/503/504) is asked again until `timeout_s` is up; then
-        `WaitTimeout` names what did not finish and holds the records that did."""
+        `WaitTimeout` names what did not finish and holds the records that did. An id the
+        service has no grasp of does not end the wait for the others: `WaitRefused` names it
+        once they are finished, with their records; a refused token ends it at once, with the
+        records so far. (Both dropped every record collected before.)"""
         pending = list(dict.fromkeys(ids))
+        missing = [i for i, grasp_id in enumerate(pending) if not grasp_id]
+        if missing:
+            raise ValueError(
+                f"ids {missing[:5]} are empty or None: only grasps sampled with validate=True "
+                "have an id to wait for"
+            )
         out: dict[str, GraspRecord] = {}
+        unknown: list[str] = []
+        refusal: ProblemError | None = None
         deadline = time.monotonic() + timeout_s
         polled = False
         last_error: Exception | None = None
@@ -367,6 +425,14 @@ class GraspClient:
                 try:
                     record = self.grasp(grasp_id, deadline=deadline)
                 except (ServiceUnreachable, ProblemError) as exc:
+                    if isinstance(exc, ProblemError) and exc.status in UNKNOWN_GRASP_STATUSES:
+                        unknown.append(grasp_id)
+                        pending.remove(grasp_id)
+                        refusal = refusal or exc
+                        last_error = None
+                        continue
+                    if isinstance(exc, ProblemError) and not is_transient(exc):
+                        raise WaitRefused(exc, out, pending, unknown) from exc
                     if not is_transient(exc):
                         raise
                     pause, last_error = self.outage_pause(exc, poll_s), exc
@@ -376,17 +442,21 @@ class GraspClient:
                     out[grasp_id] = record
                     pending.remove(grasp_id)
             if not pending:
+                if refusal is not None:
+                    raise WaitRefused(refusal, out, [], unknown)
                 return out
             left = deadline - time.monotonic()
             if left <= 0:
                 cause = f"; last poll: {last_error}" if last_error is not None else ""
+                strays = f"; {len(unknown)} ids are no grasp of the service's" if unknown else ""
                 raise WaitTimeout(
-                    f"{len(pending)} of {len(pending) + len(out)} grasps not finished after "
-                    f"{timeout_s} s: {', '.join(pending[:5])}{' ...' if len(pending) > 5 else ''}"
-                    f"{cause}",
+                    f"{len(pending)} of {len(pending) + len(out) + len(unknown)} grasps not "
+                    f"finished after {timeout_s} s: {', '.join(pending[:5])}"
+                    f"{' ...' if len(pending) > 5 else ''}{cause}{strays}",
                     out,
                     pending,
                     last_error,
+                    unknown,
                 )
             time.sleep(min(pause, left))
 

@@ -33,6 +33,7 @@ from service.client import (
     GraspClient,
     ProblemError,
     ServiceUnreachable,
+    WaitRefused,
     WaitTimeout,
 )
 from service.settings import Settings
@@ -207,6 +208,52 @@ def test_wait_rides_out_a_restart_and_keeps_what_it_collected(
     assert sorted(finished_in_outage) == sorted(set(ids) - {first})
     assert all(r.status == "done" for r in records.values())
     assert elapsed > OUTAGE_S  # it did wait through the outage
+
+
+def test_an_unknown_id_or_a_revoked_token_ends_a_wait_with_what_it_collected(
+    queued: tuple[str, list[str]], tmp_path: Path
+) -> None:
+    """`wait` raised the 404 of one stale id (or the 401 of a token revoked mid-run) and every
+    record it had collected was lost. An id the service has no grasp of is named once the
+    others have finished; a refused token ends the wait at once; both with the records."""
+    database_url, ids = queued
+    engine = make_engine(database_url)
+    with session_factory(engine).begin() as session:
+        token = create_token(session, "cell", "cell-1")
+    engine.dispose()
+    finish(database_url, 2)
+    stale = "00000000-0000-0000-0000-000000000000"
+    with running_service(database_url, free_port(), tmp_path / "service.log") as api:
+        port = int(api.argv[api.argv.index("--port") + 1])
+        with GraspClient(f"http://127.0.0.1:{port}", token=token) as client:
+            with pytest.raises(ValueError, match="only grasps sampled with validate=True"):
+                client.wait([ids[0], None])  # type: ignore[list-item]
+            finisher = threading.Timer(1.0, finish, (database_url, 1))
+            finisher.start()
+            try:
+                with pytest.raises(WaitRefused) as refused:
+                    client.wait([ids[0], stale, "x" * 70, *ids[1:]], timeout_s=60, poll_s=0.1)
+            finally:
+                finisher.join()
+            assert set(refused.value.records) == set(ids)  # the third finished meanwhile
+            assert refused.value.unknown == [stale, "x" * 70]
+            assert refused.value.status == 404 and refused.value.pending == []
+            assert stale in str(refused.value) and "3 finished" in str(refused.value)
+
+            engine = make_engine(database_url)
+            with session_factory(engine).begin() as session:
+                session.execute(sa.text("UPDATE tokens SET revoked_at = CURRENT_TIMESTAMP"))
+            engine.dispose()
+            deadline = time.monotonic() + 30  # the service's token cache follows the revocation
+            while True:
+                try:
+                    client.wait(ids, timeout_s=5, poll_s=0.1)
+                except WaitRefused as exc:
+                    assert exc.status == 401 and exc.unknown == [], exc
+                    assert set(exc.pending) | set(exc.records) == set(ids)
+                    break
+                assert time.monotonic() < deadline, "the revoked token kept working"
+                time.sleep(0.5)
 
 
 def test_a_proxy_answering_502_while_the_service_is_away(
@@ -403,6 +450,38 @@ def test_reach_says_at_once_that_nothing_answers() -> None:
         with pytest.raises(ServiceUnreachable, match=r"GET .*/healthz.*\(after 4 attempts\)"):
             client.reach()
         assert client.healthy() is False
+
+
+def test_an_address_that_drops_connection_attempts_is_said_in_seconds(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A firewalled or gone host answers nothing: each attempt waited the whole 45 s timeout
+    for its connection, and `reach()` said so after 3 minutes. Connecting has its own short
+    timeout (`CONNECT_TIMEOUT_S`, shortened here)."""
+    import service.client
+
+    monkeypatch.setattr(service.client, "CONNECT_TIMEOUT_S", 0.3)
+    with socket.socket() as listener:  # its accept queue full, the kernel drops new SYNs
+        listener.bind(("127.0.0.1", 0))
+        listener.listen(0)
+        port = listener.getsockname()[1]
+        queued = []
+        for _ in range(3):
+            extra = socket.socket()
+            extra.setblocking(False)
+            extra.connect_ex(("127.0.0.1", port))
+            queued.append(extra)
+        time.sleep(0.2)
+        try:
+            with GraspClient(f"http://127.0.0.1:{port}", backoff_s=0.01) as client:
+                started = time.monotonic()
+                with pytest.raises(ServiceUnreachable, match="ConnectTimeout"):
+                    client.reach()
+                elapsed = time.monotonic() - started
+        finally:
+            for extra in queued:
+                extra.close()
+    assert elapsed < 10, elapsed  # 4 attempts of 0.3 s, not of the 45 s timeout
 
 
 def test_a_wait_that_never_reached_the_service_says_why() -> None:
