@@ -72,6 +72,8 @@ services:
       retries: 3
     deploy:
       replicas: ${HGG_API_REPLICAS:-1}
+    # SIGTERM lets requests in progress finish for HGG_SHUTDOWN_GRACE_S (10 s) first.
+    stop_grace_period: 15s
     restart: unless-stopped
 
   sim-worker:

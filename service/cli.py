@@ -204,6 +204,7 @@ def serve(host: str | None, port: int | None) -> int:
         log_level=settings.log_level,
         access_log=settings.access_log,
         lifespan="on",
+        timeout_graceful_shutdown=settings.shutdown_grace_s,
     )
     uvicorn.Server(config).run(sockets=[sock])
     return 0

@@ -66,6 +66,14 @@ class Settings(BaseSettings):
         "request that would queue more is a 429 (about 2-3 minutes of a 2-process pool's "
         "trials at 26-52 a second: one cell cannot bury every other's validations)",
     )
+    shutdown_grace_s: float = Field(
+        default=10.0,
+        ge=0.0,
+        le=600.0,
+        description="after SIGTERM, how long requests in progress may take before their "
+        "connections are closed (a client holding a body back kept the service from "
+        "stopping for ever)",
+    )
     rate_limit_per_s: float = Field(
         default=0.0,
         ge=0.0,

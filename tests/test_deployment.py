@@ -113,6 +113,10 @@ def test_api_healthcheck_asks_the_readiness_route(services: dict[str, dict[str, 
     env = services["api"]["environment"]
     assert env["HGG_PORT"] == "8000" and env["HGG_HOST"] == "0.0.0.0"
     assert services["api"]["ports"] == ["8000-8003:8000"]
+    from service.settings import Settings
+
+    grace = int(services["api"]["stop_grace_period"].rstrip("s"))
+    assert grace > Settings.model_fields["shutdown_grace_s"].default  # ends before the kill
 
 
 def test_trainer_healthcheck_is_the_schema_check_and_it_tells_a_migrated_database(

@@ -452,6 +452,48 @@ def test_a_port_in_use_is_one_line_before_any_banner(tmp_path: Path) -> None:
     assert not (tmp_path / "x.db").exists()
 
 
+def test_sigterm_stops_the_service_while_a_client_holds_a_body_back(tmp_path: Path) -> None:
+    """A client that sent half a body kept uvicorn "waiting for connections to close" after
+    SIGTERM for as long as it held on (minutes, until a supervisor's SIGKILL). Requests in
+    progress now have HGG_SHUTDOWN_GRACE_S (1 s here) to finish."""
+    port = free_port()
+    env = dict(
+        os.environ, HGG_DATABASE_URL=f"sqlite:///{tmp_path / 'x.db'}", HGG_PORT=str(port),
+        HGG_BOOTSTRAP_DEMO="false", HGG_SHUTDOWN_GRACE_S="1",
+    )  # fmt: skip
+    log = tmp_path / "service.log"
+    with log.open("wb") as out:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "service"], cwd=ROOT, env=env, stdout=out,
+            stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    try:
+        with GraspClient(f"http://127.0.0.1:{port}", timeout_s=5.0) as probe:
+            deadline = time.monotonic() + START_TIMEOUT_S
+            while not probe.healthy():
+                assert process.poll() is None and time.monotonic() < deadline, log.read_text()
+                time.sleep(0.2)
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as holder:
+            holder.sendall(
+                b"POST /objects HTTP/1.1\r\nHost: 127.0.0.1\r\n"
+                b"Content-Type: application/json\r\nTransfer-Encoding: chunked\r\n\r\n"
+                b"5\r\n{\"a\":\r\n"
+            )
+            time.sleep(0.5)
+            stopping = time.monotonic()
+            process.send_signal(signal.SIGTERM)
+            code = process.wait(timeout=30)
+            stopped = time.monotonic() - stopping
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    # uvicorn ends by raising the signal it caught again: the exit of a process SIGTERM ended.
+    assert code in (0, -signal.SIGTERM), log.read_text()[-2000:]
+    assert stopped < 15, stopped
+    assert "timeout graceful shutdown exceeded" in log.read_text()
+
+
 def test_replicas_bootstrapping_one_empty_database_together_both_start(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
