@@ -104,6 +104,8 @@ async def gripper_dimensions() -> JSONResponse:
 async def asset(name: str) -> FileResponse:
     """A file of the viewer's bundle."""
     root = WEB_DIST / "viewer"
+    if "\x00" in name:  # `resolve()` raises on it: it was a 500
+        raise NotFound(f"the viewer has no file {name!r}", field="name")
     path = (root / name).resolve()
     content_type = CONTENT_TYPES.get(path.suffix)
     if content_type is None or path.parent != root.resolve() or not path.is_file():

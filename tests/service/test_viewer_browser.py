@@ -177,7 +177,7 @@ def test_page_and_bundle_are_served_with_their_content_types(service: LiveServic
         style = http.get("/viewer/app.css")
         assert style.headers["content-type"] == "text/css; charset=utf-8"
 
-        for name in ("nothing.js", "..%2F..%2Froutes%2Fviewer.py", "index.html"):
+        for name in ("nothing.js", "..%2F..%2Froutes%2Fviewer.py", "index.html", "app.js%00.js"):
             missing = http.get(f"/viewer/{name}")
             assert missing.status_code == 404, name
             assert missing.headers["content-type"] == "application/problem+json"
