@@ -305,9 +305,11 @@ def add_onboard_parser(commands: Any) -> None:
                          help="an operator token (default $HGG_TOKEN; none for an open service)")
     onboard.add_argument("--id", dest="object_id", help="object id (default: generated)")
     onboard.add_argument("--density-kg-m3", type=_positive_float, metavar="D",
-                         help="material density (default: the service's plastic default)")
+                         help="material density, kg/m^3 (default: the service's, 1150, an "
+                         "engineering plastic: give a metal part's)")  # catalog.DEFAULT_UPLOAD_*
     onboard.add_argument("--friction", type=_positive_float, metavar="MU",
-                         help="friction coefficient against the finger pads")
+                         help="friction coefficient against the finger pads (default: the "
+                         "service's, 0.5)")
     onboard.add_argument("--units", choices=("m", "cm", "mm"), help="the mesh's length unit")
     onboard.add_argument("--keep-pose", dest="keep_poses", action="append", default=[],
                          type=_table_normal, metavar="A,B,C",

@@ -6,9 +6,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from email.message import Message
 from typing import Annotated, Any, TypeVar
 
@@ -94,6 +95,10 @@ class Service:
     registry: ModelRegistry
     metrics: Metrics
     sampler_config: SamplerConfig
+    mesh_preparation: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(1))
+    """Uploaded meshes are prepared one at a time per process (the others wait their turn):
+    four at once took the service's CPU for half a minute, and cells' sampling went from 6
+    to 800 ms."""
 
 
 def service_of(request: Request) -> Service:

@@ -66,10 +66,10 @@ class Settings(BaseSettings):
         "request that would queue more is a 429 (about 2-3 minutes of a 2-process pool's "
         "trials at 26-52 a second: one cell cannot bury every other's validations)",
     )
-    shutdown_grace_s: float = Field(
-        default=10.0,
-        ge=0.0,
-        le=600.0,
+    shutdown_grace_s: int = Field(
+        default=10,
+        ge=0,
+        le=600,
         description="after SIGTERM, how long requests in progress may take before their "
         "connections are closed (a client holding a body back kept the service from "
         "stopping for ever)",

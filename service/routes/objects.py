@@ -57,9 +57,26 @@ class UploadForm(BaseModel):
     name: Label = Field(min_length=1, max_length=200, pattern=r"\S")
     """Not blank: it is what operators and the viewer list the object by."""
     id: str | None = Field(None, pattern=OBJECT_ID_REGEX)
-    density_kg_m3: float | None = Field(None, ge=MIN_DENSITY_KG_M3, le=25_000.0)
+    density_kg_m3: float | None = Field(
+        None,
+        ge=MIN_DENSITY_KG_M3,
+        le=25_000.0,
+        description=(
+            f"the part's density; absent: {catalog.DEFAULT_UPLOAD_DENSITY_KG_M3:g} kg/m^3, an "
+            "engineering plastic (a metal part is 2.3-7 times heavier: give it, or its "
+            "trials are of a lighter part)"
+        ),
+    )
     """`grasp.meshes.MIN_DENSITY_KG_M3` and up: below it a value is in the wrong units."""
-    friction: float | None = Field(None, ge=MIN_FRICTION, le=5.0)
+    friction: float | None = Field(
+        None,
+        ge=MIN_FRICTION,
+        le=5.0,
+        description=(
+            f"friction between the fingers' pads and the part; absent: "
+            f"{catalog.DEFAULT_UPLOAD_FRICTION:g} (rubber on plastic or paint, an estimate)"
+        ),
+    )
     """`grasp.meshes.MIN_FRICTION` and up: below it nothing is that slippery."""
     material: Label | None = Field(None, max_length=200)
     units: Literal["m", "cm", "mm"] | None = None
@@ -165,19 +182,21 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
     # Before the preparation, which can take half a minute; `insert_object` checks again for
     # a request that takes the id meanwhile.
     await run_in_threadpool(check_id)
-    model, kind = await run_in_threadpool(
-        catalog.prepare_upload,
-        data,
-        filename=mesh.filename,
-        file_type=upload.format,
-        name=object_id,
-        density_kg_m3=upload.density_kg_m3,
-        friction=upload.friction,
-        material=upload.material,
-        units=upload.units,
-        max_faces=service_of(request).settings.max_mesh_faces,
-        keep_poses=upload.keep_poses or (),
-    )
+    service = service_of(request)
+    async with service.mesh_preparation:  # one at a time: it takes a core for seconds
+        model, kind = await run_in_threadpool(
+            catalog.prepare_upload,
+            data,
+            filename=mesh.filename,
+            file_type=upload.format,
+            name=object_id,
+            density_kg_m3=upload.density_kg_m3,
+            friction=upload.friction,
+            material=upload.material,
+            units=upload.units,
+            max_faces=service.settings.max_mesh_faces,
+            keep_poses=upload.keep_poses or (),
+        )
 
     def store() -> ObjectOut:
         with db.write() as session:

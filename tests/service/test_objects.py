@@ -7,7 +7,10 @@ import os
 import shutil
 import struct
 import tempfile
+import threading
+import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -161,6 +164,41 @@ def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
         data={"name": "Test Block", "density_kg_m3": "900", "friction": "0.7"},
     )
     assert other.json()["same_as"] == sorted([body["id"], again.json()["id"]])  # the file
+
+
+def test_uploaded_meshes_are_prepared_one_at_a_time(
+    make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Preparing a mesh takes a core for seconds: four uploads at once took the service's CPU
+    for half a minute and cells' sampling went from 6 to 800 ms. The real preparation runs
+    here, watched for how many run at once."""
+    from service import catalog
+
+    prepare, running, most = catalog.prepare_upload, [0], [0]
+    lock = threading.Lock()
+
+    def watched(*args: Any, **kwargs: Any) -> Any:
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        try:
+            time.sleep(0.3)  # long enough for the other upload to arrive meanwhile
+            return prepare(*args, **kwargs)
+        finally:
+            with lock:
+                running[0] -= 1
+
+    monkeypatch.setattr(catalog, "prepare_upload", watched)
+    api = make_client()
+
+    def upload(name: str) -> int:
+        files = {"mesh": ("block.stl", box_stl(), "model/stl")}
+        return api.post("/objects", files=files, data={"name": name}).status_code
+
+    with ThreadPoolExecutor(3) as pool:
+        statuses = list(pool.map(upload, ["a", "b", "c"]))
+    assert statuses == [201, 201, 201]
+    assert most[0] == 1
 
 
 def test_an_upload_may_name_an_improbable_stable_pose_to_keep(
