@@ -161,6 +161,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 description=app.description,
                 routes=app.routes,
             )
+            schema = _with_model_examples(schema)
             app.openapi_schema = _with_bearer_auth(_problems_as_problem_json(schema))
         return app.openapi_schema
 
@@ -251,6 +252,20 @@ def _problems_as_problem_json(schema: dict[str, Any]) -> dict[str, Any]:
 
 
 BEARER_SCHEME = "bearer"
+
+
+def _with_model_examples(schema: dict[str, Any]) -> dict[str, Any]:
+    """The component schemas' examples as `service.schemas` writes them: FastAPI drops every
+    null from the document, and an example's nulls with it, so `SampleResponse`'s example
+    lacked the `detail`, `batch_id` and `score` its own schema requires."""
+    from service import schemas
+
+    for name, component in schema.get("components", {}).get("schemas", {}).items():
+        model = getattr(schemas, name, None)
+        extra = getattr(model, "model_config", {}).get("json_schema_extra")
+        if isinstance(extra, dict) and "examples" in extra:
+            component["examples"] = extra["examples"]
+    return schema
 
 
 def _with_bearer_auth(schema: dict[str, Any]) -> dict[str, Any]:

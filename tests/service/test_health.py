@@ -169,6 +169,26 @@ def test_unknown_routes_and_methods_are_problems(api: TestClient) -> None:
     assert api.delete("/healthz").headers["allow"] == "GET, HEAD"
 
 
+def test_every_example_of_the_openapi_document_is_valid_for_its_own_schema(
+    api: TestClient,
+) -> None:
+    """FastAPI drops the nulls of the whole document, examples included: `SampleResponse`'s
+    example lacked the `detail`, `batch_id` and `score` its schema requires, and client
+    generators and example-driven tests took it as invalid."""
+    from service import schemas
+
+    components = api.get("/openapi.json").json()["components"]["schemas"]
+    checked = 0
+    for name, component in components.items():
+        model = getattr(schemas, name, None)
+        for example in component.get("examples", []):
+            assert model is not None, name
+            model.model_validate(example)
+            assert set(component.get("required", [])) <= set(example), name
+            checked += 1
+    assert checked >= 3 and "examples" in components["SampleResponse"]
+
+
 def test_openapi_documents_errors_as_problem_json(api: TestClient) -> None:
     schema = api.get("/openapi.json").json()
     sample = schema["paths"]["/objects/{object_id}/grasps"]["post"]
