@@ -86,6 +86,9 @@ services:
       <<: *database
       HGG_SIM_BATCH: ${HGG_SIM_BATCH:-8}
       HGG_SIM_LEASE_S: ${HGG_SIM_LEASE_S:-60}
+      # Trial processes of a seeding job; left to the host's CPU count, every replica of
+      # `--scale sim-worker=N` would start that many (README, "Workers and the trainer").
+      HGG_SIM_SEED_PROCESSES: ${HGG_SIM_SEED_PROCESSES:-2}
       # The supervisor keeps its workers' status here; the health check reads it and fails
       # when the supervisor is gone or hangs, or a worker keeps dying at start.
       HGG_SIM_STATUS_FILE: /tmp/hgg-sim-pool.json
