@@ -211,6 +211,8 @@ def prepare_upload(
     """Read and prepare an uploaded mesh (slow: repair, stable poses, decomposition) into an
     `ObjectModel` and its file type; `BadMesh` says what is wrong with it (`keep_poses`: table
     normals of stable poses to keep whatever their probability)."""
+    if filename is not None:  # stored and logged: control characters (ESC, BEL) as "?"
+        filename = "".join(c if c.isprintable() else "?" for c in filename)[:255]
     kind = (file_type or Path(filename or "").suffix.lstrip(".")).lower()
     if kind not in MESH_FILE_TYPES:
         raise BadMesh(

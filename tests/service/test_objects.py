@@ -166,6 +166,21 @@ def test_upload_a_mesh(make_client: Callable[..., TestClient]) -> None:
     assert other.json()["same_as"] == sorted([body["id"], again.json()["id"]])  # the file
 
 
+def test_an_upload_s_file_name_is_stored_without_control_characters(
+    make_client: Callable[..., TestClient],
+) -> None:
+    """The name the file came with is kept (`properties.uploaded_as`) and logged when its
+    preparation fails: an escape sequence in it went into both as sent."""
+    api = make_client()
+    response = api.post(
+        "/objects",
+        files={"mesh": ("a\x1b[31mred.stl", box_stl(), "model/stl")},
+        data={"name": "named"},
+    )
+    assert response.status_code == 201, response.text
+    assert response.json()["properties"]["uploaded_as"] == "a?[31mred.stl"
+
+
 def test_uploaded_meshes_are_prepared_one_at_a_time(
     make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
 ) -> None:
