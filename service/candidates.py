@@ -267,10 +267,14 @@ def list_records(
     status: str | None,
     cursor: str | None,
     limit: int,
+    *,
+    batch_id: str | None = None,
 ) -> tuple[list[GraspRecord], str | None]:
-    """The object's candidates, oldest first, optionally of one status."""
+    """The object's candidates, oldest first, optionally of one status and of one batch."""
     listing = f"grasps:{object_id}"
     query = sa.select(Candidate).where(Candidate.object_id == object_id)
+    if batch_id is not None:
+        query = query.where(Candidate.batch_id == batch_id)
     if status is not None:
         if status not in {s.value for s in QueueStatus}:
             raise InvalidInput(f"unknown status {status!r}", field="status")

@@ -48,6 +48,7 @@ from pydantic import BaseModel, ValidationError
 # Only the constant: `db.engine` imports SQLAlchemy, nothing of torch, mujoco or trimesh.
 from db.engine import SQLITE_BUSY_TIMEOUT_S
 from service.schemas import (
+    MAX_PAGE_SIZE,
     GraspRecord,
     GraspRecordList,
     JobList,
@@ -460,6 +461,61 @@ class GraspClient:
                 )
             time.sleep(min(pause, left))
 
+    def wait_batch(
+        self, answer: SampleResponse, timeout_s: float = 120.0, poll_s: float = 0.5
+    ) -> dict[str, GraspRecord]:
+        """`wait` for the grasps of one validating answer (`validate(...)`), polled through
+        `GET /objects/{id}/grasps?batch_id=` a page of up to 500 grasps a request instead of
+        one request a grasp: under a rate limit of 20 a second `wait` on 1,024 grasps could
+        not finish one round of polls in 50 s. Ends as `wait` does (`WaitTimeout`,
+        `WaitRefused`, with the records that finished)."""
+        if answer.batch_id is None:
+            raise ValueError("the answer has no batch_id: only validate=True answers have one")
+        ids = [g.id for g in answer.grasps if g.id]
+        out: dict[str, GraspRecord] = {}
+        deadline = time.monotonic() + timeout_s
+        last_error: Exception | None = None
+        path = f"/objects/{_segment(answer.object_id)}/grasps"
+        while True:
+            pause = poll_s
+            cursor: str | None = None
+            try:
+                while True:
+                    params = {"batch_id": answer.batch_id, "limit": MAX_PAGE_SIZE}
+                    if cursor:
+                        params["cursor"] = cursor
+                    page = self._call(
+                        GraspRecordList, "GET", path, params=params, deadline=deadline
+                    )
+                    for record in page.grasps:
+                        if record.status in TERMINAL_STATES:
+                            out[record.id] = record
+                    cursor = page.next_cursor
+                    if cursor is None:
+                        break
+                last_error = None
+            except (ServiceUnreachable, ProblemError) as exc:
+                if isinstance(exc, ProblemError) and not is_transient(exc):
+                    pending = [i for i in ids if i not in out]
+                    raise WaitRefused(exc, out, pending, []) from exc
+                if not is_transient(exc):
+                    raise
+                pause, last_error = self.outage_pause(exc, poll_s), exc
+            pending = [i for i in ids if i not in out]
+            if not pending:
+                return {i: out[i] for i in ids}
+            left = deadline - time.monotonic()
+            if left <= 0:
+                cause = f"; last poll: {last_error}" if last_error is not None else ""
+                raise WaitTimeout(
+                    f"{len(pending)} of {len(ids)} grasps of batch {answer.batch_id} not "
+                    f"finished after {timeout_s} s{cause}",
+                    {i: out[i] for i in ids if i in out},
+                    pending,
+                    last_error,
+                )
+            time.sleep(min(pause, left))
+
     def outage_pause(self, exc: Exception, poll_s: float) -> float:
         """How long a poll that found the service away waits before asking again."""
         after = exc.retry_after_s if isinstance(exc, ProblemError) else None
@@ -471,11 +527,15 @@ class GraspClient:
         status: str | None = None,
         cursor: str | None = None,
         limit: int = 100,
+        batch_id: str | None = None,
     ) -> GraspRecordList:
-        """`GET /objects/{id}/grasps`: one page of the object's queued or validated grasps."""
+        """`GET /objects/{id}/grasps`: one page of the object's queued or validated grasps
+        (of one validating answer's batch with `batch_id`)."""
         params: dict[str, Any] = {"limit": limit}
         if status:
             params["status"] = status
+        if batch_id:
+            params["batch_id"] = batch_id
         if cursor:
             params["cursor"] = cursor
         return self._call(

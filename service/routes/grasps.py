@@ -273,6 +273,10 @@ def get_grasp(grasp_id: GraspIdPath, _: CellRole, db: DatabaseDep) -> GraspRecor
         return candidates.get_record(session, grasp_id)
 
 
+BATCH_ID_PATTERN = r"^[0-9a-f]{8}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{4}-[0-9a-f]{12}$"
+"""A batch id is a UUID as the service writes it (lower-case hex)."""
+
+
 @router.get(
     "/objects/{object_id}/grasps",
     response_model=GraspRecordList,
@@ -283,11 +287,21 @@ def list_grasps(
     _: CellRole,
     db: DatabaseDep,
     status: Annotated[QueueState | None, Query(description="only grasps in this state")] = None,
+    batch_id: Annotated[
+        str | None,
+        Query(
+            pattern=BATCH_ID_PATTERN,
+            description="only the grasps of one validating answer (its `batch_id`): how a "
+            "cell waits for a batch, a page of up to 500 a request instead of one a grasp",
+        ),
+    ] = None,
     cursor: Cursor = None,
     limit: Limit = DEFAULT_LIMIT,
 ) -> GraspRecordList:
     """The object's validated (or queued) grasps, oldest first, a page at a time."""
     with db.read() as session:
         catalog.get_object(session, object_id)
-        page, next_cursor = candidates.list_records(session, object_id, status, cursor, limit)
+        page, next_cursor = candidates.list_records(
+            session, object_id, status, cursor, limit, batch_id=batch_id
+        )
     return GraspRecordList(object_id=object_id, grasps=page, next_cursor=next_cursor)

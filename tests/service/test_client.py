@@ -366,6 +366,41 @@ def test_the_default_timeout_outlasts_the_services_lock_wait() -> None:
     assert DEFAULT_TIMEOUT_S > Settings().sqlite_busy_timeout_s
 
 
+def test_a_batch_is_waited_for_a_page_at_a_time_under_a_rate_limit(
+    sqlite_database_url: str, decoders: tuple[bytes, bytes], tmp_path: Path
+) -> None:
+    """`wait(ids)` polls one request a grasp: at 2 requests a second 20 grasps take 10 s a
+    round, past a 4 s timeout, although every one is done. `wait_batch` reads the batch
+    through `GET /objects/{id}/grasps?batch_id=`, a page of up to 500 a request."""
+    engine = make_engine(sqlite_database_url)
+    add_object(engine)
+    add_decoder(engine, decoders[0], activate=True)
+    with session_factory(engine).begin() as session:
+        token = create_token(session, "cell", "cell-limited")
+    engine.dispose()
+    limited = {"HGG_RATE_LIMIT_PER_S": "2", "HGG_RATE_LIMIT_BURST": "2"}
+    port = free_port()
+    with running_service(sqlite_database_url, port, tmp_path / "service.log", limited):
+        with GraspClient(f"http://127.0.0.1:{port}", token=token, backoff_s=0.01) as client:
+            answer = client.validate("pulley", stable_pose=0, n=20, seed=5)
+            other = client.validate("pulley", stable_pose=0, n=3, seed=6)
+            ids = [g.id for g in answer.grasps if g.id]
+            assert len(finish(sqlite_database_url, 23)) == 23
+            with pytest.raises(WaitTimeout) as slow:
+                client.wait(ids, timeout_s=4, poll_s=0.1)
+            assert slow.value.pending and all(r.status == "done"
+                                              for r in slow.value.records.values())
+            records = client.wait_batch(answer, timeout_s=4)
+            assert list(records) == ids and all(r.status == "done" for r in records.values())
+            page = client.grasps("pulley", batch_id=other.batch_id)
+            assert sorted(r.id for r in page.grasps) == sorted(g.id or "" for g in other.grasps)
+            with pytest.raises(ProblemError) as bad:
+                client.grasps("pulley", batch_id="not-a-batch")
+            assert bad.value.status == 422 and bad.value.field == "batch_id"
+            with pytest.raises(ValueError, match="no batch_id"):
+                client.wait_batch(client.sample("pulley", stable_pose=0, n=1))
+
+
 def test_a_validation_waiting_for_a_locked_database_is_answered(
     sqlite_database_url: str, decoders: tuple[bytes, bytes], tmp_path: Path
 ) -> None:
