@@ -69,7 +69,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="The HGG grasp service API. Without a command it serves: it migrates the "
         "database (HGG_DATABASE_URL, default sqlite:///data/hgg.db), registers the demo "
         "objects on an empty database (HGG_BOOTSTRAP_DEMO) and listens on HGG_HOST:HGG_PORT "
-        "(127.0.0.1:8000).",
+        "(127.0.0.1:8000); serve's options come without it too (`python -m service --port "
+        "8001`).",
     )
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     serve = commands.add_parser(
@@ -492,7 +493,10 @@ def _onboard(args: argparse.Namespace) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    if given and given[0].startswith("-") and given[0] not in ("-h", "--help"):
+        given = ["serve", *given]  # `python -m service --port 8001`: serve is the default
+    args = build_parser().parse_args(given)
     try:
         if args.command == "token":
             return token_command(args)

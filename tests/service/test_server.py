@@ -415,6 +415,12 @@ def test_bad_configuration_exits_2_with_one_line(tmp_path: Path) -> None:
         capture_output=True, text=True, timeout=60, check=False,
     )
     assert bad_port.returncode == 2 and len(bad_port.stderr.strip().splitlines()) == 1
+    # serve is the default command, its options too (this was "invalid choice: '--port'")
+    implied = subprocess.run(
+        [sys.executable, "-m", "service", "--port", "http"], cwd=ROOT,
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert implied.returncode == 2 and implied.stderr == bad_port.stderr
 
 
 def test_serve_help_lists_every_setting_with_its_default() -> None:
