@@ -154,7 +154,30 @@ def load_mesh_bytes(data: bytes, file_type: str) -> Any:
         raise MeshError(
             _unreadable_reason(data, kind) or f"the {kind.upper()} file holds no triangles"
         )
+    if kind == "ply":
+        _check_ply_counts(data, len(loaded.vertices), len(loaded.faces))
     return loaded
+
+
+_PLY_ELEMENT = re.compile(rb"^element\s+(vertex|face)\s+(\d+)\s*$", re.MULTILINE)
+
+
+def _check_ply_counts(data: bytes, vertices: int, triangles: int) -> None:
+    """`MeshError` when a PLY file holds fewer vertices or faces than its header declares:
+    an ASCII file cut short was read as the part it still held (4 faces of a declared
+    10^9). A polygon face becomes one triangle or more, so triangles can only outnumber
+    the faces declared."""
+    end = data.find(b"end_header")
+    if end < 0:
+        return
+    declared = {name.decode(): int(count) for name, count in _PLY_ELEMENT.findall(data[:end])}
+    for name, held in (("vertex", vertices), ("face", triangles)):
+        if held < declared.get(name, 0):
+            noun = "vertices" if name == "vertex" else "faces"
+            raise MeshError(
+                f"the PLY file's header declares {declared[name]} {noun} but it holds "
+                f"{held}: it is cut short (an upload or a copy that did not finish?)"
+            )
 
 
 def _unreadable_reason(data: bytes, kind: str) -> str | None:

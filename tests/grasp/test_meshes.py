@@ -135,6 +135,22 @@ def test_an_ascii_stl_cut_short_is_truncated() -> None:
         load_mesh_bytes(text[: 2 * len(text) // 3], "stl")
 
 
+def test_a_ply_holding_fewer_faces_or_vertices_than_its_header_declares_is_cut_short() -> None:
+    """An ASCII PLY cut at a line ending was read as the faces it still held: a header of
+    10^9 faces holding 4 made a 4-face object (201)."""
+    exported = puck().export(file_type="ply", encoding="ascii")
+    text = exported.decode() if isinstance(exported, bytes) else str(exported)
+    whole = load_mesh_bytes(text.encode(), "ply")
+    lines = text.splitlines(keepends=True)
+    cut = "".join(lines[: len(lines) - len(whole.faces) // 2]).encode()  # whole lines only
+    with pytest.raises(MeshError, match=r"header declares \d+ faces but it holds \d+: it is cut"):
+        load_mesh_bytes(cut, "ply")
+    declared = text.replace(f"element vertex {len(whole.vertices)}\n",
+                            f"element vertex {len(whole.vertices) + 5}\n")  # fmt: skip
+    with pytest.raises(MeshError, match="header declares .* but it holds"):
+        load_mesh_bytes(declared.encode(), "ply")
+
+
 @pytest.mark.parametrize(
     ("written", "named", "looks"),
     [
