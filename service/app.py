@@ -146,6 +146,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # Outermost last: metrics see every response, 413s of the body limit and the gate's
     # 401s included, and HEAD requests as HEAD (they become GETs innermost). The gate
     # answers from the headers, so it comes before anything that reads the body.
+    app.add_middleware(errors.UnhandledErrorMiddleware)
     app.add_middleware(HeadAsGetMiddleware)
     app.add_middleware(QueryMiddleware, routes=routes)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_upload_bytes)

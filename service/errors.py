@@ -32,6 +32,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.responses import Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from db.engine import FILE_GONE
 
@@ -481,6 +482,38 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(InternalError, on_database_internal)
     app.add_exception_handler(ClientDisconnect, on_client_gone)
     app.add_exception_handler(Exception, on_unexpected)
+
+
+class UnhandledErrorMiddleware:
+    """Innermost: an exception no handler took is the 500 problem here, inside the
+    middlewares that add the default headers (nosniff, no-store, the CSP) and count the
+    response. Starlette answers it outside all of them, without those headers, and raises
+    it again, so uvicorn logged its traceback a second time. An exception after the
+    response began goes on up (nothing can be answered any more)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def watched_send(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watched_send)
+        except Exception as exc:
+            if started:
+                raise
+            path = scope.get("path")
+            log.exception("unhandled error", extra={"path": path}, exc_info=exc)
+            error = ServiceError("the service failed while handling this request; see its log")
+            await problem_response(error.problem(path))(scope, receive, send)
 
 
 AUTH_PROBLEMS = (401, 403, 429)

@@ -490,7 +490,7 @@ def test_a_query_parameter_the_operation_does_not_take_is_a_422_naming_it(
     `POST .../grasps?n=64` sampled the body's n silently."""
     typo = assert_problem(api.get("/objects/pulley/grasps", params={"staus": "done"}), 422,
                           "staus")  # fmt: skip
-    assert "it takes: cursor, limit, status" in typo["detail"], typo
+    assert "it takes: batch_id, cursor, limit, status" in typo["detail"], typo
     assert typo["errors"][0]["in"] == "query"
     assert_problem(api.get("/objects", params={"limit": 2, "sort": "name"}), 422, "sort")
     assert_problem(api.post(PULLEY, params={"n": 64}, json={"stable_pose": 0, "n": 2}), 422, "n")

@@ -234,6 +234,33 @@ def _swap_database(api: TestClient, engine: Engine) -> None:
     state.service = replace(state.service, database=state.database)
 
 
+def test_an_unexpected_error_is_one_500_problem_with_the_default_headers_logged_once(
+    pulley_db: Engine,
+    make_client: Callable[..., TestClient],
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """Starlette answered an exception no handler took outside every middleware: the 500 had
+    none of the default headers (nosniff, no-store), and it raised it again, so the server
+    logged its traceback a second time."""
+    from service import catalog
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("a bug")
+
+    api = make_client()
+    monkeypatch.setattr(catalog, "list_objects", broken)
+    with caplog.at_level("ERROR"):
+        response = api.get("/objects")
+    problem = assert_problem(response, 500)
+    assert "see its log" in problem["detail"] and "a bug" not in response.text
+    assert response.headers["x-content-type-options"] == "nosniff"
+    assert response.headers["cache-control"] == "no-store"
+    logged = [r for r in caplog.records if r.getMessage() == "unhandled error"]
+    assert len(logged) == 1 and logged[0].exc_info is not None
+    assert api.get("/healthz").status_code == 200
+
+
 def test_a_connection_pool_run_dry_is_a_503_not_a_500(api: TestClient) -> None:
     """Every pooled connection waiting on a locked (or hung) database: the next request's
     `QueuePool limit ... reached` was a 500 'unhandled error' with two tracebacks."""
