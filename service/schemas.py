@@ -257,7 +257,13 @@ class SampleRequest(RequestBody):
 
     stable_pose: int | None = Field(None, ge=0)
     table_plane: Vec4 | None = Field(None, description="[a, b, c, d] in F_obj")
-    n: int = Field(8, ge=1, le=MAX_GRASPS_PER_REQUEST)
+    n: int = Field(
+        8,
+        ge=1,
+        le=MAX_GRASPS_PER_REQUEST,
+        description=f"grasps to return, 1 to {MAX_GRASPS_PER_REQUEST} (a deployment's "
+        "HGG_MAX_GRASPS may set a lower limit: a 422 names it)",
+    )
     validate_: bool = Field(
         False,
         alias="validate",
