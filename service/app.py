@@ -162,7 +162,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 description=app.description,
                 routes=app.routes,
             )
-            schema = _with_model_examples(schema)
+            schema = _with_gate_problems(_with_model_examples(schema))
             app.openapi_schema = _with_bearer_auth(_problems_as_problem_json(schema))
         return app.openapi_schema
 
@@ -253,6 +253,26 @@ def _problems_as_problem_json(schema: dict[str, Any]) -> dict[str, Any]:
 
 
 BEARER_SCHEME = "bearer"
+
+
+def _with_gate_problems(schema: dict[str, Any]) -> dict[str, Any]:
+    """Every operation behind the gate (those answering 401) can also answer 421 (open mode,
+    a request of another name or interface) and 503 (the database away, busy or not
+    writable, the models not loaded): documented where they happen, not on `/readyz`
+    alone."""
+    extra = errors.problem_responses(421, 503)
+    for path in schema.get("paths", {}).values():
+        for operation in path.values():
+            responses = operation.get("responses", {})
+            if "401" not in responses:
+                continue
+            for status, response in extra.items():
+                responses.setdefault(str(status), {
+                    "description": response["description"],
+                    "content": {"application/json": {
+                        "schema": {"$ref": "#/components/schemas/Problem"}}},
+                })  # fmt: skip
+    return schema
 
 
 def _with_model_examples(schema: dict[str, Any]) -> dict[str, Any]:

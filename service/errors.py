@@ -261,7 +261,10 @@ class BadMesh(InvalidInput):
 
 class NotReady(ServiceError):
     status, slug, title = 503, "not-ready", "Not ready"
-    description = "The database is unreachable or the models are not loaded yet."
+    description = (
+        "The database is unreachable, busy (another writer holds a lock) or cannot be "
+        "written, or the models are not loaded yet; `Retry-After` says when to ask again."
+    )
 
 
 def problem_types() -> dict[str, type[ServiceError]]:

@@ -193,7 +193,12 @@ def test_openapi_documents_errors_as_problem_json(api: TestClient) -> None:
     schema = api.get("/openapi.json").json()
     sample = schema["paths"]["/objects/{object_id}/grasps"]["post"]
     assert set(sample["responses"]) >= {"200", "400", "401", "403", "404", "409", "413", "415",
-                                        "422"}
+                                        "421", "422", "503"}
+    # 421 (open mode) and 503 (the database away or busy) wherever the gate is, not on
+    # /readyz alone
+    gated = [op for path in schema["paths"].values() for op in path.values()
+             if "401" in op["responses"]]  # fmt: skip
+    assert gated and all({"421", "503"} <= set(op["responses"]) for op in gated)
     assert "application/problem+json" in sample["responses"]["422"]["content"]
     upload = schema["paths"]["/objects"]["post"]["requestBody"]["content"]
     assert {"multipart/form-data", "application/json"} <= set(upload)
