@@ -494,13 +494,45 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.names or list(BUILDERS):
         obj = build(name)
         if args.check:
-            same = load_asset(name, args.out).sha256 == obj.sha256
+            same = same_build(obj, load_asset(name, args.out))
             print(json.dumps({"object": name, "matches_files": same}))
             status |= 0 if same else 1
         else:
             write_asset(obj, args.out)
             print(json.dumps(summary(obj)))
     return status
+
+
+def same_build(rebuilt: ObjectModel, committed: ObjectModel) -> bool:
+    """The geometry and hulls bit for bit, the derived figures (stable-pose planes and
+    probabilities, inertia) to 1e-12: trimesh's sums may differ in their last bit from one
+    machine to the next, which changed `sha256` and had `--check` report the committed
+    bent pipe as not reproduced."""
+    return (
+        np.array_equal(rebuilt.vertices, committed.vertices)
+        and np.array_equal(rebuilt.faces, committed.faces)
+        and rebuilt.hulls_to_bytes() == committed.hulls_to_bytes()
+        and _same_tree(rebuilt.metadata_json(), committed.metadata_json())
+    )
+
+
+def _same_tree(got: object, want: object) -> bool:
+    """Equal JSON trees, floats to 1e-12 (relative or absolute)."""
+    if isinstance(want, dict):
+        return (
+            isinstance(got, dict)
+            and sorted(got) == sorted(want)
+            and all(_same_tree(got[k], want[k]) for k in want)
+        )
+    if isinstance(want, list):
+        return (
+            isinstance(got, list)
+            and len(got) == len(want)
+            and all(_same_tree(a, b) for a, b in zip(got, want, strict=True))
+        )
+    if isinstance(want, float) and isinstance(got, float):
+        return math.isclose(got, want, rel_tol=1e-12, abs_tol=1e-12)
+    return got == want
 
 
 if __name__ == "__main__":

@@ -225,30 +225,13 @@ def test_hollow_features_stay_hollow_for_collision(
 
 @pytest.mark.parametrize("name", NAMES)
 def test_build_script_reproduces_the_committed_object(name: str) -> None:
-    rebuilt = build_module().build(name)
-    committed = asset(name)
-    # The geometry bit for bit; the derived figures (stable-pose probabilities and the like)
-    # to 1e-12: trimesh's sums may differ in their last bit from one run to the next.
-    np.testing.assert_array_equal(rebuilt.vertices, committed.vertices)
-    np.testing.assert_array_equal(rebuilt.faces, committed.faces)
-    assert rebuilt.hulls_to_bytes() == committed.hulls_to_bytes()
-    assert_same_tree(rebuilt.metadata_json(), committed.metadata_json())
-
-
-def assert_same_tree(got: object, want: object, path: str = "metadata") -> None:
-    """Equal JSON trees, floats to 1e-12 (relative or absolute)."""
-    if isinstance(want, dict):
-        assert isinstance(got, dict) and sorted(got) == sorted(want), path
-        for key in want:
-            assert_same_tree(got[key], want[key], f"{path}.{key}")
-    elif isinstance(want, list):
-        assert isinstance(got, list) and len(got) == len(want), path
-        for i, (a, b) in enumerate(zip(got, want, strict=True)):
-            assert_same_tree(a, b, f"{path}[{i}]")
-    elif isinstance(want, float):
-        assert got == pytest.approx(want, rel=1e-12, abs=1e-12), path
-    else:
-        assert got == want, path
+    """The geometry bit for bit, the derived figures to 1e-12 (`same_build`: trimesh's sums
+    may differ in their last bit from one machine to the next); `--check` asks the same."""
+    module = build_module()
+    assert module.same_build(module.build(name), asset(name))
+    moved = asset(name).metadata_json()
+    moved["stable_poses"][0]["plane"][3] += 1e-9  # a real change is not within it
+    assert not module._same_tree(moved, asset(name).metadata_json())
 
 
 def test_build_script_cli() -> None:
