@@ -11,12 +11,14 @@ The URL defaults to `HGG_DATABASE_URL`, then to `db.engine.DEFAULT_DATABASE_URL`
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -69,6 +71,20 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
     One migration at a time per database: on Postgres under a transaction-scoped advisory
     lock taken before Alembic reads its version table (the next one then finds the schema
     current and does nothing); SQLite's `BEGIN IMMEDIATE` serialises them already."""
+    with _migrating(url) as conn:
+        current = MigrationContext.configure(conn).get_current_revision()
+        if current is not None and not known_revision(current):
+            raise UnknownRevision(too_new(redact(conn.engine.url), current))
+        command.upgrade(alembic_config(conn), revision)
+        if MigrationContext.configure(conn).get_current_revision() != current:
+            check_foreign_keys(conn)  # a scan of every reference: only after a change
+        conn.commit()
+
+
+@contextlib.contextmanager
+def _migrating(url: str | URL | None) -> Iterator[Connection]:
+    """A connection to `url` set for a migration: SQLite's foreign keys off (`check_foreign_keys`
+    after), and on Postgres the migration lock held to the end of its transaction."""
     engine = make_engine(database_url(url))
     try:
         with engine.connect() as conn:
@@ -76,13 +92,7 @@ def upgrade(url: str | URL | None = None, revision: str = "head") -> None:
             if conn.dialect.name == "postgresql":
                 lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
                 conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
-            current = MigrationContext.configure(conn).get_current_revision()
-            if current is not None and not known_revision(current):
-                raise UnknownRevision(too_new(redact(engine.url), current))
-            command.upgrade(alembic_config(conn), revision)
-            if MigrationContext.configure(conn).get_current_revision() != current:
-                check_foreign_keys(conn)  # a scan of every reference: only after a change
-            conn.commit()
+            yield conn
     finally:
         engine.dispose()
 
@@ -118,32 +128,25 @@ def downgrade(url: str | URL | None, revision: str) -> tuple[str, str]:
         )
     if _missing_sqlite_file(url):
         raise DowngradeRefused(f"{redact(normalize_url(url))}: no database file there")
-    engine = make_engine(database_url(url))
-    try:
-        with engine.connect() as conn:
-            foreign_keys_off_for_migration(conn)
-            if conn.dialect.name == "postgresql":
-                lock = sa.text("SELECT pg_advisory_xact_lock(:key)")
-                conn.execute(lock, {"key": MIGRATION_LOCK_KEY})
-            current = MigrationContext.configure(conn).get_current_revision()
-            if current is None:
-                raise DowngradeRefused(f"{redact(engine.url)}: not migrated; nothing to undo")
-            if not known_revision(current):
-                raise UnknownRevision(too_new(redact(engine.url), current))
-            older = all_revisions()
-            if target == current:
-                return target, current
-            if older.index(target) > older.index(current):
-                raise DowngradeRefused(
-                    f"{redact(engine.url)}: at revision {current}, and {target} is not "
-                    f"older (`upgrade` goes forward)"
-                )
-            command.downgrade(alembic_config(conn), target)
-            check_foreign_keys(conn)
-            conn.commit()
+    with _migrating(url) as conn:
+        shown = redact(conn.engine.url)
+        current = MigrationContext.configure(conn).get_current_revision()
+        if current is None:
+            raise DowngradeRefused(f"{shown}: not migrated; nothing to undo")
+        if not known_revision(current):
+            raise UnknownRevision(too_new(shown, current))
+        older = all_revisions()
+        if target == current:
             return target, current
-    finally:
-        engine.dispose()
+        if older.index(target) > older.index(current):
+            raise DowngradeRefused(
+                f"{shown}: at revision {current}, and {target} is not older (`upgrade` goes "
+                "forward)"
+            )
+        command.downgrade(alembic_config(conn), target)
+        check_foreign_keys(conn)
+        conn.commit()
+        return target, current
 
 
 def all_revisions() -> list[str]:
