@@ -129,10 +129,22 @@ def make_engine(
         )
     kwargs.setdefault("pool_pre_ping", True)
     connect_args = {**POSTGRES_CONNECT_ARGS, **kwargs.pop("connect_args", {})}
+    engine = sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
     if postgres_lock_timeout_s is not None:
+        # Set on each new connection, not through libpq's `options`: that argument replaced
+        # the URL's own `?options=` (a `search_path`), and the API lost its schema.
         wait_ms = max(1, round(postgres_lock_timeout_s * 1000))
-        connect_args["options"] = f"{connect_args.get('options', '')} -c lock_timeout={wait_ms}"
-    return sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
+
+        @sa.event.listens_for(engine, "connect")
+        def _lock_timeout(dbapi_connection: Any, _record: Any) -> None:
+            cursor = dbapi_connection.cursor()
+            try:
+                cursor.execute(f"SET lock_timeout = '{wait_ms}ms'")
+            finally:
+                cursor.close()
+            dbapi_connection.commit()
+
+    return engine
 
 
 def is_sqlite(engine: Engine | Connection) -> bool:

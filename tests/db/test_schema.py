@@ -778,3 +778,20 @@ def test_downgrade_goes_back_to_an_older_revision_and_refuses_the_rest(database_
     assert forward.returncode == 2 and "is not older" in forward.stderr, forward
     assert migrate("upgrade").returncode == 0
     assert migrate("check").returncode == 0
+
+
+@pytest.mark.postgres
+def test_the_lock_timeout_keeps_the_url_s_own_connection_options(
+    fresh_database_url: Callable[[str], str],
+) -> None:
+    """The API's `lock_timeout` went in as libpq's `options` argument, which replaced the
+    URL's own `?options=-csearch_path=...`: a deployment in its own schema lost it, and the
+    API failed at start ("relation tokens does not exist")."""
+    url = fresh_database_url("postgres") + "?options=-cstatement_timeout%3D12345"
+    engine = make_engine(url, postgres_lock_timeout_s=2.5)
+    try:
+        with engine.connect() as conn:
+            assert conn.exec_driver_sql("SHOW statement_timeout").scalar() == "12345ms"
+            assert conn.exec_driver_sql("SHOW lock_timeout").scalar() == "2500ms"
+    finally:
+        engine.dispose()
