@@ -127,6 +127,13 @@ def _headers(scope: Scope) -> tuple[str | None, str | None, str | None, str | No
     return authorization, host, origin, referer
 
 
+FORWARDING_HEADERS = frozenset(
+    {b"forwarded", b"x-forwarded-for", b"x-forwarded-host", b"x-real-ip", b"via"}
+)
+"""Headers a reverse proxy adds to what it passes on (RFC 7239, the de facto X- ones, and
+RFC 9110's `Via`)."""
+
+
 def _arrived_on(scope: Scope) -> str | None:
     """The local IP address the request's connection was accepted on (ASGI's `server`),
     IPv4-mapped IPv6 as IPv4; None when the server names no address (an in-process test
@@ -147,6 +154,17 @@ def open_mode_refusal(
 ) -> ServiceError | None:
     """Why open mode refuses this request (one that came in on another interface than
     loopback, a foreign `Host`, or a state-changing request from another origin), or None."""
+    forwarded = next((n for n, _ in scope["headers"] if n in FORWARDING_HEADERS), None)
+    if forwarded is not None:
+        # A reverse proxy on loopback (nginx, HAProxy) passes the network's requests on from
+        # 127.0.0.1: by its address each one looked local, and got an admin token.
+        name = forwarded.decode("latin-1")
+        return MisdirectedRequest(
+            f"this service runs open (no API token) and answers only clients on this machine; "
+            f"this request came through a proxy ({name}). Create a token (`python -m service "
+            "token create --role admin`) before putting a proxy in front of it",
+            field=name,
+        )
     arrived = _arrived_on(scope)
     if arrived is not None and not is_loopback(arrived):
         # Open mode is decided from HGG_HOST, which a server started another way (`uvicorn

@@ -400,6 +400,12 @@ def test_open_mode_refuses_other_hosts_and_cross_site_writes(
         assert refused["type"] == "/problems/misdirected-request"
         assert_problem(api.post("/objects/pulley/models/2/activate", headers=rebound), 421)
         assert_problem(api.get("/objects", headers={"Host": host}), 421, "Host")
+    # A reverse proxy on loopback passes the network's requests on from 127.0.0.1.
+    for name, value in (("X-Forwarded-For", "192.0.2.7"), ("Forwarded", "for=192.0.2.7"),
+                        ("X-Real-IP", "192.0.2.7"), ("Via", "1.1 nginx")):
+        proxied = api.post("/tokens", json={"role": "admin", "name": "x"}, headers={name: value})
+        refused = assert_problem(proxied, 421, name.lower())
+        assert "came through a proxy" in refused["detail"], refused
     assert row_counts(pulley_db) == before
     assert api.get("/problems/cross-site-request").json()["status"] == 403
 
@@ -424,7 +430,8 @@ def test_open_mode_refuses_other_hosts_and_cross_site_writes(
     # With tokens the bearer token is the protection (a browser never sends one by itself).
     raw = tokens(pulley_db)
     api.app.state.auth.refresh()  # type: ignore[attr-defined]
-    foreign = {**evil, "Host": "grasps.cell.example", **bearer(raw["operator"])}
+    foreign = {**evil, "Host": "grasps.cell.example", "X-Forwarded-For": "192.0.2.7",
+               **bearer(raw["operator"])}  # fmt: skip
     assert api.post("/objects/pulley/models/2/activate", headers=foreign).status_code == 200
 
 
