@@ -7,7 +7,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
+from collections.abc import AsyncIterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from email.message import Message
@@ -19,11 +21,13 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ValidationError
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.requests import ClientDisconnect
 
 from db.models import Role
 from service.auth import PRINCIPAL_SCOPE_KEY, AuthState, Principal, require
 from service.errors import (
     MalformedJSON,
+    NotReady,
     PayloadTooLarge,
     UnsupportedMediaType,
     nested_too_deeply,
@@ -95,10 +99,43 @@ class Service:
     registry: ModelRegistry
     metrics: Metrics
     sampler_config: SamplerConfig
-    mesh_preparation: asyncio.Semaphore = field(default_factory=lambda: asyncio.Semaphore(1))
-    """Uploaded meshes are prepared one at a time per process (the others wait their turn):
-    four at once took the service's CPU for half a minute, and cells' sampling went from 6
-    to 800 ms."""
+    mesh_preparation: MeshPreparation = field(default_factory=lambda: MeshPreparation())
+
+
+MAX_WAITING_MESH_UPLOADS = 4
+"""Uploads that may wait for their turn at once (at up to 8 s a 20,000-face mesh, the last
+one's client waits about 40 s); beyond, a 503 with Retry-After."""
+
+
+class MeshPreparation:
+    """Uploaded meshes are prepared one at a time per process: four at once took the
+    service's CPU for half a minute, and cells' sampling went from 6 to 800 ms. At most
+    `MAX_WAITING_MESH_UPLOADS` wait their turn, and one whose client has gone by then is not
+    prepared (its object would be registered for nobody, and a retry make a second)."""
+
+    def __init__(self) -> None:
+        self._turn = asyncio.Semaphore(1)
+        self.waiting = 0
+
+    @contextlib.asynccontextmanager
+    async def turn(self, request: Request) -> AsyncIterator[None]:
+        if self._turn.locked() and self.waiting >= MAX_WAITING_MESH_UPLOADS:
+            raise NotReady(
+                f"{self.waiting} uploads are waiting for their mesh to be prepared (one at a "
+                "time); send this one again shortly",
+                headers={"Retry-After": "10"},
+            )
+        self.waiting += 1
+        try:
+            await self._turn.acquire()
+        finally:
+            self.waiting -= 1
+        try:
+            if await request.is_disconnected():
+                raise ClientDisconnect()
+            yield
+        finally:
+            self._turn.release()
 
 
 def service_of(request: Request) -> Service:

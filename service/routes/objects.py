@@ -183,7 +183,7 @@ async def _create_from_upload(request: Request, db: Database) -> ObjectOut:
     # a request that takes the id meanwhile.
     await run_in_threadpool(check_id)
     service = service_of(request)
-    async with service.mesh_preparation:  # one at a time: it takes a core for seconds
+    async with service.mesh_preparation.turn(request):  # one at a time: a core for seconds
         model, kind = await run_in_threadpool(
             catalog.prepare_upload,
             data,

@@ -215,6 +215,19 @@ def test_uploaded_meshes_are_prepared_one_at_a_time(
     assert statuses == [201, 201, 201]
     assert most[0] == 1
 
+    # The line is short: beyond MAX_WAITING_MESH_UPLOADS waiting, a 503 to send again later.
+    from service import deps
+
+    monkeypatch.setattr(deps, "MAX_WAITING_MESH_UPLOADS", 1)
+    with ThreadPoolExecutor(3) as pool:
+        answers = list(pool.map(lambda name: api.post(
+            "/objects", files={"mesh": ("block.stl", box_stl(), "model/stl")},
+            data={"name": name},
+        ), ["d", "e", "f"]))  # fmt: skip
+    assert sorted(a.status_code for a in answers) == [201, 201, 503]
+    (busy,) = [a for a in answers if a.status_code == 503]
+    assert "uploads are waiting" in busy.json()["detail"] and busy.headers["retry-after"] == "10"
+
 
 def test_an_upload_may_name_an_improbable_stable_pose_to_keep(
     make_client: Callable[..., TestClient], engine: Engine
