@@ -18,6 +18,7 @@ Problem documents look like:
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import re
@@ -510,6 +511,18 @@ class UnhandledErrorMiddleware:
 
         try:
             await self.app(scope, receive, watched_send)
+        except asyncio.CancelledError:
+            # The server stopping once HGG_SHUTDOWN_GRACE_S is up: a 503 to send again, not
+            # uvicorn's plain-text 500 (which a client does not retry) and a traceback.
+            if started:
+                raise
+            path = scope.get("path")
+            log.warning("request cut short by the shutdown; answered 503", extra={"path": path})
+            stopping = NotReady(
+                "the service is stopping (its shutdown grace is up); send this again",
+                headers={"Retry-After": "5", "Connection": "close"},
+            )
+            await problem_response(stopping.problem(path), stopping.headers)(scope, receive, send)
         except Exception as exc:
             if started:
                 raise

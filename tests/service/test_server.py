@@ -461,7 +461,8 @@ def test_a_port_in_use_is_one_line_before_any_banner(tmp_path: Path) -> None:
 def test_sigterm_stops_the_service_while_a_client_holds_a_body_back(tmp_path: Path) -> None:
     """A client that sent half a body kept uvicorn "waiting for connections to close" after
     SIGTERM for as long as it held on (minutes, until a supervisor's SIGKILL). Requests in
-    progress now have HGG_SHUTDOWN_GRACE_S (1 s here) to finish."""
+    progress now have HGG_SHUTDOWN_GRACE_S (1 s here) to finish, and one cut short then is
+    answered with a 503 to send again (uvicorn's own answer was a plain-text 500)."""
     port = free_port()
     env = dict(
         os.environ, HGG_DATABASE_URL=f"sqlite:///{tmp_path / 'x.db'}", HGG_PORT=str(port),
@@ -490,6 +491,7 @@ def test_sigterm_stops_the_service_while_a_client_holds_a_body_back(tmp_path: Pa
             process.send_signal(signal.SIGTERM)
             code = process.wait(timeout=30)
             stopped = time.monotonic() - stopping
+            answer = holder.recv(65536)  # a problem to send again, not a plain-text 500
     finally:
         if process.poll() is None:
             process.kill()
@@ -498,6 +500,11 @@ def test_sigterm_stops_the_service_while_a_client_holds_a_body_back(tmp_path: Pa
     assert code in (0, -signal.SIGTERM), log.read_text()[-2000:]
     assert stopped < 15, stopped
     assert "timeout graceful shutdown exceeded" in log.read_text()
+    head, _, body = answer.partition(b"\r\n\r\n")
+    assert head.startswith(b"HTTP/1.1 503"), answer[:300]
+    assert b"application/problem+json" in head and b"retry-after: 5" in head.lower()
+    assert b"the service is stopping" in body
+    assert "Exception in ASGI application" not in log.read_text()
 
 
 def test_replicas_bootstrapping_one_empty_database_together_both_start(
