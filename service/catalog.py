@@ -212,8 +212,11 @@ def prepare_upload(
     `ObjectModel` and its file type; `BadMesh` says what is wrong with it (`keep_poses`: table
     normals of stable poses to keep whatever their probability)."""
     if filename is not None:  # stored and logged: control characters (ESC, BEL) as "?"
-        filename = "".join(c if c.isprintable() else "?" for c in filename)[:255]
+        filename = "".join(c if c.isprintable() else "?" for c in filename)
     kind = (file_type or Path(filename or "").suffix.lstrip(".")).lower()
+    if filename is not None and len(filename) > 255:  # the suffix kept, for the reader
+        suffix = Path(filename).suffix[:16]
+        filename = filename[: 255 - len(suffix)] + suffix
     if kind not in MESH_FILE_TYPES:
         raise BadMesh(
             f"cannot tell the mesh's file type from {filename or 'the upload'!r}: name the file "

@@ -179,6 +179,13 @@ def test_an_upload_s_file_name_is_stored_without_control_characters(
     )
     assert response.status_code == 201, response.text
     assert response.json()["properties"]["uploaded_as"] == "a?[31mred.stl"
+    long = api.post(  # cut to 255 characters, its type still read from the whole name
+        "/objects",
+        files={"mesh": ("a" * 300 + ".stl", box_stl(), "model/stl")},
+        data={"name": "long"},
+    )
+    assert long.status_code == 201, long.text
+    assert long.json()["properties"]["uploaded_as"] == "a" * 251 + ".stl"
 
 
 def test_uploaded_meshes_are_prepared_one_at_a_time(
