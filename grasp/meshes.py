@@ -159,7 +159,7 @@ def load_mesh_bytes(data: bytes, file_type: str) -> Any:
     return loaded
 
 
-_PLY_ELEMENT = re.compile(rb"^element\s+(vertex|face)\s+(\d+)\s*$", re.MULTILINE)
+_PLY_ELEMENT = re.compile(rb"^element\s+(\S+)\s+(\d+)\s*$", re.MULTILINE)
 
 
 def _check_ply_counts(data: bytes, vertices: int, triangles: int) -> None:
@@ -170,7 +170,21 @@ def _check_ply_counts(data: bytes, vertices: int, triangles: int) -> None:
     end = data.find(b"end_header")
     if end < 0:
         return
-    declared = {name.decode(): int(count) for name, count in _PLY_ELEMENT.findall(data[:end])}
+    found = _PLY_ELEMENT.findall(data[:end])
+    declared = {name.decode(): int(count) for name, count in found}
+    if re.search(rb"^format\s+ascii\b", data[:end], re.MULTILINE):
+        # One line a record: a quad mesh cut short still gave more triangles than the
+        # faces it declared, and was refused later as "not watertight".
+        body = data[end:].split(b"\n", 1)[1] if b"\n" in data[end:] else b""
+        lines = sum(1 for line in body.splitlines() if line.strip())
+        records = sum(declared.values())
+        if lines < records:
+            raise MeshError(
+                f"the PLY file's header declares {records} records "
+                f"({', '.join(f'{n} {k}' for k, n in declared.items())}) but it holds "
+                f"{lines} lines of them: it is cut short (an upload or a copy that did not "
+                "finish?)"
+            )
     for name, held in (("vertex", vertices), ("face", triangles)):
         if held < declared.get(name, 0):
             noun = "vertices" if name == "vertex" else "faces"

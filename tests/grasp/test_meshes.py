@@ -143,12 +143,30 @@ def test_a_ply_holding_fewer_faces_or_vertices_than_its_header_declares_is_cut_s
     whole = load_mesh_bytes(text.encode(), "ply")
     lines = text.splitlines(keepends=True)
     cut = "".join(lines[: len(lines) - len(whole.faces) // 2]).encode()  # whole lines only
-    with pytest.raises(MeshError, match=r"header declares \d+ faces but it holds \d+: it is cut"):
+    with pytest.raises(MeshError, match=r"header declares .* but it holds .*: it is cut short"):
         load_mesh_bytes(cut, "ply")
     declared = text.replace(f"element vertex {len(whole.vertices)}\n",
                             f"element vertex {len(whole.vertices) + 5}\n")  # fmt: skip
     with pytest.raises(MeshError, match="header declares .* but it holds"):
         load_mesh_bytes(declared.encode(), "ply")
+
+
+def test_an_ascii_ply_of_polygons_cut_short_is_said_to_be_cut_short() -> None:
+    """Quads become two triangles each, so a quad mesh cut short still held more triangles
+    than the faces it declared and was refused later as not watertight."""
+    corners = [(x, y, z) for x in (0, 0.05) for y in (0, 0.05) for z in (0, 0.05)]
+    quads = [(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)]
+    text = (
+        "ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 6\nproperty list uchar int vertex_indices\n"
+        "end_header\n"
+        + "".join(f"{x} {y} {z}\n" for x, y, z in corners)
+        + "".join("4 " + " ".join(map(str, q)) + "\n" for q in quads)
+    )
+    assert len(load_mesh_bytes(text.encode(), "ply").faces) == 12
+    cut = "".join(text.splitlines(keepends=True)[:-2])
+    with pytest.raises(MeshError, match=r"14 records \(8 vertex, 6 face\) but it holds 12"):
+        load_mesh_bytes(cut.encode(), "ply")
 
 
 @pytest.mark.parametrize(
