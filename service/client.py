@@ -473,12 +473,14 @@ class GraspClient:
             raise ValueError("the answer has no batch_id: only validate=True answers have one")
         ids = [g.id for g in answer.grasps if g.id]
         out: dict[str, GraspRecord] = {}
+        unknown: list[str] = []
         deadline = time.monotonic() + timeout_s
         last_error: Exception | None = None
         path = f"/objects/{_segment(answer.object_id)}/grasps"
         while True:
             pause = poll_s
             cursor: str | None = None
+            listed: set[str] = set()
             try:
                 while True:
                     params = {"batch_id": answer.batch_id, "limit": MAX_PAGE_SIZE}
@@ -488,12 +490,14 @@ class GraspClient:
                         GraspRecordList, "GET", path, params=params, deadline=deadline
                     )
                     for record in page.grasps:
+                        listed.add(record.id)
                         if record.status in TERMINAL_STATES:
                             out[record.id] = record
                     cursor = page.next_cursor
                     if cursor is None:
                         break
                 last_error = None
+                unknown = [i for i in ids if i not in listed]  # another service's answer?
             except (ServiceUnreachable, ProblemError) as exc:
                 if isinstance(exc, ProblemError) and not is_transient(exc):
                     pending = [i for i in ids if i not in out]
@@ -501,8 +505,15 @@ class GraspClient:
                 if not is_transient(exc):
                     raise
                 pause, last_error = self.outage_pause(exc, poll_s), exc
-            pending = [i for i in ids if i not in out]
+            pending = [i for i in ids if i not in out and i not in unknown]
             if not pending:
+                if unknown:
+                    gone = ProblemError(404, {
+                        "type": "/problems/unknown-grasp", "title": "Not Found",
+                        "detail": f"batch {answer.batch_id} of {answer.object_id!r} holds no "
+                        f"grasp {unknown[0]!r} on this service",
+                    })  # fmt: skip
+                    raise WaitRefused(gone, {i: out[i] for i in ids if i in out}, [], unknown)
                 return {i: out[i] for i in ids}
             left = deadline - time.monotonic()
             if left <= 0:
@@ -513,6 +524,7 @@ class GraspClient:
                     {i: out[i] for i in ids if i in out},
                     pending,
                     last_error,
+                    unknown,
                 )
             time.sleep(min(pause, left))
 

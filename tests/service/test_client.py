@@ -13,6 +13,7 @@ import socket
 import sqlite3
 import threading
 import time
+import uuid
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -399,6 +400,12 @@ def test_a_batch_is_waited_for_a_page_at_a_time_under_a_rate_limit(
             assert bad.value.status == 422 and bad.value.field == "batch_id"
             with pytest.raises(ValueError, match="no batch_id"):
                 client.wait_batch(client.sample("pulley", stable_pose=0, n=1))
+            # An answer of another service (its batch unknown here) ends at once, not at
+            # the timeout, naming its grasps as unknown.
+            stranger = answer.model_copy(update={"batch_id": str(uuid.uuid4())})
+            with pytest.raises(WaitRefused) as unknown:
+                client.wait_batch(stranger, timeout_s=30)
+            assert unknown.value.unknown == ids and unknown.value.status == 404
 
 
 def test_a_validation_waiting_for_a_locked_database_is_answered(
