@@ -398,8 +398,8 @@ class ModelOut(BaseModel):
     serving: bool = Field(description="this process has the version loaded and answering")
     warning: str | None = Field(
         None,
-        description="on an activation only: set when the version's gates refused it when it "
-        "was trained (why, from its notes); it is active all the same",
+        description="set while a version its gates refused when it was trained is active "
+        "(an operator activated it): why, from its notes; it serves all the same",
     )
 
 

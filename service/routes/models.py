@@ -37,6 +37,14 @@ def model_out(row: ModelVersion, registry: ModelRegistry) -> ModelOut:
         primitives_sha256=row.primitives_sha256,
         training_job_id=row.training_job_id,
         serving=serving is not None and serving.version == row.version,
+        # On every listing of an active version its gates refused, not on the activation's
+        # answer alone (the list said null right after it).
+        warning=(
+            f"{row.object_id} {row.kind} version {row.version} is active as asked, but its "
+            f"gates refused it when it was trained ({row.notes})"
+            if row.active and refused_by_gates(row)
+            else None
+        ),
     )
 
 
@@ -98,10 +106,6 @@ def activate_model(
     with contextlib.suppress(Exception):
         registry.refresh()
     out = model_out(row, registry)
-    if refused_by_gates(row):
-        out.warning = (
-            f"{object_id} {kind} version {version} is active as asked, but its gates refused it "
-            f"when it was trained ({row.notes})"
-        )
+    if out.warning is not None:
         log.warning("%s", out.warning, extra={"object_id": object_id, "version": version})
     return out

@@ -127,10 +127,13 @@ def test_activating_a_version_its_gates_refused_says_so(
         f"was trained ({refusal})"
     )
     assert api.post(PULLEY, json=REQUEST).json()["model_version"] == refused
+    # ... and on every listing while it is active (the list said null right after it)
+    listed = {m["version"]: m for m in api.get("/objects/pulley/models").json()["models"]}
+    assert listed[refused]["warning"] == body["warning"] and listed[1]["warning"] is None
     back = api.post("/objects/pulley/models/1/activate").json()
     assert back["active"] and back["warning"] is None
-    listed = api.get("/objects/pulley/models").json()["models"]
-    assert all(m["warning"] is None for m in listed)  # said on the activation only
+    listed_after = api.get("/objects/pulley/models").json()["models"]
+    assert all(m["warning"] is None for m in listed_after)  # inactive again: nothing to warn
 
 
 def test_an_active_version_that_fails_to_load_leaves_the_old_one_serving(
