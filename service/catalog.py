@@ -56,6 +56,7 @@ from grasp.objects import (
     hulls_from_bytes,
     load_asset,
 )
+from grasp.primitives import MIN_TRAINING_PRIMITIVES
 from grasp.vector import (
     GRASP_COLUMNS,
     GRASP_WITH_PLANE_COLUMNS,
@@ -583,6 +584,41 @@ def _join_pending_training(session: Session, job: Job, added: int, now: datetime
         execution_options={"synchronize_session": False},
     ).scalar_one_or_none()
     return joined is not None
+
+
+def remove_primitives(
+    session: Session, object_id: str, from_id: int, to_id: int
+) -> tuple[int, int, str]:
+    """Remove the object's primitives with ids from `from_id` to `to_id` (one upload's rows
+    are consecutive ids: `GET /objects/{id}/primitives` lists them) and queue training on
+    what is left; (removed, remaining, training job). A set a bad upload spoiled could not
+    be taken back: every later retrain was refused by the same rows. `NotFound` when none
+    is in the range, `TooFewPrimitives` when fewer than training needs would be left."""
+    from service.errors import NotFound, TooFewPrimitives
+
+    lock_object(session, object_id)  # as adding: the set is read, then changed
+    in_range = (
+        Primitive.object_id == object_id, Primitive.id >= from_id, Primitive.id <= to_id
+    )
+    count = int(session.scalar(sa.select(sa.func.count()).where(*in_range)) or 0)
+    if count == 0:
+        raise NotFound(
+            f"{object_id!r} has no primitive with an id from {from_id} to {to_id} (GET "
+            f"/objects/{object_id}/primitives lists their ids)",
+            field="from_id",
+        )
+    remaining = primitive_count(session, object_id) - count
+    if remaining < MIN_TRAINING_PRIMITIVES:
+        raise TooFewPrimitives(
+            f"removing {count} would leave {object_id!r} {remaining} primitives; training "
+            f"needs at least {MIN_TRAINING_PRIMITIVES}",
+            field="from_id",
+        )
+    session.execute(sa.delete(Primitive).where(*in_range))
+    now = utcnow()
+    payload = {"reason": f"{count} primitives removed", "primitives_removed": count}
+    job = enqueue_job(session, JobKind.TRAIN, object_id, payload, now=now)
+    return count, remaining, job.id
 
 
 def primitive_count(session: Session, object_id: str) -> int:

@@ -60,6 +60,7 @@ from service.schemas import (
     PrimitiveIn,
     PrimitiveList,
     PrimitivesAccepted,
+    PrimitivesRemoved,
     Readiness,
     SampleResponse,
     SeedAccepted,
@@ -622,6 +623,18 @@ class GraspClient:
             "POST",
             f"/objects/{_segment(object_id)}/primitives",
             json={"primitives": items},
+        )
+
+    def remove_primitives(self, object_id: str, from_id: int, to_id: int) -> PrimitivesRemoved:
+        """`DELETE /objects/{id}/primitives?from_id=&to_id=`: take back the primitives of those
+        ids (one upload's are consecutive) and queue training on the rest. Not retried after
+        a lost answer (a second removal finds none: a 404)."""
+        return self._call(
+            PrimitivesRemoved,
+            "DELETE",
+            f"/objects/{_segment(object_id)}/primitives",
+            params={"from_id": from_id, "to_id": to_id},
+            idempotent=False,
         )
 
     def primitives(

@@ -175,6 +175,14 @@ class SeedingInProgress(ServiceError):
     )
 
 
+class TooFewPrimitives(ServiceError):
+    status, slug, title = 409, "too-few-primitives", "Too few primitives"
+    description = (
+        "Removing these primitives would leave the object fewer than training needs (20); "
+        "add others first, or remove fewer."
+    )
+
+
 class IdempotencyKeyReused(ServiceError):
     status, slug, title = 409, "idempotency-key-reused", "Idempotency key reused"
     description = (

@@ -187,6 +187,18 @@ class PrimitivesRequest(RequestBody):
     primitives: list[PrimitiveIn] = Field(min_length=1, max_length=MAX_PRIMITIVES_PER_REQUEST)
 
 
+class PrimitivesRemoved(BaseModel):
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [{"removed": 60, "remaining": 135, "training_job": "6f1c..."}]
+        }
+    )
+
+    removed: int = Field(description="primitives removed")
+    remaining: int = Field(description="primitives the object has now")
+    training_job: str = Field(description="the training job queued for the changed set")
+
+
 class PrimitivesAccepted(BaseModel):
     model_config = ConfigDict(
         json_schema_extra={

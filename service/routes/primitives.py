@@ -1,8 +1,11 @@
-"""`/objects/{id}/primitives`: add primitive grasps (queues training) and list them."""
+"""`/objects/{id}/primitives`: add primitive grasps (queues training), list them, and
+remove a range of them (queues training too)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from typing import Annotated
+
+from fastapi import APIRouter, Query
 
 from db.models import PrimitiveSource
 from service import catalog
@@ -16,8 +19,13 @@ from service.deps import (
     ObjectIdPath,
     OperatorRole,
 )
-from service.errors import AUTH_PROBLEMS, JSON_BODY_PROBLEMS, problem_responses
-from service.schemas import PrimitiveList, PrimitivesAccepted, PrimitivesRequest
+from service.errors import AUTH_PROBLEMS, JSON_BODY_PROBLEMS, InvalidInput, problem_responses
+from service.schemas import (
+    PrimitiveList,
+    PrimitivesAccepted,
+    PrimitivesRemoved,
+    PrimitivesRequest,
+)
 
 router = APIRouter(tags=["primitives"])
 
@@ -63,3 +71,30 @@ def list_primitives(
         catalog.get_object(session, object_id)
         page, next_cursor = catalog.list_primitives(session, object_id, cursor, limit)
     return PrimitiveList(object_id=object_id, primitives=page, next_cursor=next_cursor)
+
+
+PrimitiveIdQuery = Annotated[int, Query(ge=1, le=2**31 - 1, description="a primitive's id")]
+
+
+@router.delete(
+    "/objects/{object_id}/primitives",
+    response_model=PrimitivesRemoved,
+    responses=problem_responses(*AUTH_PROBLEMS, 404, 409, 422),
+)
+def remove_primitives(
+    object_id: ObjectIdPath,
+    _: OperatorRole,
+    db: DatabaseDep,
+    from_id: PrimitiveIdQuery,
+    to_id: PrimitiveIdQuery,
+) -> PrimitivesRemoved:
+    """Remove the primitives with ids from `from_id` to `to_id` (one upload's are consecutive:
+    the listing shows them) and queue training on the rest: how a bad upload is taken back
+    (its rows had every later retrain refused). The active version keeps serving until a
+    new one passes its gates."""
+    if to_id < from_id:
+        raise InvalidInput(f"to_id {to_id} is below from_id {from_id}", field="to_id")
+    with db.write() as session:
+        catalog.get_object(session, object_id)
+        removed, remaining, job = catalog.remove_primitives(session, object_id, from_id, to_id)
+    return PrimitivesRemoved(removed=removed, remaining=remaining, training_job=job)

@@ -270,6 +270,44 @@ def test_primitives_posted_while_a_trainer_claims_their_job_get_a_job_that_train
         assert queued.payload["primitives_added"] == 2
 
 
+def test_a_range_of_primitives_is_removed_and_training_queued_on_the_rest(
+    api: TestClient, pulley_db: Engine
+) -> None:
+    """A bad upload could not be taken back: its rows had every later retrain of the object
+    refused. One upload's rows are consecutive ids, and the listing shows them."""
+    items = primitive_items(30)
+    first = api.post("/objects/pulley/primitives", json={"primitives": items[:24]}).json()
+    with session_factory(pulley_db).begin() as session:
+        (job,) = claim_jobs(session, "trainer-1", kinds=["train"])
+        complete_job(session, job.id, "trainer-1", {"version": 3})
+    api.post("/objects/pulley/primitives", json={"primitives": items[24:]})
+    ids = [p["id"] for p in api.get("/objects/pulley/primitives").json()["primitives"]]
+    bad = ids[24:]
+    before = row_counts(pulley_db)
+
+    for params, status, field in (
+        ({"from_id": bad[0], "to_id": bad[0] - 1}, 422, "to_id"),
+        ({"from_id": ids[-1] + 1, "to_id": ids[-1] + 9}, 404, "from_id"),
+        ({"from_id": ids[0], "to_id": ids[-1]}, 409, "from_id"),  # would leave none
+        ({"from_id": bad[0]}, 422, "to_id"),
+    ):
+        assert_problem(api.delete("/objects/pulley/primitives", params=params), status, field)
+    assert row_counts(pulley_db) == before
+
+    removed = api.delete("/objects/pulley/primitives",
+                         params={"from_id": bad[0], "to_id": bad[-1]})  # fmt: skip
+    assert removed.status_code == 200, removed.text
+    body = removed.json()
+    assert (body["removed"], body["remaining"]) == (len(bad), 24)
+    left = [p["id"] for p in api.get("/objects/pulley/primitives").json()["primitives"]]
+    assert left == ids[:24]
+    queued = api.get(f"/jobs/{body['training_job']}").json()
+    assert queued["status"] == "pending" and queued["kind"] == "train"
+    assert body["training_job"] != first["training_job"]
+    assert_problem(api.delete("/objects/pulley/primitives",  # a second time: none left
+                              params={"from_id": bad[0], "to_id": bad[-1]}), 404)  # fmt: skip
+
+
 def bad_primitives() -> list[tuple[list[dict[str, Any]], int, str]]:
     good = primitive_items(3)
 
