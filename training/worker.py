@@ -668,7 +668,9 @@ def _next_step(job: ClaimedJob, row: ModelVersion, active: ModelVersion | None) 
     return (
         f"{serving}. To serve version {row.version} anyway: POST "
         f"/objects/{job.object_id}/models/{row.version}/activate (operator). To train again: "
-        "add primitives (the same set trains the same version again)"
+        "add primitives (the same set trains the same version again), or take back an upload "
+        f"that spoiled the set: DELETE /objects/{job.object_id}/primitives?from_id=A&to_id=B "
+        f"(its ids in GET /objects/{job.object_id}/primitives)"
     )
 
 

@@ -475,7 +475,9 @@ def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> No
     assert job.result["next_step"] == (
         f"version 1 keeps serving. To serve version 2 anyway: POST /objects/{OBJECT_ID}/models/2/"
         "activate (operator). To train again: add primitives (the same set trains the same "
-        "version again)"
+        "version again), or take back an upload that spoiled the set: DELETE "
+        f"/objects/{OBJECT_ID}/primitives?from_id=A&to_id=B (its ids in GET "
+        f"/objects/{OBJECT_ID}/primitives)"
     )
     db.engine.dispose()
 
