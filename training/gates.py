@@ -128,6 +128,17 @@ def decide(
                 "the same grasp (are the primitives nearly all alike? add varied ones)",
             )
         )
+    untaught = metrics.get("stable_poses_without_primitives")
+    if isinstance(untaught, list) and untaught:
+        poses = ", ".join(str(p) for p in untaught)
+        checks.append(
+            GateCheck(
+                "stable_poses_without_primitives", float(len(untaught)), 0.0, True,
+                f"warning: no primitive is of stable pose {poses}: the decoder learnt no grasp "
+                f"there, and sampling on it returns too few (add primitives of pose {poses}, "
+                "or POST /objects/{id}/seed)",
+            )
+        )  # fmt: skip
     share = _number(metrics, QUICK_SIM_METRIC)
     if active_sim_share is None:
         checks.append(

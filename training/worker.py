@@ -389,6 +389,10 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
 
 
 PRIMITIVES_UP_TO = PRIMITIVES_UP_TO_METRIC
+
+UNTAUGHT_POSES = "stable_poses_without_primitives"
+"""Metric of a decoder version: the object's stable poses none of its primitives are of
+(the decoder learns no grasp there; the gates warn of it)."""
 """Metric of a decoder version: the id of the newest primitive it was trained on."""
 
 
@@ -1220,6 +1224,10 @@ class Trainer:
                 "quick_sim_seed": QUICK_SIM_SEED,
                 "quick_sim_sim_version": sim_version(),
                 "n_primitives": len(data.primitives),
+                UNTAUGHT_POSES: sorted(
+                    {p.index for p in data.obj.stable_poses}
+                    - {int(k) for k in data.primitives.stable_poses}
+                ),
                 PRIMITIVES_UP_TO: data.last_primitive_id,
                 "epochs": result.epochs,
                 "best_epoch": int(result.checkpoint["epoch"]),

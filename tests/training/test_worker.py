@@ -164,6 +164,18 @@ def test_a_decoder_that_ignores_its_latents_is_flagged_in_the_notes() -> None:
     assert "used_latents" not in decide({**metrics, "used_latents": 2}, None).notes()
 
 
+def test_a_decoder_with_no_primitive_of_a_stable_pose_is_flagged_in_the_notes() -> None:
+    """A first model trained on one stable pose was activated with no word of the other; the
+    first sign was a sampling answer on that pose coming back short."""
+    metrics = {"pos_err_m": 0.001, "ori_err_deg": 0.5, QUICK_SIM_METRIC: 0.5,
+               "stable_poses_without_primitives": [1]}  # fmt: skip
+    decision = decide(metrics, None)
+    assert decision.passed
+    assert "warning: no primitive is of stable pose 1" in decision.notes()
+    quiet = {**metrics, "stable_poses_without_primitives": []}
+    assert "stable pose" not in decide(quiet, None).notes()
+
+
 def test_first_version_needs_only_the_reconstruction_gates() -> None:
     metrics = {"pos_err_m": 0.002, "ori_err_deg": 1.0, QUICK_SIM_METRIC: 0.0}
     assert decide(metrics, None).passed
@@ -472,6 +484,7 @@ def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> No
     )
     pooled = (round(first.metrics[QUICK_SIM_METRIC] * 8) + active_again.successes) / 104
     assert newest.metrics["active_quick_sim_success_share"] == pytest.approx(pooled)
+    assert isinstance(newest.metrics["stable_poses_without_primitives"], list)
     assert job.result["next_step"] == (
         f"version 1 keeps serving. To serve version 2 anyway: POST /objects/{OBJECT_ID}/models/2/"
         "activate (operator). To train again: add primitives (the same set trains the same "
