@@ -17,12 +17,13 @@ from contextlib import asynccontextmanager
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
+import sqlalchemy as sa
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from prometheus_client.core import GaugeMetricFamily, Metric
 
 from db.engine import DatabaseFileGone, make_engine, session_factory, sqlite_file
-from db.models import Candidate, Job
+from db.models import Candidate, Job, ModelVersion
 from db.outage import OutageLog
 from db.queue import queue_counts, queue_health
 from service import errors
@@ -214,6 +215,13 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
         "Running rows whose lease expired (their worker is gone), per table.",
         labels=["table"],
     )
+    latest = GaugeMetricFamily(
+        "hgg_model_version_latest",
+        "The newest stored model version, per object and kind, activated or not: above "
+        "hgg_model_version_serving, the newer versions were refused by their gates (or are "
+        "not loaded yet).",
+        labels=["object_id", "kind"],
+    )
     tables: dict[str, type[Candidate] | type[Job]] = {"candidates": Candidate, "jobs": Job}
     file = sqlite_file(database.engine.url)
     try:
@@ -222,6 +230,11 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
         with database.read() as session:
             counts = {name: queue_counts(session, model) for name, model in tables.items()}
             health = {name: queue_health(session, model) for name, model in tables.items()}
+            newest = session.execute(
+                sa.select(ModelVersion.object_id, ModelVersion.kind, sa.func.max(
+                    ModelVersion.version
+                )).group_by(ModelVersion.object_id, ModelVersion.kind)
+            ).all()  # fmt: skip
     except Exception:
         up.add_metric([], 0)
         yield up
@@ -232,10 +245,13 @@ def _state_metrics(app: FastAPI) -> Iterator[Metric]:
             depth.add_metric([table, status], count)
         waiting.add_metric([table], round(health[table].oldest_ready_s, 3))
         expired.add_metric([table], health[table].expired_leases)
+    for object_id, kind, newest_version in sorted(newest):
+        latest.add_metric([object_id, kind], newest_version)
     yield up
     yield depth
     yield waiting
     yield expired
+    yield latest
 
 
 def _problems_as_problem_json(schema: dict[str, Any]) -> dict[str, Any]:

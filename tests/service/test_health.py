@@ -107,6 +107,8 @@ def test_metrics_count_requests_and_grasps(api: TestClient, pulley_db: Engine) -
     assert metric(text, "hgg_sample_requests_total", object_id="pulley", complete="true") == 3
     assert metric(text, "hgg_http_request_duration_seconds_count", method="POST", route=route) == 4
     assert metric(text, "hgg_model_version_serving", object_id="pulley", kind="decoder") == 1
+    # version 2 is stored, not active: what an operator alerts on when retrains are refused
+    assert metric(text, "hgg_model_version_latest", object_id="pulley", kind="decoder") == 2
     assert metric(text, "hgg_queue_items", table="candidates", status="pending") == 2
     assert metric(text, "hgg_database_up") == 1
     assert "_created" not in text  # no creation-time gauge beside every series
