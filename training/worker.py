@@ -1273,7 +1273,9 @@ class Trainer:
                     "read active version", lambda s: _Compared.read(s, job.object_id), read=True
                 )
                 self.interruptible = True
-                new_sim, active_sim = self._judged_sims(job, runner, onnx, first_sim, active, beat)
+                new_sim, active_sim = self._judged_sims(
+                    job, runner, onnx, first_sim, active, beat, progress=False  # past 0.95
+                )
                 self.interruptible = False
                 self._check(beat)
                 metrics.update(_sim_metrics(new_sim))
@@ -1291,6 +1293,8 @@ class Trainer:
         first: QuickSim,
         active: _Compared,
         beat: JobHeartbeat,
+        *,
+        progress: bool = True,
     ) -> tuple[QuickSim, QuickSim | None]:
         """The quick checks the gate compares: the new version's `first` against the active
         version's on the same latents, and when that alone would refuse the new one, both
@@ -1322,7 +1326,11 @@ class Trainer:
         def stop() -> None:
             self._check(beat)
 
+        if progress:  # the second look: some 30 s at 0.8 with no sign before
+            self._progress(job, 0.85)
         new_more = quick_sim(runner, onnx, more, seed=SECOND_LOOK_SEED, should_stop=stop)
+        if progress:
+            self._progress(job, 0.9)
         try:
             active_more = quick_sim(
                 runner, active.onnx, more, seed=SECOND_LOOK_SEED, should_stop=stop

@@ -20,6 +20,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from db import queue
 from db.engine import make_engine, session_factory
 from db.model_versions import active_version, list_versions
 from db.models import (
@@ -452,7 +453,9 @@ def test_a_second_look_pools_the_trials_of_both_looks() -> None:
     assert both.share == pytest.approx(16 / 24)
     assert both.reasons == {"success": 16, "dropped": 4, "slipped": 4}
 
-def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> None:
+def test_worse_model_is_stored_but_not_activated(
+    sqlite_database_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
     db = make_db(sqlite_database_url)
     db.enqueue()
     assert run_once(db) == 0
@@ -465,7 +468,17 @@ def test_worse_model_is_stored_but_not_activated(sqlite_database_url: str) -> No
         session.execute(sa.delete(Primitive))
         add_demo_primitives(session, demo_object(), 48, shift_m=0.2)
     job_id = db.enqueue()
+    reported: list[float] = []
+    set_progress = queue.set_progress
+
+    def recorded(session: Any, job: str, worker: str, value: float, **kwargs: Any) -> bool:
+        reported.append(round(value, 4))
+        return set_progress(session, job, worker, value, **kwargs)
+
+    monkeypatch.setattr(queue, "set_progress", recorded)
     assert run_once(db) == 0
+    # The second look says so (it sat at 0.8 for half a minute), and progress never goes back.
+    assert {0.85, 0.9} <= set(reported) and reported == sorted(reported), reported
 
     job = db.job(job_id)
     assert job.status == "done" and job.result is not None
