@@ -191,10 +191,7 @@ SCHEMA_REMIND_S = 30.0
 
 def known_revision(revision: str) -> bool:
     """Whether `revision` is one of this code's migrations."""
-    try:
-        return ScriptDirectory.from_config(alembic_config()).get_revision(revision) is not None
-    except AlembicCommandError:
-        return False
+    return resolve_revision(revision) is not None
 
 
 def too_new(shown: str, revision: str) -> str:

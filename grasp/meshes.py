@@ -155,43 +155,32 @@ def load_mesh_bytes(data: bytes, file_type: str) -> Any:
             _unreadable_reason(data, kind) or f"the {kind.upper()} file holds no triangles"
         )
     if kind == "ply":
-        _check_ply_counts(data, len(loaded.vertices), len(loaded.faces))
+        _check_ply_records(data)
     return loaded
 
 
 _PLY_ELEMENT = re.compile(rb"^element\s+(\S+)\s+(\d+)\s*$", re.MULTILINE)
 
 
-def _check_ply_counts(data: bytes, vertices: int, triangles: int) -> None:
-    """`MeshError` when a PLY file holds fewer vertices or faces than its header declares:
-    an ASCII file cut short was read as the part it still held (4 faces of a declared
-    10^9). A polygon face becomes one triangle or more, so triangles can only outnumber
-    the faces declared."""
+def _check_ply_records(data: bytes) -> None:
+    """`MeshError` when an ASCII PLY file holds fewer record lines (one a vertex, a face, any
+    element) than its header declares: one cut short was read as the part it still held (4
+    faces of a declared 10^9), and a quad mesh cut short, more triangles than faces, was
+    refused later as "not watertight". A binary one cut short trimesh refuses itself."""
     end = data.find(b"end_header")
-    if end < 0:
+    if end < 0 or not re.search(rb"^format\s+ascii\b", data[:end], re.MULTILINE):
         return
-    found = _PLY_ELEMENT.findall(data[:end])
-    declared = {name.decode(): int(count) for name, count in found}
-    if re.search(rb"^format\s+ascii\b", data[:end], re.MULTILINE):
-        # One line a record: a quad mesh cut short still gave more triangles than the
-        # faces it declared, and was refused later as "not watertight".
-        body = data[end:].split(b"\n", 1)[1] if b"\n" in data[end:] else b""
-        lines = sum(1 for line in body.splitlines() if line.strip())
-        records = sum(declared.values())
-        if lines < records:
-            raise MeshError(
-                f"the PLY file's header declares {records} records "
-                f"({', '.join(f'{n} {k}' for k, n in declared.items())}) but it holds "
-                f"{lines} lines of them: it is cut short (an upload or a copy that did not "
-                "finish?)"
-            )
-    for name, held in (("vertex", vertices), ("face", triangles)):
-        if held < declared.get(name, 0):
-            noun = "vertices" if name == "vertex" else "faces"
-            raise MeshError(
-                f"the PLY file's header declares {declared[name]} {noun} but it holds "
-                f"{held}: it is cut short (an upload or a copy that did not finish?)"
-            )
+    declared = {name.decode(): int(n) for name, n in _PLY_ELEMENT.findall(data[:end])}
+    body = data[end:].split(b"\n", 1)[1] if b"\n" in data[end:] else b""
+    lines = sum(1 for line in body.splitlines() if line.strip())
+    records = sum(declared.values())
+    if lines < records:
+        raise MeshError(
+            f"the PLY file's header declares {records} records "
+            f"({', '.join(f'{n} {k}' for k, n in declared.items())}) but it holds "
+            f"{lines} lines of them: it is cut short (an upload or a copy that did not "
+            "finish?)"
+        )
 
 
 def _unreadable_reason(data: bytes, kind: str) -> str | None:

@@ -14,6 +14,7 @@ import contextlib
 import logging
 from collections.abc import AsyncIterator, Iterator
 from contextlib import asynccontextmanager
+from http import HTTPStatus
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
@@ -276,18 +277,16 @@ def _with_gate_problems(schema: dict[str, Any]) -> dict[str, Any]:
     a request of another name or interface) and 503 (the database away, busy or not
     writable, the models not loaded): documented where they happen, not on `/readyz`
     alone."""
-    extra = errors.problem_responses(421, 503)
+    problem = {"schema": {"$ref": "#/components/schemas/Problem"}}
     for path in schema.get("paths", {}).values():
         for operation in path.values():
             responses = operation.get("responses", {})
-            if "401" not in responses:
-                continue
-            for status, response in extra.items():
-                responses.setdefault(str(status), {
-                    "description": response["description"],
-                    "content": {"application/json": {
-                        "schema": {"$ref": "#/components/schemas/Problem"}}},
-                })  # fmt: skip
+            if "401" in responses:
+                for status in (421, 503):
+                    responses.setdefault(str(status), {
+                        "description": HTTPStatus(status).phrase,
+                        "content": {errors.PROBLEM_JSON: problem},
+                    })  # fmt: skip
     return schema
 
 

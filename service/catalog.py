@@ -69,7 +69,9 @@ from service.errors import (
     BadMesh,
     BadPlane,
     InvalidInput,
+    NotFound,
     ObjectExists,
+    TooFewPrimitives,
     UnknownObject,
 )
 from service.pagination import decode_cursor, encode_cursor
@@ -594,8 +596,6 @@ def remove_primitives(
     what is left; (removed, remaining, training job). A set a bad upload spoiled could not
     be taken back: every later retrain was refused by the same rows. `NotFound` when none
     is in the range, `TooFewPrimitives` when fewer than training needs would be left."""
-    from service.errors import NotFound, TooFewPrimitives
-
     lock_object(session, object_id)  # as adding: the set is read, then changed
     in_range = (
         Primitive.object_id == object_id, Primitive.id >= from_id, Primitive.id <= to_id
@@ -615,9 +615,8 @@ def remove_primitives(
             field="from_id",
         )
     session.execute(sa.delete(Primitive).where(*in_range))
-    now = utcnow()
     payload = {"reason": f"{count} primitives removed", "primitives_removed": count}
-    job = enqueue_job(session, JobKind.TRAIN, object_id, payload, now=now)
+    job = enqueue_job(session, JobKind.TRAIN, object_id, payload)
     return count, remaining, job.id
 
 

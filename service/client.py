@@ -477,19 +477,16 @@ class GraspClient:
         unknown: list[str] = []
         deadline = time.monotonic() + timeout_s
         last_error: Exception | None = None
-        path = f"/objects/{_segment(answer.object_id)}/grasps"
         while True:
             pause = poll_s
             cursor: str | None = None
             listed: set[str] = set()
             try:
                 while True:
-                    params = {"batch_id": answer.batch_id, "limit": MAX_PAGE_SIZE}
-                    if cursor:
-                        params["cursor"] = cursor
-                    page = self._call(
-                        GraspRecordList, "GET", path, params=params, deadline=deadline
-                    )
+                    page = self.grasps(
+                        answer.object_id, cursor=cursor, limit=MAX_PAGE_SIZE,
+                        batch_id=answer.batch_id, deadline=deadline,
+                    )  # fmt: skip
                     for record in page.grasps:
                         listed.add(record.id)
                         if record.status in TERMINAL_STATES:
@@ -541,6 +538,8 @@ class GraspClient:
         cursor: str | None = None,
         limit: int = 100,
         batch_id: str | None = None,
+        *,
+        deadline: float | None = None,
     ) -> GraspRecordList:
         """`GET /objects/{id}/grasps`: one page of the object's queued or validated grasps
         (of one validating answer's batch with `batch_id`)."""
@@ -552,7 +551,11 @@ class GraspClient:
         if cursor:
             params["cursor"] = cursor
         return self._call(
-            GraspRecordList, "GET", f"/objects/{_segment(object_id)}/grasps", params=params
+            GraspRecordList,
+            "GET",
+            f"/objects/{_segment(object_id)}/grasps",
+            params=params,
+            deadline=deadline,
         )
 
     # ------------------------------------------------------------- objects, primitives

@@ -89,19 +89,6 @@ MetricsDep = Annotated[Metrics, Depends(_metrics)]
 SamplerConfigDep = Annotated[SamplerConfig, Depends(_sampler_config)]
 
 
-@dataclass(frozen=True)
-class Service:
-    """All of the app's state in one dependency, for the sampling route: it is the hot path,
-    and one dependency costs less than five."""
-
-    settings: Settings
-    database: Database
-    registry: ModelRegistry
-    metrics: Metrics
-    sampler_config: SamplerConfig
-    mesh_preparation: MeshPreparation = field(default_factory=lambda: MeshPreparation())
-
-
 MAX_WAITING_MESH_UPLOADS = 4
 """Uploads that may wait for their turn at once (at up to 8 s a 20,000-face mesh, the last
 one's client waits about 40 s); beyond, a 503 with Retry-After."""
@@ -136,6 +123,19 @@ class MeshPreparation:
             yield
         finally:
             self._turn.release()
+
+
+@dataclass(frozen=True)
+class Service:
+    """All of the app's state in one dependency, for the sampling route: it is the hot path,
+    and one dependency costs less than five."""
+
+    settings: Settings
+    database: Database
+    registry: ModelRegistry
+    metrics: Metrics
+    sampler_config: SamplerConfig
+    mesh_preparation: MeshPreparation = field(default_factory=MeshPreparation)
 
 
 def service_of(request: Request) -> Service:

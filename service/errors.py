@@ -463,9 +463,7 @@ def install(app: FastAPI) -> None:
         return Response(status_code=400)
 
     async def on_unexpected(request: Request, exc: Exception) -> JSONResponse:
-        log.exception("unhandled error", extra={"path": request.url.path}, exc_info=exc)
-        error = ServiceError("the service failed while handling this request; see its log")
-        return problem_response(error.problem(request.url.path))
+        return _unexpected(exc, request.url.path)
 
     app.add_exception_handler(ServiceError, on_service_error)
     app.add_exception_handler(RequestValidationError, on_validation_error)
@@ -534,10 +532,14 @@ class UnhandledErrorMiddleware:
         except Exception as exc:
             if started:
                 raise
-            path = scope.get("path")
-            log.exception("unhandled error", extra={"path": path}, exc_info=exc)
-            error = ServiceError("the service failed while handling this request; see its log")
-            await problem_response(error.problem(path))(scope, receive, send)
+            await _unexpected(exc, scope.get("path"))(scope, receive, send)
+
+
+def _unexpected(exc: Exception, path: str | None) -> JSONResponse:
+    """The 500 of an exception no handler took, logged with its traceback."""
+    log.exception("unhandled error", extra={"path": path}, exc_info=exc)
+    error = ServiceError("the service failed while handling this request; see its log")
+    return problem_response(error.problem(path))
 
 
 AUTH_PROBLEMS = (401, 403, 429)

@@ -134,19 +134,24 @@ FORWARDING_HEADERS = frozenset(
 RFC 9110's `Via`)."""
 
 
-def _arrived_on(scope: Scope) -> str | None:
-    """The local IP address the request's connection was accepted on (ASGI's `server`),
-    IPv4-mapped IPv6 as IPv4; None when the server names no address (an in-process test
-    transport's `testserver`, a Unix socket)."""
+def _arrived_off_loopback(scope: Scope) -> str | None:
+    """The local IP address the request's connection was accepted on (ASGI's `server`) when
+    it is no loopback one, else None (also when the server names no address: an in-process
+    test transport's `testserver`, a Unix socket)."""
     server = scope.get("server")
-    if not server:
-        return None
+    return _off_loopback(str(server[0])) if server else None
+
+
+@functools.lru_cache(maxsize=64)
+def _off_loopback(local: str) -> str | None:
+    """`local` (IPv4-mapped IPv6 as IPv4) if it is an IP address and not loopback. (Cached:
+    a server accepts on a few addresses; the parse cost 5 us a request in open mode.)"""
     try:
-        address = ipaddress.ip_address(str(server[0]).split("%", 1)[0])
+        address = ipaddress.ip_address(local.split("%", 1)[0])
     except ValueError:
         return None
-    mapped = getattr(address, "ipv4_mapped", None)
-    return str(mapped or address)
+    shown = str(getattr(address, "ipv4_mapped", None) or address)
+    return None if is_loopback(shown) else shown
 
 
 def open_mode_refusal(
@@ -165,8 +170,8 @@ def open_mode_refusal(
             "token create --role admin`) before putting a proxy in front of it",
             field=name,
         )
-    arrived = _arrived_on(scope)
-    if arrived is not None and not is_loopback(arrived):
+    arrived = _arrived_off_loopback(scope)
+    if arrived is not None:
         # Open mode is decided from HGG_HOST, which a server started another way (`uvicorn
         # service.app:create_app --factory --host 0.0.0.0`) does not bind: a request from the
         # network is refused by the address it arrived at, whatever it says its Host is.

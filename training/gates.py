@@ -109,6 +109,11 @@ def sim_share_passes(share: float, active_sim_share: float, config: GateConfig) 
     return share >= active_sim_share - config.sim_tolerance - 1e-12
 
 
+UNTAUGHT_POSES_METRIC = "stable_poses_without_primitives"
+"""Metric of a decoder version: the object's stable poses none of its primitives are of
+(the decoder learns no grasp there; `decide` warns of it)."""
+
+
 def decide(
     metrics: Mapping[str, Any],
     active_sim_share: float | None,
@@ -128,12 +133,12 @@ def decide(
                 "the same grasp (are the primitives nearly all alike? add varied ones)",
             )
         )
-    untaught = metrics.get("stable_poses_without_primitives")
+    untaught = metrics.get(UNTAUGHT_POSES_METRIC)
     if isinstance(untaught, list) and untaught:
         poses = ", ".join(str(p) for p in untaught)
         checks.append(
             GateCheck(
-                "stable_poses_without_primitives", float(len(untaught)), 0.0, True,
+                UNTAUGHT_POSES_METRIC, float(len(untaught)), 0.0, True,
                 f"warning: no primitive is of stable pose {poses}: the decoder learnt no grasp "
                 f"there, and sampling on it returns too few (add primitives of pose {poses}, "
                 "or POST /objects/{id}/seed)",

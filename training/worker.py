@@ -118,6 +118,7 @@ from training.evaluator import (
 )
 from training.gates import (
     QUICK_SIM_METRIC,
+    UNTAUGHT_POSES_METRIC,
     GateCheck,
     GateConfig,
     GateDecision,
@@ -389,10 +390,6 @@ def load_training_data(session: Session, object_id: str) -> TrainingData:
 
 
 PRIMITIVES_UP_TO = PRIMITIVES_UP_TO_METRIC
-
-UNTAUGHT_POSES = "stable_poses_without_primitives"
-"""Metric of a decoder version: the object's stable poses none of its primitives are of
-(the decoder learns no grasp there; the gates warn of it)."""
 """Metric of a decoder version: the id of the newest primitive it was trained on."""
 
 
@@ -1224,7 +1221,7 @@ class Trainer:
                 "quick_sim_seed": QUICK_SIM_SEED,
                 "quick_sim_sim_version": sim_version(),
                 "n_primitives": len(data.primitives),
-                UNTAUGHT_POSES: sorted(
+                UNTAUGHT_POSES_METRIC: sorted(
                     {p.index for p in data.obj.stable_poses}
                     - {int(k) for k in data.primitives.stable_poses}
                 ),
