@@ -96,9 +96,10 @@ one's client waits about 40 s); beyond, a 503 with Retry-After."""
 
 class MeshPreparation:
     """Uploaded meshes are prepared one at a time per process: four at once took the
-    service's CPU for half a minute, and cells' sampling went from 6 to 800 ms. At most
-    `MAX_WAITING_MESH_UPLOADS` wait their turn, and one whose client has gone by then is not
-    prepared (its object would be registered for nobody, and a retry make a second)."""
+    service's CPU for half a minute, and cells' sampling went from a 6 ms median to 817 ms
+    at worst. At most `MAX_WAITING_MESH_UPLOADS` wait their turn, and one whose client has
+    gone by then is not prepared (its object would be registered for nobody, and a retry
+    make a second)."""
 
     def __init__(self) -> None:
         self._turn = asyncio.Semaphore(1)

@@ -192,8 +192,8 @@ def test_uploaded_meshes_are_prepared_one_at_a_time(
     make_client: Callable[..., TestClient], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Preparing a mesh takes a core for seconds: four uploads at once took the service's CPU
-    for half a minute and cells' sampling went from 6 to 800 ms. The real preparation runs
-    here, watched for how many run at once."""
+    for half a minute and cells' sampling went from a 6 ms median to 817 ms at worst. The
+    real preparation runs here, watched for how many run at once."""
     from service import catalog
 
     prepare, running, most = catalog.prepare_upload, [0], [0]
