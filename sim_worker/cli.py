@@ -67,9 +67,10 @@ DEMO_GRASPS: dict[str, DemoGrasp] = {
     ),
     "cinder_block": DemoGrasp(
         0,
-        "0,0,0.035,1,0,0,0,1.570796",
+        "0.01,0,0.035,1,0,0,0,1.570796",
         "from above, spread 90 deg: fingers 1 and 2 squeeze the two side walls, finger 3 goes "
-        "down one of the holes and hooks the middle web",
+        "down one of the holes and hooks the middle web; the hand is 10 mm off centre so that "
+        "finger 3 clears the hole's end wall",
     ),
     "bent_pipe": DemoGrasp(
         0,

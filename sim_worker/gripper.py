@@ -112,6 +112,15 @@ trial moves it up to the current angle), so it is as stiff as the lock."""
 
 COUPLING_SOLREF = (0.004, 1.0)
 
+CONTACT_SOLREF = (0.004, 1.0)
+"""Every contact of the scene (hand, object, table): the stiffest stable time constant at the
+2 ms step, as for the lock (MuJoCo's guidance: timeconst at least 2 x timestep; documentation,
+"Modeling: Solver parameters"). The parts are rigid at the scale the trial looks at:
+aluminium, concrete and PVC deflect by micrometres under the hand's 20 N, and a 4 mm rubber
+pad (Shore A 60, E about 4 MPa) by about 0.2 mm over a 1 cm^2 patch. MuJoCo's default, 0.02 s,
+let a finger sink up to 18 mm into the cinder block, because the contact then took about a
+third of any push of the hand's mocap weld (0.03 s) against a part that does not move."""
+
 FINGER_RGBA = "0.55 0.57 0.6 1"
 PAD_RGBA = "0.12 0.12 0.12 1"
 PALM_RGBA = "0.35 0.37 0.4 1"
@@ -237,7 +246,8 @@ def gripper_mjcf() -> GripperMjcf:
     friction = f"{{}} {TORSIONAL_FRICTION_M:g} {ROLLING_FRICTION_M:g}"
     default = (
         '<default class="gripper">\n'
-        f'<geom friction="{friction.format(f"{SHELL_FRICTION:g}")}" rgba="{FINGER_RGBA}"/>\n'
+        f'<geom friction="{friction.format(f"{SHELL_FRICTION:g}")}" '
+        f'solref="{_v(*CONTACT_SOLREF)}" rgba="{FINGER_RGBA}"/>\n'
         f'<default class="shell"><geom type="box" condim="3"/></default>\n'
         f'<default class="pad"><geom type="box" condim="4" density="0" '
         f'friction="{friction.format(f"{PAD_FRICTION:g}")}" rgba="{PAD_RGBA}"/></default>\n'

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grasp.objects import ObjectModel
-from sim_worker.gripper import GripperIndex, gripper_mjcf
+from sim_worker.gripper import CONTACT_SOLREF, GripperIndex, gripper_mjcf
 
 TIMESTEP_S = 0.002
 """design.md section 4."""
@@ -100,7 +100,7 @@ def _object_xml(obj: ObjectModel) -> tuple[str, str]:
         geoms.append(
             f'<geom name="object_hull_{i}" type="mesh" mesh="hull_{i}" '
             f'priority="{OBJECT_PRIORITY}" condim="{OBJECT_CONDIM}" friction="{friction}" '
-            'rgba="0.85 0.55 0.25 1"/>'
+            f'solref="{_v(CONTACT_SOLREF)}" rgba="0.85 0.55 0.25 1"/>'
         )
     inertia = np.asarray(obj.inertia, dtype=np.float64)
     full = (
@@ -140,7 +140,8 @@ def scene_xml(obj: ObjectModel | None, obstacles: Sequence[Obstacle] = ()) -> st
         "<worldbody>\n"
         '<light name="key" pos="0.4 -0.6 1.2" dir="-0.3 0.5 -1" diffuse="0.6 0.6 0.6"/>\n'
         f'<geom name="{TABLE_GEOM}" type="box" pos="0 0 {-tz:.9g}" size="{_v((tx, ty, tz))}" '
-        f'material="table" friction="{TABLE_FRICTION:g} 0.005 0.0001"/>\n'
+        f'material="table" friction="{TABLE_FRICTION:g} 0.005 0.0001" '
+        f'solref="{_v(CONTACT_SOLREF)}"/>\n'
         f"{obstacle_geoms}{body}{grip.worldbody}</worldbody>\n"
         f"<tendon>\n{grip.tendon}</tendon>\n"
         f"<actuator>\n{grip.actuator}</actuator>\n"

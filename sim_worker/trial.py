@@ -57,8 +57,9 @@ log = logging.getLogger(__name__)
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-TRIAL_PROTOCOL_VERSION = "1"
-"""Bump when anything changes what a trial measures; stored outcomes carry it."""
+TRIAL_PROTOCOL_VERSION = "2"
+"""Bump when anything changes what a trial measures; stored outcomes carry it. 2: rigid
+contacts (`sim_worker.gripper.CONTACT_SOLREF`) instead of MuJoCo's default softness."""
 
 SUCCESS = "success"
 COLLISION_PREGRASP = "collision_pregrasp"

@@ -82,6 +82,11 @@ def test_committed_set_meets_the_requirements(name: str) -> None:
         assert len({tuple(np.round(prims.grasps[i], 6)) for i in members}) == len(members)
 
 
+MAX_PENETRATION_M = 0.003
+"""A rubber pad gives about 0.2 mm under the hand's 20 N; 3 mm is MuJoCo's residual softness at
+the stiffest stable contact time constant (measured: at most 2.7 mm over the bundled sets)."""
+
+
 @pytest.mark.parametrize("name", DEMO_OBJECTS)
 def test_a_sample_of_each_committed_set_succeeds_in_the_trial(name: str) -> None:
     obj, prims = committed(name)
@@ -95,6 +100,13 @@ def test_a_sample_of_each_committed_set_succeeds_in_the_trial(name: str) -> None
     wins = sum(o.success for o in outcomes)
     failed = [(rows[k], o.reason) for k, o in enumerate(outcomes) if not o.success]
     assert wins / len(rows) >= SUCCESS_FLOOR, f"failed rows (0-based): {failed}"
+    # They hold by friction, not by fingers sunk into the part: under MuJoCo's default
+    # contact softness the cinder block's primitives went 14.8 mm deep on the approach and
+    # 18.4 mm gripping; with the rigid contacts every bundled primitive stays under 3 mm.
+    deepest = max(
+        max(o.approach_penetration_m or 0.0, o.grip_penetration_m or 0.0) for o in outcomes
+    )
+    assert deepest < MAX_PENETRATION_M, deepest
 
 
 def _lines(name: str) -> list[str]:

@@ -17,9 +17,10 @@ from grasp.objects import ObjectModel, load_asset
 
 OBJECT_ID = "cinder_block"
 
-DEMO_GRASP = (0.0, 0.0, 0.035, 1.0, 0.0, 0.0, 0.0, math.pi / 2)
+DEMO_GRASP = (0.01, 0.0, 0.035, 1.0, 0.0, 0.0, 0.0, math.pi / 2)
 """`sim_worker.cli.DEMO_GRASPS["cinder_block"]`: from above in stable pose 0, spread pi/2,
-fingers 1 and 2 on the side walls, finger 3 hooked in a hole. Succeeds in the trial."""
+fingers 1 and 2 on the side walls, finger 3 hooked in a hole (the hand 10 mm off centre, so
+that finger 3 stands 11 mm clear of the hole's end wall). Succeeds in the trial."""
 
 UPSIDE_DOWN_POSE = 2
 """The cinder block's stable pose lying on its top face: the demo grasp turned half a turn
@@ -53,11 +54,13 @@ def demo_variants(
     round), for stable pose 0 or 2."""
     rng = np.random.default_rng(seed)
     out = np.tile(np.asarray(DEMO_GRASP, dtype=np.float64), (n, 1))
-    out[:, :2] += rng.uniform(-VARIANT_OFFSET_M, VARIANT_OFFSET_M, (n, 2))
+    offsets = rng.uniform(-VARIANT_OFFSET_M, VARIANT_OFFSET_M, (n, 2))
     yaw = rng.uniform(-VARIANT_YAW_RAD, VARIANT_YAW_RAD, n)
     if half_turns:
         yaw += math.pi * (np.arange(n) % 2)
     turns = quat.from_axis_angle(np.tile([0.0, 0.0, 1.0], (n, 1)), yaw)
+    out[:, :3] = quat.rotate(turns, out[:, :3])  # the hand turns about the block's axis
+    out[:, :2] += offsets
     out[:, 3:7] = quat.multiply(turns, out[:, 3:7])
     if stable_pose == UPSIDE_DOWN_POSE:
         flip = quat.from_axis_angle([1.0, 0.0, 0.0], math.pi)

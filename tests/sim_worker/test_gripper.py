@@ -132,14 +132,16 @@ def test_closed_fingers_do_not_open_under_load() -> None:
     assert outcome.success, outcome
     closed = held.angles["closed"]
     assert np.all(closed > 3.0), "the proximal links should rest on the box, not at 0"
-    assert np.abs(held.angles["held"] - closed).max() < 1.0
-    # The same pull with the worm gear released backdrives the fingers open.
+    assert np.abs(held.angles["held"] - closed).max() < 0.5
+    # The same pull with the worm gear released backdrives the fingers open (by 1.4-1.9 deg
+    # on rigid contacts, enough for the box to slide out) and the box falls.
     loose = _PullOnObject(runner, force_n=8 * weight_n, release=True)
-    runner.run(0, Grasp.parse(GOOD_BOX_GRASP), observer=loose)
+    released = runner.run(0, Grasp.parse(GOOD_BOX_GRASP), observer=loose)
+    assert released.reason == "dropped", released
     last = loose.angles.get("held", loose.angles.get("shaking"))
     if last is None:  # ended at the first drop check: look at the state it ended in
         last = np.degrees(runner.data.qpos[runner.scene.gripper.proximal_qpos])
-    assert np.abs(last - loose.angles["closed"]).max() > 3.0
+    assert np.abs(last - loose.angles["closed"]).max() > 1.0
 
 
 @pytest.mark.parametrize("spread", dims.SPREAD_PRIMITIVE_VALUES_RAD)

@@ -17,15 +17,16 @@ def test_a_good_grasp_is_robust_and_a_missed_one_is_not() -> None:
 
 
 def test_an_off_centre_grasp_is_less_robust() -> None:
-    # Top-down, 19 mm off the box's centre along x: the box edge is 3 mm from colliding with
-    # the approaching fingers and the grip is lopsided, so small shifts of the box decide.
+    # Top-down, 16 mm off the box's centre along x: the grip is lopsided and the box edge
+    # close to the approaching fingers, so small shifts of the box decide (8 perturbed
+    # trials: 1.0 at 11 mm off, 0.875 at 14, 0.5 at 16, 0.25 at 18, none at 19).
     obj = box_object()
     scores = {
         x: robustness(obj, 0, Grasp.from_vector([x, 0, 0.045, 1, 0, 0, 0, 0]), k=8)
-        for x in (0.0, 0.019)
+        for x in (0.0, 0.016)
     }
     assert scores[0.0] == 1.0
-    assert 0.0 < scores[0.019] < 1.0
+    assert 0.0 < scores[0.016] < 1.0
 
 
 def test_robustness_is_seeded() -> None:

@@ -231,10 +231,10 @@ def test_a_resumed_seeding_replays_what_matches_its_checkpoint_and_tries_the_res
     uninterrupted run's."""
     from dataclasses import replace as copy
 
+    from grasp.objects import load_asset
     from sim_worker.seed import TriedGrasp, default_seed_config, seed_primitives
-    from tests.faults.factories import demo_object
 
-    obj = demo_object()
+    obj = load_asset("pulley")  # its first batch of 8 proposals holds a success
     config = copy(default_seed_config(), batch_size=8, max_trials=16, time_budget_s=120.0)
     saved: list[list[TriedGrasp]] = []
     whole = seed_primitives(obj, 4, workers=1, config=config,

@@ -27,7 +27,7 @@ from tests.faults.factories import OBJECT_ID, add_demo_object
 from tests.sim_worker.conftest import seconds_to_stop_while_locked
 from training.outcomes import labelled_from_database
 
-SMALL_SEEDING = {"batch_size": 16, "max_trials": 32, "time_budget_s": 120.0}
+SMALL_SEEDING = {"batch_size": 16, "max_trials": 64, "time_budget_s": 120.0}
 
 
 def settings(url: str, **overrides: Any) -> PoolSettings:
