@@ -3,8 +3,8 @@
     .venv/bin/python assets/primitives.py [--object NAME ...] [--processes 2] [--target 135]
         [--robustness-trials 4] [--min-robustness 0.75]
 
-(about 34 min for the three objects with 2 processes: 4224 trials, then 4 perturbed trials
-for each of the 2139 successes)
+(about 9 min for the three objects with 2 processes, session 26: 3448 trials, then 4
+perturbed trials for each of the 1747 successes)
 
 This is what an operator does in the paper's "one hour of expert work", written down as data:
 for each object, a table of NAMED grasp types (`GRASP_TYPES`), each placed in the stable poses
@@ -282,36 +282,37 @@ BLOCK_VARIANTS = Variants(
     slides_mm=(-10.0, 0.0, 10.0), turns_deg=(-10.0, 0.0, 10.0), depths_mm=(5.0, -5.0)
 )
 
+# What the open hand fits (grasp.gripper): at spread 0 the fixed finger and the spreading
+# pair stand 100 mm apart, 82 mm clear between their pads, and at pi/6 75 mm; at pi/2 the
+# pair faces each other 132 mm clear. So the block's 80 mm is no grasp across at spread 0
+# or pi/6 (a millimetre to spare, less than the trial's 3 mm perturbations): with rigid
+# contacts those fingers land on the top face. Grasps across 80 mm use the pair at pi/4 or
+# pi/2, with the fixed finger set off the block's edge (the hand 10-20 mm off centre), or
+# come in from the side; the grasps down the holes use the 50 mm holes and the walls.
+STANDING_VARIANTS = Variants(
+    spreads=("pi/4", "pi/2"),
+    slides_mm=(-20.0, -15.0, -10.0),
+    turns_deg=(-5.0, 0.0, 5.0),
+    depths_mm=(-10.0, -5.0, 5.0),
+)
+"""The two grasps of the block standing on an end: turned by 10 deg, the pair slips or the
+fixed finger meets the top."""
+
 BLOCK_TYPES = (
     GraspType(
         "across_width",
-        "from above, fingers on the two long side faces, 80 mm apart (finger 3 on one, "
-        "fingers 1 and 2 on the other, or fingers 1 and 2 facing each other at pi/2)",
-        (
-            *with_mirror(Placement(0, (0.0, 0.0, 40.0), 0.0, Y, slide_axis=X), 2, axis=2),
-            *with_mirror(Placement(4, (-80.0, 0.0, 0.0), 0.0, Y, slide_axis=Z), 5, axis=0),
-        ),
-        replace(BLOCK_VARIANTS, slides_mm=(-30.0, -15.0, 0.0, 15.0, 30.0)),
+        "standing on an end, from above: fingers 1 and 2 (spread pi/4 or pi/2) on the two "
+        "long side faces, finger 3 closing from beyond a hole face (the hand 10-20 mm off "
+        "centre, so that it clears the edge)",
+        with_mirror(Placement(4, (-80.0, 0.0, 0.0), 0.0, Z, slide_axis=Z), 5, axis=0),
+        STANDING_VARIANTS,
     ),
     GraspType(
         "across_hole_faces",
-        "from above, fingers on the two faces where the holes open, 80 mm apart",
-        (
-            *with_mirror(Placement(1, (0.0, 40.0, 0.0), 0.0, Z, slide_axis=X), 3, axis=1),
-            *with_mirror(Placement(4, (-80.0, 0.0, 0.0), 0.0, Z, slide_axis=Y), 5, axis=0),
-        ),
-        replace(
-            BLOCK_VARIANTS,
-            slides_mm=(-45.0, -30.0, -15.0, 0.0, 15.0, 30.0, 45.0),
-            turns_deg=(0.0,),
-        ),
-    ),
-    GraspType(
-        "web_pinch",
-        "from above over the middle web: finger 3 down one hole, fingers 1 and 2 down the "
-        "other, squeezing the web between the holes",
-        with_mirror(Placement(0, (0.0, 0.0, 40.0), 0.0, X, slide_axis=Y), 2, axis=2),
-        replace(BLOCK_VARIANTS, slides_mm=(-15.0, 0.0, 15.0)),
+        "standing on an end, from above: fingers 1 and 2 (spread pi/4 or pi/2) on the two "
+        "faces where the holes open, finger 3 closing from beyond a long side face",
+        with_mirror(Placement(4, (-80.0, 0.0, 0.0), 0.0, Y, slide_axis=Y), 5, axis=0),
+        STANDING_VARIANTS,
     ),
     GraspType(
         "end_web",
@@ -334,14 +335,28 @@ BLOCK_TYPES = (
         replace(BLOCK_VARIANTS, spreads=("0", "pi/6", "pi/4"), slides_mm=(-5.0, 0.0, 5.0)),
     ),
     GraspType(
-        "end_corner",
-        "from above near one end of the block lying on its side: fingers 1 and 2 on the two "
-        "hole faces, finger 3 down the end face",
+        "end_side",
+        "lying on a side wall, from the side onto an end face (the palm upright, 55-60 mm "
+        "above the table): finger 3 closes down onto the top, fingers 1 and 2 (spread pi/2) "
+        "on the two faces where the holes open",
         (
-            *with_mirror(Placement(1, (-40.0, 40.0, 0.0), 0.0, X, slide_axis=X), 3, axis=1),
-            *with_mirror(Placement(1, (40.0, 40.0, 0.0), 0.0, MINUS_X, slide_axis=X), 3, axis=1),
+            *with_mirror(
+                Placement(1, (-80.0, 20.0, 0.0), 0.0, MINUS_Y, slide_axis=Y, approach=X),
+                3,
+                axis=1,
+            ),
+            *with_mirror(
+                Placement(1, (80.0, 20.0, 0.0), 0.0, MINUS_Y, slide_axis=Y, approach=MINUS_X),
+                3,
+                axis=1,
+            ),
         ),
-        replace(BLOCK_VARIANTS, spreads=("pi/6", "pi/4", "pi/2")),
+        Variants(
+            spreads=("pi/2",),
+            slides_mm=(-5.0, 0.0),
+            turns_deg=(-10.0, 0.0, 10.0),
+            depths_mm=(0.0, 10.0, 20.0),
+        ),
     ),
 )
 
