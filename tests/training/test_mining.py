@@ -93,7 +93,7 @@ def test_rounds_run_through_the_trial_teach_the_next_critic_and_are_recorded(
     assert rounds[1]["critic"]["outcomes_sha256"] != rounds[0]["critic"]["outcomes_sha256"]
     for r in rounds:
         assert r["trials"] == samples and sum(r["reasons"].values()) == samples
-        assert r["success_share"] == pytest.approx(r["reasons"].get("success", 0) / samples)
+        assert r["success_share"] == round(r["reasons"].get("success", 0) / samples, 4)  # 4 places
         assert 0.0 <= r["coverage"] <= 1.0
     chosen = choose([Measured(r["round"], r["success_share"], r["passed_gates"]) for r in rounds])
     assert mining["chosen_round"] == chosen.round

@@ -101,8 +101,7 @@ def test_config_overrides_check_types_of_any_config() -> None:
 
 
 def test_the_shipped_decoders_are_retrained_the_way_they_were_made() -> None:
-    # models_onnx/pulley.onnx (session 8), bent_pipe.onnx and cinder_block.onnx (session 10)
-    # are refined.
+    # The three shipped decoders (session 26) are refined.
     for name in ("pulley", "bent_pipe", "cinder_block"):
         shipped = refinement_record((MODELS_DIR / f"{name}.onnx").read_bytes())
         assert shipped is not None, name
@@ -111,9 +110,8 @@ def test_the_shipped_decoders_are_retrained_the_way_they_were_made() -> None:
         assert plan.config.critic_weight == shipped["critic_weight"] == 0.004
         assert (plan.ensemble, plan.finger_clearance) == ("min", True)
     assert refine_plan("auto", None, {}, None, seed=0) is None  # unrefined: retrained so
-    # The bent pipe and the cinder block also trained on verified grasps, and a retrain does
-    # too (with its own seed); the pulley on its primitives alone.
-    for name in ("bent_pipe", "cinder_block"):
+    # They also trained on verified grasps, and a retrain does too (with its own seed).
+    for name in ("pulley", "bent_pipe", "cinder_block"):
         found = verified_record((MODELS_DIR / f"{name}.onnx").read_bytes())
         assert found is not None and found["grasps"] > 0, name
     record = verified_record((MODELS_DIR / "bent_pipe.onnx").read_bytes())
@@ -123,7 +121,9 @@ def test_the_shipped_decoders_are_retrained_the_way_they_were_made() -> None:
     assert verified_plan(record, False, seed=4) is None
     assert verified_plan(None, None, seed=4) is None
     assert verified_plan(None, {"max_grasps": 10}, seed=4) == VerifiedConfig(max_grasps=10, seed=4)
-    assert verified_record((MODELS_DIR / "pulley.onnx").read_bytes()) is None
+    # A model whose metadata records none (an evaluator here), or none at all: None.
+    assert verified_record((MODELS_DIR / "pulley.evaluator.onnx").read_bytes()) is None
+    assert verified_record(None) is None
     with pytest.raises(ValueError, match="unknown verified field 'repeat'"):
         verified_plan(record, {"repeat": 2}, seed=0)
     with pytest.raises(ValueError, match="true, false or an object"):
