@@ -141,6 +141,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         anchor_share=settings.anchor_share,
         anchor_sigma=settings.anchor_sigma,
         spread_min_score=settings.rank_spread_min_score if settings.rank_spread else None,
+        distinct_min_score=settings.rank_distinct_min_score,
     )
     metrics.add_callback(lambda: _state_metrics(app))
     errors.install(app)

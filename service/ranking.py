@@ -13,6 +13,14 @@ The sampler over-samples the decoder, scores every candidate with the object's e
    first, after the distinct ones (n is what the cell asked for; the detail says how many
    are near-copies).
 
+With `distinct_min_score` (the service's `HGG_RANK_DISTINCT_MIN_SCORE`) steps 2 and 3 look
+first at the candidates scoring at least that: a distinct grasp the evaluator doubts does
+not displace a near-copy of a grasp it trusts. Only when those and their near-copies are
+fewer than n do the candidates below it follow, distinct ones first, then best first. On
+a part whose good grasps lie in a small region (the cinder block lying on a side wall has
+one grasp type) the answer otherwise went down the ranking to distinct grasps: its served
+grasps that failed there had scored 0.67 on average.
+
 Spread over grasp types: when the candidates were drawn around the primitives' latent
 anchors (`service.anchors`) the sampler passes each one's anchor (`groups`) and an order to
 visit the anchors in (`group_order`, drawn per request). Step 2 then first takes, anchor by
@@ -67,6 +75,9 @@ class Selection:
     near_copies: int
     """Returned grasps that are near-copies of a better returned one (the fill)."""
     ranked: bool
+    below_distinct_floor: int = 0
+    """Returned grasps scoring below `distinct_min_score`: taken because the candidates
+    above it and their near-copies were fewer than n."""
 
     def notes(self, min_score: float | None) -> list[str]:
         """Sentences for the response's `detail` (empty when nothing needs saying)."""
@@ -85,6 +96,11 @@ class Selection:
                 else "grasps are near-copies of better ones"
             )
             out.append(f"{self.near_copies} {copies} (not enough distinct candidates)")
+        if self.below_distinct_floor:
+            out.append(
+                f"{self.below_distinct_floor} of the grasps score below the distinct floor "
+                "(not enough candidates above it)"
+            )
         return out
 
 
@@ -100,12 +116,14 @@ def select(
     groups: ArrayLike | None = None,
     group_order: ArrayLike | None = None,
     spread_min_score: float | None = None,
+    distinct_min_score: float | None = None,
 ) -> Selection:
     """Choose up to `n` of the `(N, 8)` canonical `grasps` by `scores` (see the module doc).
 
-    `fill=False` returns only distinct grasps, possibly fewer than n. `groups` `(N,)` (an
-    anchor per candidate, -1 for none), `group_order` (the anchors in the order to visit)
-    and `spread_min_score` together spread the picks over the anchors.
+    `fill=False` returns only distinct grasps, possibly fewer than n (`distinct_min_score`
+    is then not used). `groups` `(N,)` (an anchor per candidate, -1 for none), `group_order`
+    (the anchors in the order to visit) and `spread_min_score` together spread the picks
+    over the anchors.
     """
     arr = np.asarray(grasps, dtype=np.float64).reshape(-1, 8)
     total = arr.shape[0]
@@ -129,6 +147,11 @@ def select(
         order = _spread_order(order, s, np.asarray(groups), np.asarray(group_order),
                               spread_min_score)  # fmt: skip
         spread = True
+    low = np.empty(0, np.int64)
+    if distinct_min_score is not None and fill:
+        trusted = s[order] >= distinct_min_score
+        if trusted.any():
+            order, low = order[trusted], order[~trusted]
     picks, passed_over = _greedy_distinct(
         arr[order], n, min_distance_m=min_distance_m, min_angle_deg=min_angle_deg
     )
@@ -145,7 +168,19 @@ def select(
         distinct = indices[: indices.size - near_copies]
         distinct = distinct[np.argsort(-s[distinct], kind="stable")]
         indices = np.concatenate([distinct, indices[distinct.size :]])
-    return Selection(indices.astype(np.int64), n, total, below, near_copies, True)
+    below_floor = 0
+    if low.size and indices.size < n:  # below the floor: distinct ones first, then best first
+        ranked_low = low[np.argsort(-s[low], kind="stable")]
+        taken, rest = _greedy_distinct(
+            arr[ranked_low], n - indices.size, min_distance_m=min_distance_m,
+            min_angle_deg=min_angle_deg,
+        )  # fmt: skip
+        more = np.concatenate([taken, rest])[: n - indices.size]
+        indices = np.concatenate([indices, ranked_low[more]])
+        below_floor = int(more.size)
+    return Selection(
+        indices.astype(np.int64), n, total, below, near_copies, True, below_floor
+    )
 
 
 def _spread_order(

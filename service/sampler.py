@@ -79,6 +79,9 @@ DEFAULT_SPREAD_MIN_SCORE = 0.8
 first, 0.80 with this floor at 98.5 % success (0.83 at 97.5 % with 0.7, 0.75 at 98.5 %
 with 0.9)."""
 
+DEFAULT_DISTINCT_MIN_SCORE = 0.9
+"""Measured on the cinder block (session 26, README "Grasps that work")."""
+
 
 DEFAULT_ANCHORED_OVERSAMPLE = 1.1
 """Measured on the shipped decoders (4,096 draws per stable pose, anchors' own sigma): 0.96 to
@@ -107,6 +110,10 @@ class SamplerConfig:
     spread_min_score: float | None = DEFAULT_SPREAD_MIN_SCORE
     """Ranked answers visit the anchors in a random order and take each one's best
     candidate scoring at least this first (`service.ranking`); None: best first only."""
+    distinct_min_score: float | None = DEFAULT_DISTINCT_MIN_SCORE
+    """Ranked answers fill with near-copies of grasps scoring at least this before they take
+    candidates below it (`service.ranking`); None: distinct grasps first, whatever their
+    score."""
 
 
 def default_sampler_config() -> SamplerConfig:
@@ -396,6 +403,7 @@ def sample(
             groups=row_groups,
             group_order=group_order,
             spread_min_score=config.spread_min_score,
+            distinct_min_score=config.distinct_min_score,
         )
         rows, scores = rows[chosen.indices], candidate_scores[chosen.indices]
         notes.extend(chosen.notes(min_score))

@@ -145,6 +145,14 @@ class Settings(BaseSettings):
         "(anchors) in a random order and take each one's best candidate scoring at least "
         "this first, so successive requests cover the object (0.8: measured on the pulley)",
     )
+    rank_distinct_min_score: float | None = Field(
+        default=0.9,
+        ge=0.0,
+        le=1.0,
+        description="ranked answers: near-copies of grasps scoring at least this fill an "
+        "answer before distinct candidates scoring less are taken; unset: distinct grasps "
+        "first, whatever their score",
+    )
     rank_spread: bool = Field(
         default=True, description="false: ranked answers are the best n only, no spreading"
     )

@@ -101,6 +101,26 @@ def test_with_spreading_the_near_copies_that_fill_are_the_best_ones_best_first()
     assert chosen.near_copies == 2
 
 
+def test_a_distinct_grasp_under_the_floor_comes_after_the_trusted_ones_near_copies() -> None:
+    """With `distinct_min_score` 0.8, cluster A (0.9-0.87) and its near-copies fill the
+    answer before B (0.6) and C (0.3) are taken; below the floor the distinct ones come
+    first. Without it, B's and C's best come second and third."""
+    grasps, scores = clusters()
+    assert select(grasps, scores, 3).indices.tolist() == [0, 3, 6]
+    floored = select(grasps, scores, 3, distinct_min_score=0.8)
+    assert floored.indices.tolist() == [0, 1, 2]  # A's best, then its best near-copies
+    assert (floored.near_copies, floored.below_distinct_floor) == (2, 0)
+    # Five of A; then the distinct best of B and C, then B's next best.
+    eight = select(grasps, scores, 8, distinct_min_score=0.8)
+    assert eight.indices.tolist() == [0, 1, 2, 9, 10, 3, 6, 4]
+    assert eight.below_distinct_floor == 3
+    assert "3 of the grasps score below the distinct floor" in " ".join(eight.notes(None))
+    # Nothing above the floor: as without it. Only distinct grasps (fill=False): as without.
+    assert select(grasps, scores, 3, distinct_min_score=0.95).indices.tolist() == [0, 3, 6]
+    strict = select(grasps, scores, 5, fill=False, distinct_min_score=0.8)
+    assert strict.indices.tolist() == [0, 3, 6]
+
+
 def test_min_score_drops_low_scores_and_says_so() -> None:
     grasps, scores = clusters()
     chosen = select(grasps, scores, 4, min_score=0.55)
@@ -243,7 +263,9 @@ def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
     ).grasps.tolist()
 
     unranked = sample(decoder, table, 16, seed=5)
-    ranked = sample(decoder, table, 16, seed=5, scorer=scorer)
+    # The distinct rule alone first (no floor): 16 distinct grasps, none a near-copy.
+    plain = replace(default_sampler_config(), distinct_min_score=None)
+    ranked = sample(decoder, table, 16, seed=5, config=plain, scorer=scorer)
     assert not unranked.ranked and unranked.scores is None
     assert ranked.ranked and ranked.grasps.shape == (16, 8) and ranked.scores is not None
     np.testing.assert_allclose(ranked.scores, scorer(ranked.grasps, plane), atol=1e-6)
@@ -257,6 +279,12 @@ def test_sampler_ranks_with_an_exported_evaluator(tmp_path: Path) -> None:
         same = np.degrees(quat.angle_between(picked[others, 3:7], picked[i, 3:7])) < 15.0
         spread = np.degrees(np.abs(picked[others, 7] - picked[i, 7])) < 15.0
         assert not np.any(close & same & spread)
+
+    # With the default floor (0.9) this graded evaluator's doubtful distinct grasps give
+    # way to near-copies of the trusted ones: every grasp returned scores at least 0.9.
+    floored = sample(decoder, table, 16, seed=5, scorer=scorer)
+    assert floored.scores is not None and floored.grasps.shape == (16, 8)
+    assert np.all(floored.scores >= 0.9) and "near-copies" in (floored.detail or "")
 
     # The same seed and batch sizes decode the very candidates the ranked call scored.
     scored = math.ceil(16 * default_sampler_config().rank_oversample)
