@@ -129,14 +129,14 @@ def test_hand_written_grasp_succeeds_on_each_demo_object(name: str) -> None:
 
 
 def test_fingers_landing_on_a_part_do_not_sink_in_and_hold_it() -> None:
-    """A grasp "across" the cinder block's 80 mm at spread pi/6, where the open hand has
-    75 mm: its fingertips land on the top face. With MuJoCo's default contact softness it
-    succeeded, the fingers 10.8 mm deep in the concrete on the approach (the hand's weld
-    pushing on a part that cannot move, the contact taking a third of the push), and it was
-    one of the bundled primitives. With rigid contacts the fingers stay on top and the
-    block stays on the table."""
+    """A grasp "across" the cinder block's 80 mm at spread pi/4, turned 10 deg: its
+    fingertips land on the top face. With MuJoCo's default contact softness it succeeded,
+    the fingers 11.2 mm deep in the concrete on the approach (the hand's weld pushing on a
+    part that cannot move, the contact taking a third of the push), and it was one of the
+    bundled primitives. With rigid contacts the fingers stay on top and the block stays on
+    the table."""
     require_asset("cinder_block")
-    on_top = Grasp.parse("-0.03,0,0.035,0.642788,0.766044,0,0,0.523599")
+    on_top = Grasp.parse("-0.03,0,0.045,0.766044,0.642788,0,0,0.785398")
     outcome = run_trial(load_asset("cinder_block"), 0, on_top)
     assert not outcome.success, outcome
     assert outcome.lift_height_m < 0.01
